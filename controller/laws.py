@@ -1,0 +1,133 @@
+"""Control laws as pure functions: measurement and reference in, voltage and state out.
+
+ABLF and QLF are the adaptive back-stepping designs of the paper's section 3:
+
+    z1 = x1 - theta*                         tracking error
+    alpha1 = virtual control, z2 = x2 - alpha1
+    u = [ -c(z1) - k2 z2 - f(x) + d(alpha1)/dt - eta_hat sign(z2) ] / g(x)     (16)
+    d(eta_hat)/dt = gamma |z2|                                                  (18)
+
+ABLF (asymmetric barrier, eq. 8-12): with K = k_b1 if z1 > 0 else k_a1 (eq. 9),
+    alpha1 = -k1 (K^2 - z1^2) z1 + theta*_dot
+    c(z1)  = z1 / (K^2 - z1^2)
+QLF (V1 = z1^2 / 2): alpha1 = -k1 z1 + theta*_dot, c(z1) = z1.
+
+d(alpha1)/dt is analytic, with z1_dot = x2 - theta*_dot:
+    ABLF: -k1 (K^2 - 3 z1^2) z1_dot + theta*_ddot,   QLF: -k1 z1_dot + theta*_ddot.
+K is treated as piecewise constant, as the paper's design assumes ("fixed throttle angle
+constraints"); its rate is not fed forward.
+
+PID is a plain baseline on e = theta* - theta with clamping anti-windup.
+"""
+
+from __future__ import annotations
+
+import math
+from typing import NamedTuple
+
+from controller.params import ControllerParams
+from etcs_common.signals import Measurement, Reference
+
+
+class LawState(NamedTuple):
+    eta_hat: float = 0.0
+    integral_rad_s: float = 0.0  # PID only
+    barrier_exits: int = 0  # samples where z1 was outside (-k_a1, k_b1)
+
+
+class LawOutput(NamedTuple):
+    voltage_v: float
+    z1_rad: float
+    z2_rad_s: float
+    eta_hat: float
+
+
+def initial_state(params: ControllerParams) -> LawState:
+    return LawState(eta_hat=params.eta_hat_initial)
+
+
+def nominal_f(x1: float, x2: float, params: ControllerParams) -> float:
+    """f(x, t) of eq. (6) with the controller's nominal parameters [rad/s^2]."""
+    p = params.model.params
+    offset = x1 - p.limp_home_angle_rad
+    sgn_x2 = (x2 > 0) - (x2 < 0)
+    sgn_offset = (offset > 0) - (offset < 0)
+    torque = (
+        -p.spring_stiffness_nm_per_rad * offset
+        - p.damping_nm_s_per_rad() * x2
+        - p.friction_coulomb_nm * sgn_x2
+        - p.airflow_torque_nm
+        - p.spring_preload_nm * sgn_offset
+    )
+    return torque / p.inertia_kg_m2
+
+
+def nominal_g(params: ControllerParams) -> float:
+    """g(x, t) of eq. (6) [rad/s^2 per V]."""
+    p = params.model.params
+    return p.torque_per_volt(params.model.profile) / p.inertia_kg_m2
+
+
+def _sign(value: float, smoothing: float) -> float:
+    if smoothing > 0:
+        return math.tanh(value / smoothing)
+    return float((value > 0) - (value < 0))
+
+
+def error_limits(reference: Reference) -> tuple[float, float]:
+    """(k_a1, k_b1) of eq. (7): how far below and above theta* the angle may go."""
+    return (
+        reference.envelope_low_rad - reference.bound_low_rad,
+        reference.bound_high_rad - reference.envelope_high_rad,
+    )
+
+
+def step(
+    measurement: Measurement, reference: Reference, params: ControllerParams, state: LawState, dt: float
+) -> tuple[LawOutput, LawState]:
+    """Evaluate ``params.law`` once and advance its state by ``dt`` seconds."""
+    if params.law == "pid":
+        return _pid(measurement, reference, params, state, dt)
+    x1, x2 = measurement
+    z1 = x1 - reference.angle_rad
+    z1_dot = x2 - reference.rate_rad_s
+    exits = state.barrier_exits
+    if params.law == "ablf":
+        k_a1, k_b1 = error_limits(reference)
+        bound = k_b1 if z1 > 0 else k_a1
+        inside = (1.0 - params.barrier_margin) * bound
+        if not -k_a1 < z1 < k_b1:
+            exits += 1
+        z1_law = min(max(z1, -inside), inside)
+        gap = bound * bound - z1_law * z1_law
+        alpha1 = -params.k1 * gap * z1_law + reference.rate_rad_s
+        alpha1_dot = -params.k1 * (bound * bound - 3.0 * z1_law * z1_law) * z1_dot + reference.accel_rad_s2
+        coupling = z1_law / gap
+    else:
+        alpha1 = -params.k1 * z1 + reference.rate_rad_s
+        alpha1_dot = -params.k1 * z1_dot + reference.accel_rad_s2
+        coupling = z1
+    z2 = x2 - alpha1
+    eta_hat = state.eta_hat
+    u = (
+        -coupling - params.k2 * z2 - nominal_f(x1, x2, params) + alpha1_dot
+        - eta_hat * _sign(z2, params.sign_smoothing_rad_s)
+    ) / nominal_g(params)
+    u = min(max(u, -params.output_limit_v), params.output_limit_v)
+    new_state = state._replace(eta_hat=eta_hat + params.gamma * abs(z2) * dt, barrier_exits=exits)
+    return LawOutput(u, z1, z2, eta_hat), new_state
+
+
+def _pid(
+    measurement: Measurement, reference: Reference, params: ControllerParams, state: LawState, dt: float
+) -> tuple[LawOutput, LawState]:
+    gains = params.pid
+    error = reference.angle_rad - measurement.angle_rad
+    error_rate = reference.rate_rad_s - measurement.rate_rad_s
+    integral = state.integral_rad_s + error * dt
+    unclipped = gains.kp_v_per_rad * error + gains.ki_v_per_rad_s * integral + gains.kd_v_s_per_rad * error_rate
+    limit = params.output_limit_v
+    u = min(max(unclipped, -limit), limit)
+    if u != unclipped and (unclipped > 0) == (error > 0):
+        integral = state.integral_rad_s  # clamping anti-windup: stop integrating into the limit
+    return LawOutput(u, -error, -error_rate, 0.0), state._replace(integral_rad_s=integral)

@@ -1,0 +1,33 @@
+"""The bus contract: ``etcs.dbc`` and the code every node uses to speak it."""
+
+from dbc.contract import (
+    COMMAND,
+    CONTROLLER_DIAG,
+    LIMITS,
+    SENSORS,
+    STATUS,
+    TARGET,
+    Contract,
+    FrameEncoder,
+    FrameReceiver,
+    ReceiveStats,
+    crc8_j1850,
+    dbc_path,
+    load_contract,
+)
+
+__all__ = [
+    "COMMAND",
+    "CONTROLLER_DIAG",
+    "LIMITS",
+    "SENSORS",
+    "STATUS",
+    "TARGET",
+    "Contract",
+    "FrameEncoder",
+    "FrameReceiver",
+    "ReceiveStats",
+    "crc8_j1850",
+    "dbc_path",
+    "load_contract",
+]

@@ -1,0 +1,250 @@
+"""Encode and check frames of the contract, with alive counters and CRC-8.
+
+Every byte layout, scale and range comes from ``etcs.dbc`` through cantools; this module
+adds only the end-to-end protection the DBC comment specifies (counter + CRC) and the
+receiver-side bookkeeping (what was rejected, and why).
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Iterable, Mapping
+from dataclasses import dataclass, field
+from functools import cache
+from importlib import resources
+from pathlib import Path
+from typing import Any
+
+import can
+import cantools
+from cantools.database.can import Database, Message
+
+from etcs_common.errors import ContractError, FrameError
+
+COMMAND = "ETC_Command"
+STATUS = "ETC_Status"
+SENSORS = "ETC_Sensors"
+TARGET = "ETC_Target"
+LIMITS = "ETC_Limits"
+CONTROLLER_DIAG = "ETC_ControllerDiag"
+
+#: Signals the code reads or writes, per message: checked once at load time.
+REQUIRED_SIGNALS: dict[str, tuple[str, ...]] = {
+    COMMAND: ("Enable", "VoltageRequest"),
+    STATUS: (
+        "CommandTimeout", "SupplySaturated", "EndStopContact", "CommandRejected",
+        "ThrottleAngle", "AngularRate", "AppliedVoltage",
+    ),
+    SENSORS: ("Tps1Voltage", "Tps2Voltage", "MotorCurrent"),
+    TARGET: ("TargetAngle", "TargetRate", "TargetAccel"),
+    LIMITS: ("EnvelopeLow", "EnvelopeHigh", "BoundLow", "BoundHigh"),
+    CONTROLLER_DIAG: ("Law", "EtaHat", "TrackingError", "VirtualError"),
+}  # fmt: skip
+
+CRC_SIGNAL = "CRC"
+COUNTER_SIGNAL = "Counter"
+COUNTER_MODULO = 16
+
+
+def _crc_table() -> tuple[int, ...]:
+    table = []
+    for byte in range(256):
+        crc = byte
+        for _ in range(8):
+            crc = ((crc << 1) ^ 0x1D) & 0xFF if crc & 0x80 else (crc << 1) & 0xFF
+        table.append(crc)
+    return tuple(table)
+
+
+_CRC_TABLE = _crc_table()
+
+
+def crc8_j1850(data: Iterable[int]) -> int:
+    """CRC-8 SAE J1850 (poly 0x1D, init 0xFF, final XOR 0xFF), as AUTOSAR's Crc_CalculateCRC8."""
+    crc = 0xFF
+    for byte in data:
+        crc = _CRC_TABLE[crc ^ byte]
+    return crc ^ 0xFF
+
+
+def frame_crc(arbitration_id: int, payload: bytes | bytearray) -> int:
+    """The contract's CRC: identifier (2 bytes, little endian), then payload bytes 1.. (byte 0 is the CRC)."""
+    return crc8_j1850(bytes((arbitration_id & 0xFF, (arbitration_id >> 8) & 0xFF)) + bytes(payload[1:]))
+
+
+def dbc_path() -> Path:
+    """Where the installed ``etcs.dbc`` is (package data, whatever the working directory)."""
+    return Path(str(resources.files("dbc").joinpath("etcs.dbc")))
+
+
+@cache
+def _load_database(path: str) -> Database:
+    db = cantools.database.load_file(path, strict=True)
+    assert isinstance(db, Database)
+    return db
+
+
+class FrameEncoder:
+    """Encodes one message of the contract, keeping its alive counter.
+
+    Physical values outside a signal's DBC range are clipped to it (a sensor or DAC
+    saturates at its full scale); a non-finite value raises :class:`FrameError` and is
+    never put on the bus.
+    """
+
+    def __init__(self, message: Message) -> None:
+        self.message = message
+        self.name = message.name
+        self.counter = 0
+        self._limits = {
+            s.name: (s.minimum if s.minimum is not None else -math.inf, s.maximum if s.maximum is not None else math.inf)
+            for s in message.signals
+        }
+        self._zero = {s.name: 0 for s in message.signals}
+
+    def encode(self, values: Mapping[str, float], *, timestamp: float = 0.0) -> can.Message:
+        data = dict(self._zero)
+        for name, value in values.items():
+            if not math.isfinite(value):
+                raise FrameError(f"{self.name}.{name}: expected a finite value, but got {value!r}")
+            low, high = self._limits[name]
+            data[name] = low if value < low else high if value > high else value
+        data[COUNTER_SIGNAL] = self.counter
+        payload = bytearray(self.message.encode(data, scaling=True, padding=False, strict=True))
+        payload[0] = frame_crc(self.message.frame_id, payload)
+        self.counter = (self.counter + 1) % COUNTER_MODULO
+        return can.Message(
+            arbitration_id=self.message.frame_id,
+            is_extended_id=False,
+            data=payload,
+            timestamp=timestamp,
+        )
+
+
+@dataclass
+class ReceiveStats:
+    """What a receiver saw: accepted frames per message and rejections per reason."""
+
+    accepted: dict[str, int] = field(default_factory=dict)
+    rejected: dict[str, int] = field(default_factory=dict)
+    unknown_id: int = 0
+    lost_frames: int = 0  # counter jumps > 1: frames the receiver never saw
+
+    def reject(self, reason: str) -> None:
+        self.rejected[reason] = self.rejected.get(reason, 0) + 1
+
+    @property
+    def rejected_total(self) -> int:
+        return sum(self.rejected.values())
+
+    def as_dict(self) -> dict[str, Any]:
+        return {
+            "accepted": dict(sorted(self.accepted.items())),
+            "rejected": dict(sorted(self.rejected.items())),
+            "unknown_id": self.unknown_id,
+            "lost_frames": self.lost_frames,
+        }
+
+
+class FrameReceiver:
+    """Checks incoming frames (length, CRC, counter, ranges) and decodes the good ones.
+
+    ``accept`` names the messages this node consumes; other known frames are ignored
+    silently (they are someone else's), frames with IDs outside the contract are counted
+    as ``unknown_id``. A rejected frame never reaches the node's logic.
+    """
+
+    def __init__(self, contract: Contract, accept: Iterable[str]) -> None:
+        self._by_id: dict[int, Message] = {}
+        self._known_ids = {m.frame_id for m in contract.database.messages}
+        for name in accept:
+            message = contract.message(name)
+            self._by_id[message.frame_id] = message
+        self._last_counter: dict[int, int] = {}
+        self._ranges = {
+            m.frame_id: [(s.name, s.minimum, s.maximum) for s in m.signals] for m in self._by_id.values()
+        }
+        self.stats = ReceiveStats()
+
+    def check(self, msg: can.Message) -> tuple[str, dict[str, float]] | None:
+        """(message name, decoded signals) for a good frame of interest, else None."""
+        if msg.is_error_frame or msg.is_remote_frame or msg.is_extended_id:
+            if msg.is_extended_id or msg.arbitration_id not in self._known_ids:
+                self.stats.unknown_id += 1
+            return None
+        message = self._by_id.get(msg.arbitration_id)
+        if message is None:
+            if msg.arbitration_id not in self._known_ids:
+                self.stats.unknown_id += 1
+            return None
+        name = message.name
+        data = msg.data
+        if len(data) != message.length or msg.is_fd:
+            self.stats.reject(f"{name}:length")
+            return None
+        if data[0] != frame_crc(msg.arbitration_id, data):
+            self.stats.reject(f"{name}:crc")
+            return None
+        try:
+            values = message.decode(bytes(data), decode_choices=False, scaling=True)
+        except Exception:  # cantools raises several types on malformed payloads
+            self.stats.reject(f"{name}:decode")
+            return None
+        for signal, low, high in self._ranges[msg.arbitration_id]:
+            value = float(values[signal])  # type: ignore[arg-type]
+            if not math.isfinite(value) or (low is not None and value < low) or (high is not None and value > high):
+                self.stats.reject(f"{name}:range")
+                return None
+        counter = int(values[COUNTER_SIGNAL])  # type: ignore[call-overload]
+        last = self._last_counter.get(msg.arbitration_id)
+        if last is not None:
+            delta = (counter - last) % COUNTER_MODULO
+            if delta == 0:
+                self.stats.reject(f"{name}:stale_counter")
+                return None
+            self.stats.lost_frames += delta - 1
+        self._last_counter[msg.arbitration_id] = counter
+        self.stats.accepted[name] = self.stats.accepted.get(name, 0) + 1
+        return name, values  # type: ignore[return-value]
+
+
+class Contract:
+    """The loaded DBC, with every message and signal the code uses checked to exist."""
+
+    def __init__(self, database: Database) -> None:
+        self.database = database
+        problems = []
+        for name, signals in REQUIRED_SIGNALS.items():
+            try:
+                message = database.get_message_by_name(name)
+            except KeyError:
+                problems.append(f"message {name} is missing")
+                continue
+            have = {s.name for s in message.signals}
+            problems += [f"{name}.{s} is missing" for s in (*signals, CRC_SIGNAL, COUNTER_SIGNAL) if s not in have]
+            if CRC_SIGNAL in have:
+                crc = message.get_signal_by_name(CRC_SIGNAL)
+                if (crc.start, crc.length, crc.byte_order) != (0, 8, "little_endian"):
+                    problems.append(f"{name}.{CRC_SIGNAL} must be byte 0 (0|8@1+)")
+            if message.is_extended_frame or message.length > 8:
+                problems.append(f"{name} must be a classical frame with an 11-bit identifier")
+        if problems:
+            raise ContractError("the DBC does not fit the code: " + "; ".join(problems))
+
+    def message(self, name: str) -> Message:
+        return self.database.get_message_by_name(name)
+
+    def encoder(self, name: str) -> FrameEncoder:
+        return FrameEncoder(self.message(name))
+
+    def receiver(self, accept: Iterable[str]) -> FrameReceiver:
+        return FrameReceiver(self, accept)
+
+    def cycle_time_s(self, name: str) -> float:
+        cycle = self.message(name).cycle_time
+        return (cycle or 0) / 1000.0
+
+
+def load_contract(path: str | Path | None = None) -> Contract:
+    """The contract from ``path``, or the packaged ``etcs.dbc``."""
+    return Contract(_load_database(str(path if path is not None else dbc_path())))

@@ -1,0 +1,1 @@
+"""The emulated electronic throttle body: plant model, scenario player and bus node."""

@@ -1,0 +1,174 @@
+"""Clocks that drive the emulator node: real time, or lock-step with the controller.
+
+Both take the node, a ``receive(timeout_s)`` callable (usually ``bus.recv``) and a stop
+event, so the same node runs against a real ECU in real time, or as fast as the bus
+allows and bit-for-bit repeatably in lock-step.
+"""
+
+from __future__ import annotations
+
+import threading
+import time
+from collections.abc import Callable
+from dataclasses import dataclass, field
+from typing import Any, Protocol
+
+import can
+import numpy as np
+
+Receive = Callable[[float], "can.Message | None"]
+
+
+class Node(Protocol):
+    @property
+    def finished(self) -> bool: ...
+
+    @property
+    def commands_this_period(self) -> int: ...
+
+    def publish(self) -> None: ...
+
+    def handle(self, msg: can.Message, offset_s: float = 0.0) -> bool: ...
+
+    def advance(self) -> None: ...
+
+    def finish(self) -> None: ...
+
+
+@dataclass
+class ClockStats:
+    """How well the clock kept its period. Lateness = wake-up time minus deadline."""
+
+    kind: str
+    period_s: float
+    lateness_ns: list[int] = field(default_factory=list)
+    overruns: int = 0  # periods whose work ended after the next deadline
+    resyncs: int = 0  # times the schedule was re-based after falling too far behind
+    wall_s: float = 0.0
+    periods: int = 0
+    command_waits_timed_out: int = 0  # lock-step: periods advanced without a command
+
+    def summary(self) -> dict[str, Any]:
+        out: dict[str, Any] = {
+            "kind": self.kind,
+            "period_s": self.period_s,
+            "periods": self.periods,
+            "wall_s": round(self.wall_s, 6),
+            "realtime_factor": (self.periods * self.period_s / self.wall_s) if self.wall_s > 0 else None,
+            "overruns": self.overruns,
+            "resyncs": self.resyncs,
+        }
+        if self.lateness_ns:
+            late = np.asarray(self.lateness_ns, dtype=float) / 1000.0
+            out.update(
+                period_error_p50_us=round(float(np.percentile(late, 50)), 2),
+                period_error_p99_us=round(float(np.percentile(late, 99)), 2),
+                period_error_max_us=round(float(late.max()), 2),
+            )
+        if self.kind == "lockstep":
+            out["command_waits_timed_out"] = self.command_waits_timed_out
+        return out
+
+
+class LockStepClock:
+    """The plant advances exactly one period per command received.
+
+    After publishing period k it waits (up to ``wall_timeout_s`` of wall time) for a
+    valid command, then advances. Without a controller it still advances, once per wall
+    timeout, and the node's plant-time command timeout takes over.
+    """
+
+    kind = "lockstep"
+
+    def __init__(self, period_s: float, wall_timeout_s: float = 1.0) -> None:
+        self.period_s = period_s
+        self.wall_timeout_s = wall_timeout_s
+
+    def run(self, node: Node, receive: Receive, stop: threading.Event | None = None) -> ClockStats:
+        stats = ClockStats(self.kind, self.period_s)
+        begin = time.perf_counter()
+        node.publish()
+        while not node.finished and not (stop is not None and stop.is_set()):
+            deadline = time.perf_counter() + self.wall_timeout_s
+            while node.commands_this_period == 0:
+                remaining = deadline - time.perf_counter()
+                if remaining <= 0:
+                    stats.command_waits_timed_out += 1
+                    break
+                msg = receive(remaining)
+                if msg is not None:
+                    node.handle(msg, 0.0)
+            node.advance()
+            stats.periods += 1
+            if not node.finished:
+                node.publish()
+        node.finish()
+        stats.wall_s = time.perf_counter() - begin
+        return stats
+
+
+class RealTimeClock:
+    """Absolute deadlines on a monotonic nanosecond clock: deadline k = start + k T.
+
+    Between deadlines it blocks in ``receive`` (handing frames over with their arrival
+    offset in the period) until ``spin_s`` before the deadline, then spins to it, so the
+    wake-up error is the spin loop's, not the OS timer's. Lateness of every wake-up is
+    recorded. If the work of a period ends after the next deadline that is an overrun;
+    beyond ``max_lag_periods`` behind, the schedule is re-based (a resync) rather than
+    racing to catch up. Plant time stays tick x period either way.
+    """
+
+    kind = "realtime"
+
+    def __init__(
+        self,
+        period_s: float,
+        *,
+        spin_s: float = 0.0003,
+        max_lag_periods: int = 10,
+        time_ns: Callable[[], int] = time.perf_counter_ns,
+    ) -> None:
+        self.period_ns = round(period_s * 1e9)
+        self.period_s = period_s
+        self.spin_ns = round(spin_s * 1e9)
+        self.max_lag_periods = max_lag_periods
+        self.time_ns = time_ns
+
+    def run(self, node: Node, receive: Receive, stop: threading.Event | None = None) -> ClockStats:
+        now_ns = self.time_ns
+        stats = ClockStats(self.kind, self.period_s)
+        start = begin = now_ns()
+        node.publish()
+        k = 0
+        period_start = start
+        while not node.finished and not (stop is not None and stop.is_set()):
+            deadline = start + (k + 1) * self.period_ns
+            while True:
+                remaining = deadline - now_ns()
+                if remaining <= self.spin_ns:
+                    break
+                msg = receive((remaining - self.spin_ns) / 1e9)
+                if msg is not None:
+                    node.handle(msg, (now_ns() - period_start) / 1e9)
+            while now_ns() < deadline:
+                pass  # the last fraction of a millisecond is spun: OS timers are too coarse
+            woke = now_ns()
+            stats.lateness_ns.append(woke - deadline)
+            while (msg := receive(0.0)) is not None:  # drains what came in during the spin
+                node.handle(msg, (woke - period_start) / 1e9)
+            node.advance()
+            stats.periods += 1
+            if not node.finished:
+                node.publish()
+            k += 1
+            period_start = deadline
+            done = now_ns()
+            if done > deadline + self.period_ns:
+                stats.overruns += 1
+            if done > start + (k + self.max_lag_periods) * self.period_ns:
+                stats.resyncs += 1
+                start = done - k * self.period_ns
+                period_start = done
+        node.finish()
+        stats.wall_s = (now_ns() - begin) / 1e9
+        return stats

@@ -1,0 +1,236 @@
+"""The throttle-body node: the plant and the scenario player behind the bus contract.
+
+The node never opens a bus and never reads a clock. A clock object (:mod:`emulator.clocks`)
+drives it: it hands every received frame to :meth:`EmulatorNode.handle` with the frame's
+arrival time inside the current control period, and calls :meth:`EmulatorNode.advance`
+once per period. ``send`` is any callable that puts a frame on the bus.
+
+Per period k (plant time t_k = k T, an integer tick, never a running sum):
+
+1. :meth:`publish` sends ETC_Limits (every 10 ms and whenever a value changed),
+   ETC_Target, ETC_Sensors, then ETC_Status: the status goes last because it is the
+   ECU's trigger, so the reference of period k is already there when the ECU computes.
+2. Commands arrive; each valid one is queued with its arrival offset inside the period.
+3. :meth:`advance` integrates [t_k, t_k+1] in ``substeps`` RK4 steps, switching to each
+   queued command at the sub-step it arrived in (zero-order hold in between). With no
+   valid command for ``command_timeout_s`` of plant time it applies 0 V and raises
+   CommandTimeout, so the return spring takes the plate to limp-home.
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Callable, Sequence
+from dataclasses import dataclass, field
+from typing import Any
+
+import can
+import numpy as np
+
+from dbc.contract import COMMAND, CONTROLLER_DIAG, LIMITS, SENSORS, STATUS, TARGET, Contract
+from emulator.plant import motor_current_a, on_end_stop, substep
+from emulator.scenario import Scenario
+from emulator.sensors import tps_voltages
+from emulator.trace import TraceRecorder
+
+Send = Callable[[can.Message], None]
+
+
+@dataclass
+class ImpactStats:
+    count: int = 0
+    peak_speed_rad_s: float = 0.0
+
+    def add(self, speed_rad_s: float) -> None:
+        if speed_rad_s > 0:
+            self.count += 1
+            self.peak_speed_rad_s = max(self.peak_speed_rad_s, speed_rad_s)
+
+
+@dataclass
+class CommandState:
+    """The command in force and the ones waiting for their sub-step in this period."""
+
+    voltage_v: float = 0.0
+    last_valid_tick: int | None = None
+    pending: list[tuple[float, float]] = field(default_factory=list)  # (offset in period [s], volts)
+    rejected_since_status: bool = False
+
+
+class EmulatorNode:
+    """Plant + scenario player; frames in through :meth:`handle`, out through ``send``."""
+
+    def __init__(
+        self,
+        scenario: Scenario,
+        contract: Contract,
+        send: Send,
+        *,
+        listeners: Sequence[Callable[[can.Message], Any]] = (),
+        plant_timestamps: bool = False,
+        wall_time: Callable[[], float] | None = None,
+    ) -> None:
+        self.scenario = scenario
+        self.model = scenario.plant_model()
+        self._send = send
+        self._listeners = tuple(listeners)
+        self._plant_timestamps = plant_timestamps
+        self._wall_time = wall_time
+        self._encoders = {name: contract.encoder(name) for name in (STATUS, SENSORS, TARGET, LIMITS)}
+        self.receiver = contract.receiver((COMMAND, CONTROLLER_DIAG))
+        self._command_id = contract.message(COMMAND).frame_id
+        self._rng = np.random.default_rng(scenario.seed)
+        self._limits_every = max(1, round(contract.cycle_time_s(LIMITS) / scenario.control_period_s))
+        self._last_limits: tuple[int, ...] | None = None
+        self._limits_message = contract.message(LIMITS)
+        self.tick = 0
+        self.theta = scenario.initial_state.theta_rad
+        self.omega = scenario.initial_state.omega_rad_s
+        self.command = CommandState()
+        self.timeout_active = False
+        self.saturated = False
+        self.applied_v = 0.0
+        self.impacts = ImpactStats()
+        self.diag_eta_hat = math.nan
+        self.diag_z2 = math.nan
+        self.commands_this_period = 0
+        self.recorder = TraceRecorder()
+        self.frames_sent = 0
+
+    # -- time ---------------------------------------------------------------------------
+    @property
+    def t(self) -> float:
+        return self.tick * self.scenario.control_period_s
+
+    @property
+    def finished(self) -> bool:
+        return self.tick >= self.scenario.ticks
+
+    # -- bus side -----------------------------------------------------------------------
+    def _emit(self, msg: can.Message) -> None:
+        msg.timestamp = self.t if self._plant_timestamps or self._wall_time is None else self._wall_time()
+        self._send(msg)
+        self.frames_sent += 1
+        for listener in self._listeners:
+            listener(msg)
+
+    def publish(self) -> None:
+        """Send this period's frames (the status last: it triggers the ECU)."""
+        ref = self.scenario.reference(self.t)
+        limits = {
+            "EnvelopeLow": ref.envelope_low_rad,
+            "EnvelopeHigh": ref.envelope_high_rad,
+            "BoundLow": ref.bound_low_rad,
+            "BoundHigh": ref.bound_high_rad,
+        }
+        raw = tuple(round(v / 0.0002) for v in limits.values())
+        if raw != self._last_limits or self.tick % self._limits_every == 0:
+            self._emit(self._encoders[LIMITS].encode(limits))
+            self._last_limits = raw
+        self._emit(
+            self._encoders[TARGET].encode(
+                {"TargetAngle": ref.angle_rad, "TargetRate": ref.rate_rad_s, "TargetAccel": ref.accel_rad_s2}
+            )
+        )
+        tps = tps_voltages(self.theta, self.model.realism.sensors, self._rng)
+        current = motor_current_a(self.applied_v, self.omega, self.model.params)
+        self._emit(
+            self._encoders[SENSORS].encode(
+                {"Tps1Voltage": tps.tps1_v, "Tps2Voltage": tps.tps2_v, "MotorCurrent": current}
+            )
+        )
+        self._emit(
+            self._encoders[STATUS].encode(
+                {
+                    "CommandTimeout": float(self.timeout_active),
+                    "SupplySaturated": float(self.saturated),
+                    "EndStopContact": float(on_end_stop(self.theta, self.model.realism)),
+                    "CommandRejected": float(self.command.rejected_since_status),
+                    "ThrottleAngle": self.theta,
+                    "AngularRate": self.omega,
+                    "AppliedVoltage": self.applied_v,
+                }
+            )
+        )
+        self.command.rejected_since_status = False
+        self.commands_this_period = 0
+
+    def handle(self, msg: can.Message, offset_s: float = 0.0) -> bool:
+        """Take one received frame; True if it was a valid command."""
+        if self._plant_timestamps:
+            msg.timestamp = self.t + min(max(offset_s, 0.0), self.scenario.control_period_s)
+        for listener in self._listeners:
+            listener(msg)
+        rejected_before = self.receiver.stats.rejected_total
+        checked = self.receiver.check(msg)
+        if checked is None:
+            if msg.arbitration_id == self._command_id and self.receiver.stats.rejected_total > rejected_before:
+                self.command.rejected_since_status = True
+            return False
+        name, values = checked
+        if name == CONTROLLER_DIAG:
+            self.diag_eta_hat = values["EtaHat"]
+            self.diag_z2 = values["VirtualError"]
+            return False
+        voltage = values["VoltageRequest"] if values["Enable"] >= 0.5 else 0.0
+        self.command.pending.append((min(max(offset_s, 0.0), self.scenario.control_period_s), voltage))
+        self.commands_this_period += 1
+        return True
+
+    # -- plant side ---------------------------------------------------------------------
+    def advance(self) -> None:
+        """Integrate one control period with the commands received in it; record a row."""
+        sc = self.scenario
+        h = sc.step_s
+        t0 = self.t
+        ref = sc.reference(t0)
+        theta0, omega0 = self.theta, self.omega
+        pending = sorted(self.command.pending)
+        self.command.pending = []
+        timeout_ticks = sc.command_timeout_s / sc.control_period_s
+        first_request = first_applied = math.nan
+        saturated = False
+        period_impact = 0.0
+        theta, omega = self.theta, self.omega
+        for sub in range(sc.substeps):
+            offset = sub * h
+            while pending and pending[0][0] <= offset + 1e-12:
+                self.command.voltage_v = pending.pop(0)[1]
+                self.command.last_valid_tick = self.tick
+            last = self.command.last_valid_tick
+            age_ticks = self.tick + sub / sc.substeps - (last if last is not None else 0)
+            self.timeout_active = age_ticks > timeout_ticks
+            request = 0.0 if self.timeout_active else self.command.voltage_v
+            theta, omega, applied, impact = substep(t0 + offset, theta, omega, request, h, self.model)
+            saturated = saturated or applied != request
+            self.impacts.add(impact.speed_rad_s)
+            period_impact = max(period_impact, impact.speed_rad_s)
+            if sub == 0:
+                first_request, first_applied = request, applied
+        if pending:  # arrived at the very end of the period: in force from the next one
+            self.command.voltage_v = pending[-1][1]
+            self.command.last_valid_tick = self.tick + 1
+        self.recorder.record(
+            t=t0, theta=theta0, omega=omega0, theta_ref=ref.angle_rad, theta_ref_dot=ref.rate_rad_s,
+            u_request=first_request, u_applied=first_applied, z1=theta0 - ref.angle_rad,
+            z2=self.diag_z2, eta_hat=self.diag_eta_hat, bound_low=ref.bound_low_rad, bound_high=ref.bound_high_rad,
+            envelope_low=ref.envelope_low_rad, envelope_high=ref.envelope_high_rad,
+            command_timeout=self.timeout_active, end_stop_contact=on_end_stop(theta0, self.model.realism),
+            impact_speed=period_impact,
+        )  # fmt: skip
+        self.theta, self.omega = theta, omega
+        self.applied_v = first_applied if sc.substeps == 1 else applied
+        self.saturated = saturated
+        self.tick += 1
+
+    def finish(self) -> None:
+        """Record the state at the end of the run (the trace's last row)."""
+        ref = self.scenario.reference(self.t)
+        self.recorder.record(
+            t=self.t, theta=self.theta, omega=self.omega, theta_ref=ref.angle_rad, theta_ref_dot=ref.rate_rad_s,
+            u_request=self.command.voltage_v, u_applied=self.applied_v, z1=self.theta - ref.angle_rad,
+            z2=self.diag_z2, eta_hat=self.diag_eta_hat, bound_low=ref.bound_low_rad, bound_high=ref.bound_high_rad,
+            envelope_low=ref.envelope_low_rad, envelope_high=ref.envelope_high_rad,
+            command_timeout=self.timeout_active, end_stop_contact=on_end_stop(self.theta, self.model.realism),
+            impact_speed=0.0,
+        )  # fmt: skip

@@ -1,0 +1,81 @@
+"""One emulator session on an open bus: node + clock + bus log, shut down cleanly."""
+
+from __future__ import annotations
+
+import threading
+import time
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any, Literal
+
+import can
+
+from dbc.contract import Contract
+from emulator.clocks import ClockStats, LockStepClock, RealTimeClock
+from emulator.node import EmulatorNode
+from emulator.scenario import Scenario
+from emulator.trace import Trace
+
+ClockKind = Literal["lockstep", "realtime"]
+CLOCKS: tuple[str, ...] = ("lockstep", "realtime")
+
+
+@dataclass(frozen=True)
+class EmulatorResult:
+    trace: Trace
+    clock: ClockStats
+    receive: dict[str, Any]
+    impacts: int
+    peak_impact_speed_rad_s: float
+    frames_sent: int
+    completed: bool  # False if stopped by a signal before the scenario ended
+
+    def summary(self) -> dict[str, Any]:
+        return {
+            "completed": self.completed,
+            "frames_sent": self.frames_sent,
+            "emulator_receive": self.receive,
+            "end_stop_impacts": self.impacts,
+            "peak_impact_speed_rad_s": self.peak_impact_speed_rad_s,
+        }
+
+
+def make_clock(kind: str, scenario: Scenario, *, lockstep_wall_timeout_s: float = 1.0) -> LockStepClock | RealTimeClock:
+    if kind == "lockstep":
+        return LockStepClock(scenario.control_period_s, wall_timeout_s=lockstep_wall_timeout_s)
+    return RealTimeClock(scenario.control_period_s)
+
+
+def run_emulator(
+    bus: can.BusABC,
+    scenario: Scenario,
+    contract: Contract,
+    clock_kind: str,
+    *,
+    log_path: Path | None = None,
+    channel_name: str = "can0",
+    stop: threading.Event | None = None,
+    lockstep_wall_timeout_s: float = 1.0,
+) -> EmulatorResult:
+    """Run the scenario to its end (or until ``stop``); the bus log is flushed in every case."""
+    writer = can.CanutilsLogWriter(str(log_path), channel=channel_name) if log_path is not None else None
+    listeners = [writer.on_message_received] if writer is not None else []
+    node = EmulatorNode(
+        scenario, contract, bus.send, listeners=listeners,
+        plant_timestamps=clock_kind == "lockstep", wall_time=time.time,
+    )  # fmt: skip
+    clock = make_clock(clock_kind, scenario, lockstep_wall_timeout_s=lockstep_wall_timeout_s)
+    try:
+        stats = clock.run(node, bus.recv, stop)
+    finally:
+        if writer is not None:
+            writer.stop()
+    return EmulatorResult(
+        trace=node.recorder.trace(),
+        clock=stats,
+        receive=node.receiver.stats.as_dict(),
+        impacts=node.impacts.count,
+        peak_impact_speed_rad_s=node.impacts.peak_speed_rad_s,
+        frames_sent=node.frames_sent,
+        completed=node.finished,
+    )

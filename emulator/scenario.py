@@ -1,0 +1,200 @@
+"""Scenarios: what the rest of the car asks of the throttle, and which plant it is.
+
+A scenario file holds the plant (profile, parameter overrides, realism), the initial
+state, the disturbance d(t), the phases of the target and its bounds, and a
+``controller`` section that belongs to the ECU side (read by :mod:`controller.params`).
+
+Phases follow each other in time. ``hold`` keeps a constant target, ``sine`` a
+sinusoidal one; ``transition`` interpolates target, envelope and bounds linearly from
+the end of the phase before to the start of the phase after (the paper's "linear
+function near the vertical line" of case 2), so Assumption 1 holds.
+"""
+
+from __future__ import annotations
+
+import math
+from bisect import bisect_right
+from dataclasses import dataclass, field, replace
+from pathlib import Path
+from typing import Any, Literal
+
+from emulator.params import PlantParams, PlantProfile, Realism
+from emulator.plant import Disturbance, PlantModel
+from etcs_common.config import ConfigError, build, check, param, read_yaml
+from etcs_common.signals import Reference
+
+PhaseKind = Literal["hold", "sine", "transition"]
+
+
+@dataclass(frozen=True, kw_only=True)
+class Phase:
+    """One stretch of the drive cycle, from ``start_s`` to the next phase's start."""
+
+    start_s: float = param(ge=0, le=1e6, unit="s")
+    kind: PhaseKind = param("hold")
+    target_rad: float = param(math.nan, ge=-1, le=3, doc="hold")
+    sine_offset_rad: float = param(math.nan, ge=-1, le=3, doc="sine: offset + amplitude sin(w t + phase)")
+    sine_amplitude_rad: float = param(0.0, ge=0, le=2)
+    sine_angular_frequency_rad_s: float = param(0.0, ge=0, le=1e4)
+    sine_phase_rad: float = param(0.0, ge=-100, le=100)
+    envelope_rad: tuple[float, float] | None = param(None, ge=-1, le=3, doc="[Y_l, Y_h]")
+    bounds_rad: tuple[float, float] | None = param(None, ge=-1, le=3, doc="[k_c low, k_c high]")
+
+    def validate(self, problems: list[str], source: str, key: str) -> None:
+        if self.kind == "transition":
+            for name in ("envelope_rad", "bounds_rad"):
+                check(problems, getattr(self, name) is None, source, f"{key}.{name}",
+                      "a transition interpolates it from its neighbours, so it must not be given")
+            return
+        needed = "target_rad" if self.kind == "hold" else "sine_offset_rad"
+        check(problems, not math.isnan(getattr(self, needed)), source, f"{key}.{needed}",
+              f"required for a '{self.kind}' phase, but missing")
+        for name in ("envelope_rad", "bounds_rad"):
+            pair = getattr(self, name)
+            if pair is None:
+                problems.append(f"{source}: key '{key}.{name}': required for a '{self.kind}' phase, but missing")
+            else:
+                check(problems, pair[0] < pair[1] or (name == "envelope_rad" and pair[0] == pair[1]),
+                      source, f"{key}.{name}",
+                      f"expected low {'<=' if name == 'envelope_rad' else '<'} high, but got [{pair[0]:g}, {pair[1]:g}]")
+        if self.envelope_rad and self.bounds_rad:
+            (y_l, y_h), (k_lo, k_hi) = self.envelope_rad, self.bounds_rad
+            check(problems, k_lo < y_l and y_h < k_hi, source, f"{key}.envelope_rad",
+                  f"expected inside the bounds ({k_lo:g}, {k_hi:g}) so that k_a1, k_b1 > 0, "
+                  f"but got [{y_l:g}, {y_h:g}]")
+            lo, hi = self._target_range()
+            check(problems, y_l - 1e-12 <= lo and hi <= y_h + 1e-12, source, f"{key}.envelope_rad",
+                  f"expected to contain the target's range [{lo:g}, {hi:g}] (Assumption 1), but got [{y_l:g}, {y_h:g}]")
+
+    def _target_range(self) -> tuple[float, float]:
+        if self.kind == "hold":
+            return self.target_rad, self.target_rad
+        return self.sine_offset_rad - self.sine_amplitude_rad, self.sine_offset_rad + self.sine_amplitude_rad
+
+    def own_reference(self, t: float) -> Reference:
+        """Target and its derivatives at t for a hold or sine phase (not a transition)."""
+        assert self.envelope_rad is not None and self.bounds_rad is not None
+        if self.kind == "hold":
+            angle, rate, accel = self.target_rad, 0.0, 0.0
+        else:
+            w = self.sine_angular_frequency_rad_s
+            arg = w * t + self.sine_phase_rad
+            a = self.sine_amplitude_rad
+            angle = self.sine_offset_rad + a * math.sin(arg)
+            rate = a * w * math.cos(arg)
+            accel = -a * w * w * math.sin(arg)
+        return Reference(angle, rate, accel, *self.envelope_rad, *self.bounds_rad)
+
+
+@dataclass(frozen=True, kw_only=True)
+class InitialState:
+    theta_rad: float = param(ge=-1, le=3)
+    omega_rad_s: float = param(0.0, ge=-1000, le=1000)
+
+
+@dataclass(frozen=True, kw_only=True)
+class PlantConfig:
+    profile: PlantProfile = param("paper")
+    params: PlantParams = field(default_factory=PlantParams)
+    realism: Realism = field(default_factory=Realism)
+
+
+@dataclass(frozen=True, kw_only=True)
+class MetricsConfig:
+    settling_band_fraction: float = param(
+        0.02, gt=0, lt=1, doc="settled = |z1| within this fraction of the phase's target level"
+    )
+
+
+@dataclass(frozen=True, kw_only=True)
+class Scenario:
+    name: str = param()
+    description: str = param("")
+    duration_s: float = param(gt=0, le=1e5, unit="s")
+    control_period_s: float = param(0.001, gt=0, le=1, unit="s")
+    substeps: int = param(10, ge=1, le=10000, doc="RK4 steps per control period")
+    seed: int = param(0, ge=0, le=2**32 - 1)
+    command_timeout_s: float = param(0.02, gt=0, le=60, unit="s", doc="plant time without a valid command")
+    initial_state: InitialState = field(default_factory=lambda: InitialState(theta_rad=0.0349))
+    plant: PlantConfig = field(default_factory=PlantConfig)
+    disturbance: Disturbance = field(default_factory=Disturbance)
+    phases: tuple[Phase, ...] = param(())
+    metrics: MetricsConfig = field(default_factory=MetricsConfig)
+
+    def __post_init__(self) -> None:
+        object.__setattr__(self, "_starts", tuple(p.start_s for p in self.phases))
+
+    @property
+    def step_s(self) -> float:
+        return self.control_period_s / self.substeps
+
+    @property
+    def ticks(self) -> int:
+        """Control periods in the run (plant time is always tick * period, never a running sum)."""
+        return round(self.duration_s / self.control_period_s)
+
+    def plant_model(self) -> PlantModel:
+        return PlantModel(self.plant.params, self.plant.profile, self.plant.realism, self.disturbance)
+
+    def phase_index(self, t: float) -> int:
+        return max(bisect_right(self._starts, t) - 1, 0)  # type: ignore[attr-defined]
+
+    def reference(self, t: float) -> Reference:
+        """The target, its derivatives, envelope and bounds at plant time t."""
+        i = self.phase_index(t)
+        phase = self.phases[i]
+        if phase.kind != "transition":
+            return phase.own_reference(t)
+        before, after = self.phases[i - 1], self.phases[i + 1]
+        t0, t1 = phase.start_s, after.start_s
+        start, end = before.own_reference(t0), after.own_reference(t1)
+        frac = (t - t0) / (t1 - t0)
+        slope = (end.angle_rad - start.angle_rad) / (t1 - t0)
+        mix = [a + frac * (b - a) for a, b in zip(start, end, strict=True)]
+        return Reference(mix[0], slope, 0.0, *mix[3:])
+
+    def validate(self, problems: list[str], source: str, key: str) -> None:
+        if not self.phases:
+            problems.append(f"{source}: key 'phases': expected at least one phase, but got none")
+            return
+        check(problems, self.phases[0].start_s == 0, source, "phases[0].start_s",
+              f"expected 0 (the first phase starts the run), but got {self.phases[0].start_s:g}")
+        for i, (a, b) in enumerate(zip(self.phases, self.phases[1:], strict=False)):
+            check(problems, b.start_s > a.start_s, source, f"phases[{i + 1}].start_s",
+                  f"expected later than phases[{i}].start_s ({a.start_s:g}), but got {b.start_s:g}")
+        for i, p in enumerate(self.phases):
+            if p.kind == "transition":
+                check(problems, 0 < i < len(self.phases) - 1 and self.phases[i - 1].kind != "transition"
+                      and self.phases[i + 1].kind != "transition", source, f"phases[{i}].kind",
+                      "expected a transition to sit between two non-transition phases")
+        check(problems, self.step_s <= self.control_period_s, source, "substeps", "expected at least 1")
+        if problems:
+            return
+        ref = self.reference(0.0)
+        theta0 = self.initial_state.theta_rad
+        check(problems, ref.bound_low_rad < theta0 < ref.bound_high_rad, source, "initial_state.theta_rad",
+              f"expected inside the bounds ({ref.bound_low_rad:g}, {ref.bound_high_rad:g}) at t = 0, but got {theta0:g}")
+        z1 = theta0 - ref.angle_rad
+        k_a1 = ref.envelope_low_rad - ref.bound_low_rad
+        k_b1 = ref.bound_high_rad - ref.envelope_high_rad
+        check(problems, -k_a1 < z1 < k_b1, source, "initial_state.theta_rad",
+              f"expected a tracking error z1(0) inside (-k_a1, k_b1) = ({-k_a1:g}, {k_b1:g}), but got {z1:g}")
+
+    def with_overrides(self, **changes: Any) -> Scenario:
+        return replace(self, **changes)
+
+
+CONTROLLER_SECTION = "controller"
+
+
+def scenario_from_mapping(data: dict[str, Any], *, source: str) -> Scenario:
+    """Build the rig side of a scenario; the ``controller`` section is left to the ECU side."""
+    rig_part = {k: v for k, v in data.items() if k != CONTROLLER_SECTION}
+    return build(Scenario, rig_part, source=source)
+
+
+def load_scenario(path: str | Path) -> Scenario:
+    return scenario_from_mapping(read_yaml(path), source=str(path))
+
+
+__all__ = ["ConfigError", "Phase", "Scenario", "load_scenario", "scenario_from_mapping"]

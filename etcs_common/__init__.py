@@ -1,0 +1,1 @@
+"""Pieces shared by the emulator, the controller and the HIL tools: errors, YAML config, data types."""

@@ -1,0 +1,31 @@
+"""One exception tree for the project, caught once at each command-line boundary."""
+
+from __future__ import annotations
+
+
+class EtcsError(Exception):
+    """Base of every error this project raises on purpose."""
+
+
+class ConfigError(EtcsError, ValueError):
+    """A scenario or parameter file is unreadable or breaks a rule.
+
+    ``problems`` holds every rule broken, each already naming the file and the key,
+    so the user fixes everything in one go.
+    """
+
+    def __init__(self, problems: list[str]) -> None:
+        self.problems = list(problems)
+        super().__init__("; ".join(self.problems))
+
+
+class ContractError(EtcsError):
+    """The bus contract (the DBC) is missing a message or signal the code relies on."""
+
+
+class FrameError(EtcsError, ValueError):
+    """A frame could not be encoded (for instance a non-finite value was asked for)."""
+
+
+class BusSetupError(EtcsError, OSError):
+    """The CAN bus could not be opened."""

@@ -1,0 +1,123 @@
+"""Table 3's metrics and the constraint report, computed from a :class:`Trace`.
+
+Definitions (also in the README):
+
+* A *window* is a hold or sine phase, measured from the start of the transition before it
+  if there is one (a shift is one step response), to the start of the next phase.
+* Step e0 = theta(window start) - theta*(phase start); S = |e0|.
+* Overshoot ('over-adjustment') = the largest excursion of z1 = theta - theta* past the
+  target in the direction of travel, in % of S: max(0, max(-sgn(e0) z1)) / S * 100.
+* Settling ('adjustment') time = time from the window start until |z1| stays within the
+  band = ``settling_band_fraction`` x |theta*(phase start)| (2 % by default) until the
+  window ends; ``None`` if it never settles.
+* Max |z1| ('adjustment error') over the whole run.
+* Bound violations: samples with theta <= k_c low or >= k_c high (the angle constraint),
+  and samples with z1 <= -k_a1 or >= k_b1 (the error constraint of eq. 7), with the
+  time spent there (samples x control period).
+* End-stop impacts: control periods in which the plate hit a stop, and the peak speed.
+* Voltage: peak and RMS of the applied voltage.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+from typing import Any
+
+import numpy as np
+
+from emulator.scenario import Scenario
+from emulator.trace import Trace
+
+
+@dataclass(frozen=True)
+class Window:
+    phase_index: int
+    measure_from_s: float
+    phase_start_s: float
+    end_s: float
+
+
+def windows_of(scenario: Scenario) -> list[Window]:
+    out = []
+    phases = scenario.phases
+    for i, phase in enumerate(phases):
+        if phase.kind == "transition":
+            continue
+        start = phases[i - 1].start_s if i > 0 and phases[i - 1].kind == "transition" else phase.start_s
+        end = phases[i + 1].start_s if i + 1 < len(phases) else scenario.duration_s
+        out.append(Window(i, start, phase.start_s, end))
+    return out
+
+
+def _none_if_nan(x: float) -> float | None:
+    return None if not math.isfinite(x) else float(x)
+
+
+def window_metrics(trace: Trace, window: Window, settling_band_fraction: float) -> dict[str, Any]:
+    t = trace["t"]
+    inside = (t >= window.measure_from_s - 1e-12) & (t <= window.end_s + 1e-12)
+    if not np.any(inside):
+        return {"from_s": window.measure_from_s, "to_s": window.end_s, "samples": 0}
+    tw, z1, theta, ref = t[inside], trace["z1"][inside], trace["theta"][inside], trace["theta_ref"][inside]
+    level_index = int(np.searchsorted(tw, window.phase_start_s - 1e-12))
+    level = float(ref[min(level_index, len(ref) - 1)])
+    e0 = float(theta[0] - level)
+    step = abs(e0)
+    travel = -math.copysign(1.0, e0) if e0 != 0 else 1.0
+    overshoot = max(0.0, float(np.max(travel * z1))) / step * 100.0 if step > 0 else 0.0
+    band = settling_band_fraction * abs(level)
+    outside = np.nonzero(np.abs(z1) > band)[0]
+    dt = float(tw[1] - tw[0]) if len(tw) > 1 else 0.0
+    if len(outside) == 0:
+        settling: float | None = 0.0
+    elif outside[-1] == len(tw) - 1:
+        settling = None
+    else:
+        settling = float(tw[outside[-1]] + dt - window.measure_from_s)
+    return {
+        "from_s": round(window.measure_from_s, 9),
+        "to_s": round(window.end_s, 9),
+        "target_rad": level,
+        "step_rad": step,
+        "settling_band_rad": band,
+        "settling_time_s": settling,
+        "overshoot_pct": overshoot,
+        "max_abs_error_rad": float(np.max(np.abs(z1))),
+    }
+
+
+def compute_metrics(trace: Trace, scenario: Scenario) -> dict[str, Any]:
+    t, theta, z1 = trace["t"], trace["theta"], trace["z1"]
+    dt = scenario.control_period_s
+    k_a1 = trace["envelope_low"] - trace["bound_low"]
+    k_b1 = trace["bound_high"] - trace["envelope_high"]
+    angle_out = (theta <= trace["bound_low"]) | (theta >= trace["bound_high"])
+    error_out = (z1 <= -k_a1) | (z1 >= k_b1)
+    u = trace["u_applied"]
+    u_valid = u[np.isfinite(u)]
+    impacts = trace["impact_speed"]
+    windows = [window_metrics(trace, w, scenario.metrics.settling_band_fraction) for w in windows_of(scenario)]
+    first = windows[0] if windows else {}
+    return {
+        "settling_time_s": first.get("settling_time_s"),
+        "overshoot_pct": first.get("overshoot_pct"),
+        "max_abs_error_rad": float(np.max(np.abs(z1))) if len(z1) else None,
+        "final_abs_error_rad": float(abs(z1[-1])) if len(z1) else None,
+        "angle_bound_violations": {"samples": int(angle_out.sum()), "time_s": float(angle_out.sum() * dt)},
+        "error_bound_violations": {"samples": int(error_out.sum()), "time_s": float(error_out.sum() * dt)},
+        "min_margin_to_bounds_rad": float(
+            np.min(np.minimum(theta - trace["bound_low"], trace["bound_high"] - theta))
+        ) if len(theta) else None,
+        "end_stop_impacts": {
+            "count": int(np.sum(impacts > 0)),
+            "peak_speed_rad_s": float(np.max(impacts)) if len(impacts) else 0.0,
+        },
+        "voltage": {
+            "peak_abs_v": float(np.max(np.abs(u_valid))) if len(u_valid) else None,
+            "rms_v": float(np.sqrt(np.mean(u_valid**2))) if len(u_valid) else None,
+        },
+        "command_timeout_time_s": float(np.sum(trace["command_timeout"] > 0) * dt),
+        "duration_s": float(t[-1] - t[0]) if len(t) else 0.0,
+        "windows": windows,
+    }

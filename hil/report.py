@@ -1,0 +1,100 @@
+"""Run outputs: report.json, the metrics table on the console, and plot.png."""
+
+from __future__ import annotations
+
+import json
+import math
+from pathlib import Path
+from typing import Any
+
+from emulator.trace import Trace
+
+
+def write_json(path: Path, report: dict[str, Any]) -> None:
+    path.write_text(json.dumps(report, indent=2, sort_keys=False, default=_jsonable) + "\n", encoding="utf-8")
+
+
+def _jsonable(value: Any) -> Any:
+    if isinstance(value, float) and not math.isfinite(value):
+        return None
+    return str(value)
+
+
+def _fmt(value: Any, spec: str, unit: str = "") -> str:
+    if value is None:
+        return "not settled" if unit == "s" else "-"
+    return f"{value:{spec}}{unit}"
+
+
+def metrics_table(report: dict[str, Any]) -> str:
+    """The console table: one row per metric, as Table 3 plus the constraint report."""
+    m = report["metrics"]
+    rows = [
+        ("scenario", f"{report['scenario']} ({report['mode']}, {report['controller']}, plant {report['plant_profile']})"),
+        ("settling time (band)", f"{_fmt(m['settling_time_s'], '.3f', ' s')}"
+         f" (±{m['windows'][0]['settling_band_rad']:.4f} rad)" if m["windows"] else "-"),
+        ("overshoot", _fmt(m["overshoot_pct"], ".1f", " %")),
+        ("max |z1|", _fmt(m["max_abs_error_rad"], ".4f", " rad")),
+        ("final |z1|", _fmt(m["final_abs_error_rad"], ".2e", " rad")),
+        ("angle bound violations", f"{m['angle_bound_violations']['samples']} samples,"
+         f" {m['angle_bound_violations']['time_s']:.3f} s"),
+        ("error bound violations", f"{m['error_bound_violations']['samples']} samples,"
+         f" {m['error_bound_violations']['time_s']:.3f} s"),
+        ("min margin to bounds", _fmt(m["min_margin_to_bounds_rad"], ".4f", " rad")),
+        ("end-stop impacts", f"{m['end_stop_impacts']['count']} (peak {m['end_stop_impacts']['peak_speed_rad_s']:.2f} rad/s)"),
+        ("voltage peak / RMS", f"{_fmt(m['voltage']['peak_abs_v'], '.2f', ' V')} / {_fmt(m['voltage']['rms_v'], '.2f', ' V')}"),
+    ]  # fmt: skip
+    for w in m["windows"][1:]:
+        rows.append((
+            f"  window {w['from_s']:g}-{w['to_s']:g} s",
+            f"settling {_fmt(w['settling_time_s'], '.3f', ' s')}, overshoot {w['overshoot_pct']:.1f} %,"
+            f" max |z1| {w['max_abs_error_rad']:.4f} rad",
+        ))  # fmt: skip
+    clock = report.get("clock")
+    if clock:
+        if "period_error_p50_us" in clock:
+            rows.append(("period error p50/p99/max", f"{clock['period_error_p50_us']:.1f} / {clock['period_error_p99_us']:.1f}"
+                         f" / {clock['period_error_max_us']:.1f} us, {clock['overruns']} overruns"))  # fmt: skip
+        factor = clock.get("realtime_factor")
+        rows.append(("clock", f"{clock['kind']}, {clock['periods']} periods in {clock['wall_s']:.2f} s"
+                     + (f" ({factor:.1f}x real time)" if factor else "")))  # fmt: skip
+    bus = report.get("bus")
+    if bus:
+        rej = bus["emulator_receive"]["rejected"]
+        rows.append(("frames rejected (ETB)", str(sum(rej.values())) + (f" {rej}" if rej else "")))
+    width = max(len(r[0]) for r in rows)
+    return "\n".join(f"{name:<{width}}  {value}" for name, value in rows)
+
+
+def plot(trace: Trace, path: Path, title: str) -> None:
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    t = trace["t"]
+    fig, (ax1, ax2, ax3) = plt.subplots(3, 1, figsize=(9, 9), sharex=True)
+    ax1.plot(t, trace["theta"], label="θ (throttle)", lw=1.6)
+    ax1.plot(t, trace["theta_ref"], "--", label="θ* (target)", lw=1.2)
+    ax1.plot(t, trace["bound_high"], "r:", label="k_c high / low", lw=1.2)
+    ax1.plot(t, trace["bound_low"], "r:", lw=1.2)
+    ax1.set_ylabel("angle [rad]")
+    ax1.legend(loc="best", fontsize=8)
+    ax1.set_title(title)
+    k_a1 = trace["envelope_low"] - trace["bound_low"]
+    k_b1 = trace["bound_high"] - trace["envelope_high"]
+    ax2.plot(t, trace["z1"], label="z1 = θ - θ*", lw=1.4)
+    ax2.plot(t, k_b1, "r:", label="k_b1 / -k_a1", lw=1.2)
+    ax2.plot(t, -k_a1, "r:", lw=1.2)
+    ax2.set_ylabel("tracking error [rad]")
+    ax2.legend(loc="best", fontsize=8)
+    ax3.plot(t, trace["u_request"], label="requested", lw=1.0)
+    ax3.plot(t, trace["u_applied"], "--", label="applied", lw=1.0)
+    ax3.set_ylabel("voltage [V]")
+    ax3.set_xlabel("time [s]")
+    ax3.legend(loc="best", fontsize=8)
+    for ax in (ax1, ax2, ax3):
+        ax.grid(alpha=0.3)
+    fig.tight_layout()
+    fig.savefig(path, dpi=110)
+    plt.close(fig)

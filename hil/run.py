@@ -1,0 +1,122 @@
+"""Closing the loop over a real python-can bus.
+
+On the ``virtual`` interface both nodes run in this process, each on its own bus object
+(the controller in a thread). On any other interface the controller runs as a separate
+process (``etcs-controller``), so the frames really cross the OS's CAN stack.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import subprocess
+import sys
+import tempfile
+import threading
+import uuid
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+import can
+
+from controller.node import ControllerNode, serve
+from controller.params import ControllerParams
+from dbc.contract import Contract
+from emulator.runner import EmulatorResult, run_emulator
+from emulator.scenario import Scenario
+from etcs_common.errors import BusSetupError, EtcsError
+
+
+@dataclass(frozen=True)
+class RunResult:
+    emulator: EmulatorResult
+    controller: dict[str, Any]
+
+
+def run_virtual(
+    scenario: Scenario,
+    controller_params: ControllerParams,
+    contract: Contract,
+    clock_kind: str,
+    *,
+    log_path: Path | None = None,
+    channel: str | None = None,
+    stop: threading.Event | None = None,
+) -> RunResult:
+    """Both nodes in this process on a python-can virtual bus (a fresh channel by default)."""
+    channel = channel or f"etcs-{uuid.uuid4().hex[:8]}"
+    emu_bus = can.Bus(interface="virtual", channel=channel, ignore_config=True)
+    ecu_bus = can.Bus(interface="virtual", channel=channel, ignore_config=True)
+    ecu = ControllerNode(controller_params, contract)
+    ecu_stop = threading.Event()
+    thread = threading.Thread(target=serve, args=(ecu_bus, ecu, ecu_stop), name="etcs-controller", daemon=True)
+    thread.start()
+    try:
+        result = run_emulator(emu_bus, scenario, contract, clock_kind, log_path=log_path, channel_name=channel, stop=stop)
+    finally:
+        ecu_stop.set()
+        thread.join(timeout=5)
+        emu_bus.shutdown()
+        ecu_bus.shutdown()
+    return RunResult(result, ecu.report())
+
+
+def run_two_processes(
+    scenario_path: Path,
+    scenario: Scenario,
+    contract: Contract,
+    clock_kind: str,
+    bus: can.BusABC,
+    bus_argv: list[str],
+    *,
+    law: str,
+    log_path: Path | None,
+    channel_name: str,
+    stop: threading.Event | None = None,
+    ready_timeout_s: float = 60.0,
+) -> RunResult:
+    """The emulator here, ``etcs-controller`` as a child process on the same bus."""
+    with tempfile.TemporaryDirectory(prefix="etcs-ctrl-") as tmp:
+        report_path = Path(tmp) / "controller.json"
+        cmd = [
+            sys.executable, "-m", "controller.cli", str(scenario_path), *bus_argv,
+            "--law", law, "--report", str(report_path), "--ready", "--idle-timeout", "5",
+        ]  # fmt: skip
+        child = subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, env=os.environ.copy())
+        try:
+            _wait_ready(child, ready_timeout_s)
+            result = run_emulator(bus, scenario, contract, clock_kind, log_path=log_path, channel_name=channel_name, stop=stop)
+        finally:
+            child.terminate()
+            try:
+                _, err = child.communicate(timeout=10)
+            except subprocess.TimeoutExpired:
+                child.kill()
+                _, err = child.communicate()
+        if child.returncode not in (0, -15) and not report_path.exists():
+            raise EtcsError(f"etcs-controller exited with {child.returncode}: {err.strip().splitlines()[-1:] or ''}")
+        controller = json.loads(report_path.read_text()) if report_path.exists() else {}
+    return RunResult(result, controller)
+
+
+def _wait_ready(child: subprocess.Popen[str], timeout_s: float) -> None:
+    """Block until the child prints READY (its bus is open): a handshake, not a sleep."""
+    assert child.stdout is not None
+    done = threading.Event()
+    seen: list[str] = []
+
+    def reader() -> None:
+        assert child.stdout is not None
+        for line in child.stdout:
+            seen.append(line)
+            if line.strip() == "READY":
+                done.set()
+                return
+
+    threading.Thread(target=reader, daemon=True).start()
+    if not done.wait(timeout_s):
+        child.kill()
+        err = child.stderr.read() if child.stderr else ""
+        last = (err.strip().splitlines() or ["no output"])[-1]
+        raise BusSetupError(f"etcs-controller did not get ready within {timeout_s:g} s: {last}")
