@@ -51,7 +51,8 @@ def nominal_f(x1: float, x2: float, params: ControllerParams) -> float:
     p = params.model.params
     offset = x1 - p.limp_home_angle_rad
     sgn_x2 = (x2 > 0) - (x2 < 0)
-    sgn_offset = (offset > 0) - (offset < 0)
+    band = p.preload_band_rad
+    sgn_offset = min(max(offset / band, -1.0), 1.0) if band > 0 else (offset > 0) - (offset < 0)
     torque = (
         -p.spring_stiffness_nm_per_rad * offset
         - p.damping_nm_s_per_rad() * x2

@@ -69,7 +69,11 @@ def crc8_j1850(data: Iterable[int]) -> int:
 
 def frame_crc(arbitration_id: int, payload: bytes | bytearray) -> int:
     """The contract's CRC: identifier (2 bytes, little endian), then payload bytes 1.. (byte 0 is the CRC)."""
-    return crc8_j1850(bytes((arbitration_id & 0xFF, (arbitration_id >> 8) & 0xFF)) + bytes(payload[1:]))
+    table = _CRC_TABLE
+    crc = table[table[0xFF ^ (arbitration_id & 0xFF)] ^ ((arbitration_id >> 8) & 0xFF)]
+    for byte in payload[1:]:
+        crc = table[crc ^ byte]
+    return crc ^ 0xFF
 
 
 def dbc_path() -> Path:
@@ -110,7 +114,9 @@ class FrameEncoder:
             low, high = self._limits[name]
             data[name] = low if value < low else high if value > high else value
         data[COUNTER_SIGNAL] = self.counter
-        payload = bytearray(self.message.encode(data, scaling=True, padding=False, strict=True))
+        # Values are clipped to their ranges above, so cantools' strict re-check is redundant
+        # here (and a third of the encoding time); tests encode with strict=True.
+        payload = bytearray(self.message.encode(data, scaling=True, padding=False, strict=False))
         payload[0] = frame_crc(self.message.frame_id, payload)
         self.counter = (self.counter + 1) % COUNTER_MODULO
         return can.Message(
@@ -161,9 +167,9 @@ class FrameReceiver:
             message = contract.message(name)
             self._by_id[message.frame_id] = message
         self._last_counter: dict[int, int] = {}
-        self._ranges = {
-            m.frame_id: [(s.name, s.minimum, s.maximum) for s in m.signals] for m in self._by_id.values()
-        }
+        # Only signals whose DBC range is narrower than what their bits can carry need a
+        # range check; for the others every decodable value is in range.
+        self._ranges = {m.frame_id: _narrow_ranges(m) for m in self._by_id.values()}
         self.stats = ReceiveStats()
 
     def check(self, msg: can.Message) -> tuple[str, dict[str, float]] | None:
@@ -192,7 +198,7 @@ class FrameReceiver:
             return None
         for signal, low, high in self._ranges[msg.arbitration_id]:
             value = float(values[signal])  # type: ignore[arg-type]
-            if not math.isfinite(value) or (low is not None and value < low) or (high is not None and value > high):
+            if not (math.isfinite(value) and low <= value <= high):
                 self.stats.reject(f"{name}:range")
                 return None
         counter = int(values[COUNTER_SIGNAL])  # type: ignore[call-overload]
@@ -206,6 +212,24 @@ class FrameReceiver:
         self._last_counter[msg.arbitration_id] = counter
         self.stats.accepted[name] = self.stats.accepted.get(name, 0) + 1
         return name, values  # type: ignore[return-value]
+
+
+def _narrow_ranges(message: Message) -> list[tuple[str, float, float]]:
+    out = []
+    for sig in message.signals:
+        if sig.is_float:
+            out.append((sig.name, sig.minimum if sig.minimum is not None else -math.inf,
+                        sig.maximum if sig.maximum is not None else math.inf))
+            continue
+        raw_low = -(1 << (sig.length - 1)) if sig.is_signed else 0
+        raw_high = (1 << (sig.length - 1)) - 1 if sig.is_signed else (1 << sig.length) - 1
+        ends = sorted((raw_low * sig.scale + sig.offset, raw_high * sig.scale + sig.offset))
+        low = sig.minimum if sig.minimum is not None else ends[0]
+        high = sig.maximum if sig.maximum is not None else ends[1]
+        tolerance = abs(sig.scale) * 1e-6
+        if low > ends[0] + tolerance or high < ends[1] - tolerance:
+            out.append((sig.name, low, high))
+    return out
 
 
 class Contract:

@@ -7,6 +7,8 @@ allows and bit-for-bit repeatably in lock-step.
 
 from __future__ import annotations
 
+import os
+import sys
 import threading
 import time
 from collections.abc import Callable
@@ -135,6 +137,16 @@ class RealTimeClock:
         self.time_ns = time_ns
 
     def run(self, node: Node, receive: Receive, stop: threading.Event | None = None) -> ClockStats:
+        # A thread holding the GIL delays our wake-up by up to the switch interval (5 ms by
+        # default); 100 us bounds that while a controller thread shares the process.
+        previous_switch = sys.getswitchinterval()
+        sys.setswitchinterval(min(previous_switch, 1e-4))
+        try:
+            return self._run(node, receive, stop)
+        finally:
+            sys.setswitchinterval(previous_switch)
+
+    def _run(self, node: Node, receive: Receive, stop: threading.Event | None) -> ClockStats:
         now_ns = self.time_ns
         stats = ClockStats(self.kind, self.period_s)
         start = begin = now_ns()
@@ -151,7 +163,9 @@ class RealTimeClock:
                 if msg is not None:
                     node.handle(msg, (now_ns() - period_start) / 1e9)
             while now_ns() < deadline:
-                pass  # the last fraction of a millisecond is spun: OS timers are too coarse
+                # The last fraction of a millisecond is spun (OS timers are too coarse);
+                # sched_yield releases the GIL, handing it to other threads (an in-process controller) meanwhile.
+                os.sched_yield()
             woke = now_ns()
             stats.lateness_ns.append(woke - deadline)
             while (msg := receive(0.0)) is not None:  # drains what came in during the spin

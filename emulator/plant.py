@@ -26,12 +26,13 @@ Model decisions (also in the README):
 from __future__ import annotations
 
 import math
+from collections.abc import Callable
 from dataclasses import dataclass, field
-from typing import NamedTuple
+from typing import Any, NamedTuple
 
 import numpy as np
 
-from emulator._elementwise import Num, clip, clip_abs, select, sign
+from emulator._elementwise import Num, clip, select, sign
 from emulator.params import PlantParams, PlantProfile, Realism
 from etcs_common.config import param
 
@@ -50,27 +51,82 @@ class Disturbance:
         return self.amplitude_rad_s2 * cos(self.angular_frequency_rad_s * t + self.phase_rad) + self.offset_rad_s2
 
 
+Derivatives = Callable[[Num, Num, Num, Num], tuple[Num, Num]]
+
+
 @dataclass(frozen=True)
 class PlantModel:
-    """Everything the derivatives need, with the derived coefficients computed once."""
+    """Everything the derivatives need; the derivative functions are built once from it."""
 
     params: PlantParams
     profile: PlantProfile
     realism: Realism
     disturbance: Disturbance
 
-    def __post_init__(self) -> None:
-        p = self.params
-        object.__setattr__(self, "inv_inertia", 1.0 / p.inertia_kg_m2)
-        object.__setattr__(self, "torque_per_volt", p.torque_per_volt(self.profile))
-        object.__setattr__(self, "damping", p.damping_nm_s_per_rad())
-        object.__setattr__(self, "stiction_on", self.realism.stiction and p.friction_coulomb_nm > 0)
+    # Built in __post_init__ (frozen dataclass): one for floats, one for numpy arrays.
+    scalar_derivatives: Derivatives = field(init=False, repr=False, compare=False)
+    array_derivatives: Derivatives = field(init=False, repr=False, compare=False)
 
-    # Set in __post_init__ (frozen dataclass); declared for type checkers.
-    inv_inertia: float = field(init=False, repr=False, default=0.0)
-    torque_per_volt: float = field(init=False, repr=False, default=0.0)
-    damping: float = field(init=False, repr=False, default=0.0)
-    stiction_on: bool = field(init=False, repr=False, default=False)
+    def __post_init__(self) -> None:
+        scalar = _make_derivatives(self, sign=_sign_float, clip=_clip_float, select=_select_float, cos=math.cos)
+        array = _make_derivatives(self, sign=np.sign, clip=np.clip, select=np.where, cos=np.cos)
+        object.__setattr__(self, "scalar_derivatives", scalar)
+        object.__setattr__(self, "array_derivatives", array)
+
+
+def _sign_float(x: float) -> float:
+    return (x > 0) - (x < 0)
+
+
+def _clip_float(x: float, low: float, high: float) -> float:
+    return low if x < low else high if x > high else x
+
+
+def _select_float(condition: bool, if_true: float, if_false: float) -> float:
+    return if_true if condition else if_false
+
+
+def _make_derivatives(
+    model: PlantModel, *, sign: Callable[..., Any], clip: Callable[..., Any], select: Callable[..., Any],
+    cos: Callable[..., Any],
+) -> Derivatives:
+    """eq. (5)/(6) with the decisions in the module docstring, written once.
+
+    The constants are bound as closure locals and the elementwise operations are passed
+    in, so the same formula runs on floats (fast, one trajectory) and on arrays (batches).
+    """
+    p, d, realism = model.params, model.disturbance, model.realism
+    torque_per_volt = p.torque_per_volt(model.profile)
+    damping = p.damping_nm_s_per_rad()
+    inv_j = 1.0 / p.inertia_kg_m2
+    j = p.inertia_kg_m2
+    k_sp, theta0, k_pre, t_d, k_tf = (
+        p.spring_stiffness_nm_per_rad, p.limp_home_angle_rad, p.spring_preload_nm, p.airflow_torque_nm,
+        p.friction_coulomb_nm,
+    )  # fmt: skip
+    band = p.preload_band_rad
+    inv_band = 1.0 / band if band > 0 else 0.0
+    d_amp, d_w, d_phase, d_off = d.amplitude_rad_s2, d.angular_frequency_rad_s, d.phase_rad, d.offset_rad_s2
+    stiction = realism.stiction and k_tf > 0
+    stick_speed = realism.stiction_speed_rad_s
+    j_over_tau = j / realism.stiction_time_constant_s
+
+    def derivatives(t: Any, theta: Any, omega: Any, voltage: Any) -> tuple[Any, Any]:
+        offset = theta - theta0
+        preload = clip(offset * inv_band, -1.0, 1.0) if band > 0 else sign(offset)
+        drive = (
+            torque_per_volt * voltage - k_sp * offset - k_pre * preload - damping * omega - t_d
+            + j * (d_amp * cos(d_w * t + d_phase) + d_off)
+        )  # fmt: skip
+        slipping = (drive - k_tf * sign(omega)) * inv_j
+        if not stiction:
+            return omega, slipping
+        # Stuck: friction cancels the drive (up to k_tf) and bleeds off the residual speed.
+        hold = drive + j_over_tau * omega
+        stuck = (drive - clip(hold, -k_tf, k_tf)) * inv_j
+        return omega, select(abs(omega) < stick_speed, stuck, slipping)
+
+    return derivatives
 
 
 class PlantState(NamedTuple):
@@ -86,39 +142,20 @@ def spring_torque(theta: Num, params: PlantParams) -> Num:
     return params.spring_stiffness_nm_per_rad * offset + params.spring_preload_nm * preload
 
 
-def driving_torque(t: Num, theta: Num, omega: Num, voltage: Num, model: PlantModel) -> Num:
-    """Net plate torque from everything but Coulomb/static friction [N m], d(t) included."""
-    p = model.params
-    return (
-        model.torque_per_volt * voltage
-        - spring_torque(theta, p)
-        - model.damping * omega
-        - p.airflow_torque_nm
-        + p.inertia_kg_m2 * model.disturbance.at(t)
-    )
-
-
 def derivatives(t: Num, theta: Num, omega: Num, voltage: Num, model: PlantModel) -> tuple[Num, Num]:
-    """(d theta/dt, d omega/dt) of eq. (5)/(6) with the friction decision above."""
-    drive = driving_torque(t, theta, omega, voltage, model)
-    k_tf = model.params.friction_coulomb_nm
-    if not model.stiction_on:
-        return omega, (drive - k_tf * sign(omega)) * model.inv_inertia
-    realism = model.realism
-    slipping = (drive - k_tf * sign(omega)) * model.inv_inertia
-    # Stuck: friction cancels the drive (up to k_tf) and bleeds off the residual speed.
-    hold = drive + model.params.inertia_kg_m2 * omega / realism.stiction_time_constant_s
-    stuck = (drive - clip_abs(hold, k_tf)) * model.inv_inertia
-    return omega, select(abs(omega) < realism.stiction_speed_rad_s, stuck, slipping)
+    """(d theta/dt, d omega/dt) for floats or numpy arrays."""
+    f = model.array_derivatives if isinstance(theta, np.ndarray) else model.scalar_derivatives
+    return f(t, theta, omega, voltage)
 
 
 def rk4_step(t: Num, theta: Num, omega: Num, voltage: Num, h: float, model: PlantModel) -> tuple[Num, Num]:
     """One classical Runge-Kutta step of length h with the voltage held constant."""
+    f = model.array_derivatives if isinstance(theta, np.ndarray) else model.scalar_derivatives
     half = 0.5 * h
-    a_th, a_om = derivatives(t, theta, omega, voltage, model)
-    b_th, b_om = derivatives(t + half, theta + half * a_th, omega + half * a_om, voltage, model)
-    c_th, c_om = derivatives(t + half, theta + half * b_th, omega + half * b_om, voltage, model)
-    d_th, d_om = derivatives(t + h, theta + h * c_th, omega + h * c_om, voltage, model)
+    a_th, a_om = f(t, theta, omega, voltage)
+    b_th, b_om = f(t + half, theta + half * a_th, omega + half * a_om, voltage)
+    c_th, c_om = f(t + half, theta + half * b_th, omega + half * b_om, voltage)
+    d_th, d_om = f(t + h, theta + h * c_th, omega + h * c_om, voltage)
     sixth = h / 6.0
     return (
         theta + sixth * (a_th + 2.0 * (b_th + c_th) + d_th),
@@ -136,21 +173,22 @@ class Impact(NamedTuple):
 NO_IMPACT = Impact(0.0, False)
 
 
-def apply_end_stops(theta: float, omega: float, realism: Realism) -> tuple[float, float, Impact]:
-    """Keep the plate between the mechanical stops; a crossing is an impact.
+def apply_end_stops(theta_before: float, theta: float, omega: float, realism: Realism) -> tuple[float, float, Impact]:
+    """Keep the plate between the mechanical stops; arriving at one is an impact.
 
     The plate is put back on the stop and rebounds with ``end_stop_restitution`` times
-    the impact speed (0 = it stays on the stop). Resting on a stop (speed 0) is not an
-    impact.
+    the impact speed (0 = it stays on the stop). A plate that was already resting on the
+    stop and is pushed into it again is in contact, not a new impact.
     """
     if not realism.end_stops:
         return theta, omega, NO_IMPACT
-    if theta < realism.end_stop_low_rad:
-        impact = Impact(-omega, False) if omega < 0 else NO_IMPACT
-        return realism.end_stop_low_rad, max(-omega * realism.end_stop_restitution, 0.0), impact
-    if theta > realism.end_stop_high_rad:
-        impact = Impact(omega, True) if omega > 0 else NO_IMPACT
-        return realism.end_stop_high_rad, min(-omega * realism.end_stop_restitution, 0.0), impact
+    low, high = realism.end_stop_low_rad, realism.end_stop_high_rad
+    if theta < low:
+        impact = Impact(-omega, False) if omega < 0 and theta_before > low else NO_IMPACT
+        return low, max(-omega * realism.end_stop_restitution, 0.0), impact
+    if theta > high:
+        impact = Impact(omega, True) if omega > 0 and theta_before < high else NO_IMPACT
+        return high, min(-omega * realism.end_stop_restitution, 0.0), impact
     return theta, omega, NO_IMPACT
 
 
@@ -192,9 +230,9 @@ def substep(
     Returns (theta, omega, applied voltage, impact).
     """
     voltage = applied_voltage(request_v, model.realism)
-    theta, omega = rk4_step(t, theta, omega, voltage, h, model)
-    theta, omega, impact = apply_end_stops(theta, omega, model.realism)
-    return theta, omega, voltage, impact
+    theta_next, omega = rk4_step(t, theta, omega, voltage, h, model)
+    theta_next, omega, impact = apply_end_stops(theta, theta_next, omega, model.realism)
+    return theta_next, omega, voltage, impact
 
 
 def on_end_stop(theta: float, realism: Realism) -> bool:

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import threading
 import time
+from collections.abc import Callable
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any, Literal
@@ -56,6 +57,7 @@ def run_emulator(
     channel_name: str = "can0",
     stop: threading.Event | None = None,
     lockstep_wall_timeout_s: float = 1.0,
+    receive: Callable[[float], can.Message | None] | None = None,
 ) -> EmulatorResult:
     """Run the scenario to its end (or until ``stop``); the bus log is flushed in every case."""
     writer = can.CanutilsLogWriter(str(log_path), channel=channel_name) if log_path is not None else None
@@ -66,7 +68,7 @@ def run_emulator(
     )  # fmt: skip
     clock = make_clock(clock_kind, scenario, lockstep_wall_timeout_s=lockstep_wall_timeout_s)
     try:
-        stats = clock.run(node, bus.recv, stop)
+        stats = clock.run(node, receive or bus.recv, stop)
     finally:
         if writer is not None:
             writer.stop()

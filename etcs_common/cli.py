@@ -85,3 +85,6 @@ def run_cli(body: Callable[[argparse.Namespace], int], parser: argparse.Argument
         return 2
     except KeyboardInterrupt:
         return 130
+    except BrokenPipeError:  # e.g. piped into `head`: not an error of ours
+        sys.stderr.close()
+        return 0

@@ -79,9 +79,41 @@ def param(
     return dataclasses.field(default=default, metadata={_RULE: rule})
 
 
-def read_yaml(path: str | Path) -> dict[str, Any]:
-    """Load a YAML mapping with ``safe_load``; any failure is a one-line ConfigError."""
+BASE_KEY = "base"
+
+
+def read_yaml(path: str | Path, *, _seen: tuple[Path, ...] = ()) -> dict[str, Any]:
+    """Load a YAML mapping with ``safe_load``; any failure is a one-line ConfigError.
+
+    A file may name another with ``base: other.yaml`` (relative to itself): it is loaded
+    first and this file's mappings are merged into it key by key (lists and scalars
+    replace), so a variant states only what differs.
+    """
     path = Path(path)
+    data = _read_one(path)
+    base = data.pop(BASE_KEY, None)
+    if base is None:
+        return data
+    if not isinstance(base, str):
+        raise ConfigError([f"{path}: key '{BASE_KEY}': expected a file name, but got {_kind(base)}"])
+    base_path = (path.parent / base).resolve()
+    if base_path in _seen or base_path == path.resolve():
+        raise ConfigError([f"{path}: key '{BASE_KEY}': {base} includes itself"])
+    merged = read_yaml(base_path, _seen=(*_seen, path.resolve()))
+    return _merge(merged, data)
+
+
+def _merge(base: dict[str, Any], override: dict[str, Any]) -> dict[str, Any]:
+    out = dict(base)
+    for key, value in override.items():
+        if isinstance(value, dict) and isinstance(out.get(key), dict):
+            out[key] = _merge(out[key], value)
+        else:
+            out[key] = value
+    return out
+
+
+def _read_one(path: Path) -> dict[str, Any]:
     try:
         text = path.read_text(encoding="utf-8")
     except FileNotFoundError:

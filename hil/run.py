@@ -50,16 +50,48 @@ def run_virtual(
     ecu_bus = can.Bus(interface="virtual", channel=channel, ignore_config=True)
     ecu = ControllerNode(controller_params, contract)
     ecu_stop = threading.Event()
-    thread = threading.Thread(target=serve, args=(ecu_bus, ecu, ecu_stop), name="etcs-controller", daemon=True)
-    thread.start()
+    thread = None
+    receive = None
+    if clock_kind == "lockstep":
+        receive = _SameThreadPeer(emu_bus, ecu_bus, ecu).receive
+    else:
+        thread = threading.Thread(target=serve, args=(ecu_bus, ecu, ecu_stop), name="etcs-controller", daemon=True)
+        thread.start()
     try:
-        result = run_emulator(emu_bus, scenario, contract, clock_kind, log_path=log_path, channel_name=channel, stop=stop)
+        result = run_emulator(
+            emu_bus, scenario, contract, clock_kind, log_path=log_path, channel_name=channel, stop=stop,
+            receive=receive,
+        )  # fmt: skip
     finally:
         ecu_stop.set()
-        thread.join(timeout=5)
+        if thread is not None:
+            thread.join(timeout=5)
         emu_bus.shutdown()
         ecu_bus.shutdown()
     return RunResult(result, ecu.report())
+
+
+class _SameThreadPeer:
+    """Lock-step on the virtual bus without thread hand-offs.
+
+    Every frame still goes through python-can's virtual bus (encoded, copied, queued,
+    received, checked); only the scheduling differs: when the emulator waits for its
+    command, the controller's bus is served in the same thread. A thread wake-up costs
+    tens of microseconds, twice a period, which would cap lock-step at a few times real
+    time.
+    """
+
+    def __init__(self, emu_bus: can.BusABC, ecu_bus: can.BusABC, ecu: ControllerNode) -> None:
+        self._emu_bus, self._ecu_bus, self._ecu = emu_bus, ecu_bus, ecu
+
+    def receive(self, timeout_s: float) -> can.Message | None:
+        msg = self._emu_bus.recv(0.0)
+        if msg is not None:
+            return msg
+        while (frame := self._ecu_bus.recv(0.0)) is not None:
+            for reply in self._ecu.on_message(frame):
+                self._ecu_bus.send(reply)
+        return self._emu_bus.recv(min(timeout_s, 0.01))
 
 
 def run_two_processes(

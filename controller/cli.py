@@ -1,0 +1,60 @@
+"""``etcs-controller``: the reference ECU alone on a bus, answering ETC_Status frames."""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+from collections.abc import Sequence
+from pathlib import Path
+
+from controller.node import ControllerNode, serve
+from controller.params import LAWS, load_controller_params
+from dbc.contract import load_contract
+from etcs_common.cli import add_bus_arguments, open_bus, run_cli, stop_on_signals
+
+
+def _parser() -> argparse.ArgumentParser:
+    parser = argparse.ArgumentParser(
+        prog="etcs-controller",
+        description="Reference throttle ECU (ABLF, QLF or PID) on a CAN bus. Runs until SIGINT/SIGTERM "
+        "or --idle-timeout seconds without frames once it has seen one.",
+    )
+    parser.add_argument("config", type=Path, help="scenario YAML (its 'controller' section) or a controller YAML")
+    parser.add_argument("--law", choices=LAWS, default=None, help="control law (default: the file's)")
+    parser.add_argument("--report", type=Path, default=None, help="write the node's counters as JSON here on exit")
+    parser.add_argument("--idle-timeout", type=float, default=None, help="exit after this many seconds of silence")
+    parser.add_argument("--ready", action="store_true", help="print READY on stdout once the bus is open")
+    add_bus_arguments(parser)
+    return parser
+
+
+def _body(args: argparse.Namespace) -> int:
+    params = load_controller_params(args.config).with_law(args.law)
+    contract = load_contract()
+    stop = stop_on_signals()
+    node = ControllerNode(params, contract)
+    bus = open_bus(args)
+    try:
+        if args.ready:
+            print("READY", flush=True)
+        serve(bus, node, stop, idle_timeout_s=args.idle_timeout)
+    finally:
+        bus.shutdown()
+        report = node.report()
+        if args.report is not None:
+            args.report.write_text(json.dumps(report, indent=2) + "\n", encoding="utf-8")
+    print(
+        f"etcs-controller: {report['law']}: {report['statuses']} statuses, {report['commands']} commands, "
+        f"safe commands {report['safe_commands'] or 0}, rejected {report['receive']['rejected'] or 0}",
+        file=sys.stderr,
+    )
+    return 0
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    return run_cli(_body, _parser(), argv)
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())

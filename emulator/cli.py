@@ -1,0 +1,77 @@
+"""``etcs-emulator``: the emulated throttle body alone on a bus, for real ECU firmware."""
+
+from __future__ import annotations
+
+import argparse
+import dataclasses
+from collections.abc import Sequence
+from pathlib import Path
+
+from dbc.contract import load_contract
+from emulator.runner import CLOCKS, run_emulator
+from emulator.scenario import load_scenario
+from etcs_common.cli import add_bus_arguments, channel_of, open_bus, run_cli, stop_on_signals
+from etcs_common.errors import ConfigError
+
+
+def _parser() -> argparse.ArgumentParser:
+    parser = argparse.ArgumentParser(
+        prog="etcs-emulator",
+        description="Emulated electronic throttle body: plays the scenario's targets and bounds, applies the ECU's "
+        "ETC_Command, publishes ETC_Status/ETC_Sensors. Runs until the scenario ends or SIGINT/SIGTERM.",
+    )
+    parser.add_argument("scenario", type=Path, help="scenario YAML, e.g. scenarios/case1.yaml")
+    parser.add_argument("--clock", choices=CLOCKS, default="realtime", help="realtime (default) or lockstep")
+    parser.add_argument("--out", type=Path, default=None, help="write trace.csv, bus.log, report.json, plot.png here")
+    parser.add_argument("--duration", type=float, default=None, help="override the scenario's duration [s]")
+    parser.add_argument(
+        "--lockstep-timeout", type=float, default=1.0,
+        help="lock-step: wall seconds to wait for a command before advancing without one (default 1)",
+    )  # fmt: skip
+    parser.add_argument("--ready", action="store_true", help="print READY on stdout once the bus is open")
+    parser.add_argument("--quiet", action="store_true", help="do not print the metrics table")
+    add_bus_arguments(parser)
+    return parser
+
+
+def _body(args: argparse.Namespace) -> int:
+    from hil.outputs import build_report, write_outputs
+    from hil.report import metrics_table
+
+    scenario = load_scenario(args.scenario)
+    if args.duration is not None:
+        if not args.duration > 0:
+            raise ConfigError([f"--duration: expected a number > 0, but got {args.duration:g}"])
+        scenario = dataclasses.replace(scenario, duration_s=args.duration)
+    contract = load_contract()
+    stop = stop_on_signals()
+    out_dir = args.out
+    if out_dir is not None:
+        out_dir.mkdir(parents=True, exist_ok=True)
+    bus = open_bus(args)
+    try:
+        if args.ready:
+            print("READY", flush=True)
+        result = run_emulator(
+            bus, scenario, contract, args.clock, log_path=out_dir / "bus.log" if out_dir else None,
+            channel_name=channel_of(args), stop=stop, lockstep_wall_timeout_s=args.lockstep_timeout,
+        )  # fmt: skip
+    finally:
+        bus.shutdown()
+    report = build_report(
+        result.trace, scenario, mode="emulator", law="external",
+        extra={"interface": args.interface, "clock": result.clock.summary(), "bus": result.summary()},
+    )  # fmt: skip
+    if out_dir is not None:
+        write_outputs(out_dir, result.trace, report)
+    if not args.quiet:
+        print(metrics_table(report))
+    return 0
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    return run_cli(_body, _parser(), argv)
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())

@@ -1,0 +1,35 @@
+"""Shared fixtures: the contract, the paper's scenarios, and a guard against leaked buses."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import pytest
+from can.interfaces import virtual
+
+from controller.params import ControllerParams, load_controller_params
+from dbc.contract import Contract, load_contract
+from emulator.scenario import Scenario, load_scenario
+
+ROOT = Path(__file__).resolve().parent.parent
+SCENARIOS = ROOT / "scenarios"
+CASES = ("case1", "case2", "case3")
+
+
+@pytest.fixture(scope="session")
+def contract() -> Contract:
+    return load_contract()
+
+
+def case(name: str) -> tuple[Scenario, ControllerParams]:
+    path = SCENARIOS / f"{name}.yaml"
+    return load_scenario(path), load_controller_params(path)
+
+
+@pytest.fixture(autouse=True)
+def no_leaked_virtual_buses():
+    """Every test must shut down the python-can virtual buses it opened."""
+    before = set(virtual.channels)
+    yield
+    leaked = {name: len(queues) for name, queues in virtual.channels.items() if name not in before and queues}
+    assert not leaked, f"virtual buses left open: {leaked}"

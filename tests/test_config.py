@@ -1,0 +1,124 @@
+"""Scenario and parameter files: every broken rule is named with file, key and rule."""
+
+from __future__ import annotations
+
+import textwrap
+from pathlib import Path
+
+import pytest
+
+from controller.params import load_controller_params
+from emulator.scenario import load_scenario
+from etcs_common.errors import ConfigError
+from tests.conftest import CASES, SCENARIOS
+
+BASE = (SCENARIOS / "case1.yaml").read_text()
+
+
+def write(tmp_path: Path, text: str) -> Path:
+    path = tmp_path / "bad.yaml"
+    path.write_text(textwrap.dedent(text))
+    return path
+
+
+@pytest.mark.parametrize("name", CASES)
+def test_shipped_scenarios_load(name: str) -> None:
+    scenario = load_scenario(SCENARIOS / f"{name}.yaml")
+    params = load_controller_params(SCENARIOS / f"{name}.yaml")
+    assert scenario.name == name
+    assert (params.k1, params.k2, params.gamma) == (190.0, 150.0, 1.0)
+    assert scenario.disturbance.amplitude_rad_s2 == 0.1
+    assert scenario.plant.profile == "paper"
+
+
+def problems_of(path: Path, loader=load_scenario) -> list[str]:
+    with pytest.raises(ConfigError) as info:
+        loader(path)
+    return info.value.problems
+
+
+def test_unknown_key_is_named_with_its_path(tmp_path: Path) -> None:
+    path = write(tmp_path, BASE.replace("substeps: 10", "substeps: 10\nsubstepz: 3"))
+    (problem,) = problems_of(path)
+    assert problem.startswith(f"{path}: key 'substepz': unknown key (allowed here: ")
+
+
+def test_nested_unknown_key(tmp_path: Path) -> None:
+    path = write(tmp_path, BASE.replace("stiction: false", "stiction: false\n    stickiness: 2"))
+    (problem,) = problems_of(path)
+    assert f"{path}: key 'plant.realism.stickiness': unknown key" in problem
+
+
+def test_wrong_type(tmp_path: Path) -> None:
+    path = write(tmp_path, BASE.replace("duration_s: 1.0", "duration_s: soon"))
+    assert problems_of(path) == [f"{path}: key 'duration_s': expected a number in (0, 100000] s, but got the string 'soon'"]
+
+
+def test_boolean_is_not_a_number(tmp_path: Path) -> None:
+    path = write(tmp_path, BASE.replace("substeps: 10", "substeps: true"))
+    assert problems_of(path) == [f"{path}: key 'substeps': expected an integer in [1, 10000], but got a boolean (True)"]
+
+
+def test_empty_bound_pair(tmp_path: Path) -> None:
+    path = write(tmp_path, BASE.replace("bounds_rad: [0.0, 0.5]", "bounds_rad: [0.5, 0.5]"))
+    problems = problems_of(path)
+    assert f"{path}: key 'phases[0].bounds_rad': expected low < high, but got [0.5, 0.5]" in problems
+
+
+def test_initial_state_outside_bounds(tmp_path: Path) -> None:
+    path = write(tmp_path, BASE.replace("theta_rad: 0.1,", "theta_rad: 0.6,"))
+    problems = problems_of(path)
+    assert problems[0] == (
+        f"{path}: key 'initial_state.theta_rad': expected inside the bounds (0, 0.5) at t = 0, but got 0.6"
+    )
+
+
+def test_initial_error_outside_barrier(tmp_path: Path) -> None:
+    # Case 3: theta(0) = 0.05 is inside the bounds (0, 0.65), but z1(0) = -0.35 is below
+    # -k_a1 = -(Y_l - k_c) = -0.3: the ABLF is undefined there.
+    text = (SCENARIOS / "case3.yaml").read_text().replace("theta_rad: 0.12,", "theta_rad: 0.05,")
+    path = write(tmp_path, text)
+    assert problems_of(path) == [
+        f"{path}: key 'initial_state.theta_rad': expected a tracking error z1(0) inside (-k_a1, k_b1) = (-0.3, 0.15),"
+        " but got -0.35"
+    ]
+
+
+@pytest.mark.parametrize("gain", ["k1: 0", "k2: -150", "gamma: 0"])
+def test_non_positive_gain(tmp_path: Path, gain: str) -> None:
+    key = gain.split(":")[0]
+    text = BASE.replace(f"  {key}: {'190' if key == 'k1' else '150' if key == 'k2' else '1'}", f"  {gain}")
+    path = write(tmp_path, text)
+    problems = problems_of(path, load_controller_params)
+    assert problems[0].startswith(f"{path}: key 'controller.{key}': expected a number in (0, 1e+06]")
+
+
+def test_all_problems_reported_at_once(tmp_path: Path) -> None:
+    text = BASE.replace("substeps: 10", "substeps: 0").replace("duration_s: 1.0", "duration_s: -1")
+    problems = problems_of(write(tmp_path, text))
+    assert [p.split("'")[1] for p in problems] == ["duration_s", "substeps"]
+
+
+def test_envelope_must_contain_target(tmp_path: Path) -> None:
+    path = write(tmp_path, BASE.replace("envelope_rad: [0.4, 0.4]", "envelope_rad: [0.3, 0.35]"))
+    problems = problems_of(path)
+    assert any("contain the target's range [0.4, 0.4] (Assumption 1)" in p for p in problems), problems
+
+
+def test_invalid_yaml_and_missing_file(tmp_path: Path) -> None:
+    path = write(tmp_path, "name: [unclosed\n")
+    (problem,) = problems_of(path)
+    assert problem.startswith(f"{path}: invalid YAML at line 2")
+    missing = tmp_path / "nope.yaml"
+    assert problems_of(missing) == [f"{missing}: no such file"]
+
+
+def test_top_level_must_be_a_mapping(tmp_path: Path) -> None:
+    path = write(tmp_path, "- 1\n- 2\n")
+    assert problems_of(path) == [f"{path}: expected a mapping at the top level, but got a list"]
+
+
+def test_yaml_is_loaded_safely(tmp_path: Path) -> None:
+    path = write(tmp_path, "name: !!python/object/apply:os.system ['true']\n")
+    (problem,) = problems_of(path)
+    assert "invalid YAML" in problem
