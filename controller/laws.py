@@ -83,6 +83,27 @@ def error_limits(reference: Reference) -> tuple[float, float]:
     )
 
 
+def virtual_control(
+    measurement: Measurement, reference: Reference, params: ControllerParams
+) -> tuple[float, float, float, bool]:
+    """(alpha1, d alpha1/dt, c(z1), z1 inside the barrier set) of step 1 of the design."""
+    x1, x2 = measurement
+    z1 = x1 - reference.angle_rad
+    z1_dot = x2 - reference.rate_rad_s
+    if params.law == "qlf":
+        return -params.k1 * z1 + reference.rate_rad_s, -params.k1 * z1_dot + reference.accel_rad_s2, z1, True
+    k_a1, k_b1 = error_limits(reference)
+    bound = k_b1 if z1 > 0 else k_a1
+    inside = -k_a1 < z1 < k_b1
+    # Outside the set the barrier is undefined; the law then acts on z1 held just inside.
+    held = (1.0 - params.barrier_margin) * bound
+    z1_law = min(max(z1, -held), held)
+    gap = bound * bound - z1_law * z1_law
+    alpha1 = -params.k1 * gap * z1_law + reference.rate_rad_s
+    alpha1_dot = -params.k1 * (bound * bound - 3.0 * z1_law * z1_law) * z1_dot + reference.accel_rad_s2
+    return alpha1, alpha1_dot, z1_law / gap, inside
+
+
 def step(
     measurement: Measurement, reference: Reference, params: ControllerParams, state: LawState, dt: float
 ) -> tuple[LawOutput, LawState]:
@@ -90,24 +111,9 @@ def step(
     if params.law == "pid":
         return _pid(measurement, reference, params, state, dt)
     x1, x2 = measurement
+    alpha1, alpha1_dot, coupling, inside = virtual_control(measurement, reference, params)
+    exits = state.barrier_exits + (not inside)
     z1 = x1 - reference.angle_rad
-    z1_dot = x2 - reference.rate_rad_s
-    exits = state.barrier_exits
-    if params.law == "ablf":
-        k_a1, k_b1 = error_limits(reference)
-        bound = k_b1 if z1 > 0 else k_a1
-        inside = (1.0 - params.barrier_margin) * bound
-        if not -k_a1 < z1 < k_b1:
-            exits += 1
-        z1_law = min(max(z1, -inside), inside)
-        gap = bound * bound - z1_law * z1_law
-        alpha1 = -params.k1 * gap * z1_law + reference.rate_rad_s
-        alpha1_dot = -params.k1 * (bound * bound - 3.0 * z1_law * z1_law) * z1_dot + reference.accel_rad_s2
-        coupling = z1_law / gap
-    else:
-        alpha1 = -params.k1 * z1 + reference.rate_rad_s
-        alpha1_dot = -params.k1 * z1_dot + reference.accel_rad_s2
-        coupling = z1
     z2 = x2 - alpha1
     eta_hat = state.eta_hat
     u = (

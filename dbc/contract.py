@@ -83,8 +83,15 @@ def dbc_path() -> Path:
 
 @cache
 def _load_database(path: str) -> Database:
-    db = cantools.database.load_file(path, strict=True)
-    assert isinstance(db, Database)
+    try:
+        db = cantools.database.load_file(path, strict=True)
+    except FileNotFoundError:
+        raise ContractError(f"{path}: no such file") from None
+    except (cantools.database.UnsupportedDatabaseFormatError, OSError, UnicodeDecodeError) as exc:
+        detail = " ".join(str(exc).split())
+        raise ContractError(f"{path}: cannot load as a DBC: {detail}") from exc
+    if not isinstance(db, Database):
+        raise ContractError(f"{path}: not a CAN database")
     return db
 
 

@@ -61,7 +61,15 @@ def run_emulator(
 ) -> EmulatorResult:
     """Run the scenario to its end (or until ``stop``); the bus log is flushed in every case."""
     writer = can.CanutilsLogWriter(str(log_path), channel=channel_name) if log_path is not None else None
-    listeners = [writer.on_message_received] if writer is not None else []
+    listeners = []
+    if writer is not None:
+        log_frame = writer.on_message_received
+
+        def log_with_our_channel_name(msg: can.Message) -> None:
+            msg.channel = None  # the writer then names the channel channel_name, stable across runs
+            log_frame(msg)
+
+        listeners.append(log_with_our_channel_name)
     node = EmulatorNode(
         scenario, contract, bus.send, listeners=listeners,
         plant_timestamps=clock_kind == "lockstep", wall_time=time.time,

@@ -25,6 +25,7 @@ from controller.params import ControllerParams
 from dbc.contract import Contract
 from emulator.runner import EmulatorResult, run_emulator
 from emulator.scenario import Scenario
+from etcs_common.cli import DEFAULT_VIRTUAL_CHANNEL
 from etcs_common.errors import BusSetupError, EtcsError
 
 
@@ -45,7 +46,8 @@ def run_virtual(
     stop: threading.Event | None = None,
 ) -> RunResult:
     """Both nodes in this process on a python-can virtual bus (a fresh channel by default)."""
-    channel = channel or f"etcs-{uuid.uuid4().hex[:8]}"
+    log_channel = channel or DEFAULT_VIRTUAL_CHANNEL
+    channel = channel or f"etcs-{uuid.uuid4().hex[:8]}"  # a private bus unless the user named one
     emu_bus = can.Bus(interface="virtual", channel=channel, ignore_config=True)
     ecu_bus = can.Bus(interface="virtual", channel=channel, ignore_config=True)
     ecu = ControllerNode(controller_params, contract)
@@ -59,7 +61,7 @@ def run_virtual(
         thread.start()
     try:
         result = run_emulator(
-            emu_bus, scenario, contract, clock_kind, log_path=log_path, channel_name=channel, stop=stop,
+            emu_bus, scenario, contract, clock_kind, log_path=log_path, channel_name=log_channel, stop=stop,
             receive=receive,
         )  # fmt: skip
     finally:
