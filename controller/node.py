@@ -19,7 +19,7 @@ import can
 
 from controller import laws
 from controller.params import LAWS, ControllerParams
-from dbc.contract import COMMAND, CONTROLLER_DIAG, LIMITS, SENSORS, STATUS, TARGET, Contract
+from dbc.contract import COMMAND, CONTROLLER_DIAG, LIMITS, STATUS, TARGET, Contract
 from etcs_common.errors import FrameError
 from etcs_common.signals import Measurement, Reference
 
@@ -41,7 +41,9 @@ class ControllerNode:
 
     def __init__(self, params: ControllerParams, contract: Contract, *, stale_after_periods: int = 10) -> None:
         self.params = params
-        self.receiver = contract.receiver((STATUS, SENSORS, TARGET, LIMITS))
+        # The reference ECU measures from ETC_Status; ETC_Sensors (raw TPS) is for firmware
+        # that reads the position sensors itself, and is left undecoded here.
+        self.receiver = contract.receiver((STATUS, TARGET, LIMITS))
         self._command = contract.encoder(COMMAND)
         self._diag = contract.encoder(CONTROLLER_DIAG)
         self._limits_stale_after = max(stale_after_periods, 10 * round(contract.cycle_time_s(LIMITS) / params.period_s))

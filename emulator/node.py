@@ -52,7 +52,7 @@ class CommandState:
     """The command in force and the ones waiting for their sub-step in this period."""
 
     voltage_v: float = 0.0
-    last_valid_tick: int | None = None
+    last_valid_substep: int | None = None  # plant time of the last valid command, in sub-steps
     pending: list[tuple[float, float]] = field(default_factory=list)  # (offset in period [s], volts)
     rejected_since_status: bool = False
 
@@ -180,36 +180,39 @@ class EmulatorNode:
     # -- plant side ---------------------------------------------------------------------
     def advance(self) -> None:
         """Integrate one control period with the commands received in it; record a row."""
-        sc = self.scenario
-        h = sc.step_s
+        sc, model = self.scenario, self.model
+        h, n = sc.step_s, sc.substeps
         t0 = self.t
         ref = sc.reference(t0)
-        theta0, omega0 = self.theta, self.omega
-        pending = sorted(self.command.pending)
-        self.command.pending = []
-        timeout_ticks = sc.command_timeout_s / sc.control_period_s
-        first_request = first_applied = math.nan
+        theta0 = theta = self.theta
+        omega0 = omega = self.omega
+        command = self.command
+        # Each command takes over at the first sub-step that starts at or after its arrival.
+        switches = sorted((math.ceil(offset / h - 1e-9), volts) for offset, volts in command.pending)
+        command.pending = []
+        first_sub = self.tick * n
+        timeout_subs = round(sc.command_timeout_s / h)
+        first_request = first_applied = applied = math.nan
         saturated = False
         period_impact = 0.0
-        theta, omega = self.theta, self.omega
-        for sub in range(sc.substeps):
-            offset = sub * h
-            while pending and pending[0][0] <= offset + 1e-12:
-                self.command.voltage_v = pending.pop(0)[1]
-                self.command.last_valid_tick = self.tick
-            last = self.command.last_valid_tick
-            age_ticks = self.tick + sub / sc.substeps - (last if last is not None else 0)
-            self.timeout_active = age_ticks > timeout_ticks
-            request = 0.0 if self.timeout_active else self.command.voltage_v
-            theta, omega, applied, impact = substep(t0 + offset, theta, omega, request, h, self.model)
-            saturated = saturated or applied != request
-            self.impacts.add(impact.speed_rad_s)
-            period_impact = max(period_impact, impact.speed_rad_s)
+        for sub in range(n):
+            while switches and switches[0][0] <= sub:
+                command.voltage_v = switches.pop(0)[1]
+                command.last_valid_substep = first_sub + sub
+            last = command.last_valid_substep
+            self.timeout_active = first_sub + sub - (last if last is not None else 0) > timeout_subs
+            request = 0.0 if self.timeout_active else command.voltage_v
+            theta, omega, applied, impact = substep(t0 + sub * h, theta, omega, request, h, model)
+            if applied != request:
+                saturated = True
+            if impact.speed_rad_s > 0:
+                self.impacts.add(impact.speed_rad_s)
+                period_impact = max(period_impact, impact.speed_rad_s)
             if sub == 0:
                 first_request, first_applied = request, applied
-        if pending:  # arrived at the very end of the period: in force from the next one
-            self.command.voltage_v = pending[-1][1]
-            self.command.last_valid_tick = self.tick + 1
+        if switches:  # arrived after the last sub-step began: in force from the next period
+            command.voltage_v = switches[-1][1]
+            command.last_valid_substep = first_sub + n
         self.recorder.record(
             t=t0, theta=theta0, omega=omega0, theta_ref=ref.angle_rad, theta_ref_dot=ref.rate_rad_s,
             u_request=first_request, u_applied=first_applied, z1=theta0 - ref.angle_rad,
@@ -219,7 +222,7 @@ class EmulatorNode:
             impact_speed=period_impact,
         )  # fmt: skip
         self.theta, self.omega = theta, omega
-        self.applied_v = first_applied if sc.substeps == 1 else applied
+        self.applied_v = applied
         self.saturated = saturated
         self.tick += 1
 

@@ -20,7 +20,7 @@ from typing import Any
 
 import can
 
-from controller.node import ControllerNode, serve
+from controller.node import ControllerNode
 from controller.params import ControllerParams
 from dbc.contract import Contract
 from emulator.runner import EmulatorResult, run_emulator
@@ -51,36 +51,27 @@ def run_virtual(
     emu_bus = can.Bus(interface="virtual", channel=channel, ignore_config=True)
     ecu_bus = can.Bus(interface="virtual", channel=channel, ignore_config=True)
     ecu = ControllerNode(controller_params, contract)
-    ecu_stop = threading.Event()
-    thread = None
-    receive = None
-    if clock_kind == "lockstep":
-        receive = _SameThreadPeer(emu_bus, ecu_bus, ecu).receive
-    else:
-        thread = threading.Thread(target=serve, args=(ecu_bus, ecu, ecu_stop), name="etcs-controller", daemon=True)
-        thread.start()
+    peer = _SameThreadPeer(emu_bus, ecu_bus, ecu)
     try:
         result = run_emulator(
             emu_bus, scenario, contract, clock_kind, log_path=log_path, channel_name=log_channel, stop=stop,
-            receive=receive,
+            receive=peer.receive,
         )  # fmt: skip
     finally:
-        ecu_stop.set()
-        if thread is not None:
-            thread.join(timeout=5)
         emu_bus.shutdown()
         ecu_bus.shutdown()
     return RunResult(result, ecu.report())
 
 
 class _SameThreadPeer:
-    """Lock-step on the virtual bus without thread hand-offs.
+    """The controller served in the emulator's thread, whenever the emulator waits for frames.
 
     Every frame still goes through python-can's virtual bus (encoded, copied, queued,
-    received, checked); only the scheduling differs: when the emulator waits for its
-    command, the controller's bus is served in the same thread. A thread wake-up costs
-    tens of microseconds, twice a period, which would cap lock-step at a few times real
-    time.
+    received, checked); only the scheduling differs. Two threads in one interpreter fight
+    over the GIL: a thread hand-off costs tens of microseconds twice a period (capping
+    lock-step at a few times real time) and a busy controller thread delays the real-time
+    clock's wake-up by up to the GIL switch interval. Served here, the controller's reply
+    still arrives when it is computed, and the real-time clock still timestamps it.
     """
 
     def __init__(self, emu_bus: can.BusABC, ecu_bus: can.BusABC, ecu: ControllerNode) -> None:

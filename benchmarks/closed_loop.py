@@ -1,0 +1,140 @@
+"""Timing benchmark: real-time clock vs. python-can's send_periodic, lock-step and simulation speed.
+
+A script, not a test: the machines are shared and noisy, so figures are compared within
+one run. Prints one JSON object per line:
+
+  {"name": "realtime_1khz", "p50_us": ..., "p99_us": ..., "max_us": ..., "overruns": ...}
+  {"name": "send_periodic_1ms", ...same keys...}
+  {"name": "lockstep_speed", "case": "case1", "realtime_factor": ...}
+  {"name": "simulate_speed", "case": "case1", "realtime_factor": ...}
+
+Period error = |interval between consecutive frames - 1 ms|, from the timestamps python-can's
+virtual bus stamps on each frame as it is sent, for both contenders. The real-time figure
+is the emulator node's ETC_Status stream while the ECU answers in the same process
+(``etcs-hil run --clock realtime``); the clock's own wake-up lateness is reported beside it.
+
+    python benchmarks/closed_loop.py --seconds 10
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+import time
+import uuid
+from dataclasses import replace
+from pathlib import Path
+
+import can
+import numpy as np
+
+ROOT = Path(__file__).resolve().parent.parent
+sys.path.insert(0, str(ROOT))
+
+from controller.params import load_controller_params  # noqa: E402
+from dbc.contract import STATUS, load_contract  # noqa: E402
+from emulator.scenario import load_scenario  # noqa: E402
+from hil.run import run_virtual  # noqa: E402
+from hil.simulate import simulate  # noqa: E402
+
+CASES = ("case1", "case2", "case3")
+PERIOD_S = 0.001
+
+
+def interval_errors_us(timestamps: list[float]) -> np.ndarray:
+    stamps = np.asarray(timestamps, dtype=float)
+    return np.abs(np.diff(stamps) - PERIOD_S) * 1e6
+
+
+def summary(name: str, errors_us: np.ndarray, overruns: int, **extra: object) -> dict[str, object]:
+    return {
+        "name": name,
+        "p50_us": round(float(np.percentile(errors_us, 50)), 1),
+        "p99_us": round(float(np.percentile(errors_us, 99)), 1),
+        "max_us": round(float(errors_us.max()), 1),
+        "overruns": overruns,
+        "frames": int(len(errors_us) + 1),
+        **extra,
+    }
+
+
+def drain_stamps(tap: can.BusABC, arbitration_id: int) -> list[float]:
+    """Send times of one frame ID, read after the run from a bus nobody served meanwhile.
+
+    A listener thread would take the GIL three times a period and disturb what it measures.
+    """
+    stamps = []
+    while (msg := tap.recv(0.0)) is not None:
+        if msg.arbitration_id == arbitration_id:
+            stamps.append(msg.timestamp)
+    return stamps
+
+
+def bench_realtime(seconds: float) -> dict[str, object]:
+    """``etcs-hil run --clock realtime`` on the virtual bus: emulator and ECU in this process."""
+    contract = load_contract()
+    path = ROOT / "scenarios" / "case3.yaml"
+    scenario = replace(load_scenario(path), duration_s=seconds)
+    params = load_controller_params(path)
+    channel = f"bench-{uuid.uuid4().hex[:6]}"
+    tap = can.Bus(interface="virtual", channel=channel, ignore_config=True)
+    try:
+        run = run_virtual(scenario, params, contract, "realtime", channel=channel)
+        stamps = drain_stamps(tap, contract.message(STATUS).frame_id)
+    finally:
+        tap.shutdown()
+    clock = run.emulator.clock.summary()
+    return summary(
+        "realtime_1khz", interval_errors_us(stamps), clock["overruns"],
+        wake_lateness_p50_us=clock["period_error_p50_us"], wake_lateness_p99_us=clock["period_error_p99_us"],
+        wake_lateness_max_us=clock["period_error_max_us"], commands=run.controller["commands"],
+    )  # fmt: skip
+
+
+def bench_send_periodic(seconds: float) -> dict[str, object]:
+    channel = f"bench-{uuid.uuid4().hex[:6]}"
+    sender = can.Bus(interface="virtual", channel=channel, ignore_config=True)
+    tap = can.Bus(interface="virtual", channel=channel, ignore_config=True)
+    try:
+        task = sender.send_periodic(can.Message(arbitration_id=0x110, data=bytes(8), is_extended_id=False), PERIOD_S)
+        time.sleep(seconds)
+        task.stop()
+        stamps = drain_stamps(tap, 0x110)
+    finally:
+        sender.shutdown()
+        tap.shutdown()
+    errors = interval_errors_us(stamps)
+    # send_periodic keeps no count of its own; an interval longer than two periods is an overrun.
+    overruns = int(np.sum(errors > PERIOD_S * 1e6))
+    return summary("send_periodic_1ms", errors, overruns)
+
+
+def bench_speeds() -> list[dict[str, object]]:
+    contract = load_contract()
+    out = []
+    for name in CASES:
+        path = ROOT / "scenarios" / f"{name}.yaml"
+        scenario, params = load_scenario(path), load_controller_params(path)
+        run = run_virtual(scenario, params, contract, "lockstep")
+        out.append({"name": "lockstep_speed", "case": name,
+                    "realtime_factor": round(run.emulator.clock.summary()["realtime_factor"], 2)})  # fmt: skip
+        start = time.perf_counter()
+        simulate(scenario, params)
+        wall = time.perf_counter() - start
+        out.append({"name": "simulate_speed", "case": name, "realtime_factor": round(scenario.duration_s / wall, 2),
+                    "law_evaluations_per_s": round(scenario.ticks * scenario.substeps / wall)})  # fmt: skip
+    return out
+
+
+def main(argv: list[str] | None = None) -> int:
+    parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    parser.add_argument("--seconds", type=float, default=10.0, help="length of each timing run (default 10)")
+    args = parser.parse_args(argv)
+    for record in (bench_realtime(args.seconds), bench_send_periodic(args.seconds), *bench_speeds()):
+        print(json.dumps(record), flush=True)
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())

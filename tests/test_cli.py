@@ -1,0 +1,143 @@
+"""The command lines: in-process through main(argv), and as real console-script processes."""
+
+from __future__ import annotations
+
+import json
+import shutil
+import subprocess
+import sys
+from pathlib import Path
+
+import pytest
+
+from controller.cli import main as controller_main
+from emulator.cli import main as emulator_main
+from emulator.trace import COLUMNS, Trace
+from hil.cli import main as hil_main
+from tests.conftest import ROOT, SCENARIOS
+
+CASE1 = str(SCENARIOS / "case1.yaml")
+
+
+@pytest.mark.parametrize(
+    ("main", "argv"),
+    [
+        (hil_main, ["--help"]),
+        (hil_main, ["run", "--help"]),
+        (hil_main, ["simulate", "--help"]),
+        (emulator_main, ["--help"]),
+        (controller_main, ["--help"]),
+    ],
+)
+def test_help(main, argv, capsys) -> None:
+    assert main(argv) == 0
+    out = capsys.readouterr().out
+    assert "usage:" in out
+    if argv != ["--help"] or main is not hil_main:
+        if "simulate" not in argv:
+            assert "-i INTERFACE, --interface INTERFACE" in out and "-c CHANNEL, --channel CHANNEL" in out
+            assert "-b BITRATE, --bitrate BITRATE" in out
+
+
+def test_simulate_writes_its_outputs(tmp_path: Path, capsys) -> None:
+    assert hil_main(["simulate", CASE1, "--out", str(tmp_path)]) == 0
+    out = capsys.readouterr().out
+    assert "settling time" in out and "max |z1|" in out and "angle bound violations" in out
+    report = json.loads((tmp_path / "report.json").read_text())
+    assert report["mode"] == "simulate" and report["controller"] == "ablf"
+    assert report["metrics"]["angle_bound_violations"]["samples"] == 0
+    trace = Trace.read_csv(tmp_path / "trace.csv")
+    assert len(trace) == 1001
+    assert (tmp_path / "plot.png").read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
+    header = (tmp_path / "trace.csv").read_text().splitlines()[0].split(",")
+    assert header == list(COLUMNS)
+    for column in ("t", "theta", "theta_ref", "theta_ref_dot", "u_request", "u_applied", "z1", "eta_hat",
+                   "bound_low", "bound_high"):  # fmt: skip
+        assert column in header
+
+
+@pytest.mark.parametrize("law", ["ablf", "qlf", "pid"])
+def test_run_over_the_virtual_bus_writes_all_four_files(law: str, tmp_path: Path, capsys) -> None:
+    assert hil_main(["run", CASE1, "--controller", law, "--duration", "0.3", "--out", str(tmp_path)]) == 0
+    out = capsys.readouterr().out
+    assert "lockstep" in out and "real time" in out
+    report = json.loads((tmp_path / "report.json").read_text())
+    assert report["controller"] == law and report["clock"]["kind"] == "lockstep"
+    assert report["controller_node"]["commands"] == 300
+    log_lines = (tmp_path / "bus.log").read_text().splitlines()
+    assert log_lines[0].startswith("(0.000000) etcs ")
+    assert sum(" 0F0#" in line for line in log_lines) == 300  # one command per status
+    assert sum(" 110#" in line for line in log_lines) == 300
+
+
+def test_bad_scenario_is_one_line_and_exit_code_2(tmp_path: Path, capsys) -> None:
+    bad = tmp_path / "bad.yaml"
+    bad.write_text((SCENARIOS / "case1.yaml").read_text().replace("k1: 190", "k1: -1"))
+    for argv in (["run", str(bad)], ["simulate", str(bad)]):
+        assert hil_main(argv) == 2
+        err = capsys.readouterr().err
+        assert err.count("\n") == 1 and "Traceback" not in err
+        assert err == f"etcs-hil: error: {bad}: key 'controller.k1': expected a number in (0, 1e+06], but got the number -1\n"
+    assert emulator_main([str(tmp_path / "missing.yaml")]) == 2
+    assert capsys.readouterr().err == f"etcs-emulator: error: {tmp_path / 'missing.yaml'}: no such file\n"
+
+
+def test_unknown_interface_is_one_line(capsys) -> None:
+    assert hil_main(["run", CASE1, "-i", "nosuchbus", "--duration", "0.01"]) == 2
+    err = capsys.readouterr().err
+    assert err.startswith("etcs-hil: error: cannot open nosuchbus bus on 'vcan0':") and err.count("\n") == 1
+
+
+def test_bad_flag_value_exits_2(capsys) -> None:
+    assert hil_main(["run", CASE1, "--clock", "sundial"]) == 2
+    assert "invalid choice: 'sundial'" in capsys.readouterr().err
+
+
+def console(name: str) -> str:
+    path = shutil.which(name) or str(Path(sys.executable).parent / name)
+    if not Path(path).exists():
+        pytest.fail(f"console script {name} is not installed: pip install -e . first")
+    return path
+
+
+def test_console_scripts_are_installed_and_run() -> None:
+    for name in ("etcs-hil", "etcs-emulator", "etcs-controller"):
+        done = subprocess.run([console(name), "--help"], capture_output=True, text=True, timeout=60, check=False)
+        assert done.returncode == 0 and "usage:" in done.stdout, done.stderr
+
+
+def test_bad_input_through_a_real_process_has_no_traceback(tmp_path: Path) -> None:
+    bad = tmp_path / "bad.yaml"
+    bad.write_text("name: x\nduration_s: 1\nphases: []\n")
+    done = subprocess.run([console("etcs-hil"), "simulate", str(bad)], capture_output=True, text=True, timeout=60,
+                          check=False, cwd=ROOT)  # fmt: skip
+    assert done.returncode == 2
+    assert done.stderr == f"etcs-hil: error: {bad}: key 'phases': expected at least one phase, but got none\n"
+
+
+def udp_multicast_available() -> bool:
+    try:
+        import msgpack  # noqa: F401  (python-can's udp_multicast needs it)
+    except ImportError:
+        return False
+    return True
+
+
+@pytest.mark.skipif(not udp_multicast_available(), reason="msgpack missing: pip install -e '.[test]'")
+def test_two_processes_over_a_real_os_socket(tmp_path: Path) -> None:
+    """On a non-virtual interface the controller is a separate OS process.
+
+    python-can's udp_multicast interface carries frames between processes over loopback
+    multicast, so this runs on hosts without SocketCAN; the VM tests do the same on vcan0.
+    """
+    done = subprocess.run(
+        [console("etcs-hil"), "run", CASE1, "-i", "udp_multicast", "-c", "239.74.163.21", "--duration", "0.3",
+         "--out", str(tmp_path)],
+        capture_output=True, text=True, timeout=120, check=False, cwd=ROOT,
+    )  # fmt: skip
+    assert done.returncode == 0, done.stderr
+    report = json.loads((tmp_path / "report.json").read_text())
+    assert report["interface"] == "udp_multicast"
+    assert report["controller_node"]["commands"] == 300  # written by the child process on exit
+    assert report["bus"]["emulator_receive"]["accepted"]["ETC_Command"] == 300
+    assert report["metrics"]["angle_bound_violations"]["samples"] == 0
