@@ -117,7 +117,10 @@ def step(
     z2 = x2 - alpha1
     eta_hat = state.eta_hat
     u = (
-        -coupling - params.k2 * z2 - nominal_f(x1, x2, params) + alpha1_dot
+        -coupling
+        - params.k2 * z2
+        - nominal_f(x1, x2, params)
+        + alpha1_dot
         - eta_hat * _sign(z2, params.sign_smoothing_rad_s)
     ) / nominal_g(params)
     u = min(max(u, -params.output_limit_v), params.output_limit_v)

@@ -108,7 +108,10 @@ class FrameEncoder:
         self.name = message.name
         self.counter = 0
         self._limits = {
-            s.name: (s.minimum if s.minimum is not None else -math.inf, s.maximum if s.maximum is not None else math.inf)
+            s.name: (
+                s.minimum if s.minimum is not None else -math.inf,
+                s.maximum if s.maximum is not None else math.inf,
+            )
             for s in message.signals
         }
         self._zero = {s.name: 0 for s in message.signals}
@@ -225,8 +228,13 @@ def _narrow_ranges(message: Message) -> list[tuple[str, float, float]]:
     out = []
     for sig in message.signals:
         if sig.is_float:
-            out.append((sig.name, sig.minimum if sig.minimum is not None else -math.inf,
-                        sig.maximum if sig.maximum is not None else math.inf))
+            out.append(
+                (
+                    sig.name,
+                    sig.minimum if sig.minimum is not None else -math.inf,
+                    sig.maximum if sig.maximum is not None else math.inf,
+                )
+            )
             continue
         raw_low = -(1 << (sig.length - 1)) if sig.is_signed else 0
         raw_high = (1 << (sig.length - 1)) - 1 if sig.is_signed else (1 << sig.length) - 1

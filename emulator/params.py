@@ -16,6 +16,7 @@ from etcs_common.throttle import PlantParams, PlantProfile
 
 __all__ = ["IDEAL", "PlantParams", "PlantProfile", "Realism", "SensorConfig"]
 
+
 @dataclass(frozen=True)
 class SensorConfig:
     """Two redundant throttle position sensors (TPS1 rising, TPS2 falling) and an ADC.

@@ -87,7 +87,11 @@ def _select_float(condition: bool, if_true: float, if_false: float) -> float:
 
 
 def _make_derivatives(
-    model: PlantModel, *, sign: Callable[..., Any], clip: Callable[..., Any], select: Callable[..., Any],
+    model: PlantModel,
+    *,
+    sign: Callable[..., Any],
+    clip: Callable[..., Any],
+    select: Callable[..., Any],
     cos: Callable[..., Any],
 ) -> Derivatives:
     """eq. (5)/(6) with the decisions in the module docstring, written once.
@@ -210,9 +214,7 @@ def stored_energy_j(theta: Num, omega: Num, params: PlantParams) -> Num:
     if params.preload_band_rad > 0:
         band = params.preload_band_rad
         inside = abs(offset) <= band
-        preload_energy = select(
-            inside, 0.5 * offset * offset / band, abs(offset) - 0.5 * band
-        )
+        preload_energy = select(inside, 0.5 * offset * offset / band, abs(offset) - 0.5 * band)
     else:
         preload_energy = abs(offset)
     return (

@@ -43,28 +43,51 @@ class Phase:
     def validate(self, problems: list[str], source: str, key: str) -> None:
         if self.kind == "transition":
             for name in ("envelope_rad", "bounds_rad"):
-                check(problems, getattr(self, name) is None, source, f"{key}.{name}",
-                      "a transition interpolates it from its neighbours, so it must not be given")
+                check(
+                    problems,
+                    getattr(self, name) is None,
+                    source,
+                    f"{key}.{name}",
+                    "a transition interpolates it from its neighbours, so it must not be given",
+                )
             return
         needed = "target_rad" if self.kind == "hold" else "sine_offset_rad"
-        check(problems, not math.isnan(getattr(self, needed)), source, f"{key}.{needed}",
-              f"required for a '{self.kind}' phase, but missing")
+        check(
+            problems,
+            not math.isnan(getattr(self, needed)),
+            source,
+            f"{key}.{needed}",
+            f"required for a '{self.kind}' phase, but missing",
+        )
         for name in ("envelope_rad", "bounds_rad"):
             pair = getattr(self, name)
             if pair is None:
                 problems.append(f"{source}: key '{key}.{name}': required for a '{self.kind}' phase, but missing")
             else:
-                check(problems, pair[0] < pair[1] or (name == "envelope_rad" and pair[0] == pair[1]),
-                      source, f"{key}.{name}",
-                      f"expected low {'<=' if name == 'envelope_rad' else '<'} high, but got [{pair[0]:g}, {pair[1]:g}]")
+                check(
+                    problems,
+                    pair[0] < pair[1] or (name == "envelope_rad" and pair[0] == pair[1]),
+                    source,
+                    f"{key}.{name}",
+                    f"expected low {'<=' if name == 'envelope_rad' else '<'} high, but got [{pair[0]:g}, {pair[1]:g}]",
+                )
         if self.envelope_rad and self.bounds_rad:
             (y_l, y_h), (k_lo, k_hi) = self.envelope_rad, self.bounds_rad
-            check(problems, k_lo < y_l and y_h < k_hi, source, f"{key}.envelope_rad",
-                  f"expected inside the bounds ({k_lo:g}, {k_hi:g}) so that k_a1, k_b1 > 0, "
-                  f"but got [{y_l:g}, {y_h:g}]")
+            check(
+                problems,
+                k_lo < y_l and y_h < k_hi,
+                source,
+                f"{key}.envelope_rad",
+                f"expected inside the bounds ({k_lo:g}, {k_hi:g}) so that k_a1, k_b1 > 0, but got [{y_l:g}, {y_h:g}]",
+            )
             lo, hi = self._target_range()
-            check(problems, y_l - 1e-12 <= lo and hi <= y_h + 1e-12, source, f"{key}.envelope_rad",
-                  f"expected to contain the target's range [{lo:g}, {hi:g}] (Assumption 1), but got [{y_l:g}, {y_h:g}]")
+            check(
+                problems,
+                y_l - 1e-12 <= lo and hi <= y_h + 1e-12,
+                source,
+                f"{key}.envelope_rad",
+                f"expected to contain the target's range [{lo:g}, {hi:g}] (Assumption 1), but got [{y_l:g}, {y_h:g}]",
+            )
 
     def _target_range(self) -> tuple[float, float]:
         if self.kind == "hold":
@@ -157,28 +180,54 @@ class Scenario:
         if not self.phases:
             problems.append(f"{source}: key 'phases': expected at least one phase, but got none")
             return
-        check(problems, self.phases[0].start_s == 0, source, "phases[0].start_s",
-              f"expected 0 (the first phase starts the run), but got {self.phases[0].start_s:g}")
+        check(
+            problems,
+            self.phases[0].start_s == 0,
+            source,
+            "phases[0].start_s",
+            f"expected 0 (the first phase starts the run), but got {self.phases[0].start_s:g}",
+        )
         for i, (a, b) in enumerate(zip(self.phases, self.phases[1:], strict=False)):
-            check(problems, b.start_s > a.start_s, source, f"phases[{i + 1}].start_s",
-                  f"expected later than phases[{i}].start_s ({a.start_s:g}), but got {b.start_s:g}")
+            check(
+                problems,
+                b.start_s > a.start_s,
+                source,
+                f"phases[{i + 1}].start_s",
+                f"expected later than phases[{i}].start_s ({a.start_s:g}), but got {b.start_s:g}",
+            )
         for i, p in enumerate(self.phases):
             if p.kind == "transition":
-                check(problems, 0 < i < len(self.phases) - 1 and self.phases[i - 1].kind != "transition"
-                      and self.phases[i + 1].kind != "transition", source, f"phases[{i}].kind",
-                      "expected a transition to sit between two non-transition phases")
+                check(
+                    problems,
+                    0 < i < len(self.phases) - 1
+                    and self.phases[i - 1].kind != "transition"
+                    and self.phases[i + 1].kind != "transition",
+                    source,
+                    f"phases[{i}].kind",
+                    "expected a transition to sit between two non-transition phases",
+                )
         check(problems, self.step_s <= self.control_period_s, source, "substeps", "expected at least 1")
         if problems:
             return
         ref = self.reference(0.0)
         theta0 = self.initial_state.theta_rad
-        check(problems, ref.bound_low_rad < theta0 < ref.bound_high_rad, source, "initial_state.theta_rad",
-              f"expected inside the bounds ({ref.bound_low_rad:g}, {ref.bound_high_rad:g}) at t = 0, but got {theta0:g}")
+        check(
+            problems,
+            ref.bound_low_rad < theta0 < ref.bound_high_rad,
+            source,
+            "initial_state.theta_rad",
+            f"expected inside the bounds ({ref.bound_low_rad:g}, {ref.bound_high_rad:g}) at t = 0, but got {theta0:g}",
+        )
         z1 = theta0 - ref.angle_rad
         k_a1 = ref.envelope_low_rad - ref.bound_low_rad
         k_b1 = ref.bound_high_rad - ref.envelope_high_rad
-        check(problems, -k_a1 < z1 < k_b1, source, "initial_state.theta_rad",
-              f"expected a tracking error z1(0) inside (-k_a1, k_b1) = ({-k_a1:g}, {k_b1:g}), but got {z1:g}")
+        check(
+            problems,
+            -k_a1 < z1 < k_b1,
+            source,
+            "initial_state.theta_rad",
+            f"expected a tracking error z1(0) inside (-k_a1, k_b1) = ({-k_a1:g}, {k_b1:g}), but got {z1:g}",
+        )
 
     def with_overrides(self, **changes: Any) -> Scenario:
         return replace(self, **changes)

@@ -69,7 +69,9 @@ def stop_on_signals() -> threading.Event:
     return stop
 
 
-def run_cli(body: Callable[[argparse.Namespace], int], parser: argparse.ArgumentParser, argv: Sequence[str] | None) -> int:
+def run_cli(
+    body: Callable[[argparse.Namespace], int], parser: argparse.ArgumentParser, argv: Sequence[str] | None
+) -> int:
     """Parse, run, and turn every expected failure into one line and exit code 2."""
     parser.add_argument("--debug", action="store_true", help="show the full traceback on errors")
     try:

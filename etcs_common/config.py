@@ -231,7 +231,8 @@ def _convert(tp: Any, value: Any, rule: Rule, source: str, key: str, problems: l
                 return _INVALID
             item_types = list(args)
         items = [
-            _convert(t, v, rule, source, f"{key}[{i}]", problems) for i, (t, v) in enumerate(zip(item_types, value, strict=True))
+            _convert(t, v, rule, source, f"{key}[{i}]", problems)
+            for i, (t, v) in enumerate(zip(item_types, value, strict=True))
         ]
         return _INVALID if any(i is _INVALID for i in items) else tuple(items)
     if tp is bool:

@@ -106,9 +106,9 @@ def compute_metrics(trace: Trace, scenario: Scenario) -> dict[str, Any]:
         "final_abs_error_rad": float(abs(z1[-1])) if len(z1) else None,
         "angle_bound_violations": {"samples": int(angle_out.sum()), "time_s": float(angle_out.sum() * dt)},
         "error_bound_violations": {"samples": int(error_out.sum()), "time_s": float(error_out.sum() * dt)},
-        "min_margin_to_bounds_rad": float(
-            np.min(np.minimum(theta - trace["bound_low"], trace["bound_high"] - theta))
-        ) if len(theta) else None,
+        "min_margin_to_bounds_rad": float(np.min(np.minimum(theta - trace["bound_low"], trace["bound_high"] - theta)))
+        if len(theta)
+        else None,
         "end_stop_impacts": {
             "count": int(np.sum(impacts > 0)),
             "peak_speed_rad_s": float(np.max(impacts)) if len(impacts) else 0.0,

@@ -29,21 +29,24 @@ def _fmt(value: Any, spec: str, unit: str = "") -> str:
 def metrics_table(report: dict[str, Any]) -> str:
     """The console table: one row per metric, as Table 3 plus the constraint report."""
     m = report["metrics"]
+    band = f" (±{m['windows'][0]['settling_band_rad']:.4f} rad)" if m["windows"] else ""
+    angle, error = m["angle_bound_violations"], m["error_bound_violations"]
+    impacts, volts = m["end_stop_impacts"], m["voltage"]
     rows = [
-        ("scenario", f"{report['scenario']} ({report['mode']}, {report['controller']}, plant {report['plant_profile']})"),
-        ("settling time (band)", f"{_fmt(m['settling_time_s'], '.3f', ' s')}"
-         f" (±{m['windows'][0]['settling_band_rad']:.4f} rad)" if m["windows"] else "-"),
+        (
+            "scenario",
+            f"{report['scenario']} ({report['mode']}, {report['controller']}, plant {report['plant_profile']})",
+        ),
+        ("settling time (band)", _fmt(m["settling_time_s"], ".3f", " s") + band),
         ("overshoot", _fmt(m["overshoot_pct"], ".1f", " %")),
         ("max |z1|", _fmt(m["max_abs_error_rad"], ".4f", " rad")),
         ("final |z1|", _fmt(m["final_abs_error_rad"], ".2e", " rad")),
-        ("angle bound violations", f"{m['angle_bound_violations']['samples']} samples,"
-         f" {m['angle_bound_violations']['time_s']:.3f} s"),
-        ("error bound violations", f"{m['error_bound_violations']['samples']} samples,"
-         f" {m['error_bound_violations']['time_s']:.3f} s"),
+        ("angle bound violations", f"{angle['samples']} samples, {angle['time_s']:.3f} s"),
+        ("error bound violations", f"{error['samples']} samples, {error['time_s']:.3f} s"),
         ("min margin to bounds", _fmt(m["min_margin_to_bounds_rad"], ".4f", " rad")),
-        ("end-stop impacts", f"{m['end_stop_impacts']['count']} (peak {m['end_stop_impacts']['peak_speed_rad_s']:.2f} rad/s)"),
-        ("voltage peak / RMS", f"{_fmt(m['voltage']['peak_abs_v'], '.2f', ' V')} / {_fmt(m['voltage']['rms_v'], '.2f', ' V')}"),
-    ]  # fmt: skip
+        ("end-stop impacts", f"{impacts['count']} (peak {impacts['peak_speed_rad_s']:.2f} rad/s)"),
+        ("voltage peak / RMS", f"{_fmt(volts['peak_abs_v'], '.2f', ' V')} / {_fmt(volts['rms_v'], '.2f', ' V')}"),
+    ]
     for w in m["windows"][1:]:
         rows.append((
             f"  window {w['from_s']:g}-{w['to_s']:g} s",
@@ -53,11 +56,12 @@ def metrics_table(report: dict[str, Any]) -> str:
     clock = report.get("clock")
     if clock:
         if "period_error_p50_us" in clock:
-            rows.append(("period error p50/p99/max", f"{clock['period_error_p50_us']:.1f} / {clock['period_error_p99_us']:.1f}"
-                         f" / {clock['period_error_max_us']:.1f} us, {clock['overruns']} overruns"))  # fmt: skip
+            late = f"{clock['period_error_p50_us']:.1f} / {clock['period_error_p99_us']:.1f}"
+            late += f" / {clock['period_error_max_us']:.1f} us, {clock['overruns']} overruns"
+            rows.append(("period error p50/p99/max", late))
         factor = clock.get("realtime_factor")
-        rows.append(("clock", f"{clock['kind']}, {clock['periods']} periods in {clock['wall_s']:.2f} s"
-                     + (f" ({factor:.1f}x real time)" if factor else "")))  # fmt: skip
+        speed = f" ({factor:.1f}x real time)" if factor else ""
+        rows.append(("clock", f"{clock['kind']}, {clock['periods']} periods in {clock['wall_s']:.2f} s{speed}"))
     bus = report.get("bus")
     if bus:
         rej = bus["emulator_receive"]["rejected"]

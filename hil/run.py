@@ -111,7 +111,9 @@ def run_two_processes(
         child = subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, env=os.environ.copy())
         try:
             _wait_ready(child, ready_timeout_s)
-            result = run_emulator(bus, scenario, contract, clock_kind, log_path=log_path, channel_name=channel_name, stop=stop)
+            result = run_emulator(
+                bus, scenario, contract, clock_kind, log_path=log_path, channel_name=channel_name, stop=stop
+            )
         finally:
             child.terminate()
             try:

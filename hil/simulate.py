@@ -58,4 +58,3 @@ def simulate(scenario: Scenario, controller: ControllerParams) -> SimulationResu
             impact_speed=period_impact,
         )  # fmt: skip
     return SimulationResult(recorder.trace(), state.barrier_exits)
-

@@ -33,10 +33,9 @@ def test_help(main, argv, capsys) -> None:
     assert main(argv) == 0
     out = capsys.readouterr().out
     assert "usage:" in out
-    if argv != ["--help"] or main is not hil_main:
-        if "simulate" not in argv:
-            assert "-i INTERFACE, --interface INTERFACE" in out and "-c CHANNEL, --channel CHANNEL" in out
-            assert "-b BITRATE, --bitrate BITRATE" in out
+    if (argv != ["--help"] or main is not hil_main) and "simulate" not in argv:
+        assert "-i INTERFACE, --interface INTERFACE" in out and "-c CHANNEL, --channel CHANNEL" in out
+        assert "-b BITRATE, --bitrate BITRATE" in out
 
 
 def test_simulate_writes_its_outputs(tmp_path: Path, capsys) -> None:
@@ -77,7 +76,10 @@ def test_bad_scenario_is_one_line_and_exit_code_2(tmp_path: Path, capsys) -> Non
         assert hil_main(argv) == 2
         err = capsys.readouterr().err
         assert err.count("\n") == 1 and "Traceback" not in err
-        assert err == f"etcs-hil: error: {bad}: key 'controller.k1': expected a number in (0, 1e+06], but got the number -1\n"
+        assert (
+            err
+            == f"etcs-hil: error: {bad}: key 'controller.k1': expected a number in (0, 1e+06], but got the number -1\n"
+        )
     assert emulator_main([str(tmp_path / "missing.yaml")]) == 2
     assert capsys.readouterr().err == f"etcs-emulator: error: {tmp_path / 'missing.yaml'}: no such file\n"
 

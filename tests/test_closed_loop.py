@@ -26,7 +26,9 @@ REALTIME_SECONDS = {"case1": 0.4, "case2": 0.9, "case3": 0.4}
 def assert_inside_bounds(trace) -> None:
     theta, z1 = trace["theta"], trace["z1"]
     assert np.all((theta > trace["bound_low"]) & (theta < trace["bound_high"]))
-    assert np.all((z1 > trace["bound_low"] - trace["envelope_low"]) & (z1 < trace["bound_high"] - trace["envelope_high"]))
+    assert np.all(
+        (z1 > trace["bound_low"] - trace["envelope_low"]) & (z1 < trace["bound_high"] - trace["envelope_high"])
+    )
 
 
 @pytest.mark.parametrize("name", CASES)
@@ -141,7 +143,7 @@ def test_command_arriving_mid_period_applies_from_its_substep(contract: Contract
 
 
 def test_controller_commands_motor_off_without_a_reference(contract: Contract) -> None:
-    scenario, params = case("case1")
+    _, params = case("case1")
     node = ControllerNode(params, contract)
     status = contract.encoder("ETC_Status").encode({"ThrottleAngle": 0.1})
     (reply,) = node.on_message(status)

@@ -51,7 +51,9 @@ def test_nested_unknown_key(tmp_path: Path) -> None:
 
 def test_wrong_type(tmp_path: Path) -> None:
     path = write(tmp_path, BASE.replace("duration_s: 1.0", "duration_s: soon"))
-    assert problems_of(path) == [f"{path}: key 'duration_s': expected a number in (0, 100000] s, but got the string 'soon'"]
+    assert problems_of(path) == [
+        f"{path}: key 'duration_s': expected a number in (0, 100000] s, but got the string 'soon'"
+    ]
 
 
 def test_boolean_is_not_a_number(tmp_path: Path) -> None:
@@ -86,7 +88,7 @@ def test_initial_error_outside_barrier(tmp_path: Path) -> None:
 
 @pytest.mark.parametrize("gain", ["k1: 0", "k2: -150", "gamma: 0"])
 def test_non_positive_gain(tmp_path: Path, gain: str) -> None:
-    key = gain.split(":")[0]
+    key = gain.split(":", maxsplit=1)[0]
     text = BASE.replace(f"  {key}: {'190' if key == 'k1' else '150' if key == 'k2' else '1'}", f"  {gain}")
     path = write(tmp_path, text)
     problems = problems_of(path, load_controller_params)

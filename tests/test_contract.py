@@ -148,10 +148,10 @@ def test_encoder_clips_to_the_signal_range_and_refuses_non_finite(contract: Cont
 
 def test_a_dbc_that_lacks_our_signals_fails_fast(tmp_path: Path) -> None:
     text = dbc_path().read_text().replace(" SG_ TargetAccel :", " SG_ TargetJerk :")
-    text = text.replace('CM_ SG_ 288 TargetAccel', 'CM_ SG_ 288 TargetJerk')
+    text = text.replace("CM_ SG_ 288 TargetAccel", "CM_ SG_ 288 TargetJerk")
     path = tmp_path / "other.dbc"
     path.write_text(text)
-    with pytest.raises(ContractError, match="ETC_Target.TargetAccel is missing"):
+    with pytest.raises(ContractError, match=r"ETC_Target\.TargetAccel is missing"):
         load_contract(path)
 
 
@@ -160,6 +160,6 @@ def test_real_cars_dbcs_are_refused_with_one_line() -> None:
     with pytest.raises(ContractError, match="message ETC_Command is missing") as info:
         load_contract(REALDATA / "dbc" / "opendbc" / "gm_global_a_powertrain_generated.dbc")
     assert "\n" not in str(info.value)
-    with pytest.raises(ContractError, match="cannot load as a DBC: DBC: .*overlapping") as info:
+    with pytest.raises(ContractError, match=r"cannot load as a DBC: DBC: .*overlapping") as info:
         load_contract(REALDATA / "dbc" / "opendbc" / "vw_golf_mk4.dbc")
     assert "\n" not in str(info.value)
