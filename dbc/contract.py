@@ -13,7 +13,7 @@ from dataclasses import dataclass, field
 from functools import cache
 from importlib import resources
 from pathlib import Path
-from typing import Any
+from typing import Any, cast
 
 import can
 import cantools
@@ -117,7 +117,7 @@ class FrameEncoder:
         self._zero = {s.name: 0 for s in message.signals}
 
     def encode(self, values: Mapping[str, float], *, timestamp: float = 0.0) -> can.Message:
-        data = dict(self._zero)
+        data: dict[str, float] = dict(self._zero)
         for name, value in values.items():
             if not math.isfinite(value):
                 raise FrameError(f"{self.name}.{name}: expected a finite value, but got {value!r}")
@@ -202,16 +202,16 @@ class FrameReceiver:
             self.stats.reject(f"{name}:crc")
             return None
         try:
-            values = message.decode(bytes(data), decode_choices=False, scaling=True)
+            values = cast(dict[str, float], message.decode(bytes(data), decode_choices=False, scaling=True))
         except Exception:  # cantools raises several types on malformed payloads
             self.stats.reject(f"{name}:decode")
             return None
         for signal, low, high in self._ranges[msg.arbitration_id]:
-            value = float(values[signal])  # type: ignore[arg-type]
+            value = float(values[signal])
             if not (math.isfinite(value) and low <= value <= high):
                 self.stats.reject(f"{name}:range")
                 return None
-        counter = int(values[COUNTER_SIGNAL])  # type: ignore[call-overload]
+        counter = int(values[COUNTER_SIGNAL])
         last = self._last_counter.get(msg.arbitration_id)
         if last is not None:
             delta = (counter - last) % COUNTER_MODULO
@@ -221,7 +221,7 @@ class FrameReceiver:
             self.stats.lost_frames += delta - 1
         self._last_counter[msg.arbitration_id] = counter
         self.stats.accepted[name] = self.stats.accepted.get(name, 0) + 1
-        return name, values  # type: ignore[return-value]
+        return name, values
 
 
 def _narrow_ranges(message: Message) -> list[tuple[str, float, float]]:

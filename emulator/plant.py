@@ -32,7 +32,6 @@ from typing import Any, NamedTuple
 
 import numpy as np
 
-from emulator._elementwise import Num, clip, select, sign
 from emulator.params import PlantParams, PlantProfile, Realism
 from etcs_common.config import param
 
@@ -50,6 +49,9 @@ class Disturbance:
         cos = np.cos if isinstance(t, np.ndarray) else math.cos
         return self.amplitude_rad_s2 * cos(self.angular_frequency_rad_s * t + self.phase_rad) + self.offset_rad_s2
 
+
+#: A float (one trajectory) or a numpy array (a batch), elementwise.
+Num = Any
 
 Derivatives = Callable[[Num, Num, Num, Num], tuple[Num, Num]]
 
@@ -72,6 +74,13 @@ class PlantModel:
         array = _make_derivatives(self, sign=np.sign, clip=np.clip, select=np.where, cos=np.cos)
         object.__setattr__(self, "scalar_derivatives", scalar)
         object.__setattr__(self, "array_derivatives", array)
+
+
+def _elementwise(x: Num) -> tuple[Callable[..., Any], Callable[..., Any], Callable[..., Any]]:
+    """(sign, clip, select) for a float or for numpy arrays."""
+    if isinstance(x, np.ndarray):
+        return np.sign, np.clip, np.where
+    return _sign_float, _clip_float, _select_float
 
 
 def _sign_float(x: float) -> float:
@@ -140,6 +149,7 @@ class PlantState(NamedTuple):
 
 def spring_torque(theta: Num, params: PlantParams) -> Num:
     """T_sp of eq. (4): the torque the return spring exerts *against* the displacement."""
+    sign, clip, _ = _elementwise(theta)
     offset = theta - params.limp_home_angle_rad
     band = params.preload_band_rad
     preload = clip(offset / band, -1.0, 1.0) if band > 0 else sign(offset)
@@ -199,7 +209,7 @@ def apply_end_stops(theta_before: float, theta: float, omega: float, realism: Re
 def applied_voltage(request_v: float, realism: Realism) -> float:
     """The armature voltage the H-bridge can actually apply from the supply."""
     if realism.supply_saturation:
-        return clip(request_v, -realism.supply_voltage_v, realism.supply_voltage_v)
+        return _clip_float(request_v, -realism.supply_voltage_v, realism.supply_voltage_v)
     return request_v
 
 
@@ -210,6 +220,7 @@ def motor_current_a(voltage: float, omega: float, params: PlantParams) -> float:
 
 def stored_energy_j(theta: Num, omega: Num, params: PlantParams) -> Num:
     """Kinetic plus spring energy; with no input, no load and no disturbance it only falls."""
+    _, _, select = _elementwise(theta)
     offset = theta - params.limp_home_angle_rad
     if params.preload_band_rad > 0:
         band = params.preload_band_rad
