@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import argparse
 import dataclasses
+import sys
 from collections.abc import Sequence
 from pathlib import Path
 
@@ -66,6 +67,9 @@ def _body(args: argparse.Namespace) -> int:
         write_outputs(out_dir, result.trace, report)
     if not args.quiet:
         print(metrics_table(report))
+    if not result.completed:
+        print(f"etcs-emulator: stopped by a signal at t = {result.trace['t'][-1]:.3f} s of {scenario.duration_s:g} s;"
+              " everything up to there is written", file=sys.stderr)  # fmt: skip
     return 0
 
 

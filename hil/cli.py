@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import argparse
 import dataclasses
+import sys
 from collections.abc import Sequence
 from pathlib import Path
 
@@ -95,6 +96,9 @@ def _body(args: argparse.Namespace) -> int:
             },
         )  # fmt: skip
     files = write_outputs(out_dir, trace, report)
+    if args.command == "run" and not report["bus"]["completed"]:
+        print(f"etcs-hil: stopped by a signal at t = {trace['t'][-1]:.3f} s; everything up to there is written",
+              file=sys.stderr)  # fmt: skip
     if args.quiet:
         print(out_dir)
     else:

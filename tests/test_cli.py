@@ -143,3 +143,31 @@ def test_two_processes_over_a_real_os_socket(tmp_path: Path) -> None:
     assert report["controller_node"]["commands"] == 300  # written by the child process on exit
     assert report["bus"]["emulator_receive"]["accepted"]["ETC_Command"] == 300
     assert report["metrics"]["angle_bound_violations"]["samples"] == 0
+
+
+@pytest.mark.parametrize("sig", ["SIGINT", "SIGTERM"])
+def test_a_signal_stops_the_emulator_cleanly_and_keeps_what_it_recorded(sig: str, tmp_path: Path) -> None:
+    import signal
+
+    child = subprocess.Popen(
+        [console("etcs-emulator"), str(SCENARIOS / "case2.yaml"), "--clock", "realtime", "--ready", "--quiet",
+         "--out", str(tmp_path), "-c", "lonely"],
+        stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, cwd=ROOT,
+    )  # fmt: skip
+    try:
+        assert child.stdout is not None
+        assert child.stdout.readline().strip() == "READY"
+        # Let it run (and time out on its missing controller) for a moment, well short of its 5 s.
+        subprocess.run(["sleep", "0.5"], check=True)
+        child.send_signal(getattr(signal, sig))
+        _, err = child.communicate(timeout=30)
+    finally:
+        child.kill()
+    assert child.returncode == 0, err
+    assert "stopped by a signal" in err and "Traceback" not in err
+    report = json.loads((tmp_path / "report.json").read_text())
+    assert report["bus"]["completed"] is False
+    rows = len(Trace.read_csv(tmp_path / "trace.csv"))
+    assert 100 < rows < 5000
+    status_lines = sum(" 110#" in line for line in (tmp_path / "bus.log").read_text().splitlines())
+    assert status_lines == rows  # every published status is in the log (flushed), and in the trace
