@@ -17,13 +17,17 @@ from etcs_common.cli import add_bus_arguments, open_bus, run_cli, stop_on_signal
 def _parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(
         prog="etcs-controller",
-        description="Reference throttle ECU (ABLF, QLF or PID) on a CAN bus. Runs until SIGINT/SIGTERM "
-        "or --idle-timeout seconds without frames once it has seen one.",
+        description="Reference throttle ECU (ABLF, QLF or PID) on a CAN bus. Answers every ETC_Status with an "
+        "ETC_Command until SIGINT/SIGTERM, or until the emulator has been silent for --idle-timeout seconds "
+        "(the scenario ended).",
     )
     parser.add_argument("config", type=Path, help="scenario YAML (its 'controller' section) or a controller YAML")
     parser.add_argument("--law", choices=LAWS, default=None, help="control law (default: the file's)")
     parser.add_argument("--report", type=Path, default=None, help="write the node's counters as JSON here on exit")
-    parser.add_argument("--idle-timeout", type=float, default=None, help="exit after this many seconds of silence")
+    parser.add_argument(
+        "--idle-timeout", type=float, default=2.0,
+        help="exit after this many seconds without a frame, once frames have come (default 2; 0 = never)",
+    )  # fmt: skip
     parser.add_argument("--ready", action="store_true", help="print READY on stdout once the bus is open")
     add_bus_arguments(parser)
     return parser
@@ -38,7 +42,7 @@ def _body(args: argparse.Namespace) -> int:
     try:
         if args.ready:
             print("READY", flush=True)
-        serve(bus, node, stop, idle_timeout_s=args.idle_timeout)
+        serve(bus, node, stop, idle_timeout_s=args.idle_timeout or None)
     finally:
         bus.shutdown()
         report = node.report()
