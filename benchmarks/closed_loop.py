@@ -34,6 +34,7 @@ sys.path.insert(0, str(ROOT))
 
 from controller.params import load_controller_params  # noqa: E402
 from dbc.contract import STATUS, load_contract  # noqa: E402
+from emulator.clocks import raise_priority  # noqa: E402
 from emulator.scenario import load_scenario  # noqa: E402
 from hil.run import run_virtual  # noqa: E402
 from hil.simulate import simulate  # noqa: E402
@@ -71,7 +72,7 @@ def drain_stamps(tap: can.BusABC, arbitration_id: int) -> list[float]:
     return stamps
 
 
-def bench_realtime(seconds: float) -> dict[str, object]:
+def bench_realtime(seconds: float, rt_priority: int) -> dict[str, object]:
     """``etcs-hil run --clock realtime`` on the virtual bus: emulator and ECU in this process."""
     contract = load_contract()
     path = ROOT / "scenarios" / "case3.yaml"
@@ -80,7 +81,7 @@ def bench_realtime(seconds: float) -> dict[str, object]:
     channel = f"bench-{uuid.uuid4().hex[:6]}"
     tap = can.Bus(interface="virtual", channel=channel, ignore_config=True)
     try:
-        run = run_virtual(scenario, params, contract, "realtime", channel=channel)
+        run = run_virtual(scenario, params, contract, "realtime", channel=channel, rt_priority=rt_priority)
         stamps = drain_stamps(tap, contract.message(STATUS).frame_id)
     finally:
         tap.shutdown()
@@ -89,10 +90,20 @@ def bench_realtime(seconds: float) -> dict[str, object]:
         "realtime_1khz", interval_errors_us(stamps), clock["overruns"],
         wake_lateness_p50_us=clock["period_error_p50_us"], wake_lateness_p99_us=clock["period_error_p99_us"],
         wake_lateness_max_us=clock["period_error_max_us"], commands=run.controller["commands"],
+        rt_priority=clock["rt_priority"],
     )  # fmt: skip
 
 
-def bench_send_periodic(seconds: float) -> dict[str, object]:
+def bench_send_periodic(seconds: float, rt_priority: int) -> dict[str, object]:
+    """python-can's own periodic sender; its thread inherits this thread's scheduling policy."""
+    granted, restore = raise_priority(rt_priority)
+    try:
+        return _send_periodic(seconds) | {"rt_priority": granted}
+    finally:
+        restore()
+
+
+def _send_periodic(seconds: float) -> dict[str, object]:
     channel = f"bench-{uuid.uuid4().hex[:6]}"
     sender = can.Bus(interface="virtual", channel=channel, ignore_config=True)
     tap = can.Bus(interface="virtual", channel=channel, ignore_config=True)
@@ -130,8 +141,16 @@ def bench_speeds() -> list[dict[str, object]]:
 def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     parser.add_argument("--seconds", type=float, default=10.0, help="length of each timing run (default 10)")
+    parser.add_argument(
+        "--rt-priority", type=int, default=20,
+        help="also time both contenders at this SCHED_FIFO priority (0 = only at normal priority; default 20)",
+    )  # fmt: skip
     args = parser.parse_args(argv)
-    for record in (bench_realtime(args.seconds), bench_send_periodic(args.seconds), *bench_speeds()):
+    priorities = [0] if args.rt_priority <= 0 else [0, args.rt_priority]
+    for priority in priorities:
+        for record in (bench_realtime(args.seconds, priority), bench_send_periodic(args.seconds, priority)):
+            print(json.dumps(record), flush=True)
+    for record in bench_speeds():
         print(json.dumps(record), flush=True)
     return 0
 

@@ -11,7 +11,7 @@ from pathlib import Path
 from dbc.contract import load_contract
 from emulator.runner import CLOCKS, run_emulator
 from emulator.scenario import load_scenario
-from etcs_common.cli import add_bus_arguments, channel_of, open_bus, run_cli, stop_on_signals
+from etcs_common.cli import add_bus_arguments, add_rt_priority_argument, channel_of, open_bus, run_cli, stop_on_signals
 from etcs_common.errors import ConfigError
 
 
@@ -29,6 +29,7 @@ def _parser() -> argparse.ArgumentParser:
         "--lockstep-timeout", type=float, default=1.0,
         help="lock-step: wall seconds to wait for a command before advancing without one (default 1)",
     )  # fmt: skip
+    add_rt_priority_argument(parser)
     parser.add_argument("--ready", action="store_true", help="print READY on stdout once the bus is open")
     parser.add_argument("--quiet", action="store_true", help="do not print the metrics table")
     add_bus_arguments(parser)
@@ -56,6 +57,7 @@ def _body(args: argparse.Namespace) -> int:
         result = run_emulator(
             bus, scenario, contract, args.clock, log_path=out_dir / "bus.log" if out_dir else None,
             channel_name=channel_of(args), stop=stop, lockstep_wall_timeout_s=args.lockstep_timeout,
+            rt_priority=args.rt_priority,
         )  # fmt: skip
     finally:
         bus.shutdown()

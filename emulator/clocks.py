@@ -48,6 +48,7 @@ class ClockStats:
     resyncs: int = 0  # times the schedule was re-based after falling too far behind
     wall_s: float = 0.0
     periods: int = 0
+    rt_priority: str = "not requested"  # real time: the SCHED_FIFO priority granted, or why not
     command_waits_timed_out: int = 0  # lock-step: periods advanced without a command
 
     def summary(self) -> dict[str, Any]:
@@ -69,6 +70,8 @@ class ClockStats:
             )
         if self.kind == "lockstep":
             out["command_waits_timed_out"] = self.command_waits_timed_out
+        else:
+            out["rt_priority"] = self.rt_priority
         return out
 
 
@@ -128,12 +131,14 @@ class RealTimeClock:
         *,
         spin_s: float = 0.0003,
         max_lag_periods: int = 10,
+        rt_priority: int = 0,
         time_ns: Callable[[], int] = time.perf_counter_ns,
     ) -> None:
         self.period_ns = round(period_s * 1e9)
         self.period_s = period_s
         self.spin_ns = round(spin_s * 1e9)
         self.max_lag_periods = max_lag_periods
+        self.rt_priority = rt_priority
         self.time_ns = time_ns
 
     def run(self, node: Node, receive: Receive, stop: threading.Event | None = None) -> ClockStats:
@@ -141,10 +146,14 @@ class RealTimeClock:
         # default); 100 us bounds that while a controller thread shares the process.
         previous_switch = sys.getswitchinterval()
         sys.setswitchinterval(min(previous_switch, 1e-4))
+        granted, restore = raise_priority(self.rt_priority)
         try:
-            return self._run(node, receive, stop)
+            stats = self._run(node, receive, stop)
         finally:
             sys.setswitchinterval(previous_switch)
+            restore()
+        stats.rt_priority = granted
+        return stats
 
     def _run(self, node: Node, receive: Receive, stop: threading.Event | None) -> ClockStats:
         now_ns = self.time_ns
@@ -186,3 +195,27 @@ class RealTimeClock:
         node.finish()
         stats.wall_s = (now_ns() - begin) / 1e9
         return stats
+
+
+def raise_priority(priority: int) -> tuple[str, Callable[[], None]]:
+    """Ask for SCHED_FIFO at ``priority`` for this thread; say what was granted, and how to undo it.
+
+    On a loaded machine a normal-priority thread is preempted for milliseconds at a time;
+    a real-time one is not (measured: p99 wake-up error 2 ms -> 30 us). It needs root or
+    CAP_SYS_NICE; without them the clock runs at normal priority and says so.
+    """
+    if priority <= 0:
+        return "not requested", lambda: None
+    if not hasattr(os, "sched_setscheduler"):
+        return "unavailable on this OS", lambda: None
+    previous_policy = os.sched_getscheduler(0)
+    previous = os.sched_getparam(0)
+    try:
+        os.sched_setscheduler(0, os.SCHED_FIFO, os.sched_param(priority))
+    except (PermissionError, OSError) as exc:
+        return f"denied ({exc.strerror}): needs root or CAP_SYS_NICE", lambda: None
+
+    def restore() -> None:
+        os.sched_setscheduler(0, previous_policy, previous)
+
+    return f"SCHED_FIFO {priority}", restore

@@ -41,10 +41,12 @@ class EmulatorResult:
         }
 
 
-def make_clock(kind: str, scenario: Scenario, *, lockstep_wall_timeout_s: float = 1.0) -> LockStepClock | RealTimeClock:
+def make_clock(
+    kind: str, scenario: Scenario, *, lockstep_wall_timeout_s: float = 1.0, rt_priority: int = 0
+) -> LockStepClock | RealTimeClock:
     if kind == "lockstep":
         return LockStepClock(scenario.control_period_s, wall_timeout_s=lockstep_wall_timeout_s)
-    return RealTimeClock(scenario.control_period_s)
+    return RealTimeClock(scenario.control_period_s, rt_priority=rt_priority)
 
 
 def run_emulator(
@@ -58,6 +60,7 @@ def run_emulator(
     stop: threading.Event | None = None,
     lockstep_wall_timeout_s: float = 1.0,
     receive: Callable[[float], can.Message | None] | None = None,
+    rt_priority: int = 0,
 ) -> EmulatorResult:
     """Run the scenario to its end (or until ``stop``); the bus log is flushed in every case."""
     writer = can.CanutilsLogWriter(str(log_path), channel=channel_name) if log_path is not None else None
@@ -74,7 +77,7 @@ def run_emulator(
         scenario, contract, bus.send, listeners=listeners,
         plant_timestamps=clock_kind == "lockstep", wall_time=time.time,
     )  # fmt: skip
-    clock = make_clock(clock_kind, scenario, lockstep_wall_timeout_s=lockstep_wall_timeout_s)
+    clock = make_clock(clock_kind, scenario, lockstep_wall_timeout_s=lockstep_wall_timeout_s, rt_priority=rt_priority)
     try:
         stats = clock.run(node, receive or bus.recv, stop)
     finally:

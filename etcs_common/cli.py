@@ -36,6 +36,14 @@ def add_bus_arguments(parser: argparse.ArgumentParser) -> None:
     )  # fmt: skip
 
 
+def add_rt_priority_argument(parser: argparse.ArgumentParser) -> None:
+    parser.add_argument(
+        "--rt-priority", type=int, default=0, metavar="N",
+        help="real-time clock: run its thread at SCHED_FIFO priority N (1-99; needs root or CAP_SYS_NICE). "
+        "Keeps the period on a loaded machine. Default 0: normal priority",
+    )  # fmt: skip
+
+
 def channel_of(args: argparse.Namespace) -> str:
     if args.channel:
         return str(args.channel)

@@ -12,7 +12,7 @@ from controller.params import LAWS, load_controller_params
 from dbc.contract import load_contract
 from emulator.runner import CLOCKS
 from emulator.scenario import Scenario, load_scenario
-from etcs_common.cli import add_bus_arguments, channel_of, open_bus, run_cli, stop_on_signals
+from etcs_common.cli import add_bus_arguments, add_rt_priority_argument, channel_of, open_bus, run_cli, stop_on_signals
 from hil.outputs import build_report, write_outputs
 from hil.report import metrics_table
 from hil.run import RunResult, run_two_processes, run_virtual
@@ -36,6 +36,7 @@ def _parser() -> argparse.ArgumentParser:
         p.add_argument("--duration", type=float, default=None, help="override the scenario's duration [s]")
         if name == "run":
             p.add_argument("--clock", choices=CLOCKS, default="lockstep", help="lockstep (default) or realtime")
+            add_rt_priority_argument(p)
             add_bus_arguments(p)
         p.add_argument("--quiet", action="store_true", help="print only the output folder")
     return parser
@@ -71,7 +72,7 @@ def _body(args: argparse.Namespace) -> int:
         if args.interface == "virtual":
             run: RunResult = run_virtual(
                 scenario, controller, contract, args.clock, log_path=log_path,  # type: ignore[arg-type]
-                channel=args.channel, stop=stop,
+                channel=args.channel, stop=stop, rt_priority=args.rt_priority,
             )  # fmt: skip
         else:
             bus = open_bus(args)
@@ -81,7 +82,7 @@ def _body(args: argparse.Namespace) -> int:
             try:
                 run = run_two_processes(
                     args.scenario, scenario, contract, args.clock, bus, bus_argv, law=law,
-                    log_path=log_path, channel_name=channel_of(args), stop=stop,
+                    log_path=log_path, channel_name=channel_of(args), stop=stop, rt_priority=args.rt_priority,
                 )  # fmt: skip
             finally:
                 bus.shutdown()

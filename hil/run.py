@@ -44,6 +44,7 @@ def run_virtual(
     log_path: Path | None = None,
     channel: str | None = None,
     stop: threading.Event | None = None,
+    rt_priority: int = 0,
 ) -> RunResult:
     """Both nodes in this process on a python-can virtual bus (a fresh channel by default)."""
     log_channel = channel or DEFAULT_VIRTUAL_CHANNEL
@@ -55,7 +56,7 @@ def run_virtual(
     try:
         result = run_emulator(
             emu_bus, scenario, contract, clock_kind, log_path=log_path, channel_name=log_channel, stop=stop,
-            receive=peer.receive,
+            receive=peer.receive, rt_priority=rt_priority,
         )  # fmt: skip
     finally:
         emu_bus.shutdown()
@@ -100,6 +101,7 @@ def run_two_processes(
     channel_name: str,
     stop: threading.Event | None = None,
     ready_timeout_s: float = 60.0,
+    rt_priority: int = 0,
 ) -> RunResult:
     """The emulator here, ``etcs-controller`` as a child process on the same bus."""
     with tempfile.TemporaryDirectory(prefix="etcs-ctrl-") as tmp:
@@ -112,8 +114,9 @@ def run_two_processes(
         try:
             _wait_ready(child, ready_timeout_s)
             result = run_emulator(
-                bus, scenario, contract, clock_kind, log_path=log_path, channel_name=channel_name, stop=stop
-            )
+                bus, scenario, contract, clock_kind, log_path=log_path, channel_name=channel_name, stop=stop,
+                rt_priority=rt_priority,
+            )  # fmt: skip
         finally:
             child.terminate()
             try:
