@@ -34,7 +34,7 @@ sys.path.insert(0, str(ROOT))
 
 from controller.params import load_controller_params  # noqa: E402
 from dbc.contract import STATUS, load_contract  # noqa: E402
-from emulator.clocks import raise_priority  # noqa: E402
+from emulator.clocks import RealTimeOptions, raise_priority  # noqa: E402
 from emulator.scenario import load_scenario  # noqa: E402
 from hil.run import run_virtual  # noqa: E402
 from hil.simulate import simulate  # noqa: E402
@@ -72,7 +72,7 @@ def drain_stamps(tap: can.BusABC, arbitration_id: int) -> list[float]:
     return stamps
 
 
-def bench_realtime(seconds: float, rt_priority: int) -> dict[str, object]:
+def bench_realtime(seconds: float, options: RealTimeOptions) -> dict[str, object]:
     """``etcs-hil run --clock realtime`` on the virtual bus: emulator and ECU in this process."""
     contract = load_contract()
     path = ROOT / "scenarios" / "case3.yaml"
@@ -81,7 +81,7 @@ def bench_realtime(seconds: float, rt_priority: int) -> dict[str, object]:
     channel = f"bench-{uuid.uuid4().hex[:6]}"
     tap = can.Bus(interface="virtual", channel=channel, ignore_config=True)
     try:
-        run = run_virtual(scenario, params, contract, "realtime", channel=channel, rt_priority=rt_priority)
+        run = run_virtual(scenario, params, contract, "realtime", channel=channel, realtime=options)
         stamps = drain_stamps(tap, contract.message(STATUS).frame_id)
     finally:
         tap.shutdown()
@@ -90,7 +90,7 @@ def bench_realtime(seconds: float, rt_priority: int) -> dict[str, object]:
         "realtime_1khz", interval_errors_us(stamps), clock["overruns"],
         wake_lateness_p50_us=clock["period_error_p50_us"], wake_lateness_p99_us=clock["period_error_p99_us"],
         wake_lateness_max_us=clock["period_error_max_us"], commands=run.controller["commands"],
-        rt_priority=clock["rt_priority"],
+        rt_priority=clock["rt_priority"], busy_wait=clock["busy_wait"],
     )  # fmt: skip
 
 
@@ -148,8 +148,12 @@ def main(argv: list[str] | None = None) -> int:
     args = parser.parse_args(argv)
     priorities = [0] if args.rt_priority <= 0 else [0, args.rt_priority]
     for priority in priorities:
-        for record in (bench_realtime(args.seconds, priority), bench_send_periodic(args.seconds, priority)):
+        for record in (
+            bench_realtime(args.seconds, RealTimeOptions(rt_priority=priority)),
+            bench_send_periodic(args.seconds, priority),
+        ):
             print(json.dumps(record), flush=True)
+    print(json.dumps(bench_realtime(args.seconds, RealTimeOptions(busy_wait=True))), flush=True)
     for record in bench_speeds():
         print(json.dumps(record), flush=True)
     return 0

@@ -9,9 +9,10 @@ from collections.abc import Sequence
 from pathlib import Path
 
 from dbc.contract import load_contract
+from emulator.clocks import RealTimeOptions
 from emulator.runner import CLOCKS, run_emulator
 from emulator.scenario import load_scenario
-from etcs_common.cli import add_bus_arguments, add_rt_priority_argument, channel_of, open_bus, run_cli, stop_on_signals
+from etcs_common.cli import add_bus_arguments, add_realtime_arguments, channel_of, open_bus, run_cli, stop_on_signals
 from etcs_common.errors import ConfigError
 
 
@@ -29,7 +30,7 @@ def _parser() -> argparse.ArgumentParser:
         "--lockstep-timeout", type=float, default=1.0,
         help="lock-step: wall seconds to wait for a command before advancing without one (default 1)",
     )  # fmt: skip
-    add_rt_priority_argument(parser)
+    add_realtime_arguments(parser)
     parser.add_argument("--ready", action="store_true", help="print READY on stdout once the bus is open")
     parser.add_argument("--quiet", action="store_true", help="do not print the metrics table")
     add_bus_arguments(parser)
@@ -57,7 +58,7 @@ def _body(args: argparse.Namespace) -> int:
         result = run_emulator(
             bus, scenario, contract, args.clock, log_path=out_dir / "bus.log" if out_dir else None,
             channel_name=channel_of(args), stop=stop, lockstep_wall_timeout_s=args.lockstep_timeout,
-            rt_priority=args.rt_priority,
+            realtime=RealTimeOptions(args.rt_priority, args.busy_wait),
         )  # fmt: skip
     finally:
         bus.shutdown()

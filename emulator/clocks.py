@@ -49,6 +49,7 @@ class ClockStats:
     wall_s: float = 0.0
     periods: int = 0
     rt_priority: str = "not requested"  # real time: the SCHED_FIFO priority granted, or why not
+    busy_wait: bool = False
     command_waits_timed_out: int = 0  # lock-step: periods advanced without a command
 
     def summary(self) -> dict[str, Any]:
@@ -72,6 +73,7 @@ class ClockStats:
             out["command_waits_timed_out"] = self.command_waits_timed_out
         else:
             out["rt_priority"] = self.rt_priority
+            out["busy_wait"] = self.busy_wait
         return out
 
 
@@ -112,6 +114,14 @@ class LockStepClock:
         return stats
 
 
+@dataclass(frozen=True)
+class RealTimeOptions:
+    """How hard the real-time clock may lean on the machine (both off by default)."""
+
+    rt_priority: int = 0  # SCHED_FIFO priority for the clock's thread, 1-99; 0 = normal
+    busy_wait: bool = False  # spin the whole period instead of blocking until 0.3 ms before it
+
+
 class RealTimeClock:
     """Absolute deadlines on a monotonic nanosecond clock: deadline k = start + k T.
 
@@ -131,14 +141,17 @@ class RealTimeClock:
         *,
         spin_s: float = 0.0003,
         max_lag_periods: int = 10,
-        rt_priority: int = 0,
+        options: RealTimeOptions = RealTimeOptions(),
         time_ns: Callable[[], int] = time.perf_counter_ns,
     ) -> None:
         self.period_ns = round(period_s * 1e9)
         self.period_s = period_s
-        self.spin_ns = round(spin_s * 1e9)
+        # Busy-waiting the whole period keeps the core and its caches hot: on a shared,
+        # virtualised machine that halves the per-period work time and removes most of
+        # the scheduler's wake-up jitter, at the price of one core.
+        self.spin_ns = self.period_ns if options.busy_wait else round(spin_s * 1e9)
+        self.options = options
         self.max_lag_periods = max_lag_periods
-        self.rt_priority = rt_priority
         self.time_ns = time_ns
 
     def run(self, node: Node, receive: Receive, stop: threading.Event | None = None) -> ClockStats:
@@ -146,13 +159,14 @@ class RealTimeClock:
         # default); 100 us bounds that while a controller thread shares the process.
         previous_switch = sys.getswitchinterval()
         sys.setswitchinterval(min(previous_switch, 1e-4))
-        granted, restore = raise_priority(self.rt_priority)
+        granted, restore = raise_priority(self.options.rt_priority)
         try:
             stats = self._run(node, receive, stop)
         finally:
             sys.setswitchinterval(previous_switch)
             restore()
         stats.rt_priority = granted
+        stats.busy_wait = self.options.busy_wait
         return stats
 
     def _run(self, node: Node, receive: Receive, stop: threading.Event | None) -> ClockStats:

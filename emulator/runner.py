@@ -12,7 +12,7 @@ from typing import Any, Literal
 import can
 
 from dbc.contract import Contract
-from emulator.clocks import ClockStats, LockStepClock, RealTimeClock
+from emulator.clocks import ClockStats, LockStepClock, RealTimeClock, RealTimeOptions
 from emulator.node import EmulatorNode
 from emulator.scenario import Scenario
 from emulator.trace import Trace
@@ -42,11 +42,15 @@ class EmulatorResult:
 
 
 def make_clock(
-    kind: str, scenario: Scenario, *, lockstep_wall_timeout_s: float = 1.0, rt_priority: int = 0
+    kind: str,
+    scenario: Scenario,
+    *,
+    lockstep_wall_timeout_s: float = 1.0,
+    realtime: RealTimeOptions = RealTimeOptions(),
 ) -> LockStepClock | RealTimeClock:
     if kind == "lockstep":
         return LockStepClock(scenario.control_period_s, wall_timeout_s=lockstep_wall_timeout_s)
-    return RealTimeClock(scenario.control_period_s, rt_priority=rt_priority)
+    return RealTimeClock(scenario.control_period_s, options=realtime)
 
 
 def run_emulator(
@@ -60,7 +64,7 @@ def run_emulator(
     stop: threading.Event | None = None,
     lockstep_wall_timeout_s: float = 1.0,
     receive: Callable[[float], can.Message | None] | None = None,
-    rt_priority: int = 0,
+    realtime: RealTimeOptions = RealTimeOptions(),
 ) -> EmulatorResult:
     """Run the scenario to its end (or until ``stop``); the bus log is flushed in every case."""
     writer = can.CanutilsLogWriter(str(log_path), channel=channel_name) if log_path is not None else None
@@ -77,7 +81,7 @@ def run_emulator(
         scenario, contract, bus.send, listeners=listeners,
         plant_timestamps=clock_kind == "lockstep", wall_time=time.time,
     )  # fmt: skip
-    clock = make_clock(clock_kind, scenario, lockstep_wall_timeout_s=lockstep_wall_timeout_s, rt_priority=rt_priority)
+    clock = make_clock(clock_kind, scenario, lockstep_wall_timeout_s=lockstep_wall_timeout_s, realtime=realtime)
     try:
         stats = clock.run(node, receive or bus.recv, stop)
     finally:

@@ -36,11 +36,17 @@ def add_bus_arguments(parser: argparse.ArgumentParser) -> None:
     )  # fmt: skip
 
 
-def add_rt_priority_argument(parser: argparse.ArgumentParser) -> None:
-    parser.add_argument(
-        "--rt-priority", type=int, default=0, metavar="N",
-        help="real-time clock: run its thread at SCHED_FIFO priority N (1-99; needs root or CAP_SYS_NICE). "
-        "Keeps the period on a loaded machine. Default 0: normal priority",
+def add_realtime_arguments(parser: argparse.ArgumentParser) -> None:
+    group = parser.add_argument_group("real-time clock", "how hard --clock realtime may lean on the machine")
+    group.add_argument(
+        "--rt-priority", type=int, default=0, metavar="N", choices=range(100),
+        help="run the clock's thread at SCHED_FIFO priority N (1-99; needs root or CAP_SYS_NICE); "
+        "keeps the period when other processes load the machine. Default 0: normal priority",
+    )  # fmt: skip
+    group.add_argument(
+        "--busy-wait", action="store_true",
+        help="spin through the whole period instead of sleeping until 0.3 ms before it: steadier on "
+        "virtual machines, costs one core",
     )  # fmt: skip
 
 

@@ -10,9 +10,10 @@ from pathlib import Path
 
 from controller.params import LAWS, load_controller_params
 from dbc.contract import load_contract
+from emulator.clocks import RealTimeOptions
 from emulator.runner import CLOCKS
 from emulator.scenario import Scenario, load_scenario
-from etcs_common.cli import add_bus_arguments, add_rt_priority_argument, channel_of, open_bus, run_cli, stop_on_signals
+from etcs_common.cli import add_bus_arguments, add_realtime_arguments, channel_of, open_bus, run_cli, stop_on_signals
 from hil.outputs import build_report, write_outputs
 from hil.report import metrics_table
 from hil.run import RunResult, run_two_processes, run_virtual
@@ -36,7 +37,7 @@ def _parser() -> argparse.ArgumentParser:
         p.add_argument("--duration", type=float, default=None, help="override the scenario's duration [s]")
         if name == "run":
             p.add_argument("--clock", choices=CLOCKS, default="lockstep", help="lockstep (default) or realtime")
-            add_rt_priority_argument(p)
+            add_realtime_arguments(p)
             add_bus_arguments(p)
         p.add_argument("--quiet", action="store_true", help="print only the output folder")
     return parser
@@ -69,10 +70,11 @@ def _body(args: argparse.Namespace) -> int:
         contract = load_contract()
         stop = stop_on_signals()
         log_path = out_dir / "bus.log"
+        realtime = RealTimeOptions(args.rt_priority, args.busy_wait)
         if args.interface == "virtual":
             run: RunResult = run_virtual(
                 scenario, controller, contract, args.clock, log_path=log_path,  # type: ignore[arg-type]
-                channel=args.channel, stop=stop, rt_priority=args.rt_priority,
+                channel=args.channel, stop=stop, realtime=realtime,
             )  # fmt: skip
         else:
             bus = open_bus(args)
@@ -82,7 +84,7 @@ def _body(args: argparse.Namespace) -> int:
             try:
                 run = run_two_processes(
                     args.scenario, scenario, contract, args.clock, bus, bus_argv, law=law,
-                    log_path=log_path, channel_name=channel_of(args), stop=stop, rt_priority=args.rt_priority,
+                    log_path=log_path, channel_name=channel_of(args), stop=stop, realtime=realtime,
                 )  # fmt: skip
             finally:
                 bus.shutdown()

@@ -23,6 +23,7 @@ import can
 from controller.node import ControllerNode
 from controller.params import ControllerParams
 from dbc.contract import Contract
+from emulator.clocks import RealTimeOptions
 from emulator.runner import EmulatorResult, run_emulator
 from emulator.scenario import Scenario
 from etcs_common.cli import DEFAULT_VIRTUAL_CHANNEL
@@ -44,7 +45,7 @@ def run_virtual(
     log_path: Path | None = None,
     channel: str | None = None,
     stop: threading.Event | None = None,
-    rt_priority: int = 0,
+    realtime: RealTimeOptions = RealTimeOptions(),
 ) -> RunResult:
     """Both nodes in this process on a python-can virtual bus (a fresh channel by default)."""
     log_channel = channel or DEFAULT_VIRTUAL_CHANNEL
@@ -56,7 +57,7 @@ def run_virtual(
     try:
         result = run_emulator(
             emu_bus, scenario, contract, clock_kind, log_path=log_path, channel_name=log_channel, stop=stop,
-            receive=peer.receive, rt_priority=rt_priority,
+            receive=peer.receive, realtime=realtime,
         )  # fmt: skip
     finally:
         emu_bus.shutdown()
@@ -101,7 +102,7 @@ def run_two_processes(
     channel_name: str,
     stop: threading.Event | None = None,
     ready_timeout_s: float = 60.0,
-    rt_priority: int = 0,
+    realtime: RealTimeOptions = RealTimeOptions(),
 ) -> RunResult:
     """The emulator here, ``etcs-controller`` as a child process on the same bus."""
     with tempfile.TemporaryDirectory(prefix="etcs-ctrl-") as tmp:
@@ -115,7 +116,7 @@ def run_two_processes(
             _wait_ready(child, ready_timeout_s)
             result = run_emulator(
                 bus, scenario, contract, clock_kind, log_path=log_path, channel_name=channel_name, stop=stop,
-                rt_priority=rt_priority,
+                realtime=realtime,
             )  # fmt: skip
         finally:
             child.terminate()

@@ -161,3 +161,17 @@ def test_controller_refuses_limits_that_leave_no_room(contract: Contract) -> Non
     (reply,) = node.on_message(contract.encoder("ETC_Status").encode({"ThrottleAngle": 0.1}))
     assert contract.message(COMMAND).decode(bytes(reply.data), decode_choices=False)["Enable"] == 0
     assert node.counters.safe_commands == {"limits_leave_no_room": 1}
+
+
+def test_realtime_options_are_applied_and_reported(contract: Contract) -> None:
+    from emulator.clocks import RealTimeOptions
+
+    scenario, params = case("case1")
+    scenario = replace(scenario, duration_s=0.2)
+    run = run_virtual(scenario, params, contract, "realtime", realtime=RealTimeOptions(rt_priority=10, busy_wait=True))
+    stats = run.emulator.clock.summary()
+    assert stats["busy_wait"] is True and stats["periods"] == 200
+    assert stats["rt_priority"] == "SCHED_FIFO 10" or stats["rt_priority"].startswith("denied")
+    import os
+
+    assert os.sched_getscheduler(0) == os.SCHED_OTHER  # restored after the run
