@@ -3,7 +3,6 @@
 from __future__ import annotations
 
 import argparse
-import dataclasses
 import sys
 from collections.abc import Sequence
 from pathlib import Path
@@ -13,7 +12,6 @@ from emulator.clocks import RealTimeOptions
 from emulator.runner import CLOCKS, run_emulator
 from emulator.scenario import load_scenario
 from etcs_common.cli import add_bus_arguments, add_realtime_arguments, channel_of, open_bus, run_cli, stop_on_signals
-from etcs_common.errors import ConfigError
 
 
 def _parser() -> argparse.ArgumentParser:
@@ -41,11 +39,7 @@ def _body(args: argparse.Namespace) -> int:
     from hil.outputs import build_report, write_outputs
     from hil.report import metrics_table
 
-    scenario = load_scenario(args.scenario)
-    if args.duration is not None:
-        if not args.duration > 0:
-            raise ConfigError([f"--duration: expected a number > 0, but got {args.duration:g}"])
-        scenario = dataclasses.replace(scenario, duration_s=args.duration)
+    scenario = load_scenario(args.scenario, duration_s=args.duration)
     contract = load_contract()
     stop = stop_on_signals()
     out_dir = args.out

@@ -242,8 +242,14 @@ def scenario_from_mapping(data: dict[str, Any], *, source: str) -> Scenario:
     return build(Scenario, rig_part, source=source)
 
 
-def load_scenario(path: str | Path) -> Scenario:
-    return scenario_from_mapping(read_yaml(path), source=str(path))
+def load_scenario(path: str | Path, *, duration_s: float | None = None) -> Scenario:
+    """Load and check a scenario; ``duration_s`` overrides its length (the CLIs' --duration)."""
+    scenario = scenario_from_mapping(read_yaml(path), source=str(path))
+    if duration_s is None:
+        return scenario
+    if not 0 < duration_s <= 1e5:
+        raise ConfigError([f"--duration: expected a number in (0, 100000] s, but got {duration_s:g}"])
+    return replace(scenario, duration_s=duration_s)
 
 
 __all__ = ["ConfigError", "Phase", "Scenario", "load_scenario", "scenario_from_mapping"]

@@ -3,7 +3,6 @@
 from __future__ import annotations
 
 import argparse
-import dataclasses
 import sys
 from collections.abc import Sequence
 from pathlib import Path
@@ -44,13 +43,7 @@ def _parser() -> argparse.ArgumentParser:
 
 
 def _load(args: argparse.Namespace) -> tuple[Scenario, object]:
-    scenario = load_scenario(args.scenario)
-    if args.duration is not None:
-        if not args.duration > 0:
-            from etcs_common.errors import ConfigError
-
-            raise ConfigError([f"--duration: expected a number > 0, but got {args.duration:g}"])
-        scenario = dataclasses.replace(scenario, duration_s=args.duration)
+    scenario = load_scenario(args.scenario, duration_s=args.duration)
     controller = load_controller_params(args.scenario).with_law(args.controller)
     return scenario, controller
 
