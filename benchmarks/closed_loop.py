@@ -138,6 +138,52 @@ def bench_speeds() -> list[dict[str, object]]:
     return out
 
 
+def bench_costs() -> dict[str, object]:
+    """Where a lock-step period goes: each piece timed alone (best of 5), in microseconds."""
+    from controller import laws
+    from emulator.node import EmulatorNode
+    from etcs_common.signals import Measurement
+
+    contract = load_contract()
+    path = ROOT / "scenarios" / "case3.yaml"
+    scenario, params = load_scenario(path), load_controller_params(path)
+    status = contract.encoder(STATUS)
+    values = {"ThrottleAngle": 0.3, "AngularRate": 0.1, "AppliedVoltage": 1.0}
+    frames = [status.encode(values) for _ in range(20000)]
+    receiver = contract.receiver([STATUS])
+    node = EmulatorNode(scenario, contract, lambda msg: None)
+    ref = scenario.reference(0.1)
+    state = laws.initial_state(params)
+    channel = f"bench-{uuid.uuid4().hex[:6]}"
+    a = can.Bus(interface="virtual", channel=channel, ignore_config=True)
+    b = can.Bus(interface="virtual", channel=channel, ignore_config=True)
+    frame_iter = iter(frames)
+
+    def best(fn, n: int = 2000) -> float:
+        times = []
+        for _ in range(5):
+            start = time.perf_counter()
+            for _ in range(n):
+                fn()
+            times.append((time.perf_counter() - start) / n * 1e6)
+        return round(min(times), 2)
+
+    try:
+        costs = {
+            "encode_frame": best(lambda: status.encode(values)),
+            "check_and_decode_frame": best(lambda: receiver.check(next(frame_iter)), 1500),
+            "virtual_send_and_recv": best(lambda: (a.send(frames[0]), b.recv(0.0))),
+            "plant_period_10_substeps": best(node.advance, 500),
+            "control_law": best(lambda: laws.step(Measurement(0.3, 0.1), ref, params, state, 1e-3)),
+        }
+    finally:
+        a.shutdown()
+        b.shutdown()
+    per_frame = costs["encode_frame"] + costs["check_and_decode_frame"] + costs["virtual_send_and_recv"]
+    return {"name": "lockstep_cost_us", **costs, "frames_per_period": 5.1,
+            "codec_and_bus_per_period": round(5.1 * per_frame, 1)}  # fmt: skip
+
+
 def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     parser.add_argument("--seconds", type=float, default=10.0, help="length of each timing run (default 10)")
@@ -154,7 +200,7 @@ def main(argv: list[str] | None = None) -> int:
         ):
             print(json.dumps(record), flush=True)
     print(json.dumps(bench_realtime(args.seconds, RealTimeOptions(busy_wait=True))), flush=True)
-    for record in bench_speeds():
+    for record in (*bench_speeds(), bench_costs()):
         print(json.dumps(record), flush=True)
     return 0
 

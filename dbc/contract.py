@@ -119,10 +119,13 @@ class FrameEncoder:
     def encode(self, values: Mapping[str, float], *, timestamp: float = 0.0) -> can.Message:
         data: dict[str, float] = dict(self._zero)
         for name, value in values.items():
-            if not math.isfinite(value):
-                raise FrameError(f"{self.name}.{name}: expected a finite value, but got {value!r}")
             low, high = self._limits[name]
-            data[name] = low if value < low else high if value > high else value
+            if low <= value <= high:
+                data[name] = value
+            elif math.isfinite(value):
+                data[name] = low if value < low else high
+            else:
+                raise FrameError(f"{self.name}.{name}: expected a finite value, but got {value!r}")
         data[COUNTER_SIGNAL] = self.counter
         # Values are clipped to their ranges above, so cantools' strict re-check is redundant
         # here (and a third of the encoding time); tests encode with strict=True.

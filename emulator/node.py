@@ -32,6 +32,7 @@ from emulator.plant import motor_current_a, on_end_stop, substep
 from emulator.scenario import Scenario
 from emulator.sensors import tps_voltages
 from emulator.trace import TraceRecorder
+from etcs_common.signals import Reference
 
 Send = Callable[[can.Message], None]
 
@@ -95,6 +96,8 @@ class EmulatorNode:
         self.diag_z2 = math.nan
         self.commands_this_period = 0
         self.recorder = TraceRecorder()
+        self._reference_tick = -1
+        self._reference = scenario.reference(0.0)
         self.frames_sent = 0
 
     # -- time ---------------------------------------------------------------------------
@@ -106,6 +109,13 @@ class EmulatorNode:
     def finished(self) -> bool:
         return self.tick >= self.scenario.ticks
 
+    def _reference_now(self) -> Reference:
+        """The scenario's reference at this tick, evaluated once per tick."""
+        if self._reference_tick != self.tick:
+            self._reference = self.scenario.reference(self.t)
+            self._reference_tick = self.tick
+        return self._reference
+
     # -- bus side -----------------------------------------------------------------------
     def _emit(self, msg: can.Message) -> None:
         msg.timestamp = self.t if self._plant_timestamps or self._wall_time is None else self._wall_time()
@@ -116,7 +126,7 @@ class EmulatorNode:
 
     def publish(self) -> None:
         """Send this period's frames (the status last: it triggers the ECU)."""
-        ref = self.scenario.reference(self.t)
+        ref = self._reference_now()
         limits = {
             "EnvelopeLow": ref.envelope_low_rad,
             "EnvelopeHigh": ref.envelope_high_rad,
@@ -183,7 +193,7 @@ class EmulatorNode:
         sc, model = self.scenario, self.model
         h, n = sc.step_s, sc.substeps
         t0 = self.t
-        ref = sc.reference(t0)
+        ref = self._reference_now()
         theta0 = theta = self.theta
         omega0 = omega = self.omega
         command = self.command
