@@ -28,7 +28,8 @@ LAW_CODES = {name: i + 1 for i, name in enumerate(LAWS)}
 
 @dataclass
 class ControllerCounters:
-    statuses: int = 0
+    statuses: int = 0  # statuses answered
+    skipped_statuses: int = 0  # older statuses of a backlog, not answered
     commands: int = 0
     safe_commands: dict[str, int] = field(default_factory=dict)  # reason -> count
 
@@ -56,36 +57,67 @@ class ControllerNode:
         self.last_output: laws.LawOutput | None = None
 
     def on_message(self, msg: can.Message) -> list[can.Message]:
-        checked = self.receiver.check(msg)
-        if checked is None:
-            return []
-        name, v = checked
-        if name == TARGET:
-            self._target = (v["TargetAngle"], v["TargetRate"], v["TargetAccel"])
-            self._target_age = 0
-        elif name == LIMITS:
-            self._limits = (v["EnvelopeLow"], v["EnvelopeHigh"], v["BoundLow"], v["BoundHigh"])
-            self._limits_age = 0
-        elif name == STATUS:
-            return self._control(Measurement(v["ThrottleAngle"], v["AngularRate"]))
-        return []
+        return self.on_batch([msg])
 
-    def _reference(self) -> tuple[Reference | None, str]:
-        if self._target is None or self._target_age > self._target_stale_after:
+    def on_batch(self, msgs: list[can.Message]) -> list[can.Message]:
+        """Take frames received together; answer only the newest status among them.
+
+        A controller that fell behind must not work off a backlog of old statuses (each
+        answer would be a period late, and a late command near a barrier can push the
+        plate through it): the older ones are counted as skipped.
+        """
+        newest_status = None
+        for msg in msgs:
+            checked = self.receiver.check(msg)
+            if checked is None:
+                continue
+            name, v = checked
+            if name == TARGET:
+                self._target = (v["TargetAngle"], v["TargetRate"], v["TargetAccel"])
+                self._target_age = 0
+            elif name == LIMITS:
+                self._limits = (v["EnvelopeLow"], v["EnvelopeHigh"], v["BoundLow"], v["BoundHigh"])
+                self._limits_age = 0
+            elif name == STATUS:
+                if newest_status is not None:
+                    self.counters.skipped_statuses += 1
+                self._target_age += 1
+                self._limits_age += 1
+                # The reference as it stood when this status came: frames after it belong to the next period.
+                newest_status = (
+                    Measurement(v["ThrottleAngle"], v["AngularRate"]), self._fresh_target(), self._fresh_limits()
+                )  # fmt: skip
+        if newest_status is None:
+            return []
+        return self._control(*newest_status)
+
+    def _fresh_target(self) -> tuple[float, float, float] | None:
+        return self._target if self._target_age <= self._target_stale_after + 1 else None
+
+    def _fresh_limits(self) -> tuple[float, float, float, float] | None:
+        return self._limits if self._limits_age <= self._limits_stale_after + 1 else None
+
+    def _reference(
+        self, target: tuple[float, float, float] | None, limits: tuple[float, float, float, float] | None
+    ) -> tuple[Reference | None, str]:
+        if target is None:
             return None, "no_fresh_target"
-        if self._limits is None or self._limits_age > self._limits_stale_after:
+        if limits is None:
             return None, "no_fresh_limits"
-        ref = Reference(*self._target, *self._limits)
+        ref = Reference(*target, *limits)
         k_a1, k_b1 = laws.error_limits(ref)
         if not (k_a1 > 0 and k_b1 > 0):
             return None, "limits_leave_no_room"
         return ref, ""
 
-    def _control(self, measurement: Measurement) -> list[can.Message]:
+    def _control(
+        self,
+        measurement: Measurement,
+        target: tuple[float, float, float] | None,
+        limits: tuple[float, float, float, float] | None,
+    ) -> list[can.Message]:
         self.counters.statuses += 1
-        ref, reason = self._reference()
-        self._target_age += 1
-        self._limits_age += 1
+        ref, reason = self._reference(target, limits)
         if ref is None:
             self.counters.safe(reason)
             return [self._command.encode({"Enable": 0.0, "VoltageRequest": 0.0})]
@@ -113,6 +145,7 @@ class ControllerNode:
         return {
             "law": self.params.law,
             "statuses": self.counters.statuses,
+            "skipped_statuses": self.counters.skipped_statuses,
             "commands": self.counters.commands,
             "safe_commands": dict(self.counters.safe_commands),
             "barrier_exits": self.state.barrier_exits,
@@ -143,5 +176,8 @@ def serve(
         if last_status_seen is None and on_first_frame is not None:
             on_first_frame()
         last_status_seen = now
-        for reply in node.on_message(msg):
+        batch = [msg]
+        while len(batch) < 64 and (more := bus.recv(timeout=0.0)) is not None:  # what else is already queued
+            batch.append(more)
+        for reply in node.on_batch(batch):
             bus.send(reply)

@@ -31,6 +31,7 @@ def _parser() -> argparse.ArgumentParser:
     add_realtime_arguments(parser)
     parser.add_argument("--ready", action="store_true", help="print READY on stdout once the bus is open")
     parser.add_argument("--quiet", action="store_true", help="do not print the metrics table")
+    parser.add_argument("--no-plot", action="store_true", help="do not write plot.png (matplotlib is slow to start)")
     add_bus_arguments(parser)
     return parser
 
@@ -61,7 +62,7 @@ def _body(args: argparse.Namespace) -> int:
         extra={"interface": args.interface, "clock": result.clock.summary(), "bus": result.summary()},
     )  # fmt: skip
     if out_dir is not None:
-        write_outputs(out_dir, result.trace, report)
+        write_outputs(out_dir, result.trace, report, plot_png=not args.no_plot)
     if not args.quiet:
         print(metrics_table(report))
     if not result.completed:

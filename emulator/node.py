@@ -118,6 +118,7 @@ class EmulatorNode:
 
     # -- bus side -----------------------------------------------------------------------
     def _emit(self, msg: can.Message) -> None:
+        msg.is_rx = False  # the bus log marks our own frames T, received ones R
         msg.timestamp = self.t if self._plant_timestamps or self._wall_time is None else self._wall_time()
         self._send(msg)
         self.frames_sent += 1

@@ -207,6 +207,9 @@ class Scenario:
                     "expected a transition to sit between two non-transition phases",
                 )
         check(problems, self.step_s <= self.control_period_s, source, "substeps", "expected at least 1")
+        check(problems, self.command_timeout_s >= 2 * self.control_period_s, source, "command_timeout_s",
+              f"expected at least two control periods ({2 * self.control_period_s:g} s), "
+              f"but got {self.command_timeout_s:g}")  # fmt: skip
         if problems:
             return
         ref = self.reference(0.0)

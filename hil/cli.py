@@ -13,6 +13,7 @@ from emulator.clocks import RealTimeOptions
 from emulator.runner import CLOCKS
 from emulator.scenario import Scenario, load_scenario
 from etcs_common.cli import add_bus_arguments, add_realtime_arguments, channel_of, open_bus, run_cli, stop_on_signals
+from hil import doctor
 from hil.outputs import build_report, write_outputs
 from hil.report import metrics_table
 from hil.run import RunResult, run_two_processes, run_virtual
@@ -24,7 +25,7 @@ def _parser() -> argparse.ArgumentParser:
         prog="etcs-hil",
         description="Electronic throttle HIL: close the loop between the emulated throttle body and a controller.",
     )
-    sub = parser.add_subparsers(dest="command", required=True, metavar="{run,simulate}")
+    sub = parser.add_subparsers(dest="command", required=True, metavar="{run,simulate,doctor}")
     for name, help_text in (
         ("run", "emulator and controller nodes against each other over a python-can bus"),
         ("simulate", "plant and control law called directly, no bus, law at every RK4 step (the paper's method)"),
@@ -39,6 +40,7 @@ def _parser() -> argparse.ArgumentParser:
             add_realtime_arguments(p)
             add_bus_arguments(p)
         p.add_argument("--quiet", action="store_true", help="print only the output folder")
+    doctor.add_parser(sub)
     return parser
 
 
@@ -49,6 +51,8 @@ def _load(args: argparse.Namespace) -> tuple[Scenario, object]:
 
 
 def _body(args: argparse.Namespace) -> int:
+    if args.command == "doctor":
+        return doctor.run(args)
     scenario, controller = _load(args)
     law = controller.law  # type: ignore[attr-defined]
     out_dir = args.out or Path("out") / f"{scenario.name}-{args.command}-{law}"

@@ -32,14 +32,17 @@ def build_report(
     return report
 
 
-def write_outputs(out_dir: Path, trace: Trace, report: dict[str, Any]) -> dict[str, str]:
+def write_outputs(out_dir: Path, trace: Trace, report: dict[str, Any], *, plot_png: bool = True) -> dict[str, str]:
     out_dir.mkdir(parents=True, exist_ok=True)
-    files = {"trace": out_dir / "trace.csv", "report": out_dir / "report.json", "plot": out_dir / "plot.png"}
+    files = {"trace": out_dir / "trace.csv", "report": out_dir / "report.json"}
+    if plot_png:
+        files["plot"] = out_dir / "plot.png"
     trace.write_csv(files["trace"])
     report["files"] = {k: str(v) for k, v in files.items()}
     if (out_dir / "bus.log").exists() and report.get("mode") != "simulate":
         report["files"]["bus_log"] = str(out_dir / "bus.log")
     write_json(files["report"], report)
     title = f"{report['scenario']}: {report['controller'].upper()} ({report['mode']}, {report['plant_profile']} plant)"
-    plot(trace, files["plot"], title)
+    if plot_png:
+        plot(trace, files["plot"], title)
     return report["files"]

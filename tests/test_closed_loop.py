@@ -175,3 +175,21 @@ def test_realtime_options_are_applied_and_reported(contract: Contract) -> None:
     import os
 
     assert os.sched_getscheduler(0) == os.SCHED_OTHER  # restored after the run
+
+
+def test_a_backlog_of_statuses_is_answered_once_with_the_newest(contract: Contract) -> None:
+    _, params = case("case1")
+    node = ControllerNode(params, contract)
+    target, limits, status = (contract.encoder(n) for n in ("ETC_Target", "ETC_Limits", "ETC_Status"))
+    batch = [
+        limits.encode({"EnvelopeLow": 0.4, "EnvelopeHigh": 0.4, "BoundLow": 0.0, "BoundHigh": 0.5}),
+        target.encode({"TargetAngle": 0.4}),
+        status.encode({"ThrottleAngle": 0.10}),
+        target.encode({"TargetAngle": 0.4}),
+        status.encode({"ThrottleAngle": 0.35}),
+    ]
+    replies = node.on_batch(batch)
+    assert [r.arbitration_id for r in replies] == [0x130, 0x0F0]  # one diag, one command
+    diag = contract.message("ETC_ControllerDiag").decode(bytes(replies[0].data))
+    assert diag["TrackingError"] == pytest.approx(-0.05, abs=1e-4)  # computed on the newest status
+    assert node.counters.skipped_statuses == 1 and node.counters.statuses == 1

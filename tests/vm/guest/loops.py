@@ -1,0 +1,404 @@
+"""Closed loops on vcan0 (emulator + controller + candump) and how to check their records.
+
+Why a module of its own: several in-VM tests look at the same runs (the canplayer
+replay needs a recorded command stream, the flood test an unflooded run to compare
+with), so the runs are made once per guest session (:class:`LoopRuns`) and the
+checks that say "this log tells the same story as the emulator's own trace" live here,
+with their tolerances derived from the DBC's scales rather than picked by hand.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+import math
+import re
+import time
+from collections import Counter
+from collections.abc import Iterator, Mapping, Sequence
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import pytest
+from canproc import BUS_ARGS, Candump, Proc, start_node, wait_until
+
+from dbc.contract import Contract
+from emulator.scenario import Scenario, load_scenario
+from emulator.trace import COLUMNS, Trace
+
+ROOT = Path(__file__).resolve().parents[3]
+VM_SCENARIOS = ROOT / "tests" / "vm" / "scenarios"
+
+#: The controller leaves on its own this long after the last frame (checked: a
+#: controller that outlived its emulator exits cleanly, and one that waited longer
+#: than this *before* the first frame did not).
+CONTROLLER_IDLE_TIMEOUT_S = 1.0
+
+#: Lock-step: wall time the emulator waits for a command before advancing without
+#: one. Far above any answer time, so a timed-out wait means a lost command.
+LOCKSTEP_TIMEOUT_S = 10.0
+
+
+@dataclasses.dataclass(frozen=True)
+class LoopSpec:
+    """One closed-loop run: which scenario, which clock, how long."""
+
+    key: str
+    scenario: Path
+    clock: str
+    duration_s: float
+    #: The controller is started this long before the emulator (longer than its
+    #: idle timeout: that timeout must only count once frames have arrived).
+    controller_head_start_s: float = 0.0
+
+    def load(self) -> Scenario:
+        return dataclasses.replace(load_scenario(self.scenario), duration_s=self.duration_s)
+
+
+#: Lock-step runs use the paper's 1 kHz scenarios, shortened (the emulated CPU does
+#: 70-100 lock-step periods a second); real time runs the 25 Hz variants in
+#: ``tests/vm/scenarios`` (see their comments for the rate, gains and hold).
+SPECS: dict[str, LoopSpec] = {
+    spec.key: spec
+    for spec in (
+        LoopSpec(
+            "case1-lockstep",
+            ROOT / "scenarios" / "case1.yaml",
+            "lockstep",
+            0.3,
+            controller_head_start_s=1.5 * CONTROLLER_IDLE_TIMEOUT_S,
+        ),
+        LoopSpec("case3-lockstep", ROOT / "scenarios" / "case3.yaml", "lockstep", 0.3),
+        LoopSpec("case1-realtime", VM_SCENARIOS / "case1_rt25.yaml", "realtime", 2.4),
+        LoopSpec("case3-realtime", VM_SCENARIOS / "case3_rt25.yaml", "realtime", 2.4),
+    )
+}
+
+
+@dataclasses.dataclass(frozen=True)
+class LoopRun:
+    """What one run left: the processes' exit codes, files and a few timestamps."""
+
+    spec: LoopSpec
+    scenario: Scenario
+    out: Path
+    emulator_rc: int
+    controller_rc: int
+    controller_ready_at: float
+    controller_alive_at_emulator_start: bool
+    emulator_started_at: float
+    emulator_exited_at: float
+    report: dict[str, Any]
+    controller_report: dict[str, Any]
+    trace: Trace
+    candump_log: Path
+    bus_log: Path
+    logs: str  # the processes' output, for failure messages
+
+    @property
+    def period_s(self) -> float:
+        return self.scenario.control_period_s
+
+
+def run_loop(spec: LoopSpec, out: Path, *, during: Any = None) -> LoopRun:
+    """candump first, then the controller, then the emulator; wait for both to end.
+
+    ``during(emulator, controller)``, if given, runs while the loop runs (the flood
+    test injects traffic with it).
+    """
+    out.mkdir(parents=True, exist_ok=True)
+    emu_dir = out / "emulator"
+    candump = Candump(out / "candump.log")
+    procs: list[Proc] = []
+    try:
+        controller = start_node(
+            "controller",
+            [str(spec.scenario), *BUS_ARGS, "--report", str(out / "controller.json"),
+             "--idle-timeout", str(CONTROLLER_IDLE_TIMEOUT_S)],
+            out / "controller.out",
+        )  # fmt: skip
+        procs.append(controller)
+        ready_at = time.monotonic()
+        if spec.controller_head_start_s:
+            # Not a synchronisation: idling longer than the idle timeout is the
+            # condition under test (it must not count before the first frame).
+            time.sleep(spec.controller_head_start_s)
+        alive = controller.alive()
+        started_at = time.monotonic()
+        emulator = start_node(
+            "emulator",
+            [str(spec.scenario), *BUS_ARGS, "--clock", spec.clock, "--duration", str(spec.duration_s),
+             "--out", str(emu_dir), "--quiet", "--lockstep-timeout", str(LOCKSTEP_TIMEOUT_S)],
+            out / "emulator.out",
+        )  # fmt: skip
+        procs.append(emulator)
+        if during is not None:
+            during(emulator, controller)
+        periods = spec.load().ticks
+        emulator_rc = emulator.wait(timeout_s=120.0 + 0.2 * periods)
+        exited_at = time.monotonic()
+        controller_rc = controller.wait(timeout_s=60.0)
+    finally:
+        for proc in procs:
+            proc.kill()
+        candump.stop()
+    logs = "\n".join(p.details() for p in procs)
+    assert emulator_rc == 0, f"etcs-emulator exited {emulator_rc}\n{logs}"
+    return LoopRun(
+        spec=spec,
+        scenario=spec.load(),
+        out=out,
+        emulator_rc=emulator_rc,
+        controller_rc=controller_rc,
+        controller_ready_at=ready_at,
+        controller_alive_at_emulator_start=alive,
+        emulator_started_at=started_at,
+        emulator_exited_at=exited_at,
+        report=json.loads((emu_dir / "report.json").read_text()),
+        controller_report=json.loads((out / "controller.json").read_text()),
+        trace=Trace.read_csv(emu_dir / "trace.csv"),
+        candump_log=out / "candump.log",
+        bus_log=emu_dir / "bus.log",
+        logs=logs,
+    )
+
+
+#: Real time in the VM: how often a period may end after the next deadline. The VM's
+#: vCPUs are threads on a shared host, which steals them for 10-70 ms now and then
+#: (measured at 25 Hz: none of 60 periods on an idle host, 7 with the host's load
+#: average at 3.4 on 2 cores). Plant time is tick-based: an overrun delays a command.
+MAX_OVERRUN_FRACTION = 0.25
+#: Median wake-up lateness: the period itself is kept when this stays far below it.
+MAX_MEDIAN_LATENESS_S = 0.002
+
+
+def assert_period_kept(clock: Mapping[str, Any]) -> None:
+    """The real-time clock kept its period: never re-based, rarely late, on time typically."""
+    assert clock["kind"] == "realtime", clock
+    assert clock["resyncs"] == 0, clock
+    assert clock["overruns"] <= MAX_OVERRUN_FRACTION * clock["periods"], clock
+    assert clock["period_error_p50_us"] <= MAX_MEDIAN_LATENESS_S * 1e6, clock
+    assert clock["realtime_factor"] == pytest.approx(1.0, abs=0.02), clock
+
+
+class LoopRuns:
+    """Each :data:`SPECS` run made at most once per guest session, on first use."""
+
+    def __init__(self, root: Path) -> None:
+        self.root = root
+        self._runs: dict[str, LoopRun] = {}
+        self._failed: dict[str, BaseException] = {}
+
+    def get(self, key: str) -> LoopRun:
+        """The run, made now if it was not yet; a failed run fails every later test at once."""
+        if key in self._failed:
+            raise RuntimeError(f"the {key} run failed in an earlier test: {self._failed[key]}")
+        if key not in self._runs:
+            try:
+                self._runs[key] = run_loop(SPECS[key], self.root / key)
+            except Exception as exc:
+                self._failed[key] = exc
+                raise
+        return self._runs[key]
+
+    def made(self) -> Mapping[str, LoopRun]:
+        return dict(self._runs)
+
+
+# -- reading logs -----------------------------------------------------------------------
+
+#: ``(1712345678.123456) vcan0 0F0#A1050000`` with python-can's optional `` R``/`` T``.
+FRAME_LINE = re.compile(
+    r"^\((?P<ts>\d+\.\d+)\) (?P<channel>\S+) (?P<id>[0-9A-F]{3}|[0-9A-F]{8})#(?P<data>[0-9A-F]*)(?: (?P<dir>[RT]))?$"
+)
+
+
+@dataclasses.dataclass(frozen=True)
+class Frame:
+    timestamp: float
+    arbitration_id: int
+    data: bytes
+    extended: bool
+
+    @property
+    def key(self) -> tuple[int, bool, bytes]:
+        return (self.arbitration_id, self.extended, self.data)
+
+
+def read_frames(path: Path) -> list[Frame]:
+    """Every frame line of a candump ``-L`` log; any other line is an error."""
+    frames = []
+    for number, line in enumerate(path.read_text().splitlines(), 1):
+        match = FRAME_LINE.match(line)
+        assert match is not None, f"{path.name}:{number}: expected a candump -L frame line, but got {line!r}"
+        frames.append(
+            Frame(
+                float(match["ts"]), int(match["id"], 16), bytes.fromhex(match["data"]), extended=len(match["id"]) == 8
+            )
+        )
+    return frames
+
+
+def contract_ids(contract: Contract) -> dict[int, str]:
+    return {m.frame_id: m.name for m in contract.database.messages}
+
+
+def on_plant_time(trace: Trace, period_s: float) -> Trace:
+    """The trace with t = k T: one ETC_Status per control period, whatever the wall clock said.
+
+    candump stamps frames with wall time; in lock-step a period takes as long as the
+    two processes need, so plant time is the status count.
+    """
+    data = trace.data.copy()
+    data[:, COLUMNS.index("t")] = np.arange(len(trace)) * period_s
+    return Trace(data)
+
+
+# -- what "the same within the codec's resolution" means --------------------------------
+
+
+@dataclasses.dataclass(frozen=True)
+class Resolution:
+    """One LSB of each signal the metrics are computed from, read from the DBC."""
+
+    angle: float
+    rate: float
+    voltage: float
+    target: float
+    bound: float
+
+    @classmethod
+    def of(cls, contract: Contract) -> Resolution:
+        def scale(message: str, signal: str) -> float:
+            return float(contract.message(message).get_signal_by_name(signal).scale)
+
+        return cls(
+            angle=scale("ETC_Status", "ThrottleAngle"),
+            rate=scale("ETC_Status", "AngularRate"),
+            voltage=scale("ETC_Status", "AppliedVoltage"),
+            target=scale("ETC_Target", "TargetAngle"),
+            bound=scale("ETC_Limits", "BoundLow"),
+        )
+
+    @property
+    def z1(self) -> float:
+        """theta and theta* are each rounded to half an LSB."""
+        return self.angle / 2 + self.target / 2
+
+
+_EPS = 1e-9
+
+
+def compare_traces(emulator: Trace, from_log: Trace, res: Resolution) -> list[str]:
+    """Row by row: the log's values are the emulator's rounded to the DBC's LSB.
+
+    The emulator's trace has one more row than there are ETC_Status frames: the state
+    after the last period, which no frame carries.
+    """
+    problems = []
+    rows = len(from_log)
+    if rows not in (len(emulator) - 1, len(emulator)):
+        return [f"expected {len(emulator) - 1} ETC_Status rows in the log, but got {rows}"]
+    limits = {
+        "theta": res.angle / 2,
+        "omega": res.rate / 2,
+        "theta_ref": res.target / 2,
+        "bound_low": res.bound / 2,
+        "bound_high": res.bound / 2,
+        "envelope_low": res.bound / 2,
+        "envelope_high": res.bound / 2,
+        "command_timeout": 0.0,
+    }
+    for column, limit in limits.items():
+        error = np.abs(emulator[column][:rows] - from_log[column])
+        worst = int(np.argmax(error))
+        if not error[worst] <= limit + _EPS:
+            problems.append(
+                f"{column}: expected the log within {limit:g} of trace.csv, but row {worst} differs by "
+                f"{error[worst]:.3g} ({emulator[column][worst]!r} vs {from_log[column][worst]!r})"
+            )
+    return problems
+
+
+def flatten(value: Any, prefix: str = "") -> Iterator[tuple[str, Any]]:
+    if isinstance(value, Mapping):
+        for key, item in value.items():
+            yield from flatten(item, f"{prefix}.{key}" if prefix else str(key))
+    elif isinstance(value, list):
+        for i, item in enumerate(value):
+            yield from flatten(item, f"{prefix}[{i}]")
+    else:
+        yield prefix, value
+
+
+def compare_metrics(
+    reported: Mapping[str, Any], from_log: Mapping[str, Any], emulator: Trace, log_rows: int, period_s: float,
+    res: Resolution,
+) -> list[str]:  # fmt: skip
+    """Each metric of the log against the report, with the tolerance its inputs' LSBs allow.
+
+    Angles: half an LSB of theta plus half of theta* (or of a bound). Times derived
+    from a threshold crossing: one period (a rounded z1 may cross one sample earlier or
+    later). Counts: exact. Voltages: one LSB for the peak; the RMS over N rows may also
+    differ by one row's share, because a status reports the voltage of the period
+    before it. The final error and the duration come from the last row the bus carries
+    (see :func:`compare_traces`).
+    """
+    z1 = emulator["z1"]
+    last = log_rows - 1
+    expected = dict(flatten(reported))
+    got = dict(flatten(from_log))
+    expected["final_abs_error_rad"] = float(abs(z1[last]))
+    expected["duration_s"] = last * period_s
+    problems = []
+    if set(expected) != set(got):
+        problems.append(f"expected the metrics {sorted(expected)}, but got {sorted(got)}")
+    for name in sorted(set(expected) & set(got)):
+        want, have = expected[name], got[name]
+        if want is None or have is None:
+            if want is not have:
+                problems.append(f"{name}: expected {want!r}, but the log gives {have!r}")
+            continue
+        limit = _tolerance(name, expected, log_rows, period_s, res)
+        if not math.isclose(float(want), float(have), rel_tol=0.0, abs_tol=limit + _EPS):
+            problems.append(f"{name}: expected {want!r} (within {limit:g}), but the log gives {have!r}")
+    return problems
+
+
+_EXACT = ("samples", "count", "from_s", "to_s", "time_s", "command_timeout_time_s", "duration_s")
+
+
+def _tolerance(name: str, expected: Mapping[str, Any], rows: int, period_s: float, res: Resolution) -> float:
+    leaf = name.rsplit(".", 1)[-1]
+    leaf = leaf.split("]")[-1] or leaf
+    if leaf in _EXACT:
+        return 0.0
+    if leaf == "settling_time_s":
+        return period_s
+    if leaf == "overshoot_pct":
+        window = name.rsplit(".", 1)[0] if name.startswith("windows[") else "windows[0]"
+        step = float(expected.get(f"{window}.step_rad") or 0.0)
+        return 100.0 * res.z1 / step if step > 0 else 0.0
+    if leaf == "min_margin_to_bounds_rad":
+        return res.angle / 2 + res.bound / 2
+    if leaf == "settling_band_rad":
+        return res.target
+    if leaf == "target_rad":
+        return res.target / 2
+    if leaf == "peak_speed_rad_s":
+        return res.rate / 2
+    if leaf == "peak_abs_v":
+        return res.voltage
+    if leaf == "rms_v":
+        peak = float(expected.get("voltage.peak_abs_v") or 0.0)
+        return peak / math.sqrt(max(rows, 1)) + res.voltage
+    return res.z1  # the angle metrics: errors and steps
+
+
+def frame_multiset(frames: Sequence[Frame]) -> Counter[tuple[int, bool, bytes]]:
+    return Counter(f.key for f in frames)
+
+
+def wait_for_file(path: Path, timeout_s: float = 30.0) -> None:
+    wait_until(path.exists, what=f"{path} written", timeout_s=timeout_s)

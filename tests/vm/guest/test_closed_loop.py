@@ -1,0 +1,184 @@
+"""``etcs-emulator`` and ``etcs-controller`` as two processes on a real vcan0, recorded by candump.
+
+Why: "test ECU firmware against the emulated throttle on vcan0" holds only if the loop
+closes across the kernel's SocketCAN between separate processes, and if what a tool we
+did not write records on the bus tells the same story as the emulator's own files. So
+each run is recorded by ``candump -L`` and checked three ways: the run itself (every
+period commanded, nothing rejected, the loop tracks), the candump file decoded with our
+DBC (same rows and metrics as trace.csv and report.json, to the codec's resolution),
+and ``cantools decode`` (every contract frame in both log flavours decodes).
+"""
+
+from __future__ import annotations
+
+import re
+from collections import Counter
+from pathlib import Path
+from typing import Any
+
+import pytest
+from canproc import IN_VM_ONLY, cantools_cli
+from loops import (
+    CONTROLLER_IDLE_TIMEOUT_S,
+    SPECS,
+    LoopRun,
+    LoopRuns,
+    Resolution,
+    assert_period_kept,
+    compare_metrics,
+    compare_traces,
+    contract_ids,
+    frame_multiset,
+    on_plant_time,
+    read_frames,
+)
+
+from dbc.contract import Contract, dbc_path
+from hil.logtrace import trace_from_log
+from hil.metrics import compute_metrics
+
+pytestmark = IN_VM_ONLY
+
+KEYS = list(SPECS)
+
+
+@pytest.mark.parametrize("key", KEYS)
+def test_two_processes_close_the_loop(loop_runs: LoopRuns, key: str, figures: dict[str, Any]) -> None:
+    """Every period is commanded by the other process, nothing is rejected, the throttle tracks."""
+    run = loop_runs.get(key)
+    report, ticks = run.report, run.scenario.ticks
+    clock, bus = report["clock"], report["bus"]
+    figures.setdefault(run.spec.clock, {})[key] = clock
+    assert bus["completed"], run.logs
+    assert clock["periods"] == ticks, clock
+    received = bus["emulator_receive"]
+    assert received["rejected"] == {}, received
+    assert received["lost_frames"] == 0, received
+    assert received["accepted"].get("ETC_Command") == ticks, received
+    if run.spec.clock == "lockstep":
+        assert clock["command_waits_timed_out"] == 0, clock
+    else:
+        assert_period_kept(clock)
+    metrics = report["metrics"]
+    assert metrics["angle_bound_violations"]["samples"] == 0, metrics
+    assert metrics["error_bound_violations"]["samples"] == 0, metrics
+    assert metrics["command_timeout_time_s"] == 0.0, metrics
+    last = metrics["windows"][-1]  # the step or the sine (real-time runs hold first)
+    assert last["settling_time_s"] is not None, metrics
+    assert metrics["final_abs_error_rad"] < last["settling_band_rad"], metrics
+
+
+@pytest.mark.parametrize("key", KEYS)
+@pytest.mark.parametrize("log", ["candump", "python-can"])
+def test_the_bus_record_gives_the_reports_metrics(
+    loop_runs: LoopRuns, key: str, log: str, contract: Contract, resolution: Resolution
+) -> None:
+    """candump's file (and the emulator's own python-can log, with `` R``/`` T``) rebuild the run.
+
+    Decoded with our DBC by :func:`trace_from_log`, its rows equal trace.csv rounded to
+    the signals' LSBs, and :func:`compute_metrics` on it equals report.json within the
+    tolerances those LSBs allow (see :func:`loops.compare_metrics`). Time is the status
+    count times the period: candump stamps wall time, lock-step's is not plant time.
+    """
+    run = loop_runs.get(key)
+    path = run.candump_log if log == "candump" else run.bus_log
+    decoded = trace_from_log(path, contract)
+    assert decoded.unreadable is None, decoded.unreadable
+    assert decoded.receive.rejected == {}, decoded.receive.as_dict()
+    assert decoded.receive.lost_frames == 0, decoded.receive.as_dict()
+    assert len(decoded.trace) == run.scenario.ticks
+    rebuilt = on_plant_time(decoded.trace, run.period_s)
+    assert compare_traces(run.trace, rebuilt, resolution) == []
+    metrics = compute_metrics(rebuilt, run.scenario)
+    problems = compare_metrics(run.report["metrics"], metrics, run.trace, len(rebuilt), run.period_s, resolution)
+    assert problems == []
+
+
+@pytest.mark.parametrize("key", KEYS)
+def test_candump_saw_every_frame_the_emulator_logged(loop_runs: LoopRuns, key: str, contract: Contract) -> None:
+    """The emulator's log and candump's hold the same frames: both really crossed vcan0.
+
+    candump may hold at most the controller's answer to the last status (diagnostics
+    and command) on top, if it came after the emulator stopped listening.
+    """
+    run = loop_runs.get(key)
+    dumped = frame_multiset(read_frames(run.candump_log))
+    logged = frame_multiset(read_frames(run.bus_log))
+    assert logged - dumped == Counter(), "frames in the emulator's log that never crossed vcan0"
+    names = contract_ids(contract)
+    extra = Counter({names.get(key[0], hex(key[0])): n for key, n in (dumped - logged).items()})
+    assert extra <= Counter({"ETC_ControllerDiag": 1, "ETC_Command": 1}), extra
+
+
+def test_cantools_decodes_every_contract_frame(loop_runs: LoopRuns, contract: Contract, work: Path) -> None:
+    """``cantools decode etcs.dbc`` reads both log flavours and decodes every contract frame.
+
+    One cantools process reads every run's candump file and one python-can log (its
+    start costs ~10 s in the VM); its output keeps one line per input line. Each
+    ETC_Status's ThrottleAngle as cantools prints it equals our decoder's.
+    """
+    names = contract_ids(contract)
+    sources: list[tuple[str, Path, LoopRun]] = []
+    for key in KEYS:
+        run = loop_runs.get(key)
+        sources.append((f"{key} candump", run.candump_log, run))
+    # python-can's flavour (`` R``/`` T``) once: the shortest log, as decoding costs ~2 ms a line here.
+    run = loop_runs.get("case1-realtime")
+    sources.append(("case1-realtime python-can", run.bus_log, run))
+    lines: list[str] = []
+    owner: list[tuple[str, LoopRun] | None] = []
+    for label, path, run in sources:
+        lines.append(f"# {label}")
+        owner.append(None)
+        for line in path.read_text().splitlines():
+            lines.append(line)
+            owner.append((label, run))
+    stdin = work / "cantools-decode.in"
+    stdin.write_text("\n".join(lines) + "\n")
+    output = cantools_cli(["decode", "--single-line", str(dbc_path())], work / "cantools-decode.out", stdin=stdin)
+    decoded = output.splitlines()
+    assert len(decoded) == len(lines), f"expected {len(lines)} output lines, but got {len(decoded)}"
+    per_source: dict[str, list[float]] = {label: [] for label, _, _ in sources}
+    frame_id = re.compile(r"^\(\S+\) \S+ ([0-9A-F]{3})#")
+    problems: list[str] = []
+    for given, out, who in zip(lines, decoded, owner, strict=True):
+        if who is None:
+            continue
+        match = frame_id.match(given)
+        assert match is not None, given
+        name = names.get(int(match.group(1), 16))
+        if name is None:
+            continue
+        if not out.startswith(f"{given} :: {name}("):
+            problems.append(f"{who[0]}: {out}")
+            continue
+        if name == "ETC_Status":
+            angle = re.search(r"ThrottleAngle: (\S+) rad", out)
+            assert angle is not None, out
+            per_source[who[0]].append(float(angle.group(1)))
+    assert problems[:5] == [], f"{len(problems)} frames not decoded"
+    for label, path, run in sources:
+        ours = trace_from_log(path, contract).trace["theta"]
+        assert len(per_source[label]) == run.scenario.ticks, label
+        assert list(ours) == pytest.approx(per_source[label], abs=1e-12), label
+
+
+@pytest.mark.parametrize("key", KEYS)
+def test_a_controller_started_first_answers_every_status_then_leaves_on_its_own(loop_runs: LoopRuns, key: str) -> None:
+    """The usual order (controller up before the emulator) works, and the controller's idle timeout:
+
+    in case1-lockstep it idled longer than its idle timeout before the first frame and
+    must still have been there; in every run it answered each status and, once the
+    emulator was gone, left by itself with exit code 0 (not killed).
+    """
+    run = loop_runs.get(key)
+    assert run.controller_alive_at_emulator_start
+    assert run.emulator_started_at - run.controller_ready_at >= run.spec.controller_head_start_s
+    if key == "case1-lockstep":
+        assert run.spec.controller_head_start_s > CONTROLLER_IDLE_TIMEOUT_S
+    ticks = run.scenario.ticks
+    assert run.controller_report["statuses"] == ticks, run.controller_report
+    assert run.controller_report["commands"] == ticks, run.controller_report
+    assert run.controller_report["safe_commands"] == {}, run.controller_report
+    assert run.controller_report["receive"]["rejected"] == {}, run.controller_report
+    assert run.controller_rc == 0, run.logs

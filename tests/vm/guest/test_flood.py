@@ -1,0 +1,172 @@
+"""``cangen -g 0`` floods vcan0 while the real-time loop runs: the loop holds, no bad command acts.
+
+Why: a bench shares its bus with whatever else is on it, and a misbehaving node can
+flood it. Once the loop runs (three statuses seen), for about a second spanning the
+step, two kinds of traffic go out:
+
+* a live ``cangen -g 0 -e`` flood of random extended frames (random IDs, lengths and
+  data): pure load, which every node has to read and throw away; it overflows the
+  Python nodes' socket buffers (they drop, the kernel counts);
+* random standard frames made by ``cangen`` (its ``-x`` mode sends them nowhere; ``-v``
+  prints them), half on the command ID 0F0 with its length, half on random IDs, played
+  by ``canplayer`` one per millisecond (slower than a node can read, so they do reach
+  the emulator). A random payload carries a valid CRC-8 once in 256 frames, and such
+  a frame *would* be applied (the residual error rate of an 8-bit CRC, not a bug), so
+  those few are screened out beforehand and counted: every injected frame the emulator
+  reads must be rejected.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import random
+import re
+from collections import Counter
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import pytest
+from canproc import CHANNEL, IN_VM_ONLY, ExecProc, Proc, run_tool
+from loops import SPECS, LoopRuns, contract_ids, frame_multiset, read_frames, run_loop
+from rig import StatusWatcher
+
+from dbc.contract import COMMAND, Contract, frame_crc
+from emulator.trace import Trace
+
+pytestmark = IN_VM_ONLY
+
+#: Live flood: cangen's full speed in the VM is ~30 k frames/s.
+EXTENDED_FRAMES = 20000
+#: Random standard frames, made by cangen beforehand, screened, played 1 ms apart.
+COMMAND_FRAMES = 600
+RANDOM_ID_FRAMES = 600
+GAP_S = 0.001
+
+_VERBOSE_FRAME = re.compile(r"^\s*\S+\s+([0-9A-F]{3}|[0-9A-F]{8})#([0-9A-F.]*)\s*$")
+
+
+def cangen_frames(argv: list[str]) -> list[tuple[int, bytes]]:
+    """Frames ``cangen -x -v`` generates (with local loopback off they reach no socket)."""
+    output = run_tool(["cangen", CHANNEL, "-x", "-v", "-g", "0", *argv], timeout_s=120.0)
+    frames = []
+    for line in output.splitlines():
+        match = _VERBOSE_FRAME.match(line)
+        assert match is not None, f"expected cangen -v frame lines, but got {line!r}"
+        frames.append((int(match.group(1), 16), bytes.fromhex(match.group(2).replace(".", ""))))
+    return frames
+
+
+def screen(frames: list[tuple[int, bytes]], contract: Contract) -> tuple[list[tuple[int, bytes]], int]:
+    """Drop the frames our contract would accept by chance (right length, valid CRC)."""
+    lengths = {m.frame_id: m.length for m in contract.database.messages}
+    kept = [
+        (can_id, data)
+        for can_id, data in frames
+        if not (lengths.get(can_id) == len(data) and data[0] == frame_crc(can_id, data))
+    ]
+    return kept, len(frames) - len(kept)
+
+
+def _volts(contract: Contract, data: bytes) -> float:
+    decoded = contract.message(COMMAND).decode(data, decode_choices=False)
+    assert isinstance(decoded, dict)
+    volts = decoded["VoltageRequest"]
+    assert isinstance(volts, float | int)
+    return float(volts)
+
+
+def test_the_loop_holds_under_a_cangen_flood_and_no_bad_command_is_applied(
+    loop_runs: LoopRuns, work: Path, contract: Contract, figures: dict[str, Any]
+) -> None:
+    baseline = loop_runs.get("case1-realtime")
+    command_id = contract.message(COMMAND).frame_id
+    out = work / "flood"
+    out.mkdir()
+
+    made = cangen_frames(["-n", str(COMMAND_FRAMES), "-I", f"{command_id:03X}", "-L", "4", "-D", "r"])
+    made += cangen_frames(["-n", str(RANDOM_ID_FRAMES), "-I", "r", "-L", "r", "-D", "r"])
+    assert len(made) == COMMAND_FRAMES + RANDOM_ID_FRAMES
+    random.Random(3).shuffle(made)  # commands and random IDs interleaved
+    injected, lucky = screen(made, contract)
+    play = out / "standard-frames.log"
+    play.write_text(
+        "".join(f"({k * GAP_S:.6f}) {CHANNEL} {i:03X}#{d.hex().upper()}\n" for k, (i, d) in enumerate(injected))
+    )
+
+    flooders: list[Proc] = []
+
+    def flood(_emulator: Proc, _controller: Proc) -> None:
+        with StatusWatcher(contract) as watcher:
+            for _ in range(3):
+                watcher.next(timeout_s=60.0)
+        flooders.append(
+            ExecProc(
+                "cangen", ["cangen", CHANNEL, "-g", "0", "-e", "-L", "r", "-D", "r", "-n", str(EXTENDED_FRAMES),
+                           "-p", "100"],
+                out / "cangen.out",
+            )
+        )  # fmt: skip
+        flooders.append(ExecProc("canplayer", ["canplayer", "-I", str(play)], out / "canplayer.out"))
+        for proc in flooders:
+            assert proc.wait(timeout_s=60.0) == 0, proc.details()
+
+    spec = dataclasses.replace(SPECS["case1-realtime"], key="case1-realtime-flood")
+    run = run_loop(spec, out / "loop", during=flood)
+    handled_all = read_frames(run.bus_log)
+    # What the flood cost, recorded before any check can stop the test.
+    names = contract_ids(contract)
+    dumped = read_frames(run.candump_log)
+    on_bus = Counter(names.get(f.arbitration_id, "other") for f in dumped if not f.extended)
+    injected_keys = {(i, False, d) for i, d in injected}
+    figures["flood"] = {
+        "extended_frames": EXTENDED_FRAMES,
+        "standard_frames_injected": len(injected),
+        "screened_out_valid_crc": lucky,
+        "emulator_rejected": run.report["bus"]["emulator_receive"]["rejected"],
+        "emulator_unknown_id": run.report["bus"]["emulator_receive"]["unknown_id"],
+        "emulator_lost_frames": run.report["bus"]["emulator_receive"]["lost_frames"],
+        "emulator_handled_frames": len(handled_all),
+        "injected_frames_the_emulator_read": sum(f.key in injected_keys for f in handled_all),
+        "candump_frames": len(dumped),
+        "standard_frames_on_bus": dict(on_bus),
+        "clock": run.report["clock"],
+        "command_timeout_time_s": run.report["metrics"]["command_timeout_time_s"],
+        "controller_receive": run.controller_report["receive"],
+        "controller_statuses": run.controller_report["statuses"],
+    }
+
+    # The flood was on the bus: candump saw all of it.
+    assert sum(f.extended for f in dumped) == EXTENDED_FRAMES
+    assert Counter((i, False, d) for i, d in injected) <= frame_multiset(dumped)
+
+    # Every injected command frame the emulator read was rejected, and none applied.
+    handled = [f for f in handled_all if f.arbitration_id == command_id and not f.extended]
+    bad_crc = sum(len(f.data) == 4 and f.data[0] != frame_crc(command_id, f.data) for f in handled)
+    received = run.report["bus"]["emulator_receive"]
+    assert bad_crc > 0
+    assert received["rejected"].get("ETC_Command:crc") == bad_crc, received
+    asked = {
+        _volts(contract, f.data)
+        for f in dumped
+        if f.arbitration_id == command_id and not f.extended and len(f.data) == 4
+        and f.data[0] == frame_crc(command_id, f.data)
+    }  # fmt: skip
+    assert len(asked) > 1
+    trace: Trace = run.trace
+    applied = set(np.unique(np.concatenate([trace["u_request"], trace["u_applied"]])))
+    strangers = sorted(applied - asked - {0.0})  # 0 V: before the first command, and on a timeout
+    assert strangers == [], f"voltages the controller never asked for were applied: {strangers[:10]}"
+
+    # The loop held: within its bounds, and close to the same run without the flood.
+    # (Its clock may fall behind and re-base meanwhile: see the figures.)
+    flooded, calm = run.report["metrics"], baseline.report["metrics"]
+    assert flooded["angle_bound_violations"]["samples"] == 0, flooded
+    assert flooded["error_bound_violations"]["samples"] == 0, flooded
+    # (The step's size depends on how far the plate sagged in the opening hold, which
+    # the flood disturbs, so the step is compared by its outcome, not its start.)
+    step, calm_step = flooded["windows"][-1], calm["windows"][-1]
+    assert flooded["final_abs_error_rad"] < step["settling_band_rad"], flooded
+    assert step["settling_time_s"] is not None, step
+    assert step["settling_time_s"] == pytest.approx(calm_step["settling_time_s"], abs=0.2)
+    assert step["overshoot_pct"] <= calm_step["overshoot_pct"] + 5.0, (step, calm_step)

@@ -1,0 +1,79 @@
+"""``cansend`` injects a bad-CRC and a stale-counter command into a running real-time emulator.
+
+Why: an ETB must not act on a corrupted or repeated command, must say so, and must not
+let the intruder disturb its timing. Each frame goes in only after the previous one's
+effect showed in an ETC_Status (a handshake on the bus, not a sleep): a good command
+first (so the stale one has a counter to repeat), then the same counter again with
+another voltage and a good CRC (stale), then a fresh counter with a broken CRC.
+"""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import pytest
+from canproc import BUS_ARGS, IN_VM_ONLY, cansend, start_node
+from loops import VM_SCENARIOS, assert_period_kept
+from rig import StatusWatcher, command_frame
+
+from dbc.contract import Contract
+from emulator.trace import Trace
+
+pytestmark = IN_VM_ONLY
+
+SCENARIO = VM_SCENARIOS / "case1_rt25.yaml"
+PERIOD_S = 0.04
+GOOD_V, STALE_V, BAD_CRC_V = 0.5, -1.234, 2.345
+
+
+def test_bad_crc_and_stale_counter_are_rejected_counted_and_the_period_kept(
+    work: Path, contract: Contract, figures: dict[str, Any]
+) -> None:
+    out = work / "inject"
+    out.mkdir()
+    with StatusWatcher(contract) as watcher:
+        # No controller: only our frames reach the emulator. Stopped by SIGTERM below.
+        emulator = start_node(
+            "emulator",
+            [str(SCENARIO), *BUS_ARGS, "--clock", "realtime", "--duration", "120", "--out", str(out / "emulator"),
+             "--quiet"],
+            out / "emulator.out",
+        )  # fmt: skip
+        try:
+            watcher.wait_for(lambda s: True, within=100, what="a first ETC_Status")
+            watcher.drain()
+            cansend(command_frame(contract, 5, GOOD_V))
+            watcher.wait_for(lambda s: s["AppliedVoltage"] == GOOD_V, within=10, what="the good command applied")
+            watcher.drain()
+            cansend(command_frame(contract, 5, STALE_V))
+            stale_seen = watcher.wait_for(lambda s: s["CommandRejected"] == 1, within=10, what="the stale one flagged")
+            watcher.drain()
+            cansend(command_frame(contract, 6, BAD_CRC_V, crc_ok=False))
+            crc_seen = watcher.wait_for(lambda s: s["CommandRejected"] == 1, within=10, what="the bad CRC flagged")
+            for _ in range(25):  # the period after the intrusions
+                watcher.next()
+            assert emulator.stop() == 0, emulator.details()
+        finally:
+            emulator.kill()
+
+    report = json.loads((out / "emulator" / "report.json").read_text())
+    received = report["bus"]["emulator_receive"]
+    assert received["rejected"] == {"ETC_Command:crc": 1, "ETC_Command:stale_counter": 1}, received
+    assert received["accepted"] == {"ETC_Command": 1}, received
+    assert stale_seen["AppliedVoltage"] != STALE_V and crc_seen["AppliedVoltage"] != BAD_CRC_V
+    applied = {s["AppliedVoltage"] for s in watcher.seen}
+    assert applied <= {0.0, GOOD_V}, f"a rejected command was applied: {applied}"
+    trace = Trace.read_csv(out / "emulator" / "trace.csv")
+    assert set(np.unique(trace["u_request"])) <= {0.0, GOOD_V}
+
+    assert_period_kept(report["clock"])
+    # The same, seen from outside: statuses keep coming once per period.
+    gaps = np.diff([s.timestamp for s in watcher.seen])
+    assert np.median(gaps) == pytest.approx(PERIOD_S, abs=0.001), gaps
+    figures["inject"] = {
+        "clock": report["clock"],
+        "status_gap_ms": {"p50": float(np.median(gaps) * 1e3), "max": float(gaps.max() * 1e3)},
+    }

@@ -1,0 +1,112 @@
+"""A controller killed mid-run: the command timeout takes the throttle to limp-home; a new one recovers it.
+
+Why: the first fault a real ECU shows on a bench is dying (a crash, a reflash, a cable).
+The ETB must then stop driving the motor within its command timeout (three periods
+here: see ``tests/vm/scenarios/case1_rt25.yaml``), let the return spring take the plate to the limp-home angle,
+flag CommandTimeout, and track again as soon as a controller speaks again, without a
+restart. Every step is awaited on the bus (the watcher's statuses), never slept for.
+"""
+
+from __future__ import annotations
+
+import json
+import signal
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+from canproc import BUS_ARGS, IN_VM_ONLY, Proc, start_node
+from loops import VM_SCENARIOS
+from rig import StatusWatcher
+
+from dbc.contract import Contract
+from emulator.scenario import load_scenario
+from emulator.trace import Trace
+
+pytestmark = IN_VM_ONLY
+
+SCENARIO = VM_SCENARIOS / "case1_rt25.yaml"
+#: "At limp-home": within this of the spring's rest angle, and nearly still (the
+#: preload's sign term keeps the plate chattering by about a milliradian there).
+LIMP_HOME_TOLERANCE_RAD = 0.002
+STILL_RAD_S = 0.5
+
+
+def test_killed_controller_gives_limp_home_and_a_new_one_recovers(
+    work: Path, contract: Contract, figures: dict[str, Any]
+) -> None:
+    scenario = load_scenario(SCENARIO)
+    target = scenario.phases[-1].target_rad  # after the scenario's opening hold
+    band = scenario.metrics.settling_band_fraction * target
+    limp_home = scenario.plant.params.limp_home_angle_rad
+    out = work / "timeout"
+    out.mkdir()
+
+    def controller(name: str) -> Proc:
+        return start_node(
+            "controller", [str(SCENARIO), *BUS_ARGS, "--report", str(out / f"{name}.json")], out / f"{name}.out",
+            name=name,
+        )  # fmt: skip
+
+    def tracking(s: Any) -> bool:
+        return abs(s["ThrottleAngle"] - target) < band and s["CommandTimeout"] == 0
+
+    def at_limp_home(s: Any) -> bool:
+        return abs(s["ThrottleAngle"] - limp_home) < LIMP_HOME_TOLERANCE_RAD and abs(s["AngularRate"]) < STILL_RAD_S
+
+    with StatusWatcher(contract) as watcher:
+        first = controller("controller-a")
+        emulator = start_node(
+            "emulator",
+            [str(SCENARIO), *BUS_ARGS, "--clock", "realtime", "--duration", "120", "--out", str(out / "emulator"),
+             "--quiet"],
+            out / "emulator.out",
+        )  # fmt: skip
+        second: Proc | None = None
+        try:
+            watcher.wait_for_run(tracking, count=10, within=250, what="tracking with the first controller")
+            first.signal(signal.SIGKILL)
+            killed_rc = first.wait()
+            killed_at = len(watcher.seen)
+            watcher.wait_for(lambda s: s["CommandTimeout"] == 1, within=10, what="CommandTimeout after the kill")
+            timeout_after = len(watcher.seen) - killed_at
+            watcher.wait_for_run(at_limp_home, count=5, within=250, what="the plate at limp-home")
+            second = controller("controller-b")
+            restarted_at = len(watcher.seen)
+            watcher.wait_for(lambda s: s["CommandTimeout"] == 0, within=500, what="commands again")
+            watcher.wait_for_run(tracking, count=10, within=250, what="tracking with the second controller")
+            recovered_after = len(watcher.seen) - restarted_at
+            assert emulator.stop() == 0, emulator.details()
+            assert second.stop() == 0, second.details()
+        finally:
+            for proc in (first, second, emulator):
+                if proc is not None:
+                    proc.kill()
+
+    assert killed_rc == -signal.SIGKILL
+    trace = Trace.read_csv(out / "emulator" / "trace.csv")
+    timeout = trace["command_timeout"] > 0
+    edges = np.flatnonzero(np.diff(timeout.astype(int)))
+    assert not timeout[0] and len(edges) == 2, f"expected one stretch of CommandTimeout, but it changes at rows {edges}"
+    start, end = edges[0] + 1, edges[1]
+    # A row's flag is its last sub-step's; its u_applied is its first one's, so the
+    # first row of the stretch may still show the last command: 0 V from the next on.
+    outage = slice(start + 1, end + 1)
+    assert np.all(trace["u_applied"][outage] == 0.0), "a voltage was applied during the timeout"
+    settled = trace["theta"][end - 4 : end + 1]
+    assert np.all(np.abs(settled - limp_home) < LIMP_HOME_TOLERANCE_RAD), settled
+    assert np.all(np.abs(trace["theta"][-10:] - target) < band), trace["theta"][-10:]
+
+    report = json.loads((out / "emulator" / "report.json").read_text())
+    received = report["bus"]["emulator_receive"]
+    # The new controller's counters start again at 0: if that equals the dead one's
+    # last counter, its first frame of each message is (rightly) stale.
+    for reason, count in received["rejected"].items():
+        assert reason.endswith(":stale_counter") and count == 1, received
+    figures["timeout_recovery"] = {
+        "statuses_from_kill_to_timeout_flag": timeout_after,
+        "statuses_from_restart_to_tracking": recovered_after,
+        "timeout_rows": int(timeout.sum()),
+        "rejected": received["rejected"],
+        "lost_frames": received["lost_frames"],
+    }
