@@ -191,10 +191,7 @@ class RealTimeClock:
                 os.sched_yield()
             woke = now_ns()
             stats.lateness_ns.append(woke - deadline)
-            # Take what came in during the spin, but a flood must not stretch the period:
-            # what is still queued after one spin's length waits for the next period.
-            drain_until = woke + self.spin_ns
-            while now_ns() < drain_until and (msg := receive(0.0)) is not None:
+            while (msg := receive(0.0)) is not None:  # drains what came in during the spin
                 node.handle(msg, (woke - period_start) / 1e9)
             node.advance()
             stats.periods += 1
