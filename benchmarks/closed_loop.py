@@ -8,10 +8,11 @@ one run. Prints one JSON object per line:
   {"name": "lockstep_speed", "case": "case1", "realtime_factor": ...}
   {"name": "simulate_speed", "case": "case1", "realtime_factor": ...}
 
-Period error = |interval between consecutive frames - 1 ms|, from the timestamps python-can's
-virtual bus stamps on each frame as it is sent, for both contenders. The real-time figure
-is the emulator node's ETC_Status stream while the ECU answers in the same process
-(``etcs-hil run --clock realtime``); the clock's own wake-up lateness is reported beside it.
+Period error: for our clock, how late each wake-up came after its absolute deadline (what
+the clock itself reports); for send_periodic, which sends the moment it wakes, |interval
+between consecutive frames - 1 ms| from the timestamps python-can's virtual bus stamps on
+each frame. Our ETC_Status frame intervals are reported beside (they add the period's work).
+The real-time run is ``etcs-hil run --clock realtime`` (emulator and ECU in this process).
 
     python benchmarks/closed_loop.py --seconds 10
 """
@@ -86,12 +87,24 @@ def bench_realtime(seconds: float, options: RealTimeOptions) -> dict[str, object
     finally:
         tap.shutdown()
     clock = run.emulator.clock.summary()
-    return summary(
-        "realtime_1khz", interval_errors_us(stamps), clock["overruns"],
-        wake_lateness_p50_us=clock["period_error_p50_us"], wake_lateness_p99_us=clock["period_error_p99_us"],
-        wake_lateness_max_us=clock["period_error_max_us"], commands=run.controller["commands"],
-        rt_priority=clock["rt_priority"], busy_wait=clock["busy_wait"],
-    )  # fmt: skip
+    intervals = interval_errors_us(stamps)
+    return {
+        "name": "realtime_1khz",
+        # The clock's own period error: how late each wake-up came after its deadline.
+        "p50_us": clock["period_error_p50_us"],
+        "p99_us": clock["period_error_p99_us"],
+        "max_us": clock["period_error_max_us"],
+        "overruns": clock["overruns"],
+        # What a bus observer sees: ETC_Status intervals, which add the period's work
+        # (integration, encoding the frames sent before the status) to the clock's error.
+        "frame_interval_error_p50_us": round(float(np.percentile(intervals, 50)), 1),
+        "frame_interval_error_p99_us": round(float(np.percentile(intervals, 99)), 1),
+        "frame_interval_error_max_us": round(float(intervals.max()), 1),
+        "frames": len(stamps),
+        "commands": run.controller["commands"],
+        "rt_priority": clock["rt_priority"],
+        "busy_wait": clock["busy_wait"],
+    }
 
 
 def bench_send_periodic(seconds: float, rt_priority: int) -> dict[str, object]:
