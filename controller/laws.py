@@ -77,10 +77,7 @@ def _sign(value: float, smoothing: float) -> float:
 
 def error_limits(reference: Reference) -> tuple[float, float]:
     """(k_a1, k_b1) of eq. (7): how far below and above theta* the angle may go."""
-    return (
-        reference.envelope_low_rad - reference.bound_low_rad,
-        reference.bound_high_rad - reference.envelope_high_rad,
-    )
+    return reference.error_limits()
 
 
 def virtual_control(

@@ -11,6 +11,7 @@ from __future__ import annotations
 
 import math
 import threading
+import time
 from collections.abc import Callable
 from dataclasses import dataclass, field
 from typing import Any
@@ -164,8 +165,6 @@ def serve(
 ) -> None:
     """Answer frames on ``bus`` until ``stop`` is set (or ``idle_timeout_s`` of silence once started)."""
     last_status_seen: float | None = None
-    import time
-
     while not stop.is_set():
         msg = bus.recv(timeout=0.05)
         now = time.monotonic()

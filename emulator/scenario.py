@@ -222,8 +222,7 @@ class Scenario:
             f"expected inside the bounds ({ref.bound_low_rad:g}, {ref.bound_high_rad:g}) at t = 0, but got {theta0:g}",
         )
         z1 = theta0 - ref.angle_rad
-        k_a1 = ref.envelope_low_rad - ref.bound_low_rad
-        k_b1 = ref.bound_high_rad - ref.envelope_high_rad
+        k_a1, k_b1 = ref.error_limits()
         check(
             problems,
             -k_a1 < z1 < k_b1,
@@ -231,9 +230,6 @@ class Scenario:
             "initial_state.theta_rad",
             f"expected a tracking error z1(0) inside (-k_a1, k_b1) = ({-k_a1:g}, {k_b1:g}), but got {z1:g}",
         )
-
-    def with_overrides(self, **changes: Any) -> Scenario:
-        return replace(self, **changes)
 
 
 CONTROLLER_SECTION = "controller"

@@ -20,6 +20,10 @@ class Reference(NamedTuple):
     bound_low_rad: float
     bound_high_rad: float
 
+    def error_limits(self) -> tuple[float, float]:
+        """(k_a1, k_b1) of eq. (7): how far below and above theta* the angle may go."""
+        return self.envelope_low_rad - self.bound_low_rad, self.bound_high_rad - self.envelope_high_rad
+
 
 class Measurement(NamedTuple):
     """What the ECU knows of the throttle at one instant (ETC_Status)."""
