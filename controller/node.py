@@ -12,7 +12,6 @@ from __future__ import annotations
 import math
 import threading
 import time
-from collections.abc import Callable
 from dataclasses import dataclass, field
 from typing import Any
 
@@ -161,7 +160,6 @@ def serve(
     stop: threading.Event,
     *,
     idle_timeout_s: float | None = None,
-    on_first_frame: Callable[[], None] | None = None,
 ) -> None:
     """Answer frames on ``bus`` until ``stop`` is set (or ``idle_timeout_s`` of silence once started)."""
     last_status_seen: float | None = None
@@ -172,8 +170,6 @@ def serve(
             if idle_timeout_s is not None and last_status_seen is not None and now - last_status_seen > idle_timeout_s:
                 return
             continue
-        if last_status_seen is None and on_first_frame is not None:
-            on_first_frame()
         last_status_seen = now
         batch = [msg]
         while len(batch) < 64 and (more := bus.recv(timeout=0.0)) is not None:  # what else is already queued

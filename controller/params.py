@@ -62,7 +62,12 @@ def controller_params_from_mapping(data: Any, *, source: str, key: str = "contro
 
 
 def load_controller_params(path: str | Path) -> ControllerParams:
-    """The ``controller`` section of a scenario file (or a file holding only that section)."""
+    """The ``controller`` section of a scenario file, or a file holding only that section.
+
+    A scenario (it has ``phases``) without the section gets the defaults; any other file
+    is the section itself, so a mistyped key in it is reported, not ignored.
+    """
     data = read_yaml(path)
-    section = data.get("controller", data if "controller" not in data and "k1" in data else {})
-    return controller_params_from_mapping(section, source=str(path))
+    if "controller" in data:
+        return controller_params_from_mapping(data["controller"], source=str(path))
+    return controller_params_from_mapping({} if "phases" in data else data, source=str(path), key="")

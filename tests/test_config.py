@@ -124,3 +124,11 @@ def test_yaml_is_loaded_safely(tmp_path: Path) -> None:
     path = write(tmp_path, "name: !!python/object/apply:os.system ['true']\n")
     (problem,) = problems_of(path)
     assert "invalid YAML" in problem
+
+
+def test_a_controller_only_file_is_checked_as_the_controller_section(tmp_path: Path) -> None:
+    path = write(tmp_path, "law: qlf\nk1: 100\nkk2: 3\n")
+    (problem,) = problems_of(path, load_controller_params)
+    assert problem.startswith(f"{path}: key 'kk2': unknown key (allowed here: ")
+    good = write(tmp_path, "law: qlf\nk1: 100\n")
+    assert load_controller_params(good).k1 == 100.0
