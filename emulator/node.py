@@ -95,6 +95,7 @@ class EmulatorNode:
         self.diag_eta_hat = math.nan
         self.diag_z2 = math.nan
         self.commands_this_period = 0
+        self._published_tick = -1
         self.recorder = TraceRecorder()
         self._reference_tick = -1
         self._reference = scenario.reference(0.0)
@@ -165,6 +166,7 @@ class EmulatorNode:
         )
         self.command.rejected_since_status = False
         self.commands_this_period = 0
+        self._published_tick = self.tick
 
     def handle(self, msg: can.Message, offset_s: float = 0.0) -> bool:
         """Take one received frame; True if it was a valid command."""
@@ -238,7 +240,13 @@ class EmulatorNode:
         self.tick += 1
 
     def finish(self) -> None:
-        """Record the state at the end of the run (the trace's last row)."""
+        """Publish and record the state at the end of the run (the trace's last row).
+
+        The final state goes on the bus too, so a log of the run holds every row of the
+        trace; an answer to it is not waited for.
+        """
+        if self._published_tick != self.tick:
+            self.publish()
         ref = self.scenario.reference(self.t)
         self.recorder.record(
             t=self.t, theta=self.theta, omega=self.omega, theta_ref=ref.angle_rad, theta_ref_dot=ref.rate_rad_s,

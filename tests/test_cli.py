@@ -65,8 +65,8 @@ def test_run_over_the_virtual_bus_writes_all_four_files(law: str, tmp_path: Path
     assert report["controller_node"]["commands"] == 300
     log_lines = (tmp_path / "bus.log").read_text().splitlines()
     assert log_lines[0].startswith("(0.000000) etcs ")
-    assert sum(" 0F0#" in line for line in log_lines) == 300  # one command per status
-    assert sum(" 110#" in line for line in log_lines) == 300
+    assert sum(" 0F0#" in line for line in log_lines) == 300  # one command per period
+    assert sum(" 110#" in line for line in log_lines) == 301  # one status per period, and the final state
 
 
 def test_bad_scenario_is_one_line_and_exit_code_2(tmp_path: Path, capsys) -> None:
@@ -140,7 +140,8 @@ def test_two_processes_over_a_real_os_socket(tmp_path: Path) -> None:
     assert done.returncode == 0, done.stderr
     report = json.loads((tmp_path / "report.json").read_text())
     assert report["interface"] == "udp_multicast"
-    assert report["controller_node"]["commands"] == 300  # written by the child process on exit
+    # Written by the child on exit; it may also have answered the final state's status before it was stopped.
+    assert report["controller_node"]["commands"] in (300, 301)
     assert report["bus"]["emulator_receive"]["accepted"]["ETC_Command"] == 300
     assert report["metrics"]["angle_bound_violations"]["samples"] == 0
 

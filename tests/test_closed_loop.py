@@ -53,6 +53,7 @@ def test_lockstep_closes_the_loop_like_the_simulation(name: str, contract: Contr
     assert logged["settling_time_s"] == pytest.approx(ours["settling_time_s"], abs=2 * scenario.control_period_s)
     assert logged["max_abs_error_rad"] == pytest.approx(ours["max_abs_error_rad"], abs=1e-4)
     assert logged["angle_bound_violations"] == ours["angle_bound_violations"]
+    assert len(from_log.trace) == len(trace)  # the final state is on the bus too: every row is in the log
 
 
 @pytest.mark.parametrize("name", CASES)

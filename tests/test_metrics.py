@@ -107,4 +107,4 @@ def test_a_log_of_our_own_run_with_a_corrupted_line(contract, tmp_path: Path) ->
     log.write_text("\n".join(lines) + "\n")
     result = trace_from_log(log, contract)
     assert result.receive.rejected == {"ETC_Status:crc": 1}
-    assert len(result.trace) == scenario.ticks - 1
+    assert len(result.trace) == scenario.ticks  # ticks + 1 statuses (the final state too), one of them broken

@@ -421,3 +421,22 @@ def cantools_cli(argv: Sequence[str], log: Path, *, stdin: Path | None = None, t
 def cansend(frame: str) -> None:
     """``cansend vcan0 FRAME`` (e.g. ``0F0#A1050000``)."""
     run_tool(["cansend", CHANNEL, frame])
+
+
+def start_long_realtime_emulator(scenario: Path, out: Path) -> Proc:
+    """A real-time ``etcs-emulator`` that outlives its test (120 s); the test stops it with SIGTERM.
+
+    Its outputs go to ``out/emulator``, its console to ``out/emulator.out``.
+    """
+    argv = [
+        str(scenario),
+        *BUS_ARGS,
+        "--clock",
+        "realtime",
+        "--duration",
+        "120",
+        "--out",
+        str(out / "emulator"),
+        "--quiet",
+    ]
+    return start_node("emulator", argv, out / "emulator.out")

@@ -293,13 +293,12 @@ _EPS = 1e-9
 def compare_traces(emulator: Trace, from_log: Trace, res: Resolution) -> list[str]:
     """Row by row: the log's values are the emulator's rounded to the DBC's LSB.
 
-    The emulator's trace has one more row than there are ETC_Status frames: the state
-    after the last period, which no frame carries.
+    Every row of the emulator's trace is on the bus, the final state included.
     """
     problems = []
     rows = len(from_log)
-    if rows not in (len(emulator) - 1, len(emulator)):
-        return [f"expected {len(emulator) - 1} ETC_Status rows in the log, but got {rows}"]
+    if rows != len(emulator):
+        return [f"expected {len(emulator)} ETC_Status rows in the log, but got {rows}"]
     limits = {
         "theta": res.angle / 2,
         "omega": res.rate / 2,

@@ -80,7 +80,8 @@ def test_a_c_client_closes_the_loop_with_the_emulator(work: Path, figures: dict[
     stats = re.search(r"^etcs_ecu: (.*)$", ecu.output(), re.MULTILINE)
     assert stats is not None, ecu.details()
     counts = {k: float(v) for k, v in (item.split("=") for item in stats.group(1).split())}
-    assert counts["statuses"] == ticks and counts["commands"] == ticks, counts
+    # It answers the final state's status too (the emulator no longer waits for that one).
+    assert counts["statuses"] == ticks + 1 and counts["commands"] == ticks + 1, counts
     assert counts["crc_errors"] == counts["counter_errors"] == counts["length_errors"] == 0, counts
 
     trace = Trace.read_csv(out / "emulator" / "trace.csv")

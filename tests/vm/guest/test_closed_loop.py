@@ -86,7 +86,7 @@ def test_the_bus_record_gives_the_reports_metrics(
     assert decoded.unreadable is None, decoded.unreadable
     assert decoded.receive.rejected == {}, decoded.receive.as_dict()
     assert decoded.receive.lost_frames == 0, decoded.receive.as_dict()
-    assert len(decoded.trace) == run.scenario.ticks
+    assert len(decoded.trace) == run.scenario.ticks + 1  # one status per period, and the final state
     rebuilt = on_plant_time(decoded.trace, run.period_s)
     assert compare_traces(run.trace, rebuilt, resolution) == []
     metrics = compute_metrics(rebuilt, run.scenario)
@@ -159,7 +159,7 @@ def test_cantools_decodes_every_contract_frame(loop_runs: LoopRuns, contract: Co
     assert problems[:5] == [], f"{len(problems)} frames not decoded"
     for label, path, run in sources:
         ours = trace_from_log(path, contract).trace["theta"]
-        assert len(per_source[label]) == run.scenario.ticks, label
+        assert len(per_source[label]) == run.scenario.ticks + 1, label
         assert list(ours) == pytest.approx(per_source[label], abs=1e-12), label
 
 
@@ -176,9 +176,10 @@ def test_a_controller_started_first_answers_every_status_then_leaves_on_its_own(
     assert run.emulator_started_at - run.controller_ready_at >= run.spec.controller_head_start_s
     if key == "case1-lockstep":
         assert run.spec.controller_head_start_s > CONTROLLER_IDLE_TIMEOUT_S
+    # Every status, the final state's included (its answer is not waited for).
     ticks = run.scenario.ticks
-    assert run.controller_report["statuses"] == ticks, run.controller_report
-    assert run.controller_report["commands"] == ticks, run.controller_report
+    assert run.controller_report["statuses"] == ticks + 1, run.controller_report
+    assert run.controller_report["commands"] == ticks + 1, run.controller_report
     assert run.controller_report["safe_commands"] == {}, run.controller_report
     assert run.controller_report["receive"]["rejected"] == {}, run.controller_report
     assert run.controller_rc == 0, run.logs

@@ -15,7 +15,7 @@ from typing import Any
 
 import numpy as np
 import pytest
-from canproc import BUS_ARGS, IN_VM_ONLY, cansend, start_node
+from canproc import IN_VM_ONLY, cansend, start_long_realtime_emulator
 from loops import VM_SCENARIOS, assert_period_kept
 from rig import StatusWatcher, command_frame
 
@@ -36,12 +36,7 @@ def test_bad_crc_and_stale_counter_are_rejected_counted_and_the_period_kept(
     out.mkdir()
     with StatusWatcher(contract) as watcher:
         # No controller: only our frames reach the emulator. Stopped by SIGTERM below.
-        emulator = start_node(
-            "emulator",
-            [str(SCENARIO), *BUS_ARGS, "--clock", "realtime", "--duration", "120", "--out", str(out / "emulator"),
-             "--quiet"],
-            out / "emulator.out",
-        )  # fmt: skip
+        emulator = start_long_realtime_emulator(SCENARIO, out)
         try:
             watcher.wait_for(lambda s: True, within=100, what="a first ETC_Status")
             watcher.drain()

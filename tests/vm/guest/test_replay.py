@@ -38,7 +38,8 @@ def test_canplayer_replay_of_the_commands_reproduces_the_trajectory(
         if (m := FRAME_LINE.match(line)) is not None and int(m["id"], 16) == command_id
     ]
     ticks = original.scenario.ticks
-    assert len(recorded) == ticks, f"expected one recorded command per period ({ticks}), but got {len(recorded)}"
+    # One command per period, and the controller's answer to the final state's status.
+    assert len(recorded) == ticks + 1, f"expected {ticks + 1} recorded commands, but got {len(recorded)}"
     out = work / "replay"
     out.mkdir()
     commands = out / "commands.log"

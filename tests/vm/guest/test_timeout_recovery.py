@@ -15,7 +15,7 @@ from pathlib import Path
 from typing import Any
 
 import numpy as np
-from canproc import BUS_ARGS, IN_VM_ONLY, Proc, start_node
+from canproc import BUS_ARGS, IN_VM_ONLY, Proc, start_long_realtime_emulator, start_node
 from loops import VM_SCENARIOS
 from rig import StatusWatcher
 
@@ -56,12 +56,7 @@ def test_killed_controller_gives_limp_home_and_a_new_one_recovers(
 
     with StatusWatcher(contract) as watcher:
         first = controller("controller-a")
-        emulator = start_node(
-            "emulator",
-            [str(SCENARIO), *BUS_ARGS, "--clock", "realtime", "--duration", "120", "--out", str(out / "emulator"),
-             "--quiet"],
-            out / "emulator.out",
-        )  # fmt: skip
+        emulator = start_long_realtime_emulator(SCENARIO, out)
         second: Proc | None = None
         try:
             watcher.wait_for_run(tracking, count=10, within=250, what="tracking with the first controller")
