@@ -20,10 +20,13 @@ import can
 from controller import laws
 from controller.params import LAWS, ControllerParams
 from dbc.contract import COMMAND, CONTROLLER_DIAG, LIMITS, STATUS, TARGET, Contract
-from etcs_common.errors import FrameError
+from etcs_common.errors import BusConflictError, FrameError
 from etcs_common.signals import Measurement, Reference
 
 LAW_CODES = {name: i + 1 for i, name in enumerate(LAWS)}
+#: Valid frames of this node's own messages sent by someone else before it stops: a second
+#: ECU sends a thousand a second; a random frame passes the CRC once in 256.
+FOREIGN_FRAMES_TO_ABORT = 3
 
 
 @dataclass
@@ -44,7 +47,7 @@ class ControllerNode:
         self.params = params
         # The reference ECU measures from ETC_Status; ETC_Sensors (raw TPS) is for firmware
         # that reads the position sensors itself, and is left undecoded here.
-        self.receiver = contract.receiver((STATUS, TARGET, LIMITS))
+        self.receiver = contract.receiver((STATUS, TARGET, LIMITS), own=(COMMAND, CONTROLLER_DIAG))
         self._command = contract.encoder(COMMAND)
         self._diag = contract.encoder(CONTROLLER_DIAG)
         self._limits_stale_after = max(stale_after_periods, 10 * round(contract.cycle_time_s(LIMITS) / params.period_s))
@@ -87,9 +90,19 @@ class ControllerNode:
                 newest_status = (
                     Measurement(v["ThrottleAngle"], v["AngularRate"]), self._fresh_target(), self._fresh_limits()
                 )  # fmt: skip
+        foreign = self.receiver.stats.foreign_own_frames
+        if foreign and sum(foreign.values()) >= FOREIGN_FRAMES_TO_ABORT:
+            counts = ", ".join(f"{n} {name}" for name, n in sorted(foreign.items()))
+            raise BusConflictError(
+                f"another ECU sends this controller's frames on the bus ({counts} valid frames it did not send): "
+                "two rigs on one channel? Give each its own channel"
+            )
         if newest_status is None:
             return []
-        return self._control(*newest_status)
+        replies = self._control(*newest_status)
+        for reply in replies:
+            self.receiver.note_sent(reply)
+        return replies
 
     def _fresh_target(self) -> tuple[float, float, float] | None:
         return self._target if self._target_age <= self._target_stale_after + 1 else None

@@ -8,6 +8,7 @@ receiver-side bookkeeping (what was rejected, and why).
 from __future__ import annotations
 
 import math
+from collections import deque
 from collections.abc import Iterable, Mapping
 from dataclasses import dataclass, field
 from functools import cache
@@ -44,6 +45,8 @@ REQUIRED_SIGNALS: dict[str, tuple[str, ...]] = {
 CRC_SIGNAL = "CRC"
 COUNTER_SIGNAL = "Counter"
 COUNTER_MODULO = 16
+#: Frames per own ID remembered to recognise their echo (more than a period's worth).
+_ECHO_WINDOW = 8
 
 
 def _crc_table() -> tuple[int, ...]:
@@ -148,6 +151,9 @@ class ReceiveStats:
     rejected: dict[str, int] = field(default_factory=dict)
     unknown_id: int = 0
     lost_frames: int = 0  # counter jumps > 1: frames the receiver never saw
+    #: Valid frames (right length, right CRC) of messages this node sends itself: another
+    #: node with the same role is on the bus (two rigs, or two ECUs, on one channel).
+    foreign_own_frames: dict[str, int] = field(default_factory=dict)
 
     def reject(self, reason: str) -> None:
         self.rejected[reason] = self.rejected.get(reason, 0) + 1
@@ -162,7 +168,12 @@ class ReceiveStats:
             "rejected": dict(sorted(self.rejected.items())),
             "unknown_id": self.unknown_id,
             "lost_frames": self.lost_frames,
+            "foreign_own_frames": dict(sorted(self.foreign_own_frames.items())),
         }
+
+    @property
+    def foreign_own_total(self) -> int:
+        return sum(self.foreign_own_frames.values())
 
 
 class FrameReceiver:
@@ -170,20 +181,33 @@ class FrameReceiver:
 
     ``accept`` names the messages this node consumes; other known frames are ignored
     silently (they are someone else's), frames with IDs outside the contract are counted
-    as ``unknown_id``. A rejected frame never reaches the node's logic.
+    as ``unknown_id``. A rejected frame never reaches the node's logic. ``own`` names the
+    messages this node sends: a valid frame of those (right length and CRC) that is not the
+    echo of one this node sent (:meth:`note_sent`; ``udp_multicast`` loops a node's frames
+    back to it) comes from a second node in the same role, and is counted in
+    ``foreign_own_frames``.
     """
 
-    def __init__(self, contract: Contract, accept: Iterable[str]) -> None:
+    def __init__(self, contract: Contract, accept: Iterable[str], own: Iterable[str] = ()) -> None:
         self._by_id: dict[int, Message] = {}
         self._known_ids = {m.frame_id for m in contract.database.messages}
         for name in accept:
             message = contract.message(name)
             self._by_id[message.frame_id] = message
+        self._own = {m.frame_id: m for m in map(contract.message, own)}
+        # The last frames sent per own ID (counter and CRC make each payload distinct for 16 frames).
+        self._sent: dict[int, deque[bytes]] = {frame_id: deque(maxlen=_ECHO_WINDOW) for frame_id in self._own}
         self._last_counter: dict[int, int] = {}
         # Only signals whose DBC range is narrower than what their bits can carry need a
         # range check; for the others every decodable value is in range.
         self._ranges = {m.frame_id: _narrow_ranges(m) for m in self._by_id.values()}
         self.stats = ReceiveStats()
+
+    def note_sent(self, msg: can.Message) -> None:
+        """Remember a frame this node sent, so its echo is not taken for a second sender's."""
+        sent = self._sent.get(msg.arbitration_id)
+        if sent is not None:
+            sent.append(bytes(msg.data))
 
     def check(self, msg: can.Message) -> tuple[str, dict[str, float]] | None:
         """(message name, decoded signals) for a good frame of interest, else None."""
@@ -195,6 +219,13 @@ class FrameReceiver:
         if message is None:
             if msg.arbitration_id not in self._known_ids:
                 self.stats.unknown_id += 1
+            elif (mine := self._own.get(msg.arbitration_id)) is not None and _intact(msg, mine):
+                sent = self._sent[msg.arbitration_id]
+                data = bytes(msg.data)
+                if data in sent:
+                    sent.remove(data)  # our own frame, looped back by the bus
+                else:
+                    self.stats.foreign_own_frames[mine.name] = self.stats.foreign_own_frames.get(mine.name, 0) + 1
             return None
         name = message.name
         data = msg.data
@@ -225,6 +256,12 @@ class FrameReceiver:
         self._last_counter[msg.arbitration_id] = counter
         self.stats.accepted[name] = self.stats.accepted.get(name, 0) + 1
         return name, values
+
+
+def _intact(msg: can.Message, message: Message) -> bool:
+    """Right length and CRC: a frame of ``message`` that some node really sent."""
+    data = msg.data
+    return len(data) == message.length and not msg.is_fd and data[0] == frame_crc(msg.arbitration_id, data)
 
 
 def _narrow_ranges(message: Message) -> list[tuple[str, float, float]]:
@@ -279,8 +316,8 @@ class Contract:
     def encoder(self, name: str) -> FrameEncoder:
         return FrameEncoder(self.message(name))
 
-    def receiver(self, accept: Iterable[str]) -> FrameReceiver:
-        return FrameReceiver(self, accept)
+    def receiver(self, accept: Iterable[str], own: Iterable[str] = ()) -> FrameReceiver:
+        return FrameReceiver(self, accept, own)
 
     def cycle_time_s(self, name: str) -> float:
         cycle = self.message(name).cycle_time

@@ -8,7 +8,7 @@ from collections.abc import Sequence
 from pathlib import Path
 
 from dbc.contract import load_contract
-from emulator.clocks import RealTimeOptions
+from emulator.clocks import LOCKSTEP_COMMANDS, RealTimeOptions
 from emulator.runner import CLOCKS, run_emulator
 from emulator.scenario import load_scenario
 from etcs_common.cli import add_bus_arguments, add_realtime_arguments, channel_of, open_bus, run_cli, stop_on_signals
@@ -27,6 +27,12 @@ def _parser() -> argparse.ArgumentParser:
     parser.add_argument(
         "--lockstep-timeout", type=float, default=1.0,
         help="lock-step: wall seconds to wait for a command before advancing without one (default 1)",
+    )  # fmt: skip
+    parser.add_argument(
+        "--lockstep-commands", choices=LOCKSTEP_COMMANDS, default="answers",
+        help="lock-step: 'answers' (default) advances on a command sent after the period's status and drops "
+        "older ones as stale; 'stream' advances once per command in arrival order (a recorded command "
+        "stream, e.g. played by canplayer)",
     )  # fmt: skip
     add_realtime_arguments(parser)
     parser.add_argument("--ready", action="store_true", help="print READY on stdout once the bus is open")
@@ -53,7 +59,7 @@ def _body(args: argparse.Namespace) -> int:
         result = run_emulator(
             bus, scenario, contract, args.clock, log_path=out_dir / "bus.log" if out_dir else None,
             channel_name=channel_of(args), stop=stop, lockstep_wall_timeout_s=args.lockstep_timeout,
-            realtime=RealTimeOptions(args.rt_priority, args.busy_wait),
+            lockstep_commands=args.lockstep_commands, realtime=RealTimeOptions(args.rt_priority, args.busy_wait),
         )  # fmt: skip
     finally:
         bus.shutdown()
@@ -65,9 +71,12 @@ def _body(args: argparse.Namespace) -> int:
         write_outputs(out_dir, result.trace, report, plot_png=not args.no_plot)
     if not args.quiet:
         print(metrics_table(report))
+    end = f"t = {result.trace['t'][-1]:.3f} s of {scenario.duration_s:g} s; everything up to there is written"
+    if result.abort is not None:
+        print(f"etcs-emulator: error: {result.abort.reason} (stopped at {end})", file=sys.stderr)
+        return result.abort.exit_code
     if not result.completed:
-        print(f"etcs-emulator: stopped by a signal at t = {result.trace['t'][-1]:.3f} s of {scenario.duration_s:g} s;"
-              " everything up to there is written", file=sys.stderr)  # fmt: skip
+        print(f"etcs-emulator: stopped by a signal at {end}", file=sys.stderr)
     return 0
 
 

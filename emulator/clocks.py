@@ -7,6 +7,7 @@ allows and bit-for-bit repeatably in lock-step.
 
 from __future__ import annotations
 
+import math
 import os
 import sys
 import threading
@@ -26,11 +27,14 @@ class Node(Protocol):
     def finished(self) -> bool: ...
 
     @property
+    def abort(self) -> object | None: ...
+
+    @property
     def commands_this_period(self) -> int: ...
 
     def publish(self) -> None: ...
 
-    def handle(self, msg: can.Message, offset_s: float = 0.0) -> bool: ...
+    def handle(self, msg: can.Message, offset_s: float = 0.0, *, not_before: float | None = None) -> bool: ...
 
     def advance(self) -> None: ...
 
@@ -77,41 +81,83 @@ class ClockStats:
         return out
 
 
+#: Lock-step command modes: a command answers the status before it, or every command
+#: advances one period in arrival order (a recorded stream played by canplayer answers
+#: no status at all).
+LOCKSTEP_COMMANDS: tuple[str, ...] = ("answers", "stream")
+#: Frames read at most between two periods when clearing out late commands.
+_DRAIN_LIMIT = 256
+
+
 class LockStepClock:
     """The plant advances exactly one period per command received.
 
     After publishing period k it waits (up to ``wall_timeout_s`` of wall time) for a
     valid command, then advances. Without a controller it still advances, once per wall
     timeout, and the node's plant-time command timeout takes over.
+
+    With ``commands="answers"`` (the default) only an answer to status k advances period
+    k: a command sent before status k went out (its frame's timestamp is earlier), or
+    still queued once period k has been advanced, answers an earlier status. It is
+    dropped and counted (the node's ``stale_commands``), so an ECU that sends a burst of
+    extra commands, or answers after a wall timeout, never puts the plant behind it for
+    the rest of the run. With ``commands="stream"`` every valid command advances one
+    period in the order it arrives.
     """
 
     kind = "lockstep"
 
-    def __init__(self, period_s: float, wall_timeout_s: float = 1.0) -> None:
+    def __init__(
+        self,
+        period_s: float,
+        wall_timeout_s: float = 1.0,
+        *,
+        commands: str = "answers",
+        wall_time: Callable[[], float] = time.time,
+    ) -> None:
+        if commands not in LOCKSTEP_COMMANDS:
+            raise ValueError(f"commands: expected one of {LOCKSTEP_COMMANDS}, but got {commands!r}")
         self.period_s = period_s
         self.wall_timeout_s = wall_timeout_s
+        self.answers_only = commands == "answers"
+        # Frames are stamped on the wall clock (python-can's virtual bus, SocketCAN, UDP).
+        self.wall_time = wall_time
 
     def run(self, node: Node, receive: Receive, stop: threading.Event | None = None) -> ClockStats:
         stats = ClockStats(self.kind, self.period_s)
         begin = time.perf_counter()
-        node.publish()
-        while not node.finished and not (stop is not None and stop.is_set()):
+        status_sent = self._publish(node)
+        while not node.finished and node.abort is None and not (stop is not None and stop.is_set()):
             deadline = time.perf_counter() + self.wall_timeout_s
-            while node.commands_this_period == 0:
+            while node.commands_this_period == 0 and node.abort is None:
                 remaining = deadline - time.perf_counter()
                 if remaining <= 0:
                     stats.command_waits_timed_out += 1
                     break
                 msg = receive(remaining)
                 if msg is not None:
-                    node.handle(msg, 0.0)
+                    node.handle(msg, 0.0, not_before=status_sent)
             node.advance()
+            if node.abort is not None:
+                break
             stats.periods += 1
+            if self.answers_only:
+                # Whatever is queued now was sent before the next status: it answers none.
+                for _ in range(_DRAIN_LIMIT):
+                    if (msg := receive(0.0)) is None:
+                        break
+                    node.handle(msg, 0.0, not_before=math.inf)
             if not node.finished:
-                node.publish()
+                status_sent = self._publish(node)
         node.finish()
         stats.wall_s = time.perf_counter() - begin
         return stats
+
+    def _publish(self, node: Node) -> float | None:
+        """Publish the period; the wall time before it, below which no command answers it."""
+        sent = self.wall_time() if self.answers_only else None
+        node.publish()
+        return sent
 
 
 @dataclass(frozen=True)
@@ -176,7 +222,7 @@ class RealTimeClock:
         node.publish()
         k = 0
         period_start = start
-        while not node.finished and not (stop is not None and stop.is_set()):
+        while not node.finished and node.abort is None and not (stop is not None and stop.is_set()):
             deadline = start + (k + 1) * self.period_ns
             while True:
                 remaining = deadline - now_ns()
@@ -194,6 +240,8 @@ class RealTimeClock:
             while (msg := receive(0.0)) is not None:  # drains what came in during the spin
                 node.handle(msg, (woke - period_start) / 1e9)
             node.advance()
+            if node.abort is not None:
+                break
             stats.periods += 1
             if not node.finished:
                 node.publish()

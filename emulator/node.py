@@ -11,10 +11,16 @@ Per period k (plant time t_k = k T, an integer tick, never a running sum):
    ETC_Target, ETC_Sensors, then ETC_Status: the status goes last because it is the
    ECU's trigger, so the reference of period k is already there when the ECU computes.
 2. Commands arrive; each valid one is queued with its arrival offset inside the period.
+   A clock may say that a command answers no status (lock-step: it was sent before the
+   status of this period went out): it is counted as stale and never applied.
 3. :meth:`advance` integrates [t_k, t_k+1] in ``substeps`` RK4 steps, switching to each
-   queued command at the sub-step it arrived in (zero-order hold in between). With no
-   valid command for ``command_timeout_s`` of plant time it applies 0 V and raises
-   CommandTimeout, so the return spring takes the plate to limp-home.
+   queued command at the sub-step it arrived in, in arrival order (zero-order hold in
+   between). With no valid command for ``command_timeout_s`` of plant time it applies
+   0 V and raises CommandTimeout, so the return spring takes the plate to limp-home.
+
+A run can end early with an :class:`Abort`: the plant state became non-finite, or a
+second node in the emulator's role is on the bus (two rigs on one channel corrupt each
+other's loops silently otherwise).
 """
 
 from __future__ import annotations
@@ -36,6 +42,23 @@ from etcs_common.signals import Reference
 
 Send = Callable[[can.Message], None]
 
+#: Valid frames of the emulator's own messages, sent by someone else, before it stops: a
+#: second emulator sends a thousand a second; a random frame passes the CRC once in 256.
+FOREIGN_FRAMES_TO_ABORT = 3
+#: A command's timestamp is compared with the status time only when the two clocks agree
+#: this closely (a hardware adapter may stamp frames on a clock of its own).
+TIMESTAMP_TRUST_S = 60.0
+#: Exit codes of an aborted run (the CLIs' convention: 1 = ran but failed, 2 = bad setup).
+EXIT_FAILED, EXIT_BAD_SETUP = 1, 2
+
+
+@dataclass(frozen=True)
+class Abort:
+    """Why a run stopped before the end of its scenario, and the exit code that calls for."""
+
+    reason: str
+    exit_code: int
+
 
 @dataclass
 class ImpactStats:
@@ -54,7 +77,7 @@ class CommandState:
 
     voltage_v: float = 0.0
     last_valid_substep: int | None = None  # plant time of the last valid command, in sub-steps
-    pending: list[tuple[float, float]] = field(default_factory=list)  # (offset in period [s], volts)
+    pending: list[tuple[float, float]] = field(default_factory=list)  # (offset in period [s], volts), arrival order
     rejected_since_status: bool = False
 
 
@@ -78,7 +101,7 @@ class EmulatorNode:
         self._plant_timestamps = plant_timestamps
         self._wall_time = wall_time
         self._encoders = {name: contract.encoder(name) for name in (STATUS, SENSORS, TARGET, LIMITS)}
-        self.receiver = contract.receiver((COMMAND, CONTROLLER_DIAG))
+        self.receiver = contract.receiver((COMMAND, CONTROLLER_DIAG), own=(STATUS, SENSORS, TARGET, LIMITS))
         self._command_id = contract.message(COMMAND).frame_id
         self._rng = np.random.default_rng(scenario.seed)
         self._limits_every = max(1, round(contract.cycle_time_s(LIMITS) / scenario.control_period_s))
@@ -95,6 +118,8 @@ class EmulatorNode:
         self.diag_eta_hat = math.nan
         self.diag_z2 = math.nan
         self.commands_this_period = 0
+        self.stale_commands = 0  # valid commands that answered no status (never applied)
+        self.abort: Abort | None = None
         self._published_tick = -1
         self.recorder = TraceRecorder()
         self._reference_tick = -1
@@ -122,6 +147,7 @@ class EmulatorNode:
         msg.is_rx = False  # the bus log marks our own frames T, received ones R
         msg.timestamp = self.t if self._plant_timestamps or self._wall_time is None else self._wall_time()
         self._send(msg)
+        self.receiver.note_sent(msg)
         self.frames_sent += 1
         for listener in self._listeners:
             listener(msg)
@@ -168,8 +194,14 @@ class EmulatorNode:
         self.commands_this_period = 0
         self._published_tick = self.tick
 
-    def handle(self, msg: can.Message, offset_s: float = 0.0) -> bool:
-        """Take one received frame; True if it was a valid command."""
+    def handle(self, msg: can.Message, offset_s: float = 0.0, *, not_before: float | None = None) -> bool:
+        """Take one received frame; True if it was a valid command, queued for this period.
+
+        ``not_before`` (wall time, the clock's business): a valid command sent before it
+        answers an earlier status, so it is counted in ``stale_commands`` and dropped;
+        ``math.inf`` drops every command (no status is waiting for an answer).
+        """
+        stale = not_before is not None and _sent_before(msg.timestamp, not_before)
         if self._plant_timestamps:
             msg.timestamp = self.t + min(max(offset_s, 0.0), self.scenario.control_period_s)
         for listener in self._listeners:
@@ -179,11 +211,21 @@ class EmulatorNode:
         if checked is None:
             if msg.arbitration_id == self._command_id and self.receiver.stats.rejected_total > rejected_before:
                 self.command.rejected_since_status = True
+            foreign = self.receiver.stats.foreign_own_frames
+            if foreign and self.abort is None and sum(foreign.values()) >= FOREIGN_FRAMES_TO_ABORT:
+                self.abort = Abort(
+                    f"another node sends this emulator's frames on the bus ({_counts(foreign)} valid frames it did not "
+                    "send): two rigs on one channel? Give each its own channel",
+                    EXIT_BAD_SETUP,
+                )
             return False
         name, values = checked
         if name == CONTROLLER_DIAG:
             self.diag_eta_hat = values["EtaHat"]
             self.diag_z2 = values["VirtualError"]
+            return False
+        if stale:
+            self.stale_commands += 1
             return False
         voltage = values["VoltageRequest"] if values["Enable"] >= 0.5 else 0.0
         self.command.pending.append((min(max(offset_s, 0.0), self.scenario.control_period_s), voltage))
@@ -200,8 +242,10 @@ class EmulatorNode:
         theta0 = theta = self.theta
         omega0 = omega = self.omega
         command = self.command
-        # Each command takes over at the first sub-step that starts at or after its arrival.
-        switches = sorted((math.ceil(offset / h - 1e-9), volts) for offset, volts in command.pending)
+        # Each command takes over at the first sub-step that starts at or after its arrival;
+        # of two in the same sub-step the later one wins (the sort is stable: arrival order).
+        switches = sorted(((math.ceil(offset / h - 1e-9), volts) for offset, volts in command.pending),
+                          key=lambda switch: switch[0])  # fmt: skip
         command.pending = []
         first_sub = self.tick * n
         timeout_subs = round(sc.command_timeout_s / h)
@@ -223,6 +267,14 @@ class EmulatorNode:
                 period_impact = max(period_impact, impact.speed_rad_s)
             if sub == 0:
                 first_request, first_applied = request, applied
+        if not (math.isfinite(theta) and math.isfinite(omega)):
+            # Keep the last finite state (it is what the trace and the bus end with).
+            self.abort = Abort(
+                f"the plant state became non-finite between t = {t0:.6g} s and {t0 + sc.control_period_s:.6g} s "
+                f"(angle {theta!r} rad, rate {omega!r} rad/s): check the plant parameters",
+                EXIT_FAILED,
+            )
+            return  # finish() records the row of this tick, with the last finite state
         if switches:  # arrived after the last sub-step began: in force from the next period
             command.voltage_v = switches[-1][1]
             command.last_valid_substep = first_sub + n
@@ -256,3 +308,14 @@ class EmulatorNode:
             command_timeout=self.timeout_active, end_stop_contact=on_end_stop(self.theta, self.model.realism),
             impact_speed=0.0,
         )  # fmt: skip
+
+
+def _sent_before(timestamp: float, not_before: float) -> bool:
+    """Whether a frame stamped ``timestamp`` was sent before wall time ``not_before``."""
+    if math.isinf(not_before):
+        return True
+    return 0.0 < timestamp < not_before and not_before - timestamp < TIMESTAMP_TRUST_S
+
+
+def _counts(counts: dict[str, int]) -> str:
+    return ", ".join(f"{n} {name}" for name, n in sorted(counts.items()))

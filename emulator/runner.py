@@ -13,7 +13,7 @@ import can
 
 from dbc.contract import Contract
 from emulator.clocks import ClockStats, LockStepClock, RealTimeClock, RealTimeOptions
-from emulator.node import EmulatorNode
+from emulator.node import Abort, EmulatorNode
 from emulator.scenario import Scenario
 from emulator.trace import Trace
 
@@ -29,12 +29,16 @@ class EmulatorResult:
     impacts: int
     peak_impact_speed_rad_s: float
     frames_sent: int
-    completed: bool  # False if stopped by a signal before the scenario ended
+    completed: bool  # False if stopped (by a signal, or an abort) before the scenario ended
+    stale_commands: int = 0  # lock-step: valid commands that answered no status, dropped
+    abort: Abort | None = None  # why the run stopped early, if it was not a signal
 
     def summary(self) -> dict[str, Any]:
         return {
             "completed": self.completed,
+            "aborted": self.abort.reason if self.abort is not None else None,
             "frames_sent": self.frames_sent,
+            "stale_commands": self.stale_commands,
             "emulator_receive": self.receive,
             "end_stop_impacts": self.impacts,
             "peak_impact_speed_rad_s": self.peak_impact_speed_rad_s,
@@ -46,10 +50,13 @@ def make_clock(
     scenario: Scenario,
     *,
     lockstep_wall_timeout_s: float = 1.0,
+    lockstep_commands: str = "answers",
     realtime: RealTimeOptions = RealTimeOptions(),
 ) -> LockStepClock | RealTimeClock:
     if kind == "lockstep":
-        return LockStepClock(scenario.control_period_s, wall_timeout_s=lockstep_wall_timeout_s)
+        return LockStepClock(
+            scenario.control_period_s, wall_timeout_s=lockstep_wall_timeout_s, commands=lockstep_commands
+        )
     return RealTimeClock(scenario.control_period_s, options=realtime)
 
 
@@ -63,6 +70,7 @@ def run_emulator(
     channel_name: str = "can0",
     stop: threading.Event | None = None,
     lockstep_wall_timeout_s: float = 1.0,
+    lockstep_commands: str = "answers",
     receive: Callable[[float], can.Message | None] | None = None,
     realtime: RealTimeOptions = RealTimeOptions(),
 ) -> EmulatorResult:
@@ -81,7 +89,10 @@ def run_emulator(
         scenario, contract, bus.send, listeners=listeners,
         plant_timestamps=clock_kind == "lockstep", wall_time=time.time,
     )  # fmt: skip
-    clock = make_clock(clock_kind, scenario, lockstep_wall_timeout_s=lockstep_wall_timeout_s, realtime=realtime)
+    clock = make_clock(
+        clock_kind, scenario, lockstep_wall_timeout_s=lockstep_wall_timeout_s, lockstep_commands=lockstep_commands,
+        realtime=realtime,
+    )  # fmt: skip
     try:
         stats = clock.run(node, receive or bus.recv, stop)
     finally:
@@ -95,4 +106,6 @@ def run_emulator(
         peak_impact_speed_rad_s=node.impacts.peak_speed_rad_s,
         frames_sent=node.frames_sent,
         completed=node.finished,
+        stale_commands=node.stale_commands,
+        abort=node.abort,
     )

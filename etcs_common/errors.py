@@ -29,3 +29,7 @@ class FrameError(EtcsError, ValueError):
 
 class BusSetupError(EtcsError, OSError):
     """The CAN bus could not be opened."""
+
+
+class BusConflictError(EtcsError):
+    """Another node in this node's role is on the bus (two rigs, or two ECUs, on one channel)."""

@@ -96,7 +96,8 @@ def _body(args: argparse.Namespace) -> int:
             },
         )  # fmt: skip
     files = write_outputs(out_dir, trace, report)
-    if args.command == "run" and not report["bus"]["completed"]:
+    abort = run.emulator.abort if args.command == "run" else None
+    if args.command == "run" and not report["bus"]["completed"] and abort is None:
         print(f"etcs-hil: stopped by a signal at t = {trace['t'][-1]:.3f} s; everything up to there is written",
               file=sys.stderr)  # fmt: skip
     if args.quiet:
@@ -104,6 +105,10 @@ def _body(args: argparse.Namespace) -> int:
     else:
         print(metrics_table(report))
         print("wrote " + ", ".join(files.values()))
+    if abort is not None:
+        print(f"etcs-hil: error: {abort.reason} (stopped at t = {trace['t'][-1]:.3f} s; everything up to there "
+              "is written)", file=sys.stderr)  # fmt: skip
+        return abort.exit_code
     return 0
 
 
