@@ -14,7 +14,9 @@ from pathlib import Path
 
 import numpy as np
 
-#: Column order of trace.csv. Units: s, rad, rad/s, V; flags are 0/1.
+#: Column order of trace.csv. Units: s, rad, rad/s, V; flags are 0/1. ``faults_active`` is
+#: the bit mask of the emulator's injected faults in force (0 = none); ``ecu_fail_safe`` the
+#: fail-safe reason code the ECU reports in ETC_ControllerDiag (0 = normal, NaN = not sent).
 COLUMNS: tuple[str, ...] = (
     "t",
     "theta",
@@ -33,6 +35,8 @@ COLUMNS: tuple[str, ...] = (
     "command_timeout",
     "end_stop_contact",
     "impact_speed",
+    "faults_active",
+    "ecu_fail_safe",
 )
 _INDEX = {name: i for i, name in enumerate(COLUMNS)}
 
@@ -99,12 +103,14 @@ class TraceRecorder:
         command_timeout: bool,
         end_stop_contact: bool,
         impact_speed: float,
+        faults_active: int = 0,
+        ecu_fail_safe: float = math.nan,
     ) -> None:
         self._rows.append(
             (
                 t, theta, omega, theta_ref, theta_ref_dot, u_request, u_applied, z1, z2, eta_hat,
                 bound_low, bound_high, envelope_low, envelope_high,
-                float(command_timeout), float(end_stop_contact), impact_speed,
+                float(command_timeout), float(end_stop_contact), impact_speed, float(faults_active), ecu_fail_safe,
             )
         )  # fmt: skip
 

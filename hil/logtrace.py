@@ -117,4 +117,4 @@ def _row(
         "end_stop_contact": status["EndStopContact"],
         "impact_speed": 0.0,
     }
-    return [values[c] for c in COLUMNS]
+    return [values.get(c, _NAN) for c in COLUMNS]  # columns the contract does not carry (yet) stay NaN
