@@ -203,6 +203,17 @@ class FrameReceiver:
         self._ranges = {m.frame_id: _narrow_ranges(m) for m in self._by_id.values()}
         self.stats = ReceiveStats()
 
+    def can_filters(self) -> list[dict[str, Any]]:
+        """python-can acceptance filters for the frames this receiver looks at (consumed and own IDs).
+
+        On SocketCAN the kernel applies them, as an ECU's CAN controller applies its
+        hardware acceptance filters: a flood of other IDs never reaches the node, so it
+        keeps its period (measured in the VM: a ``cangen -g 0`` flood of extended frames
+        otherwise kept the real-time loop draining its socket for whole periods).
+        """
+        ids = sorted({*self._by_id, *self._own})
+        return [{"can_id": frame_id, "can_mask": 0x7FF, "extended": False} for frame_id in ids]
+
     def note_sent(self, msg: can.Message) -> None:
         """Remember a frame this node sent, so its echo is not taken for a second sender's."""
         sent = self._sent.get(msg.arbitration_id)

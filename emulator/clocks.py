@@ -176,7 +176,12 @@ class RealTimeClock:
     wake-up error is the spin loop's, not the OS timer's. Lateness of every wake-up is
     recorded. If the work of a period ends after the next deadline that is an overrun;
     beyond ``max_lag_periods`` behind, the schedule is re-based (a resync) rather than
-    racing to catch up. Plant time stays tick x period either way.
+    racing to catch up (periods run back to back leave the ECU no time to answer, so the
+    plant would run open loop on an old command). Plant time stays tick x period either way.
+
+    Frames that came in during the spin are handled before the period is integrated, but
+    for at most ``drain_fraction`` of a period: under a flood on the IDs the node listens
+    to, the rest waits for the next period rather than holding this one for ever.
     """
 
     kind = "realtime"
@@ -186,7 +191,8 @@ class RealTimeClock:
         period_s: float,
         *,
         spin_s: float = 0.0003,
-        max_lag_periods: int = 10,
+        max_lag_periods: int = 3,
+        drain_fraction: float = 0.25,
         options: RealTimeOptions = RealTimeOptions(),
         time_ns: Callable[[], int] = time.perf_counter_ns,
     ) -> None:
@@ -198,6 +204,7 @@ class RealTimeClock:
         self.spin_ns = self.period_ns if options.busy_wait else round(spin_s * 1e9)
         self.options = options
         self.max_lag_periods = max_lag_periods
+        self.drain_ns = round(self.period_ns * drain_fraction)
         self.time_ns = time_ns
 
     def run(self, node: Node, receive: Receive, stop: threading.Event | None = None) -> ClockStats:
@@ -237,7 +244,8 @@ class RealTimeClock:
                 os.sched_yield()
             woke = now_ns()
             stats.lateness_ns.append(woke - deadline)
-            while (msg := receive(0.0)) is not None:  # drains what came in during the spin
+            drain_until = woke + self.drain_ns
+            while now_ns() < drain_until and (msg := receive(0.0)) is not None:  # what came in during the spin
                 node.handle(msg, (woke - period_start) / 1e9)
             node.advance()
             if node.abort is not None:

@@ -89,6 +89,8 @@ def run_emulator(
         scenario, contract, bus.send, listeners=listeners,
         plant_timestamps=clock_kind == "lockstep", wall_time=time.time,
     )  # fmt: skip
+    # Only the frames the node looks at reach it (kernel filters on SocketCAN).
+    bus.set_filters(node.receiver.can_filters())
     clock = make_clock(
         clock_kind, scenario, lockstep_wall_timeout_s=lockstep_wall_timeout_s, lockstep_commands=lockstep_commands,
         realtime=realtime,

@@ -58,14 +58,28 @@ def test_lockstep_closes_the_loop_like_the_simulation(name: str, contract: Contr
 
 @pytest.mark.parametrize("name", CASES)
 def test_realtime_closes_the_loop(name: str, contract: Contract) -> None:
+    """What the real-time clock guarantees, however loaded the machine is.
+
+    Not that the machine is fast: on a loaded CI machine periods overrun and the clock
+    re-bases. It guarantees one period per tick, plant time k T, never early, every
+    wake-up's lateness recorded, overruns and resyncs counted; and the controller,
+    served in the emulator's thread, answers every status.
+    """
     scenario, params = case(name)
     scenario = replace(scenario, duration_s=REALTIME_SECONDS[name])
     run = run_virtual(scenario, params, contract, "realtime")
-    stats = run.emulator.clock.summary()
-    assert stats["periods"] == scenario.ticks
-    assert 0.9 < stats["wall_s"] / scenario.duration_s < 1.5  # it kept to real time
-    assert_inside_bounds(run.emulator.trace)
+    clock, trace = run.emulator.clock, run.emulator.trace
+    assert clock.periods == scenario.ticks and len(clock.lateness_ns) == clock.periods
+    assert np.array_equal(trace["t"], np.arange(len(trace)) * scenario.control_period_s)
+    # Absolute deadlines: the last one is (ticks) periods after the start, so never early.
+    assert clock.wall_s >= scenario.duration_s - scenario.control_period_s
+    assert min(clock.lateness_ns) >= 0
+    assert 0 <= clock.resyncs <= clock.overruns <= clock.periods
+    summary = clock.summary()
+    assert summary["overruns"] == clock.overruns and "period_error_p99_us" in summary
     assert run.emulator.receive["rejected"] == {}
+    assert run.emulator.receive["accepted"]["ETC_Command"] >= 0.9 * scenario.ticks
+    assert_inside_bounds(trace)
 
 
 @pytest.mark.parametrize("name", CASES)

@@ -1,0 +1,266 @@
+"""Lock-step answers, arrival order, and a second rig on the bus (issue 6, defects 1, 2 and 7).
+
+Why these matter: in lock-step a command answers the status before it. An ECU that once
+sends a burst of extra commands, or answers after the emulator's wall timeout, must not
+put the plant periods behind its controller for the rest of the run (it did: max |z1|
+107 rad, 598 bound violations, exit code 0). Two commands in one sub-step must resolve
+by arrival, not by which asks for more volts. And two rigs on one channel must stop,
+not exit 0 with nonsense.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import random
+import subprocess
+import sys
+import time
+from dataclasses import replace
+from pathlib import Path
+
+import can
+import numpy as np
+import pytest
+
+from controller.node import ControllerNode
+from dbc.contract import COMMAND, STATUS, Contract
+from emulator.node import EXIT_BAD_SETUP, EmulatorNode
+from emulator.runner import run_emulator
+from tests.conftest import ROOT, SCENARIOS, case
+
+BURST = 50
+
+
+class BurstyEcu:
+    """The reference controller, served in the emulator's thread, that misbehaves once.
+
+    After status number ``burst_after`` it sends ``burst`` extra valid commands (fresh
+    counters, same voltage) besides its answer; with ``late_after`` it holds one answer
+    back until the emulator's next wait (an answer after a wall timeout).
+    """
+
+    def __init__(self, bus: can.BusABC, node: ControllerNode, *, burst_after: int | None = None,
+                 late_after: int | None = None) -> None:  # fmt: skip
+        self.bus, self.node = bus, node
+        self.burst_after, self.late_after = burst_after, late_after
+        self.statuses = 0
+        self.held: list[can.Message] = []
+
+    def serve(self) -> None:
+        while (frame := self.bus.recv(0.0)) is not None:
+            replies = self.node.on_message(frame)
+            if frame.arbitration_id == 0x110 and replies:
+                self.statuses += 1
+            if self.late_after is not None and self.statuses == self.late_after and replies:
+                self.held = replies  # answered only once the emulator gave up waiting
+                self.late_after = None
+                continue
+            for reply in replies:
+                self.bus.send(reply)
+            if self.burst_after is not None and self.statuses == self.burst_after and replies:
+                volts = self.node.last_output.voltage_v if self.node.last_output else 0.0
+                for _ in range(BURST):
+                    self.bus.send(self.node._command.encode({"Enable": 1.0, "VoltageRequest": volts}))
+                self.burst_after = None
+
+
+def run_with(ecu_kwargs: dict, contract: Contract, *, commands: str = "answers", wall_timeout_s: float = 0.05):
+    scenario, params = case("case1")
+    scenario = replace(scenario, duration_s=0.4)
+    channel = f"lockstep-{random.getrandbits(32):08x}"
+    emu_bus = can.Bus(interface="virtual", channel=channel, ignore_config=True)
+    ecu_bus = can.Bus(interface="virtual", channel=channel, ignore_config=True)
+    ecu = BurstyEcu(ecu_bus, ControllerNode(params, contract), **ecu_kwargs)
+
+    def receive(timeout_s: float) -> can.Message | None:
+        if (msg := emu_bus.recv(0.0)) is not None:
+            return msg
+        ecu.serve()
+        msg = emu_bus.recv(min(timeout_s, 0.01))
+        if msg is None and ecu.held:  # the held answer goes out after the emulator's wait ran out
+            if timeout_s <= 0.011:
+                for reply in ecu.held:
+                    ecu_bus.send(reply)
+                ecu.held = []
+        return msg
+
+    try:
+        result = run_emulator(emu_bus, scenario, contract, "lockstep", receive=receive,
+                              lockstep_wall_timeout_s=wall_timeout_s, lockstep_commands=commands)  # fmt: skip
+    finally:
+        emu_bus.shutdown()
+        ecu_bus.shutdown()
+    return scenario, result
+
+
+def test_a_burst_of_extra_commands_is_dropped_and_counted(contract: Contract) -> None:
+    scenario, result = run_with({"burst_after": 10}, contract)
+    trace = result.trace
+    assert result.completed and len(trace) == scenario.ticks + 1
+    assert result.stale_commands == BURST
+    assert result.clock.command_waits_timed_out == 0
+    z1 = trace["z1"]
+    assert np.max(np.abs(z1)) <= 0.3 + 1e-9  # never further than the initial step
+    theta = trace["theta"]
+    assert np.all((theta > trace["bound_low"]) & (theta < trace["bound_high"]))
+
+
+def test_the_same_burst_in_stream_mode_puts_the_plant_behind(contract: Contract) -> None:
+    """Why 'answers' is the default: 'stream' (the old behaviour) works off the backlog."""
+    _, stream = run_with({"burst_after": 10}, contract, commands="stream")
+    _, answers = run_with({"burst_after": 10}, contract)
+    assert stream.stale_commands == 0
+    # Each of the 50 extra commands advanced one period of its own: the loop answered
+    # statuses 50 periods old from then on, and tracked worse.
+    late = np.abs(stream.trace["z1"][100:]).max()
+    on_time = np.abs(answers.trace["z1"][100:]).max()
+    assert late > 2 * on_time
+
+
+def test_an_answer_after_the_wall_timeout_answers_no_status(contract: Contract) -> None:
+    _, result = run_with({"late_after": 20}, contract, wall_timeout_s=0.02)
+    assert result.clock.command_waits_timed_out >= 1
+    assert result.stale_commands >= 1
+    assert result.completed
+
+
+def test_of_two_commands_in_one_substep_the_later_wins(contract: Contract) -> None:
+    scenario, _ = case("case1")
+    encoder = contract.encoder(COMMAND)
+    for first, second in ((3.0, 1.0), (1.0, 3.0)):
+        node = EmulatorNode(scenario, contract, lambda m: None)
+        node.publish()
+        assert node.handle(encoder.encode({"Enable": 1, "VoltageRequest": first}), 0.00045)
+        assert node.handle(encoder.encode({"Enable": 1, "VoltageRequest": second}), 0.00045)
+        node.advance()
+        assert node.command.voltage_v == second
+
+
+def test_a_command_sent_before_the_status_is_stale(contract: Contract) -> None:
+    scenario, _ = case("case1")
+    node = EmulatorNode(scenario, contract, lambda m: None)
+    node.publish()
+    encoder = contract.encoder(COMMAND)
+    early = encoder.encode({"Enable": 1, "VoltageRequest": 2.0}, timestamp=time.time() - 0.01)
+    assert not node.handle(early, 0.0, not_before=time.time())
+    assert node.stale_commands == 1 and node.commands_this_period == 0
+    fresh = encoder.encode({"Enable": 1, "VoltageRequest": 2.0}, timestamp=time.time() + 0.001)
+    assert node.handle(fresh, 0.0, not_before=time.time())
+    # A timestamp on another clock (a hardware adapter's) cannot be judged: accepted.
+    other_clock = encoder.encode({"Enable": 1, "VoltageRequest": 2.0}, timestamp=12.5)
+    assert node.handle(other_clock, 0.0, not_before=time.time())
+
+
+def test_a_second_emulator_on_the_bus_stops_the_run(contract: Contract) -> None:
+    scenario, _ = case("case1")
+    other = EmulatorNode(scenario, contract, lambda m: None)
+    frames: list[can.Message] = []
+    other._send = frames.append  # the other rig's frames, as they would reach us
+    for _ in range(3):  # a rig that started earlier: its counters differ from ours
+        other.publish()
+        other.advance()
+    node = EmulatorNode(scenario, contract, lambda m: None)
+    node.publish()
+    for frame in frames:
+        node.handle(frame)
+    assert node.abort is not None and node.abort.exit_code == EXIT_BAD_SETUP
+    assert "another node sends this emulator's frames" in node.abort.reason
+
+
+def test_its_own_frames_looped_back_are_not_a_second_emulator(contract: Contract) -> None:
+    scenario, _ = case("case1")
+    sent: list[can.Message] = []
+    node = EmulatorNode(scenario, contract, sent.append)
+    for _ in range(20):
+        node.publish()
+        for frame in list(sent):
+            node.handle(frame)  # udp_multicast hands a node its own frames back
+        sent.clear()
+        node.advance()
+    assert node.abort is None and node.receiver.stats.foreign_own_frames == {}
+
+
+def test_a_second_controller_on_the_bus_raises(contract: Contract) -> None:
+    from etcs_common.errors import BusConflictError
+
+    _, params = case("case1")
+    ours, theirs = ControllerNode(params, contract), ControllerNode(params, contract)
+    status = contract.encoder(STATUS)
+    with pytest.raises(BusConflictError, match="another ECU sends this controller's frames"):
+        for _ in range(5):
+            for reply in theirs.on_message(status.encode({"ThrottleAngle": 0.1})):
+                ours.on_message(reply)
+
+
+# -- across processes (real OS sockets: python-can's udp_multicast) ---------------------
+
+pytest.importorskip("msgpack", reason="python-can's udp_multicast needs msgpack: pip install -e '.[test]'")
+
+
+def _group() -> str:
+    return f"239.{random.randint(1, 254)}.{random.randint(1, 254)}.{random.randint(1, 254)}"
+
+
+def _etcs(*argv: str) -> list[str]:
+    return [sys.executable, "-m", *argv]
+
+
+def test_a_burst_from_a_separate_process_is_dropped(contract: Contract, tmp_path: Path) -> None:
+    """etcs-emulator in its own process; this process is an ECU that bursts once."""
+    group = _group()
+    scenario, params = case("case1")
+    ecu_bus = can.Bus(interface="udp_multicast", channel=group, ignore_config=True)
+    node = ControllerNode(params, contract)
+    emulator = subprocess.Popen(
+        _etcs("emulator.cli", str(SCENARIOS / "case1.yaml"), "-i", "udp_multicast", "-c", group, "--clock",
+              "lockstep", "--duration", "0.3", "--out", str(tmp_path), "--quiet", "--no-plot",
+              "--lockstep-timeout", "5"),
+        cwd=ROOT, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, env=os.environ.copy(),
+    )  # fmt: skip
+    statuses = 0
+    try:
+        deadline = time.monotonic() + 120
+        while emulator.poll() is None and time.monotonic() < deadline:
+            frame = ecu_bus.recv(0.05)
+            if frame is None or frame.arbitration_id == contract.message(COMMAND).frame_id:
+                continue  # (udp_multicast loops our own commands back, the burst too)
+            replies = node.on_message(frame)
+            for reply in replies:
+                ecu_bus.send(reply)
+            if replies and frame.arbitration_id == contract.message(STATUS).frame_id:
+                statuses += 1
+                if statuses == 10:
+                    volts = node.last_output.voltage_v if node.last_output else 0.0
+                    for _ in range(BURST):
+                        ecu_bus.send(node._command.encode({"Enable": 1.0, "VoltageRequest": volts}))
+        _, err = emulator.communicate(timeout=30)
+    finally:
+        emulator.kill()
+        ecu_bus.shutdown()
+    assert emulator.returncode == 0, err
+    report = json.loads((tmp_path / "report.json").read_text())
+    assert report["bus"]["stale_commands"] == BURST
+    assert report["clock"]["command_waits_timed_out"] == 0
+    metrics = report["metrics"]
+    assert metrics["angle_bound_violations"]["samples"] == 0
+    assert metrics["error_bound_violations"]["samples"] == 0
+    assert metrics["max_abs_error_rad"] <= 0.3 + 2e-4
+
+
+def test_two_rigs_on_one_channel_both_stop(tmp_path: Path) -> None:
+    """Two ``etcs-hil run`` on the same multicast group at once: each sees the other."""
+    group = _group()
+    runs = [
+        subprocess.Popen(
+            _etcs("hil.cli", "run", str(SCENARIOS / "case1.yaml"), "-i", "udp_multicast", "-c", group,
+                  "--clock", "realtime", "--duration", "3", "--out", str(tmp_path / f"rig{i}")),
+            cwd=ROOT, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, env=os.environ.copy(),
+        )  # fmt: skip
+        for i in range(2)
+    ]
+    outcomes = [run.communicate(timeout=180) for run in runs]
+    for run, (_, err) in zip(runs, outcomes, strict=True):
+        assert run.returncode == EXIT_BAD_SETUP, err
+        line = err.strip().splitlines()[-1]
+        assert "two rigs on one channel" in line, err
