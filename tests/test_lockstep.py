@@ -78,11 +78,10 @@ def run_with(ecu_kwargs: dict, contract: Contract, *, commands: str = "answers",
             return msg
         ecu.serve()
         msg = emu_bus.recv(min(timeout_s, 0.01))
-        if msg is None and ecu.held:  # the held answer goes out after the emulator's wait ran out
-            if timeout_s <= 0.011:
-                for reply in ecu.held:
-                    ecu_bus.send(reply)
-                ecu.held = []
+        if msg is None and ecu.held and timeout_s <= 0.011:  # the emulator's wait ran out: answer now
+            for reply in ecu.held:
+                ecu_bus.send(reply)
+            ecu.held = []
         return msg
 
     try:
@@ -209,7 +208,7 @@ def _etcs(*argv: str) -> list[str]:
 def test_a_burst_from_a_separate_process_is_dropped(contract: Contract, tmp_path: Path) -> None:
     """etcs-emulator in its own process; this process is an ECU that bursts once."""
     group = _group()
-    scenario, params = case("case1")
+    _, params = case("case1")
     ecu_bus = can.Bus(interface="udp_multicast", channel=group, ignore_config=True)
     node = ControllerNode(params, contract)
     emulator = subprocess.Popen(
@@ -251,12 +250,17 @@ def test_a_burst_from_a_separate_process_is_dropped(contract: Contract, tmp_path
 def test_two_rigs_on_one_channel_both_stop(tmp_path: Path) -> None:
     """Two ``etcs-hil run`` on the same multicast group at once: each sees the other."""
     group = _group()
+    argv = [str(SCENARIOS / "case1.yaml"), "-i", "udp_multicast", "-c", group, "--clock", "realtime",
+            "--duration", "3"]  # fmt: skip
     runs = [
         subprocess.Popen(
-            _etcs("hil.cli", "run", str(SCENARIOS / "case1.yaml"), "-i", "udp_multicast", "-c", group,
-                  "--clock", "realtime", "--duration", "3", "--out", str(tmp_path / f"rig{i}")),
-            cwd=ROOT, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, env=os.environ.copy(),
-        )  # fmt: skip
+            _etcs("hil.cli", "run", *argv, "--out", str(tmp_path / f"rig{i}")),
+            cwd=ROOT,
+            stdout=subprocess.PIPE,
+            stderr=subprocess.PIPE,
+            text=True,
+            env=os.environ.copy(),
+        )
         for i in range(2)
     ]
     outcomes = [run.communicate(timeout=180) for run in runs]

@@ -38,8 +38,11 @@ def main(argv: list[str]) -> int:
             except subprocess.TimeoutExpired:
                 hog.kill()
     alive = sum(hog.returncode is None for hog in hogs)
-    print(f"under_load: pytest exited {rc} after {time.monotonic() - started:.1f} s beside {len(hogs)} hogs"
-          f" ({alive} still alive)", flush=True)
+    print(
+        f"under_load: pytest exited {rc} after {time.monotonic() - started:.1f} s beside {len(hogs)} hogs"
+        f" ({alive} still alive)",
+        flush=True,
+    )
     return rc
 
 

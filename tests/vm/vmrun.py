@@ -242,6 +242,14 @@ class VmBootError(VmError):
     """The VM did not reach the command (boot failure, lost I/O ports)."""
 
 
+class VmNeverStartedError(VmBootError):
+    """The VM died or hung before the command started: nothing ran, so booting again is safe.
+
+    Seen here: QEMU under software emulation now and then aborts during boot
+    (``msix_table_mmio_write: Assertion ... failed``), on an idle host too.
+    """
+
+
 class VmSetupError(VmError):
     """A guest setup step (modprobe vcan, fast mount, cd, ...) failed."""
 
@@ -926,6 +934,7 @@ def run_in_vm(
     memory: str = "1G",
     cpus: int = 2,
     verbose: bool = False,
+    boot_attempts: int = 3,
 ) -> VmResult:
     """Boot the VM, bring up ``vcan0`` and run the shell ``command`` in it.
 
@@ -939,9 +948,37 @@ def run_in_vm(
     Returns the command's exit code and output. Raises :class:`VmError`
     subclasses when the harness fails: :class:`VmTimeoutError` after
     ``timeout_s`` (the VM is killed), :class:`VmBootError` if the command
-    never started or its exit code was lost, :class:`VmSetupError` if a
-    guest setup step failed.
+    never started (after ``boot_attempts`` boots) or its exit code was lost,
+    :class:`VmSetupError` if a guest setup step failed.
     """
+    for attempt in range(1, boot_attempts + 1):
+        try:
+            return _run_in_vm_once(
+                command, timeout_s=timeout_s, rwdir=rwdir, python_fast_mount=python_fast_mount, env=env, cwd=cwd,
+                assets=assets, echo=echo, memory=memory, cpus=cpus, verbose=verbose,
+            )  # fmt: skip
+        except VmNeverStartedError as exc:
+            if attempt == boot_attempts:
+                raise
+            first_line = str(exc).splitlines()[0]
+            print(f"vmrun: boot {attempt} of {boot_attempts} failed ({first_line}); booting again", file=sys.stderr)
+    raise AssertionError("unreachable")
+
+
+def _run_in_vm_once(
+    command: str,
+    *,
+    timeout_s: float,
+    rwdir: Path | None,
+    python_fast_mount: bool,
+    env: Mapping[str, str] | None,
+    cwd: Path | None,
+    assets: VmAssets | None,
+    echo: IO[str] | None,
+    memory: str,
+    cpus: int,
+    verbose: bool,
+) -> VmResult:
     assets = assets or ensure_vm_assets()
     workdir = (cwd or Path.cwd()).resolve()
     if rwdir is not None:
@@ -1033,7 +1070,7 @@ def _supervise(
         raise VmSetupError(f"guest setup failed: {setup_failed.read_text().strip()}", output)
     phases = _read_phases(ctl)
     if "command-start" not in phases:
-        raise VmBootError(
+        raise VmNeverStartedError(
             f"the VM never started the command (vng exited {rc}); run with verbose=True "
             "(--verbose) to see the boot console",
             output,

@@ -24,7 +24,7 @@ from loops import (
     LoopRun,
     LoopRuns,
     Resolution,
-    assert_period_kept,
+    assert_clock_guarantees,
     compare_metrics,
     compare_traces,
     contract_ids,
@@ -54,11 +54,19 @@ def test_two_processes_close_the_loop(loop_runs: LoopRuns, key: str, figures: di
     received = bus["emulator_receive"]
     assert received["rejected"] == {}, received
     assert received["lost_frames"] == 0, received
-    assert received["accepted"].get("ETC_Command") == ticks, received
+    # Every status was answered, or (real time, after a stall) counted as skipped by the
+    # controller, which answers only the newest of a backlog; every command it sent arrived
+    # (it may also have answered the final state's status after the emulator stopped).
+    controller = run.controller_report
+    assert controller["statuses"] + controller["skipped_statuses"] in (ticks, ticks + 1), controller
+    accepted = received["accepted"].get("ETC_Command")
+    assert controller["commands"] in (accepted, accepted + 1), (controller, received)
     if run.spec.clock == "lockstep":
+        assert accepted == ticks, received
         assert clock["command_waits_timed_out"] == 0, clock
+        assert bus["stale_commands"] == 0, bus
     else:
-        assert_period_kept(clock)
+        assert_clock_guarantees(clock, run.scenario.duration_s)
     metrics = report["metrics"]
     assert metrics["angle_bound_violations"]["samples"] == 0, metrics
     assert metrics["error_bound_violations"]["samples"] == 0, metrics

@@ -14,9 +14,8 @@ from pathlib import Path
 from typing import Any
 
 import numpy as np
-import pytest
 from canproc import IN_VM_ONLY, cansend, start_long_realtime_emulator
-from loops import VM_SCENARIOS, assert_period_kept
+from loops import VM_SCENARIOS, assert_clock_guarantees
 from rig import StatusWatcher, command_frame
 
 from dbc.contract import Contract
@@ -64,10 +63,12 @@ def test_bad_crc_and_stale_counter_are_rejected_counted_and_the_period_kept(
     trace = Trace.read_csv(out / "emulator" / "trace.csv")
     assert set(np.unique(trace["u_request"])) <= {0.0, GOOD_V}
 
-    assert_period_kept(report["clock"])
-    # The same, seen from outside: statuses keep coming once per period.
+    clock = report["clock"]
+    assert_clock_guarantees(clock, clock["periods"] * clock["period_s"])
+    # Seen from outside: statuses kept coming, never faster than one per period (the
+    # deadlines are absolute; a loaded VM may make them slower, which is not asserted).
     gaps = np.diff([s.timestamp for s in watcher.seen])
-    assert np.median(gaps) == pytest.approx(PERIOD_S, abs=0.001), gaps
+    assert len(gaps) >= 25 and float(np.mean(gaps)) >= PERIOD_S * 0.95, gaps
     figures["inject"] = {
         "clock": report["clock"],
         "status_gap_ms": {"p50": float(np.median(gaps) * 1e3), "max": float(gaps.max() * 1e3)},

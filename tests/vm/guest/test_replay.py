@@ -1,11 +1,12 @@
 """A recorded command stream, replayed by ``canplayer`` into a running emulator, replays the run.
 
 Why: the point of a bus record is that it can drive the bench again (regression runs
-against a captured ECU). A lock-step emulator with no controller advances one period
-per command it receives, so playing back only the ETC_Command frames of an earlier
-run, at their recorded pace, must reproduce the plant trajectory exactly: the
-commands are the plant's only input and arrive at the start of their period, as
-before.
+against a captured ECU). A lock-step emulator with no controller, told that its commands come as a
+stream (``--lockstep-commands stream``: they answer no status, so none is stale),
+advances one period per command it receives, so playing back only the ETC_Command
+frames of an earlier run, at their recorded pace, must reproduce the plant trajectory
+exactly: the commands are the plant's only input and arrive at the start of their
+period, as before.
 """
 
 from __future__ import annotations
@@ -48,7 +49,8 @@ def test_canplayer_replay_of_the_commands_reproduces_the_trajectory(
     emulator = start_node(
         "emulator",
         [str(original.spec.scenario), *BUS_ARGS, "--clock", "lockstep", "--duration", str(original.spec.duration_s),
-         "--out", str(out / "emulator"), "--quiet", "--lockstep-timeout", str(REPLAY_LOCKSTEP_TIMEOUT_S)],
+         "--out", str(out / "emulator"), "--quiet", "--lockstep-timeout", str(REPLAY_LOCKSTEP_TIMEOUT_S),
+         "--lockstep-commands", "stream"],
         out / "emulator.out",
     )  # fmt: skip
     try:
