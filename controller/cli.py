@@ -1,4 +1,8 @@
-"""``etcs-controller``: the reference ECU alone on a bus, answering ETC_Status frames."""
+"""``etcs-controller``: the reference ECU alone on a bus, answering ETC_Status frames.
+
+Top-level imports stay light: the signal handlers go in (:func:`etcs_common.cli.run_cli`)
+before numpy, cantools and python-can are imported.
+"""
 
 from __future__ import annotations
 
@@ -8,15 +12,16 @@ import sys
 from collections.abc import Sequence
 from pathlib import Path
 
-from controller.node import ControllerNode, serve
-from controller.params import LAWS, load_controller_params
-from dbc.contract import load_contract
-from etcs_common.cli import add_bus_arguments, open_bus, run_cli, stop_on_signals
+from etcs_common.cli import add_bus_arguments, open_bus, prepare_out_file, received_signal, run_cli, stop_on_signals
+
+PROG = "etcs-controller"
 
 
 def _parser() -> argparse.ArgumentParser:
+    from controller.params import LAWS
+
     parser = argparse.ArgumentParser(
-        prog="etcs-controller",
+        prog=PROG,
         description="Reference throttle ECU (ABLF, QLF or PID) on a CAN bus. Answers every ETC_Status with an "
         "ETC_Command until SIGINT/SIGTERM, or until the emulator has been silent for --idle-timeout seconds "
         "(the scenario ended).",
@@ -34,7 +39,13 @@ def _parser() -> argparse.ArgumentParser:
 
 
 def _body(args: argparse.Namespace) -> int:
+    from controller.node import ControllerNode, serve
+    from controller.params import load_controller_params
+    from dbc.contract import load_contract
+
     params = load_controller_params(args.config).with_law(args.law)
+    if args.report is not None:
+        prepare_out_file(args.report, flag="--report")
     contract = load_contract()
     stop = stop_on_signals()
     node = ControllerNode(params, contract)
@@ -46,18 +57,20 @@ def _body(args: argparse.Namespace) -> int:
     finally:
         bus.shutdown()
         report = node.report()
+        report["stopped_by"] = received_signal()
         if args.report is not None:
             args.report.write_text(json.dumps(report, indent=2) + "\n", encoding="utf-8")
+    stopped = f", stopped by {report['stopped_by']}" if report["stopped_by"] else ""
     print(
-        f"etcs-controller: {report['law']}: {report['statuses']} statuses, {report['commands']} commands, "
-        f"safe commands {report['safe_commands'] or 0}, rejected {report['receive']['rejected'] or 0}",
+        f"{PROG}: {report['law']}: {report['statuses']} statuses, {report['commands']} commands, "
+        f"safe commands {report['safe_commands'] or 0}, rejected {report['receive']['rejected'] or 0}{stopped}",
         file=sys.stderr,
     )
-    return 0
+    return 0  # run_cli makes it 130/143 after a signal
 
 
 def main(argv: Sequence[str] | None = None) -> int:
-    return run_cli(_body, _parser(), argv)
+    return run_cli(_body, _parser, argv, prog=PROG)
 
 
 if __name__ == "__main__":

@@ -1,10 +1,40 @@
 """The ECU node: frames in, frames out. It never owns the bus (opendbc style).
 
-It keeps the latest valid ETC_Target and ETC_Limits and answers every valid ETC_Status
-with an ETC_ControllerDiag and an ETC_Command (the command last: it is the emulator's
-lock-step trigger). A reference older than ``stale_after_periods`` control periods, or
-limits that leave no room (k_a1 <= 0 or k_b1 <= 0), make it command the motor off
-(Enable = 0) and count why, instead of running the law on bad data.
+It keeps the latest valid ETC_Target, ETC_Limits and ETC_Sensors and answers every valid
+ETC_Status with an ETC_ControllerDiag and an ETC_Command (the command last: it is the
+emulator's lock-step trigger). The law (:mod:`controller.laws`) and the plausibility
+checks (:mod:`controller.plausibility`) are pure functions; this node holds the state.
+
+Fail-safe. Before the law runs on a status, the node looks for a fault, in this order:
+
+* the status itself came late: ``stale_after_periods`` (N, default 10) or more statuses
+  were missing before it: rejected by the receiver (CRC, length, range, a repeated
+  counter), lost (a counter jump; a reordered frame looks the same) or absent (N rig
+  targets without a status), or the bus was silent for ``silence_timeout_s`` of wall time
+  in :func:`serve` (``status_missing``; ``status_counter_frozen`` when all N repeated their
+  counter);
+* ``sensors_missing``: once an ETC_Sensors frame has come, N statuses in a row without one;
+* the status and its sensor frame are implausible (:func:`controller.plausibility.check_status`:
+  ``tps_out_of_range``, ``tps_disagreement``, ``angle_out_of_range``, ``angle_tps_mismatch``);
+* the reference is stale or leaves no room (``no_fresh_target``, ``no_fresh_limits``,
+  ``limits_leave_no_room``), or the law's output cannot be sent (``non_finite_output``).
+
+Any of them puts the node in its latched *safe state*: it answers with 0 V and Enable = 0,
+does not step the law, counts the entry per reason, and reports the reason's code in
+ETC_ControllerDiag.FailSafe (the DBC's value table; 0 = normal) with every answer, so it
+reaches the emulator's trace (``ecu_fail_safe``). The node answers valid statuses only:
+during an outage of the statuses it enters (and counts) the safe state at the N-th missing
+one but sends nothing, the ETB's own command timeout applies 0 V, and the first status
+after the gap is answered with Enable = 0 and the reason.
+
+Recovery rule: the node leaves the safe state on the ``recovery_statuses``-th (M, default
+10) consecutive plausible status, and the law answers that status. A fault on any status
+in between starts the count again (no recovery while the cause persists); the status that
+ends a gap of missing ones is itself faulty (the gap is known only then). On leaving, the
+PID integral is reset (it was built up before the fault, around another operating point;
+the plate has since fallen towards limp-home) and eta_hat is kept (it estimates the plant's
+disturbance bound, which the fault did not change, and the law was never stepped on an
+implausible status, so it is not polluted by the fault). Recoveries are counted.
 """
 
 from __future__ import annotations
@@ -13,17 +43,20 @@ import math
 import threading
 import time
 from dataclasses import dataclass, field
-from typing import Any
+from typing import Any, NamedTuple
 
 import can
 
 from controller import laws
 from controller.params import LAWS, ControllerParams
-from dbc.contract import COMMAND, CONTROLLER_DIAG, LIMITS, STATUS, TARGET, Contract
-from etcs_common.errors import BusConflictError, FrameError
+from controller.plausibility import REASONS, Reason, TpsVoltages, check_status
+from dbc.contract import COMMAND, CONTROLLER_DIAG, LIMITS, SENSORS, STATUS, TARGET, Contract
+from etcs_common.errors import BusConflictError, ContractError, FrameError
 from etcs_common.signals import Measurement, Reference
 
 LAW_CODES = {name: i + 1 for i, name in enumerate(LAWS)}
+#: ETC_ControllerDiag's signal carrying the fail-safe reason code (0 = normal).
+FAIL_SAFE_SIGNAL = "FailSafe"
 #: Valid frames of this node's own messages sent by someone else before it stops: a second
 #: ECU sends a thousand a second; a random frame passes the CRC once in 256.
 FOREIGN_FRAMES_TO_ABORT = 3
@@ -31,33 +64,58 @@ FOREIGN_FRAMES_TO_ABORT = 3
 
 @dataclass
 class ControllerCounters:
-    statuses: int = 0  # statuses answered
+    statuses: int = 0  # valid statuses answered
     skipped_statuses: int = 0  # older statuses of a backlog, not answered
-    commands: int = 0
-    safe_commands: dict[str, int] = field(default_factory=dict)  # reason -> count
+    commands: int = 0  # commands computed by the law
+    safe_commands: dict[str, int] = field(default_factory=dict)  # reason in force -> 0 V commands (periods)
+    safe_state_entries: dict[str, int] = field(default_factory=dict)  # reason -> times the safe state began
+    recoveries: int = 0
 
     def safe(self, reason: str) -> None:
         self.safe_commands[reason] = self.safe_commands.get(reason, 0) + 1
 
 
-class ControllerNode:
-    """Reference ECU firmware around a pure control law."""
+class _Status(NamedTuple):
+    """A valid status with what the node knew when it came (frames after it belong to the next period)."""
 
-    def __init__(self, params: ControllerParams, contract: Contract, *, stale_after_periods: int = 10) -> None:
+    measurement: Measurement
+    target: tuple[float, float, float] | None
+    limits: tuple[float, float, float, float] | None
+    tps: TpsVoltages | None  # None: no sensor frame since the previous status
+    fault: Reason | None  # a timing fault found on its arrival (a gap before it, missing sensor frames)
+
+
+class ControllerNode:
+    """Reference ECU firmware around a pure control law, with a latched fail-safe."""
+
+    def __init__(self, params: ControllerParams, contract: Contract, *, stale_after_periods: int | None = None) -> None:
         self.params = params
-        # The reference ECU measures from ETC_Status; ETC_Sensors (raw TPS) is for firmware
-        # that reads the position sensors itself, and is left undecoded here.
-        self.receiver = contract.receiver((STATUS, TARGET, LIMITS), own=(COMMAND, CONTROLLER_DIAG))
+        fail_safe = params.fail_safe
+        self.receiver = contract.receiver((STATUS, SENSORS, TARGET, LIMITS), own=(COMMAND, CONTROLLER_DIAG))
         self._command = contract.encoder(COMMAND)
         self._diag = contract.encoder(CONTROLLER_DIAG)
-        self._limits_stale_after = max(stale_after_periods, 10 * round(contract.cycle_time_s(LIMITS) / params.period_s))
-        self._target_stale_after = stale_after_periods
+        self._reason_codes = _reason_codes(contract)
+        self._status_id = contract.message(STATUS).frame_id
+        self._stale_status_key = f"{STATUS}:stale_counter"
+        self._stale_after = fail_safe.stale_after_periods if stale_after_periods is None else stale_after_periods
+        self._limits_stale_after = max(self._stale_after, 10 * round(contract.cycle_time_s(LIMITS) / params.period_s))
         self.state = laws.initial_state(params)
         self.counters = ControllerCounters()
         self._target: tuple[float, float, float] | None = None
         self._limits: tuple[float, float, float, float] | None = None
         self._target_age = self._limits_age = 0
         self.last_output: laws.LawOutput | None = None
+        # Fail-safe state.
+        self.reason: Reason | None = None  # None = normal; else the safe state's latest cause
+        self._plausible_in_row = 0
+        self._status_seen = False  # the status watchdog runs from the first valid status
+        self._missing = 0  # statuses missing since the last valid one
+        self._frozen = 0  # of those, repeated counters in a row
+        self._status_since_target = False
+        self._bus_was_silent = False
+        self._tps: TpsVoltages | None = None
+        self._tps_fresh = False
+        self._tps_missing = 0
 
     def on_message(self, msg: can.Message) -> list[can.Message]:
         return self.on_batch([msg])
@@ -69,27 +127,43 @@ class ControllerNode:
         answer would be a period late, and a late command near a barrier can push the
         plate through it): the older ones are counted as skipped.
         """
-        newest_status = None
+        newest: _Status | None = None
+        batch_fault: Reason | None = None
+        stats = self.receiver.stats
         for msg in msgs:
+            rejected_before, lost_before = stats.rejected_total, stats.lost_frames
+            stale_before = stats.rejected.get(self._stale_status_key, 0)
             checked = self.receiver.check(msg)
             if checked is None:
+                if msg.arbitration_id == self._status_id and stats.rejected_total > rejected_before:
+                    self._status_since_target = True
+                    self._status_missed(frozen=stats.rejected.get(self._stale_status_key, 0) > stale_before)
                 continue
             name, v = checked
             if name == TARGET:
+                if self._status_seen and not self._status_since_target:  # a whole period without a status
+                    self._status_missed(frozen=False)
+                self._status_since_target = False
                 self._target = (v["TargetAngle"], v["TargetRate"], v["TargetAccel"])
                 self._target_age = 0
             elif name == LIMITS:
                 self._limits = (v["EnvelopeLow"], v["EnvelopeHigh"], v["BoundLow"], v["BoundHigh"])
                 self._limits_age = 0
+            elif name == SENSORS:
+                self._tps = TpsVoltages(v["Tps1Voltage"], v["Tps2Voltage"])
+                self._tps_fresh = True
             elif name == STATUS:
-                if newest_status is not None:
+                if newest is not None:
                     self.counters.skipped_statuses += 1
                 self._target_age += 1
                 self._limits_age += 1
-                # The reference as it stood when this status came: frames after it belong to the next period.
-                newest_status = (
-                    Measurement(v["ThrottleAngle"], v["AngularRate"]), self._fresh_target(), self._fresh_limits()
+                fault = self._arrival_fault(lost=stats.lost_frames - lost_before)
+                batch_fault = batch_fault or fault
+                newest = _Status(
+                    Measurement(v["ThrottleAngle"], v["AngularRate"]), self._fresh_target(), self._fresh_limits(),
+                    self._tps if self._tps_fresh else None, batch_fault,
                 )  # fmt: skip
+                self._tps_fresh = False
         foreign = self.receiver.stats.foreign_own_frames
         if foreign and sum(foreign.values()) >= FOREIGN_FRAMES_TO_ABORT:
             counts = ", ".join(f"{n} {name}" for name, n in sorted(foreign.items()))
@@ -97,22 +171,88 @@ class ControllerNode:
                 f"another ECU sends this controller's frames on the bus ({counts} valid frames it did not send): "
                 "two rigs on one channel? Give each its own channel"
             )
-        if newest_status is None:
+        if newest is None:
             return []
-        replies = self._control(*newest_status)
+        replies = self._control(newest)
         for reply in replies:
             self.receiver.note_sent(reply)
         return replies
 
+    def note_bus_silence(self) -> None:
+        """The bus has been silent for ``silence_timeout_s`` (:func:`serve`): the next status finds the node safe.
+
+        Nothing is sent into the silence (the ETB's own command timeout applies 0 V), and a
+        run that simply ended leaves no safe-state entry behind.
+        """
+        self._bus_was_silent = self._status_seen
+
+    # -- the watchdog -----------------------------------------------------------------------
+    def _status_missed(self, *, frozen: bool) -> None:
+        self._missing += 1
+        self._frozen = self._frozen + 1 if frozen else 0
+        if self._missing >= self._stale_after:
+            self._fault(self._missing_reason())
+        elif self.reason is not None:
+            self._plausible_in_row = 0  # a period without a status is not a plausible one
+
+    def _missing_reason(self) -> Reason:
+        return "status_counter_frozen" if self._frozen >= self._stale_after else "status_missing"
+
+    def _arrival_fault(self, *, lost: int) -> Reason | None:
+        """What the arrival of a valid status says: a gap before it, or sensor frames missing with it."""
+        self._status_since_target = True
+        self._status_seen = True
+        gap = max(self._missing, lost)  # a frame rejected, then counted lost by the counter too: once
+        fault: Reason | None = None
+        if gap >= self._stale_after or self._bus_was_silent:
+            fault = self._missing_reason() if self._missing >= self._stale_after else "status_missing"
+        self._missing = self._frozen = 0
+        self._bus_was_silent = False
+        if self._tps is not None:  # sensor frames are checked for from the first one on
+            self._tps_missing = 0 if self._tps_fresh else self._tps_missing + 1
+            if fault is None and self._tps_missing >= self._stale_after:
+                fault = "sensors_missing"
+        return fault
+
+    # -- the safe state ---------------------------------------------------------------------
+    def _fault(self, reason: Reason) -> None:
+        if self.reason is None:
+            self.counters.safe_state_entries[reason] = self.counters.safe_state_entries.get(reason, 0) + 1
+        self.reason = reason
+        self._plausible_in_row = 0
+
+    def _recover(self) -> None:
+        self.reason = None
+        self._plausible_in_row = 0
+        self.counters.recoveries += 1
+        self.state = self.state._replace(integral_rad_s=0.0)
+
+    def _safe_answer(self, measurement: Measurement, ref: Reference | None) -> list[can.Message]:
+        assert self.reason is not None
+        self.counters.safe(self.reason)
+        eta_hat = self.state.eta_hat if math.isfinite(self.state.eta_hat) else 0.0
+        z1 = measurement.angle_rad - ref.angle_rad if ref is not None else 0.0
+        diag = {"EtaHat": eta_hat, "TrackingError": z1, "VirtualError": 0.0}
+        return self._answer(diag, enable=False, volts=0.0)
+
+    def _answer(self, diag: dict[str, float], *, enable: bool, volts: float) -> list[can.Message]:
+        code = self._reason_codes[self.reason] if self.reason is not None else 0
+        law = float(LAW_CODES[self.params.law])
+        return [
+            self._diag.encode({"Law": law, FAIL_SAFE_SIGNAL: float(code), **diag}),
+            self._command.encode({"Enable": float(enable), "VoltageRequest": volts}),
+        ]
+
+    # -- control ----------------------------------------------------------------------------
     def _fresh_target(self) -> tuple[float, float, float] | None:
-        return self._target if self._target_age <= self._target_stale_after + 1 else None
+        return self._target if self._target_age <= self._stale_after + 1 else None
 
     def _fresh_limits(self) -> tuple[float, float, float, float] | None:
         return self._limits if self._limits_age <= self._limits_stale_after + 1 else None
 
     def _reference(
         self, target: tuple[float, float, float] | None, limits: tuple[float, float, float, float] | None
-    ) -> tuple[Reference | None, str]:
+    ) -> tuple[Reference | None, Reason | None]:
         if target is None:
             return None, "no_fresh_target"
         if limits is None:
@@ -121,36 +261,29 @@ class ControllerNode:
         k_a1, k_b1 = laws.error_limits(ref)
         if not (k_a1 > 0 and k_b1 > 0):
             return None, "limits_leave_no_room"
-        return ref, ""
+        return ref, None
 
-    def _control(
-        self,
-        measurement: Measurement,
-        target: tuple[float, float, float] | None,
-        limits: tuple[float, float, float, float] | None,
-    ) -> list[can.Message]:
+    def _control(self, status: _Status) -> list[can.Message]:
         self.counters.statuses += 1
-        ref, reason = self._reference(target, limits)
-        if ref is None:
-            self.counters.safe(reason)
-            return [self._command.encode({"Enable": 0.0, "VoltageRequest": 0.0})]
-        out, self.state = laws.step(measurement, ref, self.params, self.state, self.params.period_s)
+        ref, reference_fault = self._reference(status.target, status.limits)
+        fault = status.fault or check_status(status.measurement, status.tps, self.params.fail_safe) or reference_fault
+        if fault is not None:
+            self._fault(fault)
+            return self._safe_answer(status.measurement, ref)
+        if self.reason is not None:
+            self._plausible_in_row += 1
+            if self._plausible_in_row < self.params.fail_safe.recovery_statuses:
+                return self._safe_answer(status.measurement, ref)
+            self._recover()
+        assert ref is not None
+        out, self.state = laws.step(status.measurement, ref, self.params, self.state, self.params.period_s)
         self.last_output = out
+        diag = {"EtaHat": out.eta_hat, "TrackingError": out.z1_rad, "VirtualError": out.z2_rad_s}
         try:
-            frames = [
-                self._diag.encode(
-                    {
-                        "Law": float(LAW_CODES[self.params.law]),
-                        "EtaHat": out.eta_hat,
-                        "TrackingError": out.z1_rad,
-                        "VirtualError": out.z2_rad_s,
-                    }
-                ),
-                self._command.encode({"Enable": 1.0, "VoltageRequest": out.voltage_v}),
-            ]
+            frames = self._answer(diag, enable=True, volts=out.voltage_v)
         except FrameError:
-            self.counters.safe("non_finite_output")
-            return [self._command.encode({"Enable": 0.0, "VoltageRequest": 0.0})]
+            self._fault("non_finite_output")
+            return self._safe_answer(status.measurement, ref)
         self.counters.commands += 1
         return frames
 
@@ -161,10 +294,29 @@ class ControllerNode:
             "skipped_statuses": self.counters.skipped_statuses,
             "commands": self.counters.commands,
             "safe_commands": dict(self.counters.safe_commands),
+            "fail_safe": {
+                "reason": self.reason,  # None = normal at the end of the run
+                "entries": dict(self.counters.safe_state_entries),
+                "statuses_in_safe_state": sum(self.counters.safe_commands.values()),
+                "recoveries": self.counters.recoveries,
+            },
             "barrier_exits": self.state.barrier_exits,
             "eta_hat": self.state.eta_hat if math.isfinite(self.state.eta_hat) else None,
             "receive": self.receiver.stats.as_dict(),
         }
+
+
+def _reason_codes(contract: Contract) -> dict[Reason, int]:
+    """Each reason's code, from the DBC's value table of ETC_ControllerDiag.FailSafe (one definition)."""
+    signal = contract.message(CONTROLLER_DIAG).get_signal_by_name(FAIL_SAFE_SIGNAL)
+    by_name = {str(name): int(code) for code, name in (signal.choices or {}).items()}
+    missing = [reason for reason in REASONS if reason not in by_name]
+    if missing or by_name.get("normal") != 0:
+        raise ContractError(
+            f'the DBC does not fit the code: {CONTROLLER_DIAG}.{FAIL_SAFE_SIGNAL} needs 0 "normal" and a code for '
+            f"each of {', '.join(missing) or 'its reasons'} in its value table"
+        )
+    return {reason: by_name[reason] for reason in REASONS}
 
 
 def serve(
@@ -174,16 +326,25 @@ def serve(
     *,
     idle_timeout_s: float | None = None,
 ) -> None:
-    """Answer frames on ``bus`` until ``stop`` is set (or ``idle_timeout_s`` of silence once started)."""
-    last_status_seen: float | None = None
+    """Answer frames on ``bus`` until ``stop`` is set (or ``idle_timeout_s`` of silence once started).
+
+    A silence of the node's ``silence_timeout_s`` is reported to it (:meth:`ControllerNode.note_bus_silence`).
+    """
+    last_frame_at: float | None = None
+    silence_timeout_s = node.params.fail_safe.silence_timeout_s
+    # Only the frames the node looks at reach it (kernel filters on SocketCAN): a flood of
+    # other IDs would otherwise overflow its socket and its statuses would go unanswered.
+    bus.set_filters(node.receiver.can_filters())
     while not stop.is_set():
-        msg = bus.recv(timeout=0.05)
+        msg = bus.recv(timeout=min(0.05, silence_timeout_s))
         now = time.monotonic()
         if msg is None:
-            if idle_timeout_s is not None and last_status_seen is not None and now - last_status_seen > idle_timeout_s:
+            if last_frame_at is not None and now - last_frame_at > silence_timeout_s:
+                node.note_bus_silence()
+            if idle_timeout_s is not None and last_frame_at is not None and now - last_frame_at > idle_timeout_s:
                 return
             continue
-        last_status_seen = now
+        last_frame_at = now
         batch = [msg]
         while len(batch) < 64 and (more := bus.recv(timeout=0.0)) is not None:  # what else is already queued
             batch.append(more)

@@ -11,7 +11,7 @@ from dataclasses import dataclass, field, replace
 from pathlib import Path
 from typing import Any, Literal
 
-from etcs_common.config import build, param, read_yaml
+from etcs_common.config import build, check, param, read_yaml
 from etcs_common.throttle import PlantParams, PlantProfile
 
 LawName = Literal["ablf", "qlf", "pid"]
@@ -34,6 +34,81 @@ class PidGains:
 
 
 @dataclass(frozen=True)
+class TpsCalibration:
+    """What the ECU believes its two position sensors are (its calibration, like the nominal model).
+
+    Ratiometric tracks: TPS1 rises from ``tps1_closed_v`` at ``angle_closed_rad`` to
+    ``tps1_open_v`` at ``angle_open_rad``; TPS2 = ``reference_v`` - TPS1. The angles are the
+    end stops (a TPS is calibrated against them). Separate from the emulator's true sensors
+    (the ECU never imports them), so a mis-calibrated ECU can be tested; the defaults agree.
+    """
+
+    reference_v: float = param(5.0, gt=0, le=24, unit="V")
+    tps1_closed_v: float = param(0.5, ge=0, le=24, unit="V")
+    tps1_open_v: float = param(4.5, ge=0, le=24, unit="V")
+    angle_closed_rad: float = param(0.0, ge=-1, le=3, unit="rad")
+    angle_open_rad: float = param(math.pi / 2, ge=-1, le=3, unit="rad")
+
+    def validate(self, problems: list[str], source: str, key: str) -> None:
+        closed, opened = self.angle_closed_rad, self.angle_open_rad
+        check(problems, opened > closed, source, f"{key}.angle_open_rad",
+              f"expected more than angle_closed_rad ({closed:g}), but got {opened:g}")  # fmt: skip
+        check(problems, self.tps1_open_v != self.tps1_closed_v, source, f"{key}.tps1_open_v",
+              f"expected other than tps1_closed_v ({self.tps1_closed_v:g} V): the track must move")  # fmt: skip
+        for name in ("tps1_closed_v", "tps1_open_v"):
+            value = getattr(self, name)
+            check(problems, value <= self.reference_v, source, f"{key}.{name}",
+                  f"expected at most reference_v ({self.reference_v:g} V), but got {value:g}")  # fmt: skip
+
+    def track1_v(self, angle_rad: float) -> float:
+        """TPS1 at ``angle_rad`` (TPS2 is ``reference_v`` minus this)."""
+        span = (angle_rad - self.angle_closed_rad) / (self.angle_open_rad - self.angle_closed_rad)
+        return self.tps1_closed_v + span * (self.tps1_open_v - self.tps1_closed_v)
+
+
+@dataclass(frozen=True)
+class FailSafeParams:
+    """When the ECU stops trusting the throttle's status, and when it trusts it again (controller/node.py).
+
+    Thresholds (defaults for the 12-bit ADC on 5 V, 1.22 mV = 0.48 mrad per LSB, 2.55 V/rad):
+    a track disagreement of 0.05 rad is |TPS1 + TPS2 - 5 V| > 0.127 V, about 100 LSB, and
+    9 sigma of the difference of two tracks with 10 mV rms noise each.
+    """
+
+    stale_after_periods: int = param(
+        10, ge=1, le=1000, doc="statuses (or sensor frames) missing in a row, or a target/limits this old: a fault"
+    )
+    recovery_statuses: int = param(
+        10, ge=1, le=100_000, doc="consecutive plausible statuses after which the safe state is left (1 = at once)"
+    )
+    # the tracks' implied angles; 0.05 rad = 0.127 V on the sum of the tracks
+    tps_disagreement_rad: float = param(0.05, gt=0, le=0.5, unit="rad")
+    # the status angle against the mean of the tracks (same instant: the ETB samples both at once)
+    angle_mismatch_rad: float = param(0.05, gt=0, le=0.5, unit="rad")
+    # beyond the end stops (the calibration's angle_closed_rad/angle_open_rad): the status is implausible
+    angle_margin_rad: float = param(0.05, ge=0, le=0.5, unit="rad")
+    # a track outside [low, high]: open circuit (pulled to 0 V) or short to supply (5 V)
+    tps_low_v: float = param(0.25, ge=0, le=24, unit="V")
+    tps_high_v: float = param(4.75, ge=0, le=24, unit="V")
+    # wall time without any frame in serve(); not periods: a lock-step emulator's period has no
+    # fixed wall duration and a loaded host stalls for tens of ms
+    silence_timeout_s: float = param(0.5, gt=0, le=60, unit="s")
+    sensors: TpsCalibration = field(default_factory=TpsCalibration)
+
+    def validate(self, problems: list[str], source: str, key: str) -> None:
+        cal = self.sensors
+        check(problems, self.tps_low_v < self.tps_high_v <= cal.reference_v, source, f"{key}.tps_high_v",
+              f"expected tps_low_v ({self.tps_low_v:g} V) < tps_high_v <= sensors.reference_v "
+              f"({cal.reference_v:g} V), but got {self.tps_high_v:g}")  # fmt: skip
+        # Every plausible angle must read as in range on both tracks, or a good throttle trips the check.
+        ends = (cal.angle_closed_rad - self.angle_margin_rad, cal.angle_open_rad + self.angle_margin_rad)
+        tracks = [v for a in ends for v in (cal.track1_v(a), cal.reference_v - cal.track1_v(a))]
+        check(problems, self.tps_low_v < min(tracks) and max(tracks) < self.tps_high_v, source, f"{key}.tps_low_v",
+              f"expected the tracks over the plausible angles ({min(tracks):.3g}..{max(tracks):.3g} V) inside "
+              f"(tps_low_v, tps_high_v) = ({self.tps_low_v:g}, {self.tps_high_v:g}) V")  # fmt: skip
+
+
+@dataclass(frozen=True)
 class ControllerParams:
     """Gains of section 3 (k1, k2, gamma) and the ECU's limits."""
 
@@ -45,13 +120,18 @@ class ControllerParams:
     sign_smoothing_rad_s: float = param(
         0.0, ge=0, le=1e3, doc="0 = exact sign(z2); > 0 = tanh(z2 / this), removes chattering"
     )
-    output_limit_v: float = param(math.inf, gt=0, doc="the ECU's supply: |u| is clipped to this")
-    period_s: float = param(0.001, gt=0, le=1, doc="ECU task period, integrates eta_hat and PID")
+    # inf (the default, the paper's cases) = unlimited; finite values are a supply voltage
+    output_limit_v: float = param(
+        math.inf, gt=0, le=1000, unit="V", infinite="no limit", doc="the ECU's supply: |u| is clipped to this"
+    )
+    # 10 us: no ECU task runs faster, and one CAN frame alone takes ~0.1 ms at 1 Mbit/s
+    period_s: float = param(0.001, ge=1e-5, le=1, unit="s", doc="ECU task period, integrates eta_hat and PID")
     barrier_margin: float = param(
         1e-3, gt=0, lt=1, doc="if z1 leaves the barrier set, the law uses z1 held this fraction inside it"
     )
     model: NominalModel = field(default_factory=NominalModel)
     pid: PidGains = field(default_factory=PidGains)
+    fail_safe: FailSafeParams = field(default_factory=FailSafeParams)
 
     def with_law(self, law: str | None) -> ControllerParams:
         return self if law is None else replace(self, law=law)  # type: ignore[arg-type]

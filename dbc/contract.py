@@ -18,6 +18,7 @@ from typing import Any, cast
 
 import can
 import cantools
+from can.typechecking import CanFilter
 from cantools.database.can import Database, Message
 
 from etcs_common.errors import ContractError, FrameError
@@ -28,6 +29,9 @@ SENSORS = "ETC_Sensors"
 TARGET = "ETC_Target"
 LIMITS = "ETC_Limits"
 CONTROLLER_DIAG = "ETC_ControllerDiag"
+#: Rig control (IDs 0x100-0x10F): fault injection switched at run time, and what is injected now.
+RIG_FAULT_COMMAND = "ETC_RigFaultCommand"
+FAULT_STATUS = "ETC_FaultStatus"
 
 #: Signals the code reads or writes, per message: checked once at load time.
 REQUIRED_SIGNALS: dict[str, tuple[str, ...]] = {
@@ -39,7 +43,9 @@ REQUIRED_SIGNALS: dict[str, tuple[str, ...]] = {
     SENSORS: ("Tps1Voltage", "Tps2Voltage", "MotorCurrent"),
     TARGET: ("TargetAngle", "TargetRate", "TargetAccel"),
     LIMITS: ("EnvelopeLow", "EnvelopeHigh", "BoundLow", "BoundHigh"),
-    CONTROLLER_DIAG: ("Law", "EtaHat", "TrackingError", "VirtualError"),
+    CONTROLLER_DIAG: ("Law", "FailSafe", "EtaHat", "TrackingError", "VirtualError"),
+    RIG_FAULT_COMMAND: ("Activate", "ValueGiven", "FaultKind", "FaultTarget", "Value", "Duration"),
+    FAULT_STATUS: ("RigControl", "LastRigCommand", "ActiveFaults", "ActiveCount"),
 }  # fmt: skip
 
 CRC_SIGNAL = "CRC"
@@ -203,7 +209,7 @@ class FrameReceiver:
         self._ranges = {m.frame_id: _narrow_ranges(m) for m in self._by_id.values()}
         self.stats = ReceiveStats()
 
-    def can_filters(self) -> list[dict[str, Any]]:
+    def can_filters(self) -> list[CanFilter]:
         """python-can acceptance filters for the frames this receiver looks at (consumed and own IDs).
 
         On SocketCAN the kernel applies them, as an ECU's CAN controller applies its
@@ -212,7 +218,7 @@ class FrameReceiver:
         otherwise kept the real-time loop draining its socket for whole periods).
         """
         ids = sorted({*self._by_id, *self._own})
-        return [{"can_id": frame_id, "can_mask": 0x7FF, "extended": False} for frame_id in ids]
+        return [CanFilter(can_id=frame_id, can_mask=0x7FF, extended=False) for frame_id in ids]
 
     def note_sent(self, msg: can.Message) -> None:
         """Remember a frame this node sent, so its echo is not taken for a second sender's."""
@@ -225,6 +231,9 @@ class FrameReceiver:
         if msg.is_error_frame or msg.is_remote_frame or msg.is_extended_id:
             if msg.is_extended_id or msg.arbitration_id not in self._known_ids:
                 self.stats.unknown_id += 1
+            elif msg.is_remote_frame and not msg.is_error_frame and msg.arbitration_id in self._by_id:
+                # A remote frame where this node expects data: counted, like any other bad frame of its messages.
+                self.stats.reject(f"{self._by_id[msg.arbitration_id].name}:remote")
             return None
         message = self._by_id.get(msg.arbitration_id)
         if message is None:
@@ -232,9 +241,9 @@ class FrameReceiver:
                 self.stats.unknown_id += 1
             elif (mine := self._own.get(msg.arbitration_id)) is not None and _intact(msg, mine):
                 sent = self._sent[msg.arbitration_id]
-                data = bytes(msg.data)
-                if data in sent:
-                    sent.remove(data)  # our own frame, looped back by the bus
+                payload = bytes(msg.data)
+                if payload in sent:
+                    sent.remove(payload)  # our own frame, looped back by the bus
                 else:
                     self.stats.foreign_own_frames[mine.name] = self.stats.foreign_own_frames.get(mine.name, 0) + 1
             return None

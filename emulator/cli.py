@@ -1,22 +1,34 @@
-"""``etcs-emulator``: the emulated throttle body alone on a bus, for real ECU firmware."""
+"""``etcs-emulator``: the emulated throttle body alone on a bus, for real ECU firmware.
+
+Top-level imports stay light: the signal handlers go in (:func:`etcs_common.cli.run_cli`)
+before numpy, cantools and python-can are imported.
+"""
 
 from __future__ import annotations
 
 import argparse
-import sys
 from collections.abc import Sequence
 from pathlib import Path
 
-from dbc.contract import load_contract
-from emulator.clocks import LOCKSTEP_COMMANDS, RealTimeOptions
-from emulator.runner import CLOCKS, run_emulator
-from emulator.scenario import load_scenario
-from etcs_common.cli import add_bus_arguments, add_realtime_arguments, channel_of, open_bus, run_cli, stop_on_signals
+from etcs_common.cli import (
+    add_bus_arguments,
+    add_realtime_arguments,
+    channel_of,
+    open_bus,
+    prepare_out_dir,
+    run_cli,
+    stop_on_signals,
+)
+
+PROG = "etcs-emulator"
 
 
 def _parser() -> argparse.ArgumentParser:
+    from emulator.clocks import LOCKSTEP_COMMANDS
+    from emulator.runner import CLOCKS
+
     parser = argparse.ArgumentParser(
-        prog="etcs-emulator",
+        prog=PROG,
         description="Emulated electronic throttle body: plays the scenario's targets and bounds, applies the ECU's "
         "ETC_Command, publishes ETC_Status/ETC_Sensors. Runs until the scenario ends or SIGINT/SIGTERM.",
     )
@@ -43,15 +55,19 @@ def _parser() -> argparse.ArgumentParser:
 
 
 def _body(args: argparse.Namespace) -> int:
-    from hil.outputs import build_report, write_outputs
+    from dbc.contract import load_contract
+    from emulator.clocks import RealTimeOptions
+    from emulator.runner import run_emulator
+    from emulator.scenario import load_scenario
+    from hil.outputs import OUTPUT_FILES, build_report, end_of_run, write_outputs
     from hil.report import metrics_table
 
     scenario = load_scenario(args.scenario, duration_s=args.duration)
-    contract = load_contract()
-    stop = stop_on_signals()
     out_dir = args.out
     if out_dir is not None:
-        out_dir.mkdir(parents=True, exist_ok=True)
+        prepare_out_dir(out_dir, files=OUTPUT_FILES)
+    contract = load_contract()
+    stop = stop_on_signals()
     bus = open_bus(args)
     try:
         if args.ready:
@@ -64,24 +80,19 @@ def _body(args: argparse.Namespace) -> int:
     finally:
         bus.shutdown()
     report = build_report(
-        result.trace, scenario, mode="emulator", law="external",
+        result.trace, scenario, mode="emulator", law="external", completed=result.completed,
+        aborted=result.abort.reason if result.abort else None,
         extra={"interface": args.interface, "clock": result.clock.summary(), "bus": result.summary()},
     )  # fmt: skip
     if out_dir is not None:
         write_outputs(out_dir, result.trace, report, plot_png=not args.no_plot)
     if not args.quiet:
         print(metrics_table(report))
-    end = f"t = {result.trace['t'][-1]:.3f} s of {scenario.duration_s:g} s; everything up to there is written"
-    if result.abort is not None:
-        print(f"etcs-emulator: error: {result.abort.reason} (stopped at {end})", file=sys.stderr)
-        return result.abort.exit_code
-    if not result.completed:
-        print(f"etcs-emulator: stopped by a signal at {end}", file=sys.stderr)
-    return 0
+    return end_of_run(PROG, result.trace, scenario.duration_s, result.abort, written=out_dir is not None)
 
 
 def main(argv: Sequence[str] | None = None) -> int:
-    return run_cli(_body, _parser(), argv)
+    return run_cli(_body, _parser, argv, prog=PROG)
 
 
 if __name__ == "__main__":

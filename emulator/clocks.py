@@ -32,6 +32,9 @@ class Node(Protocol):
     @property
     def commands_this_period(self) -> int: ...
 
+    @property
+    def awaits_answer(self) -> bool: ...
+
     def publish(self) -> None: ...
 
     def handle(self, msg: can.Message, offset_s: float = 0.0, *, not_before: float | None = None) -> bool: ...
@@ -129,7 +132,11 @@ class LockStepClock:
         status_sent = self._publish(node)
         while not node.finished and node.abort is None and not (stop is not None and stop.is_set()):
             deadline = time.perf_counter() + self.wall_timeout_s
-            while node.commands_this_period == 0 and node.abort is None:
+            # A period whose status never reached the ECU intact (a bus fault dropped, delayed,
+            # corrupted or froze it) has no answer to wait for: advance at once, not after the
+            # wall timeout (a 150 ms outage would take 150 s).
+            answerable = node.awaits_answer or not self.answers_only
+            while answerable and node.commands_this_period == 0 and node.abort is None:
                 remaining = deadline - time.perf_counter()
                 if remaining <= 0:
                     stats.command_waits_timed_out += 1

@@ -18,6 +18,12 @@ Per period k (plant time t_k = k T, an integer tick, never a running sum):
    between). With no valid command for ``command_timeout_s`` of plant time it applies
    0 V and raises CommandTimeout, so the return spring takes the plate to limp-home.
 
+Injected faults (:mod:`emulator.faults`) are switched at the start of each period, before
+anything of it is published or integrated: sensor faults change the TPS voltages before
+the ADC, actuator faults the plant's input and parameters, bus faults the frames of their
+message (ETC_FaultStatus, the rig's report of them, is never faulted). With no fault
+declared or commanded, every frame and every number is what it was without them.
+
 A run can end early with an :class:`Abort`: the plant state became non-finite, or a
 second node in the emulator's role is on the bus (two rigs on one channel corrupt each
 other's loops silently otherwise).
@@ -33,10 +39,22 @@ from typing import Any
 import can
 import numpy as np
 
-from dbc.contract import COMMAND, CONTROLLER_DIAG, LIMITS, SENSORS, STATUS, TARGET, Contract
+from dbc.contract import (
+    COMMAND,
+    CONTROLLER_DIAG,
+    FAULT_STATUS,
+    LIMITS,
+    RIG_FAULT_COMMAND,
+    SENSORS,
+    STATUS,
+    TARGET,
+    Contract,
+    frame_crc,
+)  # fmt: skip
+from emulator.faults import CounterField, FaultInjector, stuck_substep
 from emulator.plant import motor_current_a, on_end_stop, substep
 from emulator.scenario import Scenario
-from emulator.sensors import tps_voltages
+from emulator.sensors import tps_adc, tps_analog
 from emulator.trace import TraceRecorder
 from etcs_common.signals import Reference
 
@@ -100,13 +118,27 @@ class EmulatorNode:
         self._listeners = tuple(listeners)
         self._plant_timestamps = plant_timestamps
         self._wall_time = wall_time
-        self._encoders = {name: contract.encoder(name) for name in (STATUS, SENSORS, TARGET, LIMITS)}
-        self.receiver = contract.receiver((COMMAND, CONTROLLER_DIAG), own=(STATUS, SENSORS, TARGET, LIMITS))
+        published = (STATUS, SENSORS, TARGET, LIMITS, FAULT_STATUS)
+        self._encoders = {name: contract.encoder(name) for name in published}
+        self.receiver = contract.receiver((COMMAND, CONTROLLER_DIAG, RIG_FAULT_COMMAND), own=published)
         self._command_id = contract.message(COMMAND).frame_id
         self._rng = np.random.default_rng(scenario.seed)
-        self._limits_every = max(1, round(contract.cycle_time_s(LIMITS) / scenario.control_period_s))
-        self._last_limits: tuple[int, ...] | None = None
-        self._limits_message = contract.message(LIMITS)
+        # Messages sent every N periods and whenever a value changed: N, and the raw values last sent.
+        self._every = {
+            name: max(1, round(contract.cycle_time_s(name) / scenario.control_period_s))
+            for name in (LIMITS, FAULT_STATUS)
+        }
+        self._last_sent: dict[str, tuple[int, ...]] = {}
+        counters = {name: CounterField.of(contract.message(name)) for name in (STATUS, SENSORS, TARGET, LIMITS)}
+        self.faults = FaultInjector(
+            scenario.faults, seed=scenario.seed, rig_control=scenario.rig_control, counters=counters
+        )
+        self._faults_tick = -1
+        self._status_id = contract.message(STATUS).frame_id
+        self._status_counter = counters[STATUS]
+        self._last_status_counter: int | None = None
+        #: Whether a status the ECU can accept (right CRC, fresh counter) went out this period.
+        self.awaits_answer = False
         self.tick = 0
         self.theta = scenario.initial_state.theta_rad
         self.omega = scenario.initial_state.omega_rad_s
@@ -116,6 +148,7 @@ class EmulatorNode:
         self.applied_v = 0.0
         self.impacts = ImpactStats()
         self.diag_eta_hat = math.nan
+        self.diag_fail_safe = math.nan  # the ECU's fail-safe reason code (0 = normal)
         self.diag_z2 = math.nan
         self.commands_this_period = 0
         self.stale_commands = 0  # valid commands that answered no status (never applied)
@@ -135,6 +168,13 @@ class EmulatorNode:
     def finished(self) -> bool:
         return self.tick >= self.scenario.ticks
 
+    def _faults_now(self) -> FaultInjector:
+        """The faults in force in this tick's period, switched once per tick."""
+        if self._faults_tick != self.tick:
+            self.faults.update(self.t, self.theta, self.model.realism.sensors)
+            self._faults_tick = self.tick
+        return self.faults
+
     def _reference_now(self) -> Reference:
         """The scenario's reference at this tick, evaluated once per tick."""
         if self._reference_tick != self.tick:
@@ -152,43 +192,72 @@ class EmulatorNode:
         for listener in self._listeners:
             listener(msg)
 
+    def _due(self, name: str, raw: tuple[int, ...]) -> bool:
+        """Whether a message sent every N periods and on change goes out this period."""
+        if raw != self._last_sent.get(name) or self.tick % self._every[name] == 0:
+            self._last_sent[name] = raw
+            return True
+        return False
+
+    def _send_message(self, name: str, values: dict[str, float]) -> None:
+        """Encode one message and put it on the bus, through the bus faults in force on it."""
+        frames = [self._encoders[name].encode(values)]
+        if self.faults.declared:
+            frames = self.faults.frames(name, frames, self.tick)
+        for frame in frames:
+            self._emit(frame)
+            if name == STATUS:
+                self._note_status(frame)
+
+    def _note_status(self, frame: can.Message) -> None:
+        """Track whether the ECU got a status it can answer (as its receiver will judge it)."""
+        if frame.data[0] != frame_crc(self._status_id, frame.data):
+            return
+        counter = self._status_counter.read(frame.data)
+        if counter != self._last_status_counter:
+            self._last_status_counter = counter
+            self.awaits_answer = True
+
     def publish(self) -> None:
         """Send this period's frames (the status last: it triggers the ECU)."""
+        faults = self._faults_now()
         ref = self._reference_now()
+        self.awaits_answer = False
+        rig = {
+            "RigControl": float(self.scenario.rig_control.accept_fault_commands),
+            "LastRigCommand": float(faults.last_rig_command),
+            "ActiveFaults": float(faults.mask),
+            "ActiveCount": float(len(faults.active)),
+        }
+        if self._due(FAULT_STATUS, tuple(map(int, rig.values()))):
+            self._emit(self._encoders[FAULT_STATUS].encode(rig))  # never faulted: the rig's own report
         limits = {
             "EnvelopeLow": ref.envelope_low_rad,
             "EnvelopeHigh": ref.envelope_high_rad,
             "BoundLow": ref.bound_low_rad,
             "BoundHigh": ref.bound_high_rad,
         }
-        raw = tuple(round(v / 0.0002) for v in limits.values())
-        if raw != self._last_limits or self.tick % self._limits_every == 0:
-            self._emit(self._encoders[LIMITS].encode(limits))
-            self._last_limits = raw
-        self._emit(
-            self._encoders[TARGET].encode(
-                {"TargetAngle": ref.angle_rad, "TargetRate": ref.rate_rad_s, "TargetAccel": ref.accel_rad_s2}
-            )
+        if self._due(LIMITS, tuple(round(v / 0.0002) for v in limits.values())):
+            self._send_message(LIMITS, limits)
+        self._send_message(
+            TARGET, {"TargetAngle": ref.angle_rad, "TargetRate": ref.rate_rad_s, "TargetAccel": ref.accel_rad_s2}
         )
-        tps = tps_voltages(self.theta, self.model.realism.sensors, self._rng)
-        current = motor_current_a(self.applied_v, self.omega, self.model.params)
-        self._emit(
-            self._encoders[SENSORS].encode(
-                {"Tps1Voltage": tps.tps1_v, "Tps2Voltage": tps.tps2_v, "MotorCurrent": current}
-            )
-        )
-        self._emit(
-            self._encoders[STATUS].encode(
-                {
-                    "CommandTimeout": float(self.timeout_active),
-                    "SupplySaturated": float(self.saturated),
-                    "EndStopContact": float(on_end_stop(self.theta, self.model.realism)),
-                    "CommandRejected": float(self.command.rejected_since_status),
-                    "ThrottleAngle": self.theta,
-                    "AngularRate": self.omega,
-                    "AppliedVoltage": self.applied_v,
-                }
-            )
+        sensors = self.model.realism.sensors
+        analog = tps_analog(self.theta, sensors, self._rng)
+        tps = tps_adc(faults.sensors(analog, self.t, sensors) if faults.declared else analog, sensors)
+        current = 0.0 if faults.open_load else motor_current_a(self.applied_v, self.omega, self.model.params)
+        self._send_message(SENSORS, {"Tps1Voltage": tps.tps1_v, "Tps2Voltage": tps.tps2_v, "MotorCurrent": current})
+        self._send_message(
+            STATUS,
+            {
+                "CommandTimeout": float(self.timeout_active),
+                "SupplySaturated": float(self.saturated),
+                "EndStopContact": float(on_end_stop(self.theta, self.model.realism)),
+                "CommandRejected": float(self.command.rejected_since_status),
+                "ThrottleAngle": self.theta,
+                "AngularRate": self.omega,
+                "AppliedVoltage": self.applied_v,
+            },
         )
         self.command.rejected_since_status = False
         self.commands_this_period = 0
@@ -222,7 +291,11 @@ class EmulatorNode:
         name, values = checked
         if name == CONTROLLER_DIAG:
             self.diag_eta_hat = values["EtaHat"]
+            self.diag_fail_safe = values["FailSafe"]
             self.diag_z2 = values["VirtualError"]
+            return False
+        if name == RIG_FAULT_COMMAND:  # in force from the next period (this one is published already)
+            self.faults.command(values, (self.tick + 1) * self.scenario.control_period_s)
             return False
         if stale:
             self.stale_commands += 1
@@ -235,7 +308,10 @@ class EmulatorNode:
     # -- plant side ---------------------------------------------------------------------
     def advance(self) -> None:
         """Integrate one control period with the commands received in it; record a row."""
-        sc, model = self.scenario, self.model
+        sc = self.scenario
+        faults = self._faults_now()
+        model = faults.model(self.model)
+        stuck_angle = faults.stuck_angle_rad
         h, n = sc.step_s, sc.substeps
         t0 = self.t
         ref = self._reference_now()
@@ -259,8 +335,12 @@ class EmulatorNode:
             last = command.last_valid_substep
             self.timeout_active = first_sub + sub - (last if last is not None else 0) > timeout_subs
             request = 0.0 if self.timeout_active else command.voltage_v
-            theta, omega, applied, impact = substep(t0 + sub * h, theta, omega, request, h, model)
-            if applied != request:
+            bridge = faults.bridge_voltage(request) if faults.active else request
+            if stuck_angle is None:
+                theta, omega, applied, impact = substep(t0 + sub * h, theta, omega, bridge, h, model)
+            else:
+                theta, omega, applied, impact = stuck_substep(t0 + sub * h, theta, omega, bridge, h, model, stuck_angle)
+            if applied != bridge:  # the supply clipped it
                 saturated = True
             if impact.speed_rad_s > 0:
                 self.impacts.add(impact.speed_rad_s)
@@ -284,7 +364,7 @@ class EmulatorNode:
             z2=self.diag_z2, eta_hat=self.diag_eta_hat, bound_low=ref.bound_low_rad, bound_high=ref.bound_high_rad,
             envelope_low=ref.envelope_low_rad, envelope_high=ref.envelope_high_rad,
             command_timeout=self.timeout_active, end_stop_contact=on_end_stop(theta0, self.model.realism),
-            impact_speed=period_impact,
+            impact_speed=period_impact, faults_active=faults.mask, ecu_fail_safe=self.diag_fail_safe,
         )  # fmt: skip
         self.theta, self.omega = theta, omega
         self.applied_v = applied
@@ -299,6 +379,7 @@ class EmulatorNode:
         """
         if self._published_tick != self.tick:
             self.publish()
+        faults = self._faults_now()
         ref = self.scenario.reference(self.t)
         self.recorder.record(
             t=self.t, theta=self.theta, omega=self.omega, theta_ref=ref.angle_rad, theta_ref_dot=ref.rate_rad_s,
@@ -306,7 +387,7 @@ class EmulatorNode:
             z2=self.diag_z2, eta_hat=self.diag_eta_hat, bound_low=ref.bound_low_rad, bound_high=ref.bound_high_rad,
             envelope_low=ref.envelope_low_rad, envelope_high=ref.envelope_high_rad,
             command_timeout=self.timeout_active, end_stop_contact=on_end_stop(self.theta, self.model.realism),
-            impact_speed=0.0,
+            impact_speed=0.0, faults_active=faults.mask, ecu_fail_safe=self.diag_fail_safe,
         )  # fmt: skip
 
 

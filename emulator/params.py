@@ -31,8 +31,8 @@ class SensorConfig:
     noise_v_rms: float = param(0.0, ge=0, le=1, unit="V", doc="white noise, seeded")
     tps1_closed_v: float = param(0.5, ge=0, le=24, unit="V")
     tps1_open_v: float = param(4.5, ge=0, le=24, unit="V")
-    angle_closed_rad: float = param(0.0, ge=-1, le=3)
-    angle_open_rad: float = param(math.pi / 2, ge=-1, le=3)
+    angle_closed_rad: float = param(0.0, ge=-1, le=3, unit="rad")
+    angle_open_rad: float = param(math.pi / 2, ge=-1, le=3, unit="rad")
 
     def validate(self, problems: list[str], source: str, key: str) -> None:
         check(
@@ -60,12 +60,12 @@ class Realism:
     supply_saturation: bool = param(True)
     supply_voltage_v: float = param(12.0, gt=0, le=60, unit="V")
     end_stops: bool = param(True)
-    end_stop_low_rad: float = param(0.0, ge=-1, le=3)
-    end_stop_high_rad: float = param(math.pi / 2, ge=-1, le=3)
+    end_stop_low_rad: float = param(0.0, ge=-1, le=3, unit="rad")
+    end_stop_high_rad: float = param(math.pi / 2, ge=-1, le=3, unit="rad")
     end_stop_restitution: float = param(0.0, ge=0, le=1, doc="rebound speed / impact speed")
     stiction: bool = param(True, doc="Karnopp stick-slip at zero speed instead of sgn(0) = 0")
-    stiction_speed_rad_s: float = param(1e-3, gt=0, le=1)
-    stiction_time_constant_s: float = param(1e-3, gt=0, le=1)
+    stiction_speed_rad_s: float = param(1e-3, gt=0, le=1, unit="rad/s")
+    stiction_time_constant_s: float = param(1e-3, gt=0, le=1, unit="s")
     sensors: SensorConfig = field(default_factory=SensorConfig)
 
     def validate(self, problems: list[str], source: str, key: str) -> None:

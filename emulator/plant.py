@@ -40,10 +40,11 @@ from etcs_common.config import param
 class Disturbance:
     """d(t) = amplitude cos(angular_frequency t + phase) + offset [rad/s^2] (paper: 0.1 cos t)."""
 
-    amplitude_rad_s2: float = param(0.0, ge=-1e4, le=1e4)
-    angular_frequency_rad_s: float = param(1.0, ge=0, le=1e5)
-    phase_rad: float = param(0.0, ge=-1e3, le=1e3)
-    offset_rad_s2: float = param(0.0, ge=-1e4, le=1e4)
+    # |d| up to 1e4 rad/s^2: 100x what the paper's motor can answer (g*12 V ~ 1.7e4 paper, ~1e3 realistic)
+    amplitude_rad_s2: float = param(0.0, ge=-1e4, le=1e4, unit="rad/s^2")
+    angular_frequency_rad_s: float = param(1.0, ge=0, le=1e5, unit="rad/s")
+    phase_rad: float = param(0.0, ge=-1e3, le=1e3, unit="rad")
+    offset_rad_s2: float = param(0.0, ge=-1e4, le=1e4, unit="rad/s^2")
 
     def at(self, t: Num) -> Num:
         cos = np.cos if isinstance(t, np.ndarray) else math.cos

@@ -5,7 +5,7 @@ from __future__ import annotations
 import threading
 import time
 from collections.abc import Callable
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, Literal
 
@@ -13,6 +13,7 @@ import can
 
 from dbc.contract import Contract
 from emulator.clocks import ClockStats, LockStepClock, RealTimeClock, RealTimeOptions
+from emulator.faults import FaultLogEntry
 from emulator.node import Abort, EmulatorNode
 from emulator.scenario import Scenario
 from emulator.trace import Trace
@@ -32,8 +33,11 @@ class EmulatorResult:
     completed: bool  # False if stopped (by a signal, or an abort) before the scenario ended
     stale_commands: int = 0  # lock-step: valid commands that answered no status, dropped
     abort: Abort | None = None  # why the run stopped early, if it was not a signal
+    faults: tuple[FaultLogEntry, ...] = ()  # every injected fault: window as it happened, counts
+    rig_commands: dict[str, Any] = field(default_factory=dict)  # ETC_RigFaultCommand: applied/ignored/refused
 
     def summary(self) -> dict[str, Any]:
+        """The run's summary; ``faults`` is the fault log that report.json lists at its top level."""
         return {
             "completed": self.completed,
             "aborted": self.abort.reason if self.abort is not None else None,
@@ -42,6 +46,8 @@ class EmulatorResult:
             "emulator_receive": self.receive,
             "end_stop_impacts": self.impacts,
             "peak_impact_speed_rad_s": self.peak_impact_speed_rad_s,
+            "rig_commands": self.rig_commands,
+            "faults": [entry.as_dict() for entry in self.faults],
         }
 
 
@@ -110,4 +116,6 @@ def run_emulator(
         completed=node.finished,
         stale_commands=node.stale_commands,
         abort=node.abort,
+        faults=node.faults.log(),
+        rig_commands={**node.faults.rig_commands, "refusals": list(node.faults.refusals)},
     )

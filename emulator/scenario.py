@@ -18,12 +18,19 @@ from dataclasses import dataclass, field, replace
 from pathlib import Path
 from typing import Any, Literal
 
+from emulator.faults import FaultSpec, RigControl
 from emulator.params import PlantParams, PlantProfile, Realism
 from emulator.plant import Disturbance, PlantModel
 from etcs_common.config import ConfigError, build, check, param, read_yaml
 from etcs_common.signals import Reference
 
 PhaseKind = Literal["hold", "sine", "transition"]
+
+#: A scenario name becomes the default output folder out/<name>-<mode>-<law>: a plain file name.
+NAME_PATTERN = r"[A-Za-z0-9][A-Za-z0-9._-]{0,63}"
+#: The work a scenario may ask for: RK4 sub-steps in the run (ticks x substeps). The paper's
+#: cases need 1e4..5e4; 2e8 is a day of a 1 ms, 10-step loop, minutes to hours of CPU time.
+MAX_SUBSTEPS_PER_RUN = 200_000_000
 
 
 @dataclass(frozen=True, kw_only=True)
@@ -131,7 +138,7 @@ class MetricsConfig:
 
 @dataclass(frozen=True, kw_only=True)
 class Scenario:
-    name: str = param()
+    name: str = param(pattern=NAME_PATTERN, pattern_doc="it names the output folder")
     description: str = param("")
     duration_s: float = param(gt=0, le=1e5, unit="s")
     control_period_s: float = param(0.001, gt=0, le=1, unit="s")
@@ -143,6 +150,8 @@ class Scenario:
     disturbance: Disturbance = field(default_factory=Disturbance)
     phases: tuple[Phase, ...] = param(())
     metrics: MetricsConfig = field(default_factory=MetricsConfig)
+    faults: tuple[FaultSpec, ...] = param((), doc="injected faults, see emulator.faults")
+    rig_control: RigControl = field(default_factory=RigControl)
 
     def __post_init__(self) -> None:
         object.__setattr__(self, "_starts", tuple(p.start_s for p in self.phases))
@@ -176,7 +185,35 @@ class Scenario:
         mix = [a + frac * (b - a) for a, b in zip(start, end, strict=True)]
         return Reference(mix[0], slope, 0.0, *mix[3:])
 
+    def _validate_faults(self, problems: list[str], source: str) -> None:
+        """The faults' rules that need the rest of the scenario (each fault checks its own)."""
+        realism = self.plant.realism
+        for i, fault in enumerate(self.faults):
+            key = f"faults[{i}]"
+            check(problems, fault.start_s < self.duration_s, source, f"{key}.start_s",
+                  f"expected before the end of the run ({self.duration_s:g} s), but got {fault.start_s:g}")  # fmt: skip
+            if fault.voltage_v is not None:
+                check(problems, fault.voltage_v <= realism.sensors.reference_v, source, f"{key}.voltage_v",
+                      f"expected at most the sensor reference ({realism.sensors.reference_v:g} V), "
+                      f"but got {fault.voltage_v:g}")  # fmt: skip
+            if fault.angle_rad is not None and realism.end_stops:
+                low, high = realism.end_stop_low_rad, realism.end_stop_high_rad
+                check(problems, low <= fault.angle_rad <= high, source, f"{key}.angle_rad",
+                      f"expected between the end stops [{low:g}, {high:g}], but got {fault.angle_rad:g}")  # fmt: skip
+
+    def work_problem(self, duration_name: str = "duration_s") -> str:
+        """Why the run exceeds MAX_SUBSTEPS_PER_RUN, or "" (in floats: a 1e-320 s period must not overflow)."""
+        substeps = self.duration_s / self.control_period_s * self.substeps
+        if substeps <= MAX_SUBSTEPS_PER_RUN:
+            return ""
+        return (
+            f"expected at most {MAX_SUBSTEPS_PER_RUN:.0e} RK4 sub-steps per run ({duration_name} / control_period_s"
+            f" x substeps), but got {self.duration_s:g} s / {self.control_period_s:g} s x {self.substeps}"
+            f" = {substeps:.3g}"
+        )
+
     def validate(self, problems: list[str], source: str, key: str) -> None:
+        self._validate_faults(problems, source)
         if not self.phases:
             problems.append(f"{source}: key 'phases': expected at least one phase, but got none")
             return
@@ -207,6 +244,9 @@ class Scenario:
                     "expected a transition to sit between two non-transition phases",
                 )
         check(problems, self.step_s <= self.control_period_s, source, "substeps", "expected at least 1")
+        work_problem = self.work_problem()
+        if work_problem:
+            problems.append(f"{source}: key 'control_period_s': {work_problem}")
         check(problems, self.command_timeout_s >= 2 * self.control_period_s, source, "command_timeout_s",
               f"expected at least two control periods ({2 * self.control_period_s:g} s), "
               f"but got {self.command_timeout_s:g}")  # fmt: skip
@@ -248,7 +288,11 @@ def load_scenario(path: str | Path, *, duration_s: float | None = None) -> Scena
         return scenario
     if not 0 < duration_s <= 1e5:
         raise ConfigError([f"--duration: expected a number in (0, 100000] s, but got {duration_s:g}"])
-    return replace(scenario, duration_s=duration_s)
+    scenario = replace(scenario, duration_s=duration_s)
+    work_problem = scenario.work_problem("--duration")
+    if work_problem:
+        raise ConfigError([f"--duration: {work_problem}"])
+    return scenario
 
 
 __all__ = ["ConfigError", "Phase", "Scenario", "load_scenario", "scenario_from_mapping"]

@@ -1,12 +1,19 @@
-"""Throttle position sensors as a real body has them: two ratiometric tracks and an ADC."""
+"""Throttle position sensors as a real body has them: two ratiometric tracks and an ADC.
+
+A reading is made in two stages, so that sensor faults (:mod:`emulator.faults`) act where
+they act on a real body: on the analog track voltages (offset, drift, noise, an open or
+shorted wire), before the ECU's ADC clamps them to its rails and quantises them.
+"""
 
 from __future__ import annotations
 
-from typing import NamedTuple
+from typing import Literal, NamedTuple
 
 import numpy as np
 
 from emulator.params import SensorConfig
+
+Track = Literal["tps1", "tps2"]
 
 
 class TpsReading(NamedTuple):
@@ -14,15 +21,31 @@ class TpsReading(NamedTuple):
     tps2_v: float
 
 
-def tps_voltages(theta_rad: float, config: SensorConfig, rng: np.random.Generator | None = None) -> TpsReading:
-    """TPS1 (rising) and TPS2 (falling) voltages for a plate angle, clamped and quantised."""
+def tps_analog(theta_rad: float, config: SensorConfig, rng: np.random.Generator | None = None) -> TpsReading:
+    """TPS1 (rising) and TPS2 (falling) track voltages for a plate angle, before the ADC."""
     span = (theta_rad - config.angle_closed_rad) / (config.angle_open_rad - config.angle_closed_rad)
     tps1 = config.tps1_closed_v + span * (config.tps1_open_v - config.tps1_closed_v)
     tps2 = config.reference_v - tps1
     if config.noise_v_rms > 0 and rng is not None:
         noise = rng.normal(0.0, config.noise_v_rms, 2)
         tps1, tps2 = tps1 + float(noise[0]), tps2 + float(noise[1])
-    return TpsReading(_adc(tps1, config), _adc(tps2, config))
+    return TpsReading(tps1, tps2)
+
+
+def tps_adc(analog: TpsReading, config: SensorConfig) -> TpsReading:
+    """What the ECU's ADC makes of the track voltages: clamped to the rails, quantised."""
+    return TpsReading(_adc(analog.tps1_v, config), _adc(analog.tps2_v, config))
+
+
+def tps_voltages(theta_rad: float, config: SensorConfig, rng: np.random.Generator | None = None) -> TpsReading:
+    """TPS1 (rising) and TPS2 (falling) voltages for a plate angle, clamped and quantised."""
+    return tps_adc(tps_analog(theta_rad, config, rng), config)
+
+
+def track_slope_v_per_rad(track: Track, config: SensorConfig) -> float:
+    """How many volts a track moves per radian of plate angle (negative for the falling TPS2)."""
+    slope = (config.tps1_open_v - config.tps1_closed_v) / (config.angle_open_rad - config.angle_closed_rad)
+    return slope if track == "tps1" else -slope
 
 
 def _adc(voltage: float, config: SensorConfig) -> float:

@@ -1,16 +1,25 @@
-"""What every console entry point shares: python-can's bus flags, signals, error handling."""
+"""What every console entry point shares: python-can's bus flags, signals, output checks, error handling.
+
+Light on purpose (standard library only at import): a console entry point imports this,
+installs its signal handlers through :func:`run_cli`, and only then imports numpy,
+cantools, python-can and the rest, so a SIGTERM in the first second is handled too.
+"""
 
 from __future__ import annotations
 
 import argparse
+import contextlib
+import os
 import signal
 import sys
 import threading
 import traceback
-from collections.abc import Callable, Sequence
+from collections.abc import Callable, Iterable, Sequence
+from dataclasses import dataclass, field
+from pathlib import Path
 from typing import Any
 
-from etcs_common.errors import BusSetupError, EtcsError
+from etcs_common.errors import BusSetupError, ConfigError, EtcsError, Interrupted, OutputError
 
 DEFAULT_INTERFACE = "virtual"
 DEFAULT_VIRTUAL_CHANNEL = "etcs"
@@ -69,9 +78,42 @@ def open_bus(args: argparse.Namespace, **extra: Any) -> Any:
         raise BusSetupError(f"cannot open {args.interface} bus on {kwargs['channel']!r}: {exc}") from exc
 
 
+#: Problems shown on the error line (each names its file and key); the rest are counted.
+MAX_PROBLEMS_SHOWN = 5
+
+
+@dataclass
+class _Signals:
+    """SIGINT/SIGTERM during one command: before the run they unwind (Interrupted), during it they stop it."""
+
+    stop: threading.Event = field(default_factory=threading.Event)
+    signum: int | None = None
+    running: bool = False  # set by stop_on_signals(): from then on a signal only sets ``stop``
+
+    def handler(self, signum: int, frame: object) -> None:
+        del frame
+        if self.signum is None:
+            self.signum = signum
+        self.stop.set()
+        if not self.running:
+            raise Interrupted(signum)
+
+
+#: The signal state of the command running now (run_cli pushes and pops it: tests call main() in-process).
+_ACTIVE: list[_Signals] = []
+
+
+def _current() -> _Signals | None:
+    return _ACTIVE[-1] if _ACTIVE else None
+
+
 def stop_on_signals() -> threading.Event:
-    """An event set by SIGINT or SIGTERM, so loops end cleanly and flush what they hold."""
-    stop = threading.Event()
+    """The run starts: SIGINT/SIGTERM now set this event, so loops end cleanly and flush what they hold."""
+    state = _current()
+    if state is not None:
+        state.running = True
+        return state.stop
+    stop = threading.Event()  # called outside run_cli (a library user): handlers of its own
 
     def handler(signum: int, frame: object) -> None:
         del signum, frame
@@ -83,10 +125,102 @@ def stop_on_signals() -> threading.Event:
     return stop
 
 
+def received_signal() -> str | None:
+    """The name of the first SIGINT/SIGTERM this command got (``None`` if none)."""
+    state = _current()
+    if state is None or state.signum is None:
+        return None
+    return signal.Signals(state.signum).name
+
+
+def exit_code_of_signal(signum: int) -> int:
+    return 128 + signum  # the shell's convention: 130 for SIGINT, 143 for SIGTERM
+
+
+def prepare_out_dir(path: Path, *, flag: str = "--out", files: Iterable[str] = ()) -> Path:
+    """Create an output folder and prove it is writable, before the run rather than as a traceback after it.
+
+    ``files`` are the names the run will write there: each must not be a folder or the like.
+    """
+    from etcs_common.config import shorten_path
+
+    where = f"{flag} {shorten_path(path)}"
+    try:
+        path.mkdir(parents=True, exist_ok=True)
+    except FileExistsError:
+        raise OutputError(f"{where}: expected a folder, but got an existing file") from None
+    except (OSError, ValueError) as exc:
+        reason = exc.strerror if isinstance(exc, OSError) else "NUL byte in the name"
+        raise OutputError(f"{where}: cannot create the folder ({reason})") from exc
+    for name in files:
+        target = path / name
+        if target.exists() and not target.is_file():
+            raise OutputError(f"{where}: expected {name} to be a file it can replace, but got a folder or device")
+    probe = path / f".etcs-write-probe-{os.getpid()}"
+    try:
+        probe.write_bytes(b"")
+    except OSError as exc:
+        raise OutputError(f"{where}: cannot write in the folder ({exc.strerror})") from exc
+    finally:
+        with contextlib.suppress(OSError):
+            probe.unlink(missing_ok=True)
+    return path
+
+
+def prepare_out_file(path: Path, *, flag: str) -> Path:
+    """An output file's folder created and writable, and the file not a folder (see :func:`prepare_out_dir`)."""
+    prepare_out_dir(path.parent, flag=f"{flag} {path.name}: folder", files=(path.name,))
+    return path
+
+
+def _error_line(exc: EtcsError) -> str:
+    """One line whatever the error: a ConfigError shows its first problems and counts the rest."""
+    if isinstance(exc, ConfigError) and len(exc.problems) > MAX_PROBLEMS_SHOWN:
+        more = len(exc.problems) - MAX_PROBLEMS_SHOWN
+        text = "; ".join(exc.problems[:MAX_PROBLEMS_SHOWN]) + f"; and {more} more problem{'s' * (more > 1)}"
+    else:
+        text = str(exc)
+    return " ".join(text.splitlines())
+
+
 def run_cli(
+    body: Callable[[argparse.Namespace], int],
+    make_parser: Callable[[], argparse.ArgumentParser],
+    argv: Sequence[str] | None,
+    *,
+    prog: str,
+) -> int:
+    """Handle signals, parse, run, and turn every expected failure into one line and exit code 2.
+
+    The signal handlers go in first, before the parser (and the heavy imports it and the
+    body do): a signal before the run unwinds at once with 130/143 and one line; a signal
+    during the run (after :func:`stop_on_signals`) stops it, the body writes what it has,
+    and the exit code is 130/143 all the same.
+    """
+    state = _Signals()
+    _ACTIVE.append(state)
+    saved: dict[signal.Signals, Any] = {}
+    if threading.current_thread() is threading.main_thread():
+        for sig in (signal.SIGINT, signal.SIGTERM):
+            saved[sig] = signal.signal(sig, state.handler)
+    try:
+        parser = make_parser()
+        code = _parse_and_run(body, parser, argv)
+        if code == 0 and state.signum is not None:
+            return exit_code_of_signal(state.signum)
+        return code
+    except Interrupted as exc:
+        print(f"{prog}: stopped by {signal.Signals(exc.signum).name} before the run started", file=sys.stderr)
+        return exit_code_of_signal(exc.signum)
+    finally:
+        for sig, old in saved.items():
+            signal.signal(sig, old)
+        _ACTIVE.remove(state)
+
+
+def _parse_and_run(
     body: Callable[[argparse.Namespace], int], parser: argparse.ArgumentParser, argv: Sequence[str] | None
 ) -> int:
-    """Parse, run, and turn every expected failure into one line and exit code 2."""
     parser.add_argument("--debug", action="store_true", help="show the full traceback on errors")
     try:
         args = parser.parse_args(argv)
@@ -97,7 +231,7 @@ def run_cli(
     except EtcsError as exc:
         if args.debug:
             traceback.print_exc()
-        print(f"{parser.prog}: error: {exc}", file=sys.stderr)
+        print(f"{parser.prog}: error: {_error_line(exc)}", file=sys.stderr)
         return 2
     except KeyboardInterrupt:
         return 130

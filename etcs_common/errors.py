@@ -33,3 +33,15 @@ class BusSetupError(EtcsError, OSError):
 
 class BusConflictError(EtcsError):
     """Another node in this node's role is on the bus (two rigs, or two ECUs, on one channel)."""
+
+
+class OutputError(EtcsError, OSError):
+    """An output folder or file cannot be written (found before the run, not after it)."""
+
+
+class Interrupted(BaseException):
+    """SIGINT or SIGTERM before a run started: unwinds like KeyboardInterrupt (no ``except Exception`` stops it)."""
+
+    def __init__(self, signum: int) -> None:
+        self.signum = signum
+        super().__init__(signum)

@@ -1,28 +1,43 @@
-"""``etcs-hil``: run a scenario over the bus, or simulate it without one."""
+"""``etcs-hil``: run a scenario over the bus, or simulate it without one.
+
+Imports at the top stay light (the standard library and :mod:`etcs_common.cli`): numpy,
+cantools, python-can and matplotlib take a second or more to import, and the signal
+handlers must be in place before that (see :func:`etcs_common.cli.run_cli`).
+"""
 
 from __future__ import annotations
 
 import argparse
-import sys
 from collections.abc import Sequence
 from pathlib import Path
+from typing import TYPE_CHECKING, Any
 
-from controller.params import LAWS, load_controller_params
-from dbc.contract import load_contract
-from emulator.clocks import RealTimeOptions
-from emulator.runner import CLOCKS
-from emulator.scenario import Scenario, load_scenario
-from etcs_common.cli import add_bus_arguments, add_realtime_arguments, channel_of, open_bus, run_cli, stop_on_signals
-from hil import doctor
-from hil.outputs import build_report, write_outputs
-from hil.report import metrics_table
-from hil.run import RunResult, run_two_processes, run_virtual
-from hil.simulate import simulate
+from etcs_common.cli import (
+    add_bus_arguments,
+    add_realtime_arguments,
+    channel_of,
+    open_bus,
+    prepare_out_dir,
+    run_cli,
+    stop_on_signals,
+)
+
+if TYPE_CHECKING:
+    from controller.params import ControllerParams
+    from emulator.node import Abort
+    from emulator.scenario import Scenario
+    from emulator.trace import Trace
+
+PROG = "etcs-hil"
 
 
 def _parser() -> argparse.ArgumentParser:
+    from controller.params import LAWS
+    from emulator.runner import CLOCKS
+    from hil import doctor
+
     parser = argparse.ArgumentParser(
-        prog="etcs-hil",
+        prog=PROG,
         description="Electronic throttle HIL: close the loop between the emulated throttle body and a controller.",
     )
     sub = parser.add_subparsers(dest="command", required=True, metavar="{run,simulate,doctor}")
@@ -40,80 +55,106 @@ def _parser() -> argparse.ArgumentParser:
             add_realtime_arguments(p)
             add_bus_arguments(p)
         p.add_argument("--quiet", action="store_true", help="print only the output folder")
+        p.add_argument("--no-plot", action="store_true", help="do not write plot.png (matplotlib is slow to start)")
     doctor.add_parser(sub)
     return parser
 
 
-def _load(args: argparse.Namespace) -> tuple[Scenario, object]:
-    scenario = load_scenario(args.scenario, duration_s=args.duration)
-    controller = load_controller_params(args.scenario).with_law(args.controller)
-    return scenario, controller
-
-
 def _body(args: argparse.Namespace) -> int:
     if args.command == "doctor":
+        from hil import doctor
+
         return doctor.run(args)
-    scenario, controller = _load(args)
-    law = controller.law  # type: ignore[attr-defined]
-    out_dir = args.out or Path("out") / f"{scenario.name}-{args.command}-{law}"
+    from controller.params import load_controller_params
+    from emulator.scenario import load_scenario
+    from hil.outputs import OUTPUT_FILES
+
+    scenario = load_scenario(args.scenario, duration_s=args.duration)
+    controller = load_controller_params(args.scenario).with_law(args.controller)
+    out_dir = prepare_out_dir(
+        args.out or Path("out") / f"{scenario.name}-{args.command}-{controller.law}", files=OUTPUT_FILES
+    )
     if args.command == "simulate":
-        result = simulate(scenario, controller)  # type: ignore[arg-type]
-        report = build_report(
-            result.trace, scenario, mode="simulate", law=law, extra={"barrier_exits": result.barrier_exits}
-        )
-        trace = result.trace
-    else:
-        out_dir.mkdir(parents=True, exist_ok=True)
-        contract = load_contract()
-        stop = stop_on_signals()
-        log_path = out_dir / "bus.log"
-        realtime = RealTimeOptions(args.rt_priority, args.busy_wait)
-        if args.interface == "virtual":
-            run: RunResult = run_virtual(
-                scenario, controller, contract, args.clock, log_path=log_path,  # type: ignore[arg-type]
-                channel=args.channel, stop=stop, realtime=realtime,
-            )  # fmt: skip
-        else:
-            bus = open_bus(args)
-            bus_argv = ["-i", args.interface, "-c", channel_of(args)]
-            if args.bitrate is not None:
-                bus_argv += ["-b", str(args.bitrate)]
-            try:
-                run = run_two_processes(
-                    args.scenario, scenario, contract, args.clock, bus, bus_argv, law=law,
-                    log_path=log_path, channel_name=channel_of(args), stop=stop, realtime=realtime,
-                )  # fmt: skip
-            finally:
-                bus.shutdown()
-        trace = run.emulator.trace
-        report = build_report(
-            trace, scenario, mode="run", law=law,
-            extra={
-                "interface": args.interface,
-                "clock": run.emulator.clock.summary(),
-                "bus": run.emulator.summary(),
-                "controller_node": run.controller,
-            },
+        return _simulate(args, scenario, controller, out_dir)
+    return _run(args, scenario, controller, out_dir)
+
+
+def _simulate(args: argparse.Namespace, scenario: Scenario, controller: ControllerParams, out_dir: Path) -> int:
+    from hil.outputs import build_report
+    from hil.simulate import simulate
+
+    result = simulate(scenario, controller, stop=stop_on_signals())
+    report = build_report(
+        result.trace, scenario, mode="simulate", law=controller.law, completed=result.completed,
+        aborted=result.abort.reason if result.abort else None, extra={"barrier_exits": result.barrier_exits},
+    )  # fmt: skip
+    return _finish(args, scenario, out_dir, result.trace, report, result.abort)
+
+
+def _run(args: argparse.Namespace, scenario: Scenario, controller: ControllerParams, out_dir: Path) -> int:
+    from dbc.contract import load_contract
+    from emulator.clocks import RealTimeOptions
+    from hil.outputs import build_report
+    from hil.run import RunResult, run_two_processes, run_virtual
+
+    contract = load_contract()
+    stop = stop_on_signals()
+    log_path = out_dir / "bus.log"
+    realtime = RealTimeOptions(args.rt_priority, args.busy_wait)
+    if args.interface == "virtual":
+        run: RunResult = run_virtual(
+            scenario, controller, contract, args.clock, log_path=log_path,
+            channel=args.channel, stop=stop, realtime=realtime,
         )  # fmt: skip
-    files = write_outputs(out_dir, trace, report)
-    abort = run.emulator.abort if args.command == "run" else None
-    if args.command == "run" and not report["bus"]["completed"] and abort is None:
-        print(f"etcs-hil: stopped by a signal at t = {trace['t'][-1]:.3f} s; everything up to there is written",
-              file=sys.stderr)  # fmt: skip
+    else:
+        bus = open_bus(args)
+        bus_argv = ["-i", args.interface, "-c", channel_of(args)]
+        if args.bitrate is not None:
+            bus_argv += ["-b", str(args.bitrate)]
+        try:
+            run = run_two_processes(
+                args.scenario, scenario, contract, args.clock, bus, bus_argv, law=controller.law,
+                log_path=log_path, channel_name=channel_of(args), stop=stop, realtime=realtime,
+            )  # fmt: skip
+        finally:
+            bus.shutdown()
+    abort = run.emulator.abort
+    report = build_report(
+        run.emulator.trace, scenario, mode="run", law=controller.law, completed=run.emulator.completed,
+        aborted=abort.reason if abort else None,
+        extra={
+            "interface": args.interface,
+            "clock": run.emulator.clock.summary(),
+            "bus": run.emulator.summary(),
+            "controller_node": run.controller,
+        },
+    )  # fmt: skip
+    return _finish(args, scenario, out_dir, run.emulator.trace, report, abort)
+
+
+def _finish(
+    args: argparse.Namespace,
+    scenario: Scenario,
+    out_dir: Path,
+    trace: Trace,
+    report: dict[str, Any],
+    abort: Abort | None,
+) -> int:
+    """Write the files (whatever happened), print the table, and say why the run ended early, if it did."""
+    from hil.outputs import end_of_run, write_outputs
+    from hil.report import metrics_table
+
+    files = write_outputs(out_dir, trace, report, plot_png=not args.no_plot)
     if args.quiet:
         print(out_dir)
     else:
         print(metrics_table(report))
         print("wrote " + ", ".join(files.values()))
-    if abort is not None:
-        print(f"etcs-hil: error: {abort.reason} (stopped at t = {trace['t'][-1]:.3f} s; everything up to there "
-              "is written)", file=sys.stderr)  # fmt: skip
-        return abort.exit_code
-    return 0
+    return end_of_run(PROG, trace, scenario.duration_s, abort, written=True)
 
 
 def main(argv: Sequence[str] | None = None) -> int:
-    return run_cli(_body, _parser(), argv)
+    return run_cli(_body, _parser, argv, prog=PROG)
 
 
 if __name__ == "__main__":

@@ -1,29 +1,56 @@
 """Rebuild a :class:`Trace` from a CAN log, so a recorded bus gets the same metrics.
 
-Any format python-can reads (candump ``-L`` .log, Vector .asc, .blf, PEAK .trc, .csv) is
-read with :class:`can.LogReader` and every frame is checked (CRC, counter, length) and
-decoded through the DBC. One row per ETC_Status: the angle and rate it carries, the
-latest ETC_Target and ETC_Limits before it, and the ETC_Command (and the optional
-ETC_ControllerDiag) that answered it before the next status. Frames that fail the checks
-are counted, never used; lines the reader cannot parse end the read with a count, not a
-traceback.
+Any format python-can reads (candump ``-L`` .log, Vector .asc, .blf, PEAK .trc, .csv, each
+optionally ``.gz``) is read with python-can's readers and every frame is checked (CRC,
+counter, length, range) and decoded through the DBC. One row per ETC_Status: the angle and
+rate it carries, the latest ETC_Target and ETC_Limits before it, and the ETC_Command (and
+the optional ETC_ControllerDiag) that answered it before the next status. Frames that fail
+the checks are counted, never used.
+
+A damaged log never raises anything but :class:`ConfigError`, and only when it cannot be
+opened at all (missing, unknown suffix, not gzip, not BLF). A log that breaks mid-way keeps
+the frames read so far and says in ``unreadable`` where it stopped (line, or byte offset in
+a binary log). In a candump log a malformed line is counted and skipped once the first
+frame has been read (before it, a line python-can cannot parse means the file is not a
+candump log, and the read stops there).
 """
 
 from __future__ import annotations
 
+import gzip
+import io
+import logging
 import math
+from collections.abc import Iterator
+from contextlib import contextmanager, suppress
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Any
+from typing import IO, Any, cast
 
 import can
 import numpy as np
+from can.io.generic import BinaryIOMessageReader, TextIOMessageReader
 
 from dbc.contract import COMMAND, CONTROLLER_DIAG, LIMITS, STATUS, TARGET, Contract, ReceiveStats
 from emulator.trace import COLUMNS, Trace
 from etcs_common.errors import ConfigError
 
 _NAN = math.nan
+#: Characters per line of a text log: real lines are a few hundred; a longer one is
+#: malformed and skipped in chunks, never held (or echoed) whole.
+MAX_LINE_CHARS = 1 << 16
+#: Longest reason quoted from an exception, and longest ``unreadable`` text.
+_REASON_CHARS = 120
+_SUMMARY_CHARS = 200
+_FORMATS = {
+    ".asc": "Vector ASC",
+    ".blf": "Vector BLF",
+    ".csv": "python-can CSV",
+    ".db": "python-can SQLite",
+    ".log": "candump -L",
+    ".mf4": "ASAM MF4",
+    ".trc": "PEAK TRC",
+}
 
 
 @dataclass(frozen=True)
@@ -31,14 +58,13 @@ class LogTrace:
     trace: Trace
     frames: int
     receive: ReceiveStats
-    unreadable: str | None  # why reading stopped early, if it did
+    unreadable: str | None  # one line: where reading stopped early, or which lines were skipped; None if all read
+    malformed_lines: int = 0  # lines of a candump log that could not be parsed, skipped
 
 
 def trace_from_log(path: str | Path, contract: Contract) -> LogTrace:
     """Decode a bus log into a Trace (times relative to the first ETC_Status)."""
     path = Path(path)
-    if not path.exists():
-        raise ConfigError([f"{path}: no such file"])
     receiver = contract.receiver((STATUS, TARGET, LIMITS, COMMAND, CONTROLLER_DIAG))
     rows: list[list[float]] = []
     target: dict[str, float] = {}
@@ -46,15 +72,9 @@ def trace_from_log(path: str | Path, contract: Contract) -> LogTrace:
     diag: dict[str, float] = {}
     pending: list[float] | None = None
     t0: float | None = None
-    frames = 0
-    unreadable = None
+    log = _LogFrames(path)
     try:
-        reader: Any = can.LogReader(str(path))
-    except (ValueError, OSError) as exc:
-        raise ConfigError([f"{path}: cannot read as a CAN log ({exc})"]) from exc
-    try:
-        for msg in reader:
-            frames += 1
+        for msg in log:
             checked = receiver.check(msg)
             if checked is None:
                 continue
@@ -68,6 +88,7 @@ def trace_from_log(path: str | Path, contract: Contract) -> LogTrace:
                 if pending is not None:
                     pending[COLUMNS.index("z2")] = v["VirtualError"]
                     pending[COLUMNS.index("eta_hat")] = v["EtaHat"]
+                    pending[COLUMNS.index("ecu_fail_safe")] = v["FailSafe"]
             elif name == COMMAND and pending is not None:
                 request = v["VoltageRequest"] if v["Enable"] >= 0.5 else 0.0
                 if math.isnan(pending[COLUMNS.index("u_request")]):
@@ -77,12 +98,8 @@ def trace_from_log(path: str | Path, contract: Contract) -> LogTrace:
                     rows.append(pending)
                 t0 = msg.timestamp if t0 is None else t0
                 pending = _row(msg.timestamp - t0, v, target, limits, diag)
-    except (ValueError, IndexError, KeyError, UnicodeDecodeError) as exc:
-        unreadable = f"stopped after {frames} frames: {type(exc).__name__}: {exc}"
     finally:
-        stop = getattr(reader, "stop", None)
-        if callable(stop):
-            stop()
+        log.close()
     if pending is not None:
         rows.append(pending)
     data = np.array(rows, dtype=float).reshape(-1, len(COLUMNS))
@@ -90,7 +107,230 @@ def trace_from_log(path: str | Path, contract: Contract) -> LogTrace:
     contact = data[:, COLUMNS.index("end_stop_contact")] > 0
     edges = np.nonzero(contact[1:] & ~contact[:-1])[0]
     data[edges + 1, COLUMNS.index("impact_speed")] = np.abs(data[edges, COLUMNS.index("omega")])
-    return LogTrace(Trace(data), frames, receiver.stats, unreadable)
+    return LogTrace(Trace(data), log.frames, receiver.stats, log.summary(), log.malformed)
+
+
+class _FileError(Exception):
+    """Reading the file itself failed (decompression, I/O): the read cannot go on."""
+
+
+class OverlongLineError(ValueError):
+    """A line of a text log longer than MAX_LINE_CHARS (skipped, never held whole)."""
+
+
+class _Lines:
+    """The lines of a text log, numbered, each at most MAX_LINE_CHARS long.
+
+    python-can's text readers iterate over their file line by line; this stands in for
+    the file, so the line number is known when a reader fails, an over-long line is
+    skipped without being held, and a new reader can go on where a failed one stopped.
+    """
+
+    def __init__(self, stream: IO[str]) -> None:
+        self._stream = stream
+        self.number = 0
+
+    def __iter__(self) -> _Lines:
+        return self
+
+    def __next__(self) -> str:
+        line = self._readline(MAX_LINE_CHARS + 1)
+        if not line:
+            raise StopIteration
+        self.number += 1
+        if len(line) > MAX_LINE_CHARS and not line.endswith("\n"):
+            length = len(line)
+            while (chunk := self._readline(MAX_LINE_CHARS)) and not chunk.endswith("\n"):
+                length += len(chunk)
+            length += len(chunk)
+            raise OverlongLineError(f"expected a line of at most {MAX_LINE_CHARS} characters, but got {length}")
+        return line
+
+    def _readline(self, limit: int) -> str:
+        try:
+            return self._stream.readline(limit)
+        except Exception as exc:  # gzip, zlib and OS errors of a damaged file: all of them end the read
+            raise _FileError(_reason(exc)) from exc
+
+    def close(self) -> None:
+        self._stream.close()
+
+
+class _Bytes:
+    """A binary log stream that remembers how far it was read, also after its reader closed it."""
+
+    def __init__(self, stream: io.BufferedIOBase) -> None:
+        self._stream = stream
+        self.position = 0
+
+    def read(self, size: int | None = -1) -> bytes:
+        try:
+            data = self._stream.read(size)
+        except Exception as exc:  # gzip, zlib and OS errors of a damaged file: all of them end the read
+            raise _FileError(_reason(exc)) from exc
+        self.position += len(data)
+        return data
+
+    def __getattr__(self, name: str) -> Any:  # whatever else a reader needs of its file
+        return getattr(self._stream, name)
+
+    def close(self) -> None:
+        self._stream.close()
+
+
+class _LogFrames:
+    """The frames of a log file, whatever damage it has; never raises once open.
+
+    Opening raises :class:`ConfigError` (the file cannot be read at all). Iterating yields
+    frames until the end or until the reader fails; :meth:`summary` says what was lost.
+    """
+
+    def __init__(self, path: Path) -> None:
+        self.path = path
+        self.frames = 0
+        self.malformed = 0
+        self._first_malformed: str | None = None
+        self._stopped: str | None = None
+        suffixes = [s.lower() for s in path.suffixes]
+        compressed = bool(suffixes) and suffixes[-1] == ".gz"
+        suffix = suffixes[-2] if compressed and len(suffixes) > 1 else (suffixes[-1] if suffixes else "")
+        if not path.exists():
+            raise ConfigError([f"{path}: no such file"])
+        reader_class = can.io.MESSAGE_READERS.get(suffix)
+        if reader_class is None or (compressed and suffix not in _FORMATS):
+            known = ", ".join(_FORMATS)
+            raise ConfigError([f"{path}: expected a CAN log ({known}, or one of them .gz), but got {path.name!r}"])
+        self.kind = _FORMATS.get(suffix, suffix)
+        self._candump = suffix == ".log"
+        self._lines: _Lines | None = None
+        self._binary: _Bytes | None = None
+        try:
+            if issubclass(reader_class, TextIOMessageReader):
+                self._lines = _Lines(self._open_text(compressed))
+                self._reader: Any = reader_class(cast(Any, self._lines))
+            elif issubclass(reader_class, BinaryIOMessageReader):
+                self._binary = _Bytes(self._open_binary(compressed))
+                self._reader = reader_class(cast(Any, self._binary))
+            else:  # readers that take only a path (SQLite)
+                self._reader = reader_class(str(path))
+        except ConfigError:
+            raise
+        except Exception as exc:  # python-can's readers raise many types on a file they cannot parse
+            self.close()
+            raise ConfigError([f"{path}: expected a {self.kind} log, but got {_reason(exc)}"]) from None
+
+    def _open_text(self, compressed: bool) -> IO[str]:
+        # Undecodable bytes become U+FFFD: the line is then malformed, not the whole file.
+        if compressed:
+            return io.TextIOWrapper(self._open_gzip(), encoding="utf-8", errors="replace", newline=None)
+        return self.path.open(encoding="utf-8", errors="replace", newline=None)
+
+    def _open_binary(self, compressed: bool) -> io.BufferedIOBase:
+        return self._open_gzip() if compressed else self.path.open("rb")
+
+    def _open_gzip(self) -> gzip.GzipFile:
+        stream = gzip.GzipFile(self.path, "rb")
+        try:
+            stream.peek(1)  # reads the gzip header: a file that is not gzip fails here, not mid-way
+        except Exception as exc:
+            stream.close()
+            problem = f"{self.path}: expected a gzip-compressed {self.kind} log, but got {_reason(exc)}"
+            raise ConfigError([problem]) from None
+        return stream
+
+    def __iter__(self) -> Iterator[can.Message]:
+        with _quiet_readers():
+            while True:
+                try:
+                    for msg in self._reader:
+                        if not math.isfinite(msg.timestamp):
+                            self._malformed(ValueError(f"expected a finite timestamp, but got {msg.timestamp!r}"))
+                            continue
+                        self.frames += 1
+                        yield msg
+                    self._check_complete()
+                    return
+                except _FileError as exc:
+                    self._stop(str(exc))
+                    return
+                except Exception as exc:  # what python-can's readers raise on bad content varies by format
+                    if self._candump and self.frames > 0 and self._lines is not None:
+                        # The failed reader's file (the line source) is past the bad line: a new one goes on.
+                        self._malformed(exc)
+                        self._reader = can.CanutilsLogReader(cast(Any, self._lines))
+                        continue
+                    self._stop(_reason(exc))
+                    return
+
+    def _check_complete(self) -> None:
+        """A BLF cut at an object boundary reads without error: its header says how long it was."""
+        expected = getattr(self._reader, "file_size", None)
+        if self._binary is not None and isinstance(expected, int) and self._binary.position < expected:
+            self._stop(f"expected {expected} bytes (the BLF header's file size), but the file ends here")
+
+    def _position(self) -> str:
+        if self._lines is not None:
+            return f"line {self._lines.number}"
+        if self._binary is not None:
+            return f"byte {self._binary.position}"
+        return ""
+
+    def _malformed(self, exc: Exception) -> None:
+        self.malformed += 1
+        if self._first_malformed is None:
+            self._first_malformed = f"{self._position()}: {_reason(exc)}"
+
+    def _stop(self, reason: str) -> None:
+        position = self._position()
+        if self.frames == 0 and position in ("", "line 0", "byte 0"):
+            # Nothing could be read at all: the file is not a log of this kind.
+            raise ConfigError([f"{self.path}: expected a {self.kind} log, but got {reason}"])
+        if self._candump and self.frames == 0:
+            reason = f"not a {self.kind} log: {reason}"
+        where = f" ({position})" if position else ""
+        self._stopped = f"stopped after {self.frames} frames{where}: {reason}"
+
+    def summary(self) -> str | None:
+        lines = "line" if self.malformed == 1 else "lines"
+        skipped = (
+            f"skipped {self.malformed} malformed {lines} (first: {self._first_malformed})" if self.malformed else ""
+        )
+        if self._stopped is not None:
+            text = f"{self._stopped}; {skipped}" if skipped else self._stopped
+        elif skipped:
+            text = skipped
+        else:
+            return None
+        return text if len(text) <= _SUMMARY_CHARS else text[: _SUMMARY_CHARS - 1] + "…"
+
+    def close(self) -> None:
+        reader = getattr(self, "_reader", None)
+        for owner, method in ((reader, "stop"), (self._lines, "close"), (self._binary, "close")):
+            if (close := getattr(owner, method, None)) is not None:
+                with suppress(Exception):  # closing a damaged gzip stream may raise again; nothing is left to read
+                    close()
+
+
+def _reason(exc: BaseException) -> str:
+    """One short line for an exception, whatever its message holds (a reader may quote a whole line)."""
+    text = " ".join(str(exc)[: 4 * _REASON_CHARS].split())
+    name = type(exc).__name__
+    if name == "error":  # struct.error, zlib.error
+        name = f"{type(exc).__module__}.error"
+    reason = f"{name}: {text}" if text else name
+    return reason if len(reason) <= _REASON_CHARS else reason[: _REASON_CHARS - 1] + "…"
+
+
+@contextmanager
+def _quiet_readers() -> Iterator[None]:
+    """python-can's readers log skipped lines with their content: keep a damaged log off stderr."""
+    logger = logging.getLogger("can.io")
+    level = logger.level
+    logger.setLevel(logging.ERROR)
+    try:
+        yield
+    finally:
+        logger.setLevel(level)
 
 
 def _row(
@@ -109,6 +349,7 @@ def _row(
         "z1": theta - theta_ref,
         "z2": diag.get("VirtualError", _NAN),
         "eta_hat": diag.get("EtaHat", _NAN),
+        "ecu_fail_safe": diag.get("FailSafe", _NAN),
         "bound_low": limits.get("BoundLow", _NAN),
         "bound_high": limits.get("BoundHigh", _NAN),
         "envelope_low": limits.get("EnvelopeLow", _NAN),

@@ -3,7 +3,9 @@
 Definitions (also in the README):
 
 * A *window* is a hold or sine phase, measured from the start of the transition before it
-  if there is one (a shift is one step response), to the start of the next phase.
+  if there is one (a shift is one step response), to the start of the next phase. A run
+  that stopped early (a signal, an abort) has its windows cut at the data's last time,
+  and windows that start after it are left out.
 * Step e0 = theta(window start) - theta*(phase start); S = |e0|.
 * Overshoot ('over-adjustment') = the largest excursion of z1 = theta - theta* past the
   target in the direction of travel, in % of S: max(0, max(-sgn(e0) z1)) / S * 100.
@@ -21,7 +23,7 @@ Definitions (also in the README):
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 from typing import Any
 
 import numpy as np
@@ -48,6 +50,11 @@ def windows_of(scenario: Scenario) -> list[Window]:
         end = phases[i + 1].start_s if i + 1 < len(phases) else scenario.duration_s
         out.append(Window(i, start, phase.start_s, end))
     return out
+
+
+def clip_windows(windows: list[Window], data_end_s: float) -> list[Window]:
+    """Windows as far as the data goes: a window never claims time the trace does not have."""
+    return [replace(w, end_s=min(w.end_s, data_end_s)) for w in windows if w.measure_from_s <= data_end_s + 1e-12]
 
 
 def _none_if_nan(x: float) -> float | None:
@@ -78,6 +85,7 @@ def window_metrics(trace: Trace, window: Window, settling_band_fraction: float) 
     return {
         "from_s": round(window.measure_from_s, 9),
         "to_s": round(window.end_s, 9),
+        "samples": int(np.count_nonzero(inside)),
         "target_rad": level,
         "step_rad": step,
         "settling_band_rad": band,
@@ -97,7 +105,8 @@ def compute_metrics(trace: Trace, scenario: Scenario) -> dict[str, Any]:
     u = trace["u_applied"]
     u_valid = u[np.isfinite(u)]
     impacts = trace["impact_speed"]
-    windows = [window_metrics(trace, w, scenario.metrics.settling_band_fraction) for w in windows_of(scenario)]
+    phases = windows_of(scenario) if not len(t) else clip_windows(windows_of(scenario), float(t[-1]))
+    windows = [window_metrics(trace, w, scenario.metrics.settling_band_fraction) for w in phases]
     first = windows[0] if windows else {}
     return {
         "settling_time_s": first.get("settling_time_s"),

@@ -2,22 +2,44 @@
 
 from __future__ import annotations
 
+import sys
 from pathlib import Path
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 from emulator.scenario import Scenario
 from emulator.trace import Trace
+from etcs_common.cli import received_signal
 from hil.metrics import compute_metrics
 from hil.report import plot, write_json
 
+if TYPE_CHECKING:
+    from emulator.node import Abort
+
+#: What a run may write into its output folder (checked writable before the run starts).
+OUTPUT_FILES = ("trace.csv", "report.json", "plot.png", "bus.log")
+
 
 def build_report(
-    trace: Trace, scenario: Scenario, *, mode: str, law: str, extra: dict[str, Any] | None = None
+    trace: Trace,
+    scenario: Scenario,
+    *,
+    mode: str,
+    law: str,
+    completed: bool,
+    aborted: str | None = None,
+    extra: dict[str, Any] | None = None,
 ) -> dict[str, Any]:
+    """The report; ``completed`` False (a signal, an abort) says so at the top, with where the data ends."""
+    t = trace["t"]
     report: dict[str, Any] = {
         "scenario": scenario.name,
         "mode": mode,
         "controller": law,
+        "completed": completed,
+        "aborted": aborted,
+        "stopped_by": received_signal(),
+        "data_end_s": float(t[-1]) if len(t) else None,
+        "rows": len(trace),
         "plant_profile": scenario.plant.profile,
         "realism": {
             "supply_saturation": scenario.plant.realism.supply_saturation,
@@ -29,7 +51,22 @@ def build_report(
         "metrics": compute_metrics(trace, scenario),
     }
     report.update(extra or {})
+    report["faults"] = fault_list(report, scenario)
     return report
+
+
+def fault_list(report: dict[str, Any], scenario: Scenario) -> list[dict[str, Any]]:
+    """report.json's ``faults``: the emulator's fault log (it comes in its run summary, ``bus``).
+
+    Without an emulator (``simulate``) no fault is injected: the scenario's faults are listed as not applied.
+    """
+    bus = report.get("bus")
+    if isinstance(bus, dict) and "faults" in bus:
+        return list(bus.pop("faults"))
+    return [
+        {"kind": f.kind, "target": f.target or None, "applied": False, "reason": f"{report['mode']} injects no faults"}
+        for f in scenario.faults
+    ]
 
 
 def write_outputs(out_dir: Path, trace: Trace, report: dict[str, Any], *, plot_png: bool = True) -> dict[str, str]:
@@ -46,3 +83,17 @@ def write_outputs(out_dir: Path, trace: Trace, report: dict[str, Any], *, plot_p
     if plot_png:
         plot(trace, files["plot"], title)
     return report["files"]
+
+
+def end_of_run(prog: str, trace: Trace, duration_s: float, abort: Abort | None, *, written: bool) -> int:
+    """The stderr line of a run that did not reach its end, and the exit code (0: run_cli makes a signal 130/143)."""
+    end = f"t = {trace['t'][-1]:.3f} s of {duration_s:g} s" if len(trace) else "t = 0"
+    if written:
+        end += "; everything up to there is written"
+    if abort is not None:
+        print(f"{prog}: error: {abort.reason} (stopped at {end})", file=sys.stderr)
+        return abort.exit_code
+    signal_name = received_signal()
+    if signal_name is not None:
+        print(f"{prog}: stopped by {signal_name} at {end}", file=sys.stderr)
+    return 0

@@ -11,18 +11,27 @@ from emulator.trace import Trace
 
 
 def write_json(path: Path, report: dict[str, Any]) -> None:
-    path.write_text(json.dumps(report, indent=2, sort_keys=False, default=_jsonable) + "\n", encoding="utf-8")
+    """Strict JSON (RFC 8259 has no NaN or Infinity): every non-finite number becomes null."""
+    text = json.dumps(finite_json(report), indent=2, sort_keys=False, allow_nan=False, default=str)
+    path.write_text(text + "\n", encoding="utf-8")
 
 
-def _jsonable(value: Any) -> Any:
-    if isinstance(value, float) and not math.isfinite(value):
-        return None
-    return str(value)
+def finite_json(value: Any) -> Any:
+    """``value`` with every non-finite float replaced by None, recursively (numpy scalars made Python ones)."""
+    if type(value).__module__ == "numpy" and hasattr(value, "item"):
+        value = value.item()
+    if isinstance(value, float):
+        return value if math.isfinite(value) else None
+    if isinstance(value, dict):
+        return {k: finite_json(v) for k, v in value.items()}
+    if isinstance(value, (list, tuple)):
+        return [finite_json(v) for v in value]
+    return value
 
 
 def _fmt(value: Any, spec: str, unit: str = "") -> str:
     if value is None:
-        return "not settled" if unit == "s" else "-"
+        return "not settled" if unit.strip() == "s" else "-"
     return f"{value:{spec}}{unit}"
 
 
@@ -44,14 +53,14 @@ def metrics_table(report: dict[str, Any]) -> str:
         ("angle bound violations", f"{angle['samples']} samples, {angle['time_s']:.3f} s"),
         ("error bound violations", f"{error['samples']} samples, {error['time_s']:.3f} s"),
         ("min margin to bounds", _fmt(m["min_margin_to_bounds_rad"], ".4f", " rad")),
-        ("end-stop impacts", f"{impacts['count']} (peak {impacts['peak_speed_rad_s']:.2f} rad/s)"),
+        ("end-stop impacts", f"{impacts['count']} (peak {_fmt(impacts['peak_speed_rad_s'], '.2f', ' rad/s')})"),
         ("voltage peak / RMS", f"{_fmt(volts['peak_abs_v'], '.2f', ' V')} / {_fmt(volts['rms_v'], '.2f', ' V')}"),
     ]
     for w in m["windows"][1:]:
         rows.append((
             f"  window {w['from_s']:g}-{w['to_s']:g} s",
-            f"settling {_fmt(w['settling_time_s'], '.3f', ' s')}, overshoot {w['overshoot_pct']:.1f} %,"
-            f" max |z1| {w['max_abs_error_rad']:.4f} rad",
+            f"settling {_fmt(w['settling_time_s'], '.3f', ' s')}, overshoot {_fmt(w['overshoot_pct'], '.1f', ' %')},"
+            f" max |z1| {_fmt(w['max_abs_error_rad'], '.4f', ' rad')}",
         ))  # fmt: skip
     clock = report.get("clock")
     if clock:
@@ -66,6 +75,8 @@ def metrics_table(report: dict[str, Any]) -> str:
     if bus:
         rej = bus["emulator_receive"]["rejected"]
         rows.append(("frames rejected (ETB)", str(sum(rej.values())) + (f" {rej}" if rej else "")))
+    if not report.get("completed", True) and report.get("data_end_s") is not None:
+        rows.insert(1, ("data ends at", f"{report['data_end_s']:.3f} s (the run stopped early: windows end there)"))
     width = max(len(r[0]) for r in rows)
     return "\n".join(f"{name:<{width}}  {value}" for name, value in rows)
 

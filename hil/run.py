@@ -27,6 +27,7 @@ from emulator.clocks import RealTimeOptions
 from emulator.runner import EmulatorResult, run_emulator
 from emulator.scenario import Scenario
 from etcs_common.cli import DEFAULT_VIRTUAL_CHANNEL
+from etcs_common.config import shorten
 from etcs_common.errors import BusSetupError, EtcsError
 
 
@@ -135,19 +136,23 @@ def _wait_ready(child: subprocess.Popen[str], timeout_s: float) -> None:
     """Block until the child prints READY (its bus is open): a handshake, not a sleep."""
     assert child.stdout is not None
     done = threading.Event()
-    seen: list[str] = []
+    ready: list[bool] = []
 
     def reader() -> None:
         assert child.stdout is not None
         for line in child.stdout:
-            seen.append(line)
             if line.strip() == "READY":
-                done.set()
-                return
+                ready.append(True)
+                break
+        done.set()  # READY, or the child closed its output (it exited): stop waiting either way
 
     threading.Thread(target=reader, daemon=True).start()
-    if not done.wait(timeout_s):
-        child.kill()
-        err = child.stderr.read() if child.stderr else ""
-        last = (err.strip().splitlines() or ["no output"])[-1]
+    in_time = done.wait(timeout_s)
+    if in_time and ready:
+        return
+    child.kill()
+    err = child.stderr.read() if child.stderr else ""
+    last = shorten((err.strip().splitlines() or ["no output"])[-1], 160)
+    if not in_time:
         raise BusSetupError(f"etcs-controller did not get ready within {timeout_s:g} s: {last}")
+    raise BusSetupError(f"etcs-controller exited with {child.wait()} before it was ready: {last}")

@@ -7,10 +7,13 @@ the control rate.
 
 from __future__ import annotations
 
+import math
+import threading
 from dataclasses import dataclass
 
 from controller import laws
 from controller.params import ControllerParams
+from emulator.node import EXIT_FAILED, Abort
 from emulator.plant import applied_voltage, on_end_stop, substep
 from emulator.scenario import Scenario
 from emulator.trace import Trace, TraceRecorder
@@ -21,9 +24,12 @@ from etcs_common.signals import Measurement
 class SimulationResult:
     trace: Trace
     barrier_exits: int
+    completed: bool = True  # False if stopped (a signal, or an abort) before the scenario ended
+    abort: Abort | None = None  # the plant state became non-finite (the trace ends at the last finite row)
 
 
-def simulate(scenario: Scenario, controller: ControllerParams) -> SimulationResult:
+def simulate(scenario: Scenario, controller: ControllerParams, stop: threading.Event | None = None) -> SimulationResult:
+    """Simulate the scenario to its end, or until ``stop`` is set or the plant state stops being finite."""
     model = scenario.plant_model()
     realism = model.realism
     h = scenario.step_s
@@ -31,18 +37,21 @@ def simulate(scenario: Scenario, controller: ControllerParams) -> SimulationResu
     state = laws.initial_state(controller)
     recorder = TraceRecorder()
     n = scenario.substeps
+    abort: Abort | None = None
     for tick in range(scenario.ticks + 1):
+        # The last row is the state at the end, with no integration after it (also when stopped early).
+        final = tick == scenario.ticks or (stop is not None and stop.is_set())
         t_tick = tick * scenario.control_period_s
         theta0, omega0 = theta, omega
         first = None
         period_impact = 0.0
-        for sub in range(n if tick < scenario.ticks else 1):
+        for sub in range(1 if final else n):
             t = t_tick + sub * h
             ref = scenario.reference(t)
             out, state = laws.step(Measurement(theta, omega), ref, controller, state, h)
             if first is None:
                 first = (ref, out)
-            if tick == scenario.ticks:
+            if final:
                 break
             theta, omega, _, hit = substep(t, theta, omega, out.voltage_v, h, model)
             period_impact = max(period_impact, hit.speed_rad_s)
@@ -57,4 +66,15 @@ def simulate(scenario: Scenario, controller: ControllerParams) -> SimulationResu
             command_timeout=False, end_stop_contact=on_end_stop(theta0, realism),
             impact_speed=period_impact,
         )  # fmt: skip
-    return SimulationResult(recorder.trace(), state.barrier_exits)
+        if final:
+            break
+        if not (math.isfinite(theta) and math.isfinite(omega)):  # the row above is the last finite one
+            abort = Abort(
+                f"the plant state became non-finite between t = {t_tick:.6g} s and "
+                f"{t_tick + scenario.control_period_s:.6g} s (angle {theta!r} rad, rate {omega!r} rad/s): "
+                "check the plant parameters",
+                EXIT_FAILED,
+            )
+            break
+    completed = abort is None and tick == scenario.ticks
+    return SimulationResult(recorder.trace(), state.barrier_exits, completed, abort)

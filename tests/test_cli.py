@@ -164,11 +164,115 @@ def test_a_signal_stops_the_emulator_cleanly_and_keeps_what_it_recorded(sig: str
         _, err = child.communicate(timeout=30)
     finally:
         child.kill()
-    assert child.returncode == 0, err
-    assert "stopped by a signal" in err and "Traceback" not in err
+    assert child.returncode == (130 if sig == "SIGINT" else 143), err
+    assert err.startswith(f"etcs-emulator: stopped by {sig} at t = ") and err.count("\n") == 1, err
     report = json.loads((tmp_path / "report.json").read_text())
-    assert report["bus"]["completed"] is False
+    assert report["bus"]["completed"] is False and report["completed"] is False and report["stopped_by"] == sig
+    assert report["rows"] == len(Trace.read_csv(tmp_path / "trace.csv"))
     rows = len(Trace.read_csv(tmp_path / "trace.csv"))
     assert 100 < rows < 5000
     status_lines = sum(" 110#" in line for line in (tmp_path / "bus.log").read_text().splitlines())
     assert status_lines == rows  # every published status is in the log (flushed), and in the trace
+
+
+# -- output folders are checked before the run ------------------------------------------
+
+
+def _one_error_line(err: str, prog: str) -> str:
+    assert err.startswith(f"{prog}: error: ") and err.count("\n") == 1 and "Traceback" not in err, err
+    return err
+
+
+@pytest.mark.parametrize("where", ["a file", "/proc"])
+def test_an_unwritable_out_is_one_line_before_the_run(where: str, tmp_path: Path, capsys) -> None:
+    out = tmp_path / "taken" if where == "a file" else Path("/proc/etcs-hil-test/out")
+    if where == "a file":
+        out.write_text("not a folder")
+    expected = "expected a folder, but got an existing file" if where == "a file" else "cannot create the folder"
+    for argv in (["run", CASE1], ["simulate", CASE1]):
+        assert hil_main([*argv, "--out", str(out)]) == 2
+        assert expected in _one_error_line(capsys.readouterr().err, "etcs-hil")
+    # Before the bus is opened: the output error comes first, not the bad interface's.
+    assert emulator_main([CASE1, "--out", str(out), "-i", "nosuchbus"]) == 2
+    assert expected in _one_error_line(capsys.readouterr().err, "etcs-emulator")
+    assert controller_main([CASE1, "--report", str(out / "r.json"), "-i", "nosuchbus"]) == 2
+    assert "--report r.json: folder" in _one_error_line(capsys.readouterr().err, "etcs-controller")
+
+
+def test_a_folder_where_an_output_file_goes_is_found_before_the_run(tmp_path: Path, capsys) -> None:
+    (tmp_path / "trace.csv").mkdir()
+    assert hil_main(["simulate", CASE1, "--out", str(tmp_path)]) == 2
+    assert "expected trace.csv to be a file it can replace" in _one_error_line(capsys.readouterr().err, "etcs-hil")
+    assert controller_main([CASE1, "--report", str(tmp_path)]) == 2
+    _one_error_line(capsys.readouterr().err, "etcs-controller")
+
+
+def test_more_problems_than_fit_are_counted_not_printed(tmp_path: Path, capsys) -> None:
+    bad = tmp_path / "bad.yaml"
+    bad.write_text((SCENARIOS / "case1.yaml").read_text() + "".join(f"junk{i}: 1\n" for i in range(40)))
+    assert hil_main(["simulate", str(bad)]) == 2
+    err = _one_error_line(capsys.readouterr().err, "etcs-hil")
+    assert err.count("unknown key") == 5 and err.endswith("; and 35 more problems\n")
+
+
+# -- non-finite states, strict JSON, metrics of a run that ended early -------------------
+
+
+def strict_json(text: str) -> object:
+    def refuse(constant: str) -> object:
+        raise ValueError(f"not strict JSON: {constant}")
+
+    return json.loads(text, parse_constant=refuse)
+
+
+def test_report_json_is_strict_json_whatever_the_values(tmp_path: Path) -> None:
+    import math
+
+    import numpy as np
+
+    from hil.report import write_json
+
+    path = tmp_path / "r.json"
+    write_json(
+        path, {"a": math.nan, "b": [math.inf, (-math.inf, 1.5)], "c": {"d": np.float64("nan"), "e": np.int64(3)}}
+    )
+    assert strict_json(path.read_text()) == {"a": None, "b": [None, [None, 1.5]], "c": {"d": None, "e": 3}}
+
+
+def test_a_simulation_that_goes_non_finite_stops_at_the_last_finite_row(tmp_path: Path, capsys, monkeypatch) -> None:
+    from dataclasses import replace
+
+    import numpy as np
+
+    import emulator.scenario
+    from tests.conftest import case
+
+    scenario, _ = case("case1")
+    # Built past the rules on purpose (a YAML file cannot say this any more): the state overflows at once.
+    broken = replace(
+        scenario, plant=replace(scenario.plant, params=replace(scenario.plant.params, inertia_kg_m2=1e-300))
+    )
+    monkeypatch.setattr(emulator.scenario, "load_scenario", lambda *args, **kwargs: broken)
+    assert hil_main(["simulate", CASE1, "--out", str(tmp_path), "--no-plot"]) == 1
+    err = capsys.readouterr().err
+    assert err.startswith("etcs-hil: error: the plant state became non-finite between t = 0 s and 0.001 s")
+    assert err.count("\n") == 1 and "everything up to there is written" in err
+    report = strict_json((tmp_path / "report.json").read_text())
+    assert isinstance(report, dict)
+    assert report["completed"] is False and report["aborted"].startswith("the plant state became non-finite")
+    trace = Trace.read_csv(tmp_path / "trace.csv")
+    assert len(trace) == report["rows"] == 1 and np.isfinite(trace["theta"]).all()
+    assert report["data_end_s"] == 0.0 and report["metrics"]["windows"][0]["to_s"] == 0.0
+
+
+def test_metrics_windows_end_where_the_data_ends() -> None:
+    from hil.metrics import compute_metrics
+    from hil.simulate import simulate
+    from tests.conftest import case
+
+    scenario, params = case("case2")  # windows 0-0.6 s and 0.6-5 s
+    full = simulate(scenario, params).trace
+    cut = type(full)(full.data[full["t"] <= 0.3 + 1e-9])
+    windows = compute_metrics(cut, scenario)["windows"]
+    assert [(w["from_s"], w["to_s"]) for w in windows] == [(0.0, 0.3)]  # the 0.6-5 s window has no data
+    assert windows[0]["samples"] == len(cut) == 301

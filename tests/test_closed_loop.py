@@ -161,7 +161,7 @@ def test_controller_commands_motor_off_without_a_reference(contract: Contract) -
     _, params = case("case1")
     node = ControllerNode(params, contract)
     status = contract.encoder("ETC_Status").encode({"ThrottleAngle": 0.1})
-    (reply,) = node.on_message(status)
+    reply = node.on_message(status)[-1]  # the diag (with the fail-safe reason), then the command
     command = contract.message(COMMAND).decode(bytes(reply.data), decode_choices=False)
     assert command["Enable"] == 0 and command["VoltageRequest"] == 0
     assert node.counters.safe_commands == {"no_fresh_target": 1}
@@ -173,7 +173,7 @@ def test_controller_refuses_limits_that_leave_no_room(contract: Contract) -> Non
     node.on_message(contract.encoder("ETC_Target").encode({"TargetAngle": 0.4}))
     node.on_message(contract.encoder("ETC_Limits").encode(
         {"EnvelopeLow": 0.4, "EnvelopeHigh": 0.4, "BoundLow": 0.0, "BoundHigh": 0.4}))  # fmt: skip
-    (reply,) = node.on_message(contract.encoder("ETC_Status").encode({"ThrottleAngle": 0.1}))
+    reply = node.on_message(contract.encoder("ETC_Status").encode({"ThrottleAngle": 0.1}))[-1]
     assert contract.message(COMMAND).decode(bytes(reply.data), decode_choices=False)["Enable"] == 0
     assert node.counters.safe_commands == {"limits_leave_no_room": 1}
 

@@ -40,7 +40,7 @@ def problems_of(path: Path, loader=load_scenario) -> list[str]:
 def test_unknown_key_is_named_with_its_path(tmp_path: Path) -> None:
     path = write(tmp_path, BASE.replace("substeps: 10", "substeps: 10\nsubstepz: 3"))
     (problem,) = problems_of(path)
-    assert problem.startswith(f"{path}: key 'substepz': unknown key (allowed here: ")
+    assert problem == f"{path}: key 'substepz': unknown key (did you mean 'substeps'?)"
 
 
 def test_nested_unknown_key(tmp_path: Path) -> None:
@@ -129,6 +129,108 @@ def test_yaml_is_loaded_safely(tmp_path: Path) -> None:
 def test_a_controller_only_file_is_checked_as_the_controller_section(tmp_path: Path) -> None:
     path = write(tmp_path, "law: qlf\nk1: 100\nkk2: 3\n")
     (problem,) = problems_of(path, load_controller_params)
-    assert problem.startswith(f"{path}: key 'kk2': unknown key (allowed here: ")
+    assert problem.startswith(f"{path}: key 'kk2': unknown key (did you mean 'k2'?)")
     good = write(tmp_path, "law: qlf\nk1: 100\n")
     assert load_controller_params(good).k1 == 100.0
+
+
+# -- physical ranges, infinities, the name rule and the work cap ------------------------
+
+
+def test_every_physical_parameter_has_a_finite_range_with_margin_around_the_paper() -> None:
+    """Table 2's values sit well inside their ranges (a factor 3 from any non-zero bound)."""
+    import dataclasses
+    import math
+
+    from etcs_common.config import _RULE
+    from etcs_common.throttle import PlantParams
+
+    for fld in dataclasses.fields(PlantParams):
+        rule, default = fld.metadata[_RULE], fld.default
+        assert rule.accepts(default), fld.name
+        low = rule.ge if rule.ge is not None else rule.gt
+        high = rule.le if rule.le is not None else rule.lt
+        assert low is not None and high is not None and math.isfinite(high), f"{fld.name}: open-ended range"
+        assert not rule.accepts(math.inf) and not rule.accepts(-math.inf), fld.name
+        for bound in (low, high):
+            if bound != 0 and default != 0 and (bound > 0) == (default > 0):
+                assert max(bound / default, default / bound) >= 3, (fld.name, bound, default)
+
+
+@pytest.mark.parametrize(
+    ("override", "key"),
+    [
+        ("inertia_kg_m2: .inf", "inertia_kg_m2"),
+        ("inertia_kg_m2: 1.0e-300", "inertia_kg_m2"),
+        ("inertia_kg_m2: inf", "inertia_kg_m2"),  # the string spelling of inf is for output_limit_v only
+        ("resistance_ohm: 1.0e-320", "resistance_ohm"),
+        ("friction_viscous_nm_s_per_rad: 1.0e+400", "friction_viscous_nm_s_per_rad"),
+        ("gear_ratio: 0.001", "gear_ratio"),
+    ],
+)
+def test_implausible_plant_parameters_are_refused(tmp_path: Path, override: str, key: str) -> None:
+    path = write(tmp_path, BASE.replace("  realism:", f"  params: {{{override}}}\n  realism:"))
+    (problem,) = problems_of(path)
+    assert problem.startswith(f"{path}: key 'plant.params.{key}': expected a number in [")
+    path = write(tmp_path, BASE.replace("model: {profile: paper}", f"model: {{params: {{{override}}}}}"))
+    (problem,) = problems_of(path, load_controller_params)
+    assert f"key 'controller.model.params.{key}': expected a number in [" in problem
+
+
+def test_infinity_means_no_limit_only_where_a_limit_is_optional(tmp_path: Path) -> None:
+    import math
+
+    for spelling in (".inf", "inf"):
+        path = write(tmp_path, BASE.replace("gamma: 1", f"gamma: 1\n  output_limit_v: {spelling}"))
+        assert load_controller_params(path).output_limit_v == math.inf
+    path = write(tmp_path, BASE.replace("gamma: 1", "gamma: .inf"))
+    assert problems_of(path, load_controller_params) == [
+        f"{path}: key 'controller.gamma': expected a number in (0, 1e+06], but got the number inf"
+    ]
+    path = write(tmp_path, BASE.replace("gamma: 1", "gamma: 1\n  period_s: 1.0e-320"))
+    (problem,) = problems_of(path, load_controller_params)
+    assert problem.startswith(f"{path}: key 'controller.period_s': expected a number in [1e-05, 1] s, but got")
+
+
+@pytest.mark.parametrize("name", ["../../x", "/tmp/x", "a/b", ".hidden", "", "x" * 65, "tab\there"])
+def test_a_scenario_name_is_a_plain_file_name(tmp_path: Path, name: str) -> None:
+    path = write(tmp_path, BASE.replace("name: case1", f"name: {name!r}"))
+    (problem,) = problems_of(path)
+    assert problem.startswith(
+        f"{path}: key 'name': expected a string matching [A-Za-z0-9][A-Za-z0-9._-]{{0,63}} (it names the output "
+        "folder), but got the string '"
+    )
+
+
+def test_duplicate_keys_are_named_with_their_lines(tmp_path: Path) -> None:
+    path = write(tmp_path, BASE.replace("  k2: 150", "  k2: 150\n  k1: 10"))
+    assert problems_of(path, load_controller_params) == [
+        f"{path}: invalid YAML at line 22, column 3: expected each key once in a mapping, but got 'k1' again "
+        "(first at line 20)"
+    ]
+
+
+def test_the_work_a_scenario_asks_for_is_capped(tmp_path: Path) -> None:
+    path = write(tmp_path, BASE.replace("control_period_s: 0.001", "control_period_s: 1.0e-9"))
+    assert problems_of(path) == [
+        f"{path}: key 'control_period_s': expected at most 2e+08 RK4 sub-steps per run (duration_s / control_period_s"
+        " x substeps), but got 1 s / 1e-09 s x 10 = 1e+10"
+    ]
+    path = write(tmp_path, BASE.replace("substeps: 10", "substeps: 10000"))
+    assert load_scenario(path).substeps == 10000  # 1e7 sub-steps: allowed
+    with pytest.raises(ConfigError) as info:
+        load_scenario(path, duration_s=100.0)
+    assert info.value.problems == [
+        "--duration: expected at most 2e+08 RK4 sub-steps per run (--duration / control_period_s x substeps), "
+        "but got 100 s / 0.001 s x 10000 = 1e+09"
+    ]
+
+
+def test_all_shipped_scenarios_still_load() -> None:
+    from tests.conftest import ROOT
+
+    files = [*SCENARIOS.glob("**/*.yaml"), *(ROOT / "tests" / "vm" / "scenarios").glob("*.yaml")]
+    assert len(files) >= 8
+    for path in files:
+        load_scenario(path)
+        load_controller_params(path)

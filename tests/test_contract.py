@@ -14,15 +14,19 @@ from hypothesis import strategies as st
 from dbc.contract import (
     COMMAND,
     LIMITS,
+    SENSORS,
     STATUS,
     TARGET,
     Contract,
+    _narrow_ranges,
     crc8_j1850,
     dbc_path,
     frame_crc,
     load_contract,
 )
+from emulator.params import Realism, SensorConfig
 from etcs_common.errors import ContractError, FrameError
+from etcs_common.throttle import PlantParams
 from tests.conftest import ROOT
 
 REALDATA = ROOT.parent / "shared" / "realdata"
@@ -138,9 +142,11 @@ def test_length_unknown_ids_and_foreign_frames(contract: Contract) -> None:
 
 def test_encoder_clips_to_the_signal_range_and_refuses_non_finite(contract: Contract) -> None:
     encoder = contract.encoder(COMMAND)
-    frame = encoder.encode({"Enable": 1, "VoltageRequest": 1e6})
-    decoded = contract.message(COMMAND).decode(bytes(frame.data))
-    assert decoded["VoltageRequest"] == pytest.approx(32.767)
+    volts = contract.message(COMMAND).get_signal_by_name("VoltageRequest")
+    for asked, clipped in ((1e6, volts.maximum), (-1e6, volts.minimum)):
+        frame = encoder.encode({"Enable": 1, "VoltageRequest": asked})
+        assert contract.message(COMMAND).decode(bytes(frame.data))["VoltageRequest"] == clipped
+        assert contract.receiver([COMMAND]).check(frame) is not None  # a saturated value is still in range
     for bad in (math.nan, math.inf, -math.inf):
         with pytest.raises(FrameError, match="expected a finite value"):
             encoder.encode({"VoltageRequest": bad})
@@ -163,3 +169,86 @@ def test_real_cars_dbcs_are_refused_with_one_line() -> None:
     with pytest.raises(ContractError, match=r"cannot load as a DBC: DBC: .*overlapping") as info:
         load_contract(REALDATA / "dbc" / "opendbc" / "vw_golf_mk4.dbc")
     assert "\n" not in str(info.value)
+
+
+# -- ranges that mean something -------------------------------------------------------------
+#: The physical signals of the contract whose DBC range is narrower than their bits: the
+#: receivers' range check can fire on them. The diagnostics (EtaHat, TrackingError,
+#: VirtualError) really range as wide as their bits, or wider, and saturate instead.
+PHYSICAL = {
+    COMMAND: {"VoltageRequest"},
+    STATUS: {"ThrottleAngle", "AngularRate", "AppliedVoltage"},
+    SENSORS: {"Tps1Voltage", "Tps2Voltage", "MotorCurrent"},
+    TARGET: {"TargetAngle", "TargetRate", "TargetAccel"},
+    LIMITS: {"EnvelopeLow", "EnvelopeHigh", "BoundLow", "BoundHigh"},
+}
+
+
+def _raw_limits(signal) -> tuple[int, int]:
+    if signal.is_signed:
+        return -(1 << (signal.length - 1)), (1 << (signal.length - 1)) - 1
+    return 0, (1 << signal.length) - 1
+
+
+def test_physical_signals_have_ranges_narrower_than_their_bits(contract: Contract) -> None:
+    for name, signals in PHYSICAL.items():
+        message = contract.message(name)
+        assert {s for s, _, _ in _narrow_ranges(message)} >= signals, name
+        for signal in map(message.get_signal_by_name, signals):
+            low, high = _raw_limits(signal)
+            assert low * signal.scale < signal.minimum or signal.maximum < high * signal.scale, signal.name
+
+
+def test_dbc_ranges_cover_what_the_throttle_can_do(contract: Contract) -> None:
+    """The ranges hold the realistic throttle at the highest supply the bus allows, with margin."""
+    status, command = contract.message(STATUS), contract.message(COMMAND)
+    sensors, target = contract.message(SENSORS), contract.message(TARGET)
+    angle = status.get_signal_by_name("ThrottleAngle")
+    volts = command.get_signal_by_name("VoltageRequest")
+    applied = status.get_signal_by_name("AppliedVoltage")
+    assert (volts.minimum, volts.maximum) == (applied.minimum, applied.maximum) == (-applied.maximum, applied.maximum)
+    assert volts.maximum >= 2 * Realism().supply_voltage_v  # 12 V and 24 V systems
+    assert angle.minimum < Realism().end_stop_low_rad and angle.maximum > Realism().end_stop_high_rad
+    for message, names in ((target, ("TargetAngle",)), (contract.message(LIMITS), PHYSICAL[LIMITS])):
+        for signal in map(message.get_signal_by_name, names):
+            assert angle.minimum <= signal.minimum and signal.maximum <= angle.maximum, signal.name
+            assert signal.maximum >= Realism().end_stop_high_rad, signal.name
+    p = PlantParams()
+    # No-load speed at the full bus voltage (spring, friction and airflow only slow it further).
+    top_speed = p.torque_per_volt("realistic") * volts.maximum / p.damping_nm_s_per_rad()
+    assert status.get_signal_by_name("AngularRate").maximum > top_speed
+    # Reversing the full voltage at that speed: the largest current the motor can draw.
+    peak_current = (volts.maximum + p.back_emf_v_s_per_rad * p.gear_ratio * top_speed) / p.resistance_ohm
+    assert sensors.get_signal_by_name("MotorCurrent").maximum > peak_current
+    for track in ("Tps1Voltage", "Tps2Voltage"):
+        signal = sensors.get_signal_by_name(track)
+        assert (signal.minimum, signal.maximum) == (0, SensorConfig().reference_v)
+
+
+@settings(max_examples=300, deadline=None)
+@given(data=st.data())
+def test_out_of_range_frames_with_a_valid_crc_and_counter_are_rejected(data) -> None:
+    contract = load_contract()
+    name = data.draw(st.sampled_from(sorted(PHYSICAL)))
+    message = contract.message(name)
+    signal = message.get_signal_by_name(data.draw(st.sampled_from(sorted(PHYSICAL[name]))))
+    raw = data.draw(st.integers(*_raw_limits(signal)))
+    value = raw * signal.scale + signal.offset
+    values = {s.name: 0 for s in message.signals} | {signal.name: value, "Counter": data.draw(st.integers(0, 15))}
+    payload = bytearray(message.encode(values, scaling=True, strict=False))
+    payload[0] = frame_crc(message.frame_id, payload)
+    frame = can.Message(arbitration_id=message.frame_id, data=payload, is_extended_id=False)
+    receiver = contract.receiver([name])
+    checked = receiver.check(frame)
+    if signal.minimum <= value <= signal.maximum:
+        assert checked is not None and receiver.stats.rejected == {}
+    else:
+        assert checked is None and receiver.stats.rejected == {f"{name}:range": 1}
+
+
+def test_range_ends_encode_to_frames_the_receivers_accept(contract: Contract) -> None:
+    """Saturating at a range end must give a value inside it after quantisation, not one LSB out."""
+    for name, signals in PHYSICAL.items():
+        for signal in map(contract.message(name).get_signal_by_name, signals):
+            for value in (signal.minimum, signal.maximum, signal.minimum - 1e3, signal.maximum + 1e3):
+                assert contract.receiver([name]).check(contract.encoder(name).encode({signal.name: value})), signal.name

@@ -49,7 +49,7 @@ def test_bad_crc_and_stale_counter_are_rejected_counted_and_the_period_kept(
             crc_seen = watcher.wait_for(lambda s: s["CommandRejected"] == 1, within=10, what="the bad CRC flagged")
             for _ in range(25):  # the period after the intrusions
                 watcher.next()
-            assert emulator.stop() == 0, emulator.details()
+            assert emulator.stop() == 143, emulator.details()  # SIGTERM: files written, exit 143
         finally:
             emulator.kill()
 

@@ -71,8 +71,8 @@ def test_killed_controller_gives_limp_home_and_a_new_one_recovers(
             watcher.wait_for(lambda s: s["CommandTimeout"] == 0, within=500, what="commands again")
             watcher.wait_for_run(tracking, count=10, within=250, what="tracking with the second controller")
             recovered_after = len(watcher.seen) - restarted_at
-            assert emulator.stop() == 0, emulator.details()
-            assert second.stop() == 0, second.details()
+            assert emulator.stop() == 143, emulator.details()  # SIGTERM: files written, exit 143
+            assert second.stop() == 143, second.details()
         finally:
             for proc in (first, second, emulator):
                 if proc is not None:
