@@ -24,6 +24,33 @@ from etcs_common.errors import BusSetupError, ConfigError, EtcsError, Interrupte
 DEFAULT_INTERFACE = "virtual"
 DEFAULT_VIRTUAL_CHANNEL = "etcs"
 DEFAULT_SOCKETCAN_CHANNEL = "vcan0"
+#: python-can's own default group for udp_multicast (UdpMulticastBus.DEFAULT_GROUP_IPv4).
+DEFAULT_MULTICAST_GROUP = "239.74.163.2"
+
+
+class _BusKwargs(argparse.Action):
+    """``--bus-kwargs key=value ...`` as in python-can's tools: extra keyword arguments for can.Bus."""
+
+    def __call__(self, parser: argparse.ArgumentParser, namespace: argparse.Namespace, values: Any,
+                 option_string: str | None = None) -> None:  # fmt: skip
+        kwargs: dict[str, Any] = {}
+        for item in values:
+            key, sep, text = item.partition("=")
+            if not sep or not key.isidentifier():
+                parser.error(f"{option_string}: expected key=value, but got {item[:40]!r}")
+            kwargs[key] = _bus_value(text)
+        setattr(namespace, self.dest, kwargs)
+
+
+def _bus_value(text: str) -> Any:
+    if text.lower() in ("true", "false"):
+        return text.lower() == "true"
+    for kind in (int, float):
+        try:
+            return kind(text)
+        except ValueError:
+            pass
+    return text
 
 
 def add_bus_arguments(parser: argparse.ArgumentParser) -> None:
@@ -39,6 +66,10 @@ def add_bus_arguments(parser: argparse.ArgumentParser) -> None:
         f"{DEFAULT_VIRTUAL_CHANNEL} for virtual)",
     )  # fmt: skip
     group.add_argument("-b", "--bitrate", type=int, default=None, help="bitrate in bit/s, where the interface needs it")
+    group.add_argument(
+        "--bus-kwargs", nargs="+", default={}, action=_BusKwargs, metavar="KEY=VALUE",
+        help="more keyword arguments for python-can's Bus, e.g. port=43200 for udp_multicast",
+    )  # fmt: skip
     group.add_argument(
         "--python-can-config", action="store_true",
         help="also read python-can's configuration files and CAN_* environment variables",
@@ -62,14 +93,26 @@ def add_realtime_arguments(parser: argparse.ArgumentParser) -> None:
 def channel_of(args: argparse.Namespace) -> str:
     if args.channel:
         return str(args.channel)
+    if args.interface == "udp_multicast":
+        return DEFAULT_MULTICAST_GROUP
     return DEFAULT_VIRTUAL_CHANNEL if args.interface == "virtual" else DEFAULT_SOCKETCAN_CHANNEL
+
+
+def bus_argv(args: argparse.Namespace) -> list[str]:
+    """The bus flags again, for a child process that must open the same bus."""
+    argv = ["-i", args.interface, "-c", channel_of(args)]
+    if args.bitrate is not None:
+        argv += ["-b", str(args.bitrate)]
+    if args.bus_kwargs:
+        argv += ["--bus-kwargs", *(f"{key}={value}" for key, value in args.bus_kwargs.items())]
+    return argv
 
 
 def open_bus(args: argparse.Namespace, **extra: Any) -> Any:
     """Open the bus the flags describe; any failure becomes one BusSetupError line."""
     import can
 
-    kwargs: dict[str, Any] = {"interface": args.interface, "channel": channel_of(args), **extra}
+    kwargs: dict[str, Any] = {"interface": args.interface, "channel": channel_of(args), **args.bus_kwargs, **extra}
     if args.bitrate is not None:
         kwargs["bitrate"] = args.bitrate
     try:

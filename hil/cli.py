@@ -15,6 +15,7 @@ from typing import TYPE_CHECKING, Any
 from etcs_common.cli import (
     add_bus_arguments,
     add_realtime_arguments,
+    bus_argv,
     channel_of,
     open_bus,
     prepare_out_dir,
@@ -107,13 +108,12 @@ def _run(args: argparse.Namespace, scenario: Scenario, controller: ControllerPar
             channel=args.channel, stop=stop, realtime=realtime,
         )  # fmt: skip
     else:
+        if args.interface == "udp_multicast" and args.channel is None and "port" not in args.bus_kwargs:
+            args.channel, args.bus_kwargs["port"] = private_multicast_group()
         bus = open_bus(args)
-        bus_argv = ["-i", args.interface, "-c", channel_of(args)]
-        if args.bitrate is not None:
-            bus_argv += ["-b", str(args.bitrate)]
         try:
             run = run_two_processes(
-                args.scenario, scenario, contract, args.clock, bus, bus_argv, law=controller.law,
+                args.scenario, scenario, contract, args.clock, bus, bus_argv(args), law=controller.law,
                 log_path=log_path, channel_name=channel_of(args), stop=stop, realtime=realtime,
             )  # fmt: skip
         finally:
@@ -124,12 +124,27 @@ def _run(args: argparse.Namespace, scenario: Scenario, controller: ControllerPar
         aborted=abort.reason if abort else None,
         extra={
             "interface": args.interface,
+            "channel": channel_of(args) if args.interface != "virtual" else args.channel,
+            "bus_kwargs": args.bus_kwargs,
             "clock": run.emulator.clock.summary(),
             "bus": run.emulator.summary(),
             "controller_node": run.controller,
         },
     )  # fmt: skip
     return _finish(args, scenario, out_dir, run.emulator.trace, report, abort)
+
+
+def private_multicast_group() -> tuple[str, int]:
+    """A multicast group and UDP port for one run's two processes, so concurrent runs never meet.
+
+    Both are needed: on Linux a socket bound to a port receives the datagrams of every group
+    joined on that port (IP_MULTICAST_ALL), so two groups on python-can's one default port
+    cross-talk (measured: a frame sent to 239.74.1.1 arrived at a bus on 239.74.1.2).
+    """
+    import secrets
+
+    group = f"239.74.{secrets.randbelow(254) + 1}.{secrets.randbelow(254) + 1}"
+    return group, 43200 + secrets.randbelow(20000)
 
 
 def _finish(

@@ -268,3 +268,30 @@ def test_two_rigs_on_one_channel_both_stop(tmp_path: Path) -> None:
         assert run.returncode == EXIT_BAD_SETUP, err
         line = err.strip().splitlines()[-1]
         assert "two rigs on one channel" in line, err
+
+
+def test_two_runs_without_a_channel_get_private_groups(tmp_path: Path) -> None:
+    """Without ``-c``, each ``run`` on udp_multicast picks its own group and port: no collision."""
+    argv = [str(SCENARIOS / "case1.yaml"), "-i", "udp_multicast", "--duration", "0.5", "--no-plot"]
+    runs = [
+        subprocess.Popen(
+            _etcs("hil.cli", "run", *argv, "--clock", "realtime", "--out", str(tmp_path / f"rig{i}")),
+            cwd=ROOT,
+            stdout=subprocess.PIPE,
+            stderr=subprocess.PIPE,
+            text=True,
+            env=os.environ.copy(),
+        )
+        for i in range(2)
+    ]
+    outcomes = [run.communicate(timeout=180) for run in runs]
+    reports = []
+    for i, (run, (_, err)) in enumerate(zip(runs, outcomes, strict=True)):
+        assert run.returncode == 0, err
+        reports.append(json.loads((tmp_path / f"rig{i}" / "report.json").read_text()))
+    for report in reports:
+        assert report["channel"].startswith("239.74.") and 43200 <= report["bus_kwargs"]["port"] < 63200, report
+    assert (reports[0]["channel"], reports[0]["bus_kwargs"]) != (reports[1]["channel"], reports[1]["bus_kwargs"])
+    for report in reports:
+        assert report["bus"]["emulator_receive"]["foreign_own_frames"] == {}
+        assert report["bus"]["emulator_receive"]["rejected"] == {}
