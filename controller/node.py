@@ -57,9 +57,6 @@ from etcs_common.signals import Measurement, Reference
 LAW_CODES = {name: i + 1 for i, name in enumerate(LAWS)}
 #: ETC_ControllerDiag's signal carrying the fail-safe reason code (0 = normal).
 FAIL_SAFE_SIGNAL = "FailSafe"
-#: Valid frames of this node's own messages sent by someone else before it stops: a second
-#: ECU sends a thousand a second; a random frame passes the CRC once in 256.
-FOREIGN_FRAMES_TO_ABORT = 3
 
 
 @dataclass
@@ -135,7 +132,10 @@ class ControllerNode:
             stale_before = stats.rejected.get(self._stale_status_key, 0)
             checked = self.receiver.check(msg)
             if checked is None:
-                if msg.arbitration_id == self._status_id and stats.rejected_total > rejected_before:
+                # One missed status per period, however many bad frames carry its ID: a flood of
+                # garbage on 0x110 must not count as ten periods without a status.
+                rejected = msg.arbitration_id == self._status_id and stats.rejected_total > rejected_before
+                if rejected and not self._status_since_target:
                     self._status_since_target = True
                     self._status_missed(frozen=stats.rejected.get(self._stale_status_key, 0) > stale_before)
                 continue
@@ -164,13 +164,8 @@ class ControllerNode:
                     self._tps if self._tps_fresh else None, batch_fault,
                 )  # fmt: skip
                 self._tps_fresh = False
-        foreign = self.receiver.stats.foreign_own_frames
-        if foreign and sum(foreign.values()) >= FOREIGN_FRAMES_TO_ABORT:
-            counts = ", ".join(f"{n} {name}" for name, n in sorted(foreign.items()))
-            raise BusConflictError(
-                f"another ECU sends this controller's frames on the bus ({counts} valid frames it did not send): "
-                "two rigs on one channel? Give each its own channel"
-            )
+        if self.receiver.stats.second_sender:
+            raise BusConflictError(self.receiver.stats.second_sender_line("controller"))
         if newest is None:
             return []
         replies = self._control(newest)

@@ -51,6 +51,9 @@ REQUIRED_SIGNALS: dict[str, tuple[str, ...]] = {
 CRC_SIGNAL = "CRC"
 COUNTER_SIGNAL = "Counter"
 COUNTER_MODULO = 16
+#: Foreign frames of one own ID that continue each other's alive counter before a node stops
+#: (4 frames in sequence): a second rig makes them within 4 ms; random frames need ~10^6.
+SECOND_SENDER_RUN = 3
 #: Frames per own ID remembered to recognise their echo (more than a period's worth).
 _ECHO_WINDOW = 8
 
@@ -160,6 +163,10 @@ class ReceiveStats:
     #: Valid frames (right length, right CRC) of messages this node sends itself: another
     #: node with the same role is on the bus (two rigs, or two ECUs, on one channel).
     foreign_own_frames: dict[str, int] = field(default_factory=dict)
+    #: The longest run of such frames of one ID whose alive counters follow each other: a
+    #: real second sender makes one at once, random frames that pass the CRC (1 in 256) almost
+    #: never (each continues a run with probability 1/16).
+    foreign_sequence: int = 0
 
     def reject(self, reason: str) -> None:
         self.rejected[reason] = self.rejected.get(reason, 0) + 1
@@ -175,11 +182,25 @@ class ReceiveStats:
             "unknown_id": self.unknown_id,
             "lost_frames": self.lost_frames,
             "foreign_own_frames": dict(sorted(self.foreign_own_frames.items())),
+            "foreign_sequence": self.foreign_sequence,
         }
 
     @property
     def foreign_own_total(self) -> int:
         return sum(self.foreign_own_frames.values())
+
+    @property
+    def second_sender(self) -> bool:
+        """A second node in this node's role is on the bus (``SECOND_SENDER_RUN`` frames in sequence)."""
+        return self.foreign_sequence >= SECOND_SENDER_RUN
+
+    def second_sender_line(self, node: str) -> str:
+        counts = ", ".join(f"{n} {name}" for name, n in sorted(self.foreign_own_frames.items()))
+        return (
+            f"another node sends this {node}'s frames on the bus ({counts} valid frames it did not send, "
+            f"{self.foreign_sequence + 1} with consecutive counters): two rigs on one channel? "
+            "Give each its own channel"
+        )
 
 
 class FrameReceiver:
@@ -203,6 +224,8 @@ class FrameReceiver:
         self._own = {m.frame_id: m for m in map(contract.message, own)}
         # The last frames sent per own ID (counter and CRC make each payload distinct for 16 frames).
         self._sent: dict[int, deque[bytes]] = {frame_id: deque(maxlen=_ECHO_WINDOW) for frame_id in self._own}
+        self._foreign_counter: dict[int, int] = {}
+        self._foreign_run: dict[int, int] = {}
         self._last_counter: dict[int, int] = {}
         # Only signals whose DBC range is narrower than what their bits can carry need a
         # range check; for the others every decodable value is in range.
@@ -219,6 +242,19 @@ class FrameReceiver:
         """
         ids = sorted({*self._by_id, *self._own})
         return [CanFilter(can_id=frame_id, can_mask=0x7FF, extended=False) for frame_id in ids]
+
+    def _note_foreign(self, message: Message, payload: bytes) -> None:
+        try:
+            decoded = cast(dict[str, float], message.decode(payload, decode_choices=False, scaling=False))
+            counter = int(decoded[COUNTER_SIGNAL])
+        except Exception:  # cantools raises several types on malformed payloads
+            return
+        frame_id = message.frame_id
+        last = self._foreign_counter.get(frame_id)
+        follows = last is not None and (counter - last) % COUNTER_MODULO == 1
+        run = self._foreign_run.get(frame_id, 0) + 1 if follows else 0
+        self._foreign_counter[frame_id], self._foreign_run[frame_id] = counter, run
+        self.stats.foreign_sequence = max(self.stats.foreign_sequence, run)
 
     def note_sent(self, msg: can.Message) -> None:
         """Remember a frame this node sent, so its echo is not taken for a second sender's."""
@@ -246,6 +282,7 @@ class FrameReceiver:
                     sent.remove(payload)  # our own frame, looped back by the bus
                 else:
                     self.stats.foreign_own_frames[mine.name] = self.stats.foreign_own_frames.get(mine.name, 0) + 1
+                    self._note_foreign(mine, payload)
             return None
         name = message.name
         data = msg.data

@@ -88,7 +88,10 @@ def _body(args: argparse.Namespace) -> int:
         write_outputs(out_dir, result.trace, report, plot_png=not args.no_plot)
     if not args.quiet:
         print(metrics_table(report))
-    return end_of_run(PROG, result.trace, scenario.duration_s, result.abort, written=out_dir is not None)
+    return end_of_run(
+        PROG, result.trace, scenario.duration_s, result.abort, written=out_dir is not None,
+        foreign_frames=result.receive.get("foreign_own_frames"),
+    )  # fmt: skip
 
 
 def main(argv: Sequence[str] | None = None) -> int:

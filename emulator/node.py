@@ -60,9 +60,6 @@ from etcs_common.signals import Reference
 
 Send = Callable[[can.Message], None]
 
-#: Valid frames of the emulator's own messages, sent by someone else, before it stops: a
-#: second emulator sends a thousand a second; a random frame passes the CRC once in 256.
-FOREIGN_FRAMES_TO_ABORT = 3
 #: A command's timestamp is compared with the status time only when the two clocks agree
 #: this closely (a hardware adapter may stamp frames on a clock of its own).
 TIMESTAMP_TRUST_S = 60.0
@@ -280,13 +277,8 @@ class EmulatorNode:
         if checked is None:
             if msg.arbitration_id == self._command_id and self.receiver.stats.rejected_total > rejected_before:
                 self.command.rejected_since_status = True
-            foreign = self.receiver.stats.foreign_own_frames
-            if foreign and self.abort is None and sum(foreign.values()) >= FOREIGN_FRAMES_TO_ABORT:
-                self.abort = Abort(
-                    f"another node sends this emulator's frames on the bus ({_counts(foreign)} valid frames it did not "
-                    "send): two rigs on one channel? Give each its own channel",
-                    EXIT_BAD_SETUP,
-                )
+            if self.abort is None and self.receiver.stats.second_sender:
+                self.abort = Abort(self.receiver.stats.second_sender_line("emulator"), EXIT_BAD_SETUP)
             return False
         name, values = checked
         if name == CONTROLLER_DIAG:
@@ -396,7 +388,3 @@ def _sent_before(timestamp: float, not_before: float) -> bool:
     if math.isinf(not_before):
         return True
     return 0.0 < timestamp < not_before and not_before - timestamp < TIMESTAMP_TRUST_S
-
-
-def _counts(counts: dict[str, int]) -> str:
-    return ", ".join(f"{n} {name}" for name, n in sorted(counts.items()))

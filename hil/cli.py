@@ -165,7 +165,8 @@ def _finish(
     else:
         print(metrics_table(report))
         print("wrote " + ", ".join(files.values()))
-    return end_of_run(PROG, trace, scenario.duration_s, abort, written=True)
+    foreign = report.get("bus", {}).get("emulator_receive", {}).get("foreign_own_frames")
+    return end_of_run(PROG, trace, scenario.duration_s, abort, written=True, foreign_frames=foreign)
 
 
 def main(argv: Sequence[str] | None = None) -> int:

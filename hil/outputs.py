@@ -85,14 +85,26 @@ def write_outputs(out_dir: Path, trace: Trace, report: dict[str, Any], *, plot_p
     return report["files"]
 
 
-def end_of_run(prog: str, trace: Trace, duration_s: float, abort: Abort | None, *, written: bool) -> int:
-    """The stderr line of a run that did not reach its end, and the exit code (0: run_cli makes a signal 130/143)."""
+def end_of_run(
+    prog: str, trace: Trace, duration_s: float, abort: Abort | None, *, written: bool,
+    foreign_frames: dict[str, int] | None = None,
+) -> int:  # fmt: skip
+    """The stderr line of a run that did not reach its end, and the exit code (0: run_cli makes a signal 130/143).
+
+    ``foreign_frames``: valid frames of the emulator's own messages that another node sent,
+    too few to prove a second rig (it may have stopped first, having seen ours): said, not
+    kept quiet.
+    """
     end = f"t = {trace['t'][-1]:.3f} s of {duration_s:g} s" if len(trace) else "t = 0"
     if written:
         end += "; everything up to there is written"
     if abort is not None:
         print(f"{prog}: error: {abort.reason} (stopped at {end})", file=sys.stderr)
         return abort.exit_code
+    if foreign_frames:
+        counts = ", ".join(f"{n} {name}" for name, n in sorted(foreign_frames.items()))
+        print(f"{prog}: warning: another node sent {counts} frames with this emulator's IDs and valid CRCs "
+              "(a second rig on the channel that stopped first?)", file=sys.stderr)  # fmt: skip
     signal_name = received_signal()
     if signal_name is not None:
         print(f"{prog}: stopped by {signal_name} at {end}", file=sys.stderr)

@@ -9,12 +9,13 @@ from __future__ import annotations
 
 import json
 import os
+import signal
 import subprocess
 import sys
 import tempfile
 import threading
 import uuid
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 from pathlib import Path
 from typing import Any
 
@@ -24,11 +25,12 @@ from controller.node import ControllerNode
 from controller.params import ControllerParams
 from dbc.contract import Contract
 from emulator.clocks import RealTimeOptions
+from emulator.node import EXIT_BAD_SETUP, EXIT_FAILED, Abort
 from emulator.runner import EmulatorResult, run_emulator
 from emulator.scenario import Scenario
 from etcs_common.cli import DEFAULT_VIRTUAL_CHANNEL
 from etcs_common.config import shorten
-from etcs_common.errors import BusSetupError, EtcsError
+from etcs_common.errors import BusSetupError
 
 
 @dataclass(frozen=True)
@@ -126,10 +128,17 @@ def run_two_processes(
             except subprocess.TimeoutExpired:
                 child.kill()
                 _, err = child.communicate()
-        if child.returncode not in (0, -15) and not report_path.exists():
-            raise EtcsError(f"etcs-controller exited with {child.returncode}: {err.strip().splitlines()[-1:] or ''}")
         controller = json.loads(report_path.read_text()) if report_path.exists() else {}
+    if child.returncode not in _CONTROLLER_STOPPED_OK and result.abort is None:
+        # The controller gave up (a second ECU on the bus, a bad setup): the run failed with it.
+        last = shorten((err.strip().splitlines() or ["no output"])[-1], 160)
+        code = EXIT_BAD_SETUP if child.returncode == EXIT_BAD_SETUP else EXIT_FAILED
+        result = replace(result, abort=Abort(f"etcs-controller exited with {child.returncode}: {last}", code))
     return RunResult(result, controller)
+
+
+#: How the controller child ends when all went well: on its own, or by our SIGTERM.
+_CONTROLLER_STOPPED_OK = (0, -signal.SIGTERM, 128 + signal.SIGTERM)
 
 
 def _wait_ready(child: subprocess.Popen[str], timeout_s: float) -> None:

@@ -156,7 +156,7 @@ def test_a_second_emulator_on_the_bus_stops_the_run(contract: Contract) -> None:
     other = EmulatorNode(scenario, contract, lambda m: None)
     frames: list[can.Message] = []
     other._send = frames.append  # the other rig's frames, as they would reach us
-    for _ in range(3):  # a rig that started earlier: its counters differ from ours
+    for _ in range(6):  # a rig that started earlier: its counters differ from ours
         other.publish()
         other.advance()
     node = EmulatorNode(scenario, contract, lambda m: None)
@@ -186,7 +186,7 @@ def test_a_second_controller_on_the_bus_raises(contract: Contract) -> None:
     _, params = case("case1")
     ours, theirs = ControllerNode(params, contract), ControllerNode(params, contract)
     status = contract.encoder(STATUS)
-    with pytest.raises(BusConflictError, match="another ECU sends this controller's frames"):
+    with pytest.raises(BusConflictError, match="another node sends this controller's frames"):
         for _ in range(5):
             for reply in theirs.on_message(status.encode({"ThrottleAngle": 0.1})):
                 ours.on_message(reply)
@@ -264,10 +264,16 @@ def test_two_rigs_on_one_channel_both_stop(tmp_path: Path) -> None:
         for i in range(2)
     ]
     outcomes = [run.communicate(timeout=180) for run in runs]
-    for run, (_, err) in zip(runs, outcomes, strict=True):
-        assert run.returncode == EXIT_BAD_SETUP, err
+    codes = [run.returncode for run in runs]
+    # The first rig to see four of the other's frames in sequence stops; the other then
+    # may have seen fewer, and finishes saying so (never silently).
+    assert EXIT_BAD_SETUP in codes, outcomes
+    for code, (_, err) in zip(codes, outcomes, strict=True):
         line = err.strip().splitlines()[-1]
-        assert "two rigs on one channel" in line, err
+        if code == EXIT_BAD_SETUP:
+            assert "two rigs on one channel" in line, err
+        else:
+            assert code == 0 and "warning: another node sent" in line, err
 
 
 def test_two_runs_without_a_channel_get_private_groups(tmp_path: Path) -> None:

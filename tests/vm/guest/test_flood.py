@@ -1,12 +1,12 @@
-"""``cangen -g 0`` floods vcan0 while the real-time loop runs: the loop holds, no bad command acts.
+"""``cangen -g 0`` floods vcan0 while the loop runs: it runs exactly as without, no bad command acts.
 
 Why: a bench shares its bus with whatever else is on it, and a misbehaving node can
-flood it. Once the loop runs (three statuses seen), for about a second spanning the
-step, two kinds of traffic go out:
+flood it. Once the loop runs (three statuses seen), for about a second, two kinds of
+traffic go out:
 
 * a live ``cangen -g 0 -e`` flood of random extended frames (random IDs, lengths and
-  data): pure load, which every node has to read and throw away; it overflows the
-  Python nodes' socket buffers (they drop, the kernel counts);
+  data): pure load, which the nodes' acceptance filters (applied by the kernel) keep
+  away from them; candump records all of it;
 * random standard frames made by ``cangen`` (its ``-x`` mode sends them nowhere; ``-v``
   prints them), half on the command ID 0F0 with its length, half on random IDs, played
   by ``canplayer`` one per millisecond (slower than a node can read, so they do reach
@@ -14,6 +14,12 @@ step, two kinds of traffic go out:
   a frame *would* be applied (the residual error rate of an 8-bit CRC, not a bug), so
   those few are screened out beforehand and counted: every injected frame the emulator
   reads must be rejected.
+
+The loop runs lock-step, because timing is not what this tests: in real time at 25 Hz the
+flood's three processes take the VM's two emulated CPUs from the Python nodes (measured:
+10 of 60 periods overran, wake-up lateness p99 21.5 ms, two statuses answered late), and
+the 25 Hz controller then leaves its barrier set: that measures the machine, not the bus
+handling. In lock-step the flooded run must be the calm run, bit for bit.
 """
 
 from __future__ import annotations
@@ -27,7 +33,7 @@ from typing import Any
 
 import numpy as np
 from canproc import CHANNEL, IN_VM_ONLY, ExecProc, Proc, run_tool
-from loops import SPECS, LoopRuns, assert_clock_guarantees, contract_ids, frame_multiset, read_frames, run_loop
+from loops import SPECS, LoopRuns, contract_ids, frame_multiset, read_frames, run_loop
 from rig import StatusWatcher
 
 from dbc.contract import COMMAND, Contract, frame_crc
@@ -78,7 +84,7 @@ def _volts(contract: Contract, data: bytes) -> float:
 def test_the_loop_holds_under_a_cangen_flood_and_no_bad_command_is_applied(
     loop_runs: LoopRuns, work: Path, contract: Contract, figures: dict[str, Any]
 ) -> None:
-    baseline = loop_runs.get("case1-realtime")
+    baseline = loop_runs.get("case1-lockstep")
     command_id = contract.message(COMMAND).frame_id
     out = work / "flood"
     out.mkdir()
@@ -110,7 +116,7 @@ def test_the_loop_holds_under_a_cangen_flood_and_no_bad_command_is_applied(
         for proc in flooders:
             assert proc.wait(timeout_s=60.0) == 0, proc.details()
 
-    spec = dataclasses.replace(SPECS["case1-realtime"], key="case1-realtime-flood")
+    spec = dataclasses.replace(SPECS["case1-lockstep"], key="case1-lockstep-flood", controller_head_start_s=0.0)
     run = run_loop(spec, out / "loop", during=flood)
     handled_all = read_frames(run.bus_log)
     # What the flood cost, recorded before any check can stop the test.
@@ -157,15 +163,13 @@ def test_the_loop_holds_under_a_cangen_flood_and_no_bad_command_is_applied(
     strangers = sorted(applied - asked - {0.0})  # 0 V: before the first command, and on a timeout
     assert strangers == [], f"voltages the controller never asked for were applied: {strangers[:10]}"
 
-    # The loop held: within its bounds, settled, and the clock kept its guarantees. How
-    # the flooded run compares with the calm one is timing (the VM's CPU share), so it is
-    # a figure, not a check: a loaded host once made the flooded step settle 1.2 s later.
-    flooded, calm = run.report["metrics"], baseline.report["metrics"]
-    assert_clock_guarantees(run.report["clock"], run.scenario.duration_s)
-    assert flooded["angle_bound_violations"]["samples"] == 0, flooded
-    assert flooded["error_bound_violations"]["samples"] == 0, flooded
-    step, calm_step = flooded["windows"][-1], calm["windows"][-1]
-    figures["flood"]["settling_time_s"] = {"flooded": step["settling_time_s"], "calm": calm_step["settling_time_s"]}
-    figures["flood"]["overshoot_pct"] = {"flooded": step["overshoot_pct"], "calm": calm_step["overshoot_pct"]}
-    assert step["settling_time_s"] is not None, step
-    assert flooded["final_abs_error_rad"] < step["settling_band_rad"], flooded
+    # The loop held: every period commanded by the controller's answer to its status, and
+    # the trajectory is the calm run's, bit for bit (trace.csv holds repr floats).
+    clock, bus = run.report["clock"], run.report["bus"]
+    ticks = run.scenario.ticks
+    assert clock["periods"] == ticks and clock["command_waits_timed_out"] == 0, clock
+    assert bus["stale_commands"] == 0 and received["accepted"].get("ETC_Command") == ticks, bus
+    assert run.report["metrics"]["angle_bound_violations"]["samples"] == 0, run.report["metrics"]
+    for column in ("theta", "omega", "u_request", "u_applied", "command_timeout"):
+        worst = float(np.max(np.abs(trace[column] - baseline.trace[column])))
+        assert np.array_equal(trace[column], baseline.trace[column]), f"{column} differs from the calm run by {worst:g}"
