@@ -31,7 +31,7 @@ import can
 import numpy as np
 from can.io.generic import BinaryIOMessageReader, TextIOMessageReader
 
-from dbc.contract import COMMAND, CONTROLLER_DIAG, LIMITS, STATUS, TARGET, Contract, ReceiveStats
+from dbc.contract import COMMAND, CONTROLLER_DIAG, FAULT_STATUS, LIMITS, STATUS, TARGET, Contract, ReceiveStats
 from emulator.trace import COLUMNS, Trace
 from etcs_common.errors import ConfigError
 
@@ -65,11 +65,12 @@ class LogTrace:
 def trace_from_log(path: str | Path, contract: Contract) -> LogTrace:
     """Decode a bus log into a Trace (times relative to the first ETC_Status)."""
     path = Path(path)
-    receiver = contract.receiver((STATUS, TARGET, LIMITS, COMMAND, CONTROLLER_DIAG))
+    receiver = contract.receiver((STATUS, TARGET, LIMITS, COMMAND, CONTROLLER_DIAG, FAULT_STATUS))
     rows: list[list[float]] = []
     target: dict[str, float] = {}
     limits: dict[str, float] = {}
     diag: dict[str, float] = {}
+    fault_status: dict[str, float] = {}  # the rig's report of its injected faults (before the status)
     pending: list[float] | None = None
     t0: float | None = None
     log = _LogFrames(path)
@@ -83,6 +84,8 @@ def trace_from_log(path: str | Path, contract: Contract) -> LogTrace:
                 target = v
             elif name == LIMITS:
                 limits = v
+            elif name == FAULT_STATUS:
+                fault_status = v
             elif name == CONTROLLER_DIAG:
                 diag = v
                 if pending is not None:
@@ -98,6 +101,7 @@ def trace_from_log(path: str | Path, contract: Contract) -> LogTrace:
                     rows.append(pending)
                 t0 = msg.timestamp if t0 is None else t0
                 pending = _row(msg.timestamp - t0, v, target, limits, diag)
+                pending[COLUMNS.index("faults_active")] = fault_status.get("ActiveFaults", _NAN)
     finally:
         log.close()
     if pending is not None:

@@ -36,6 +36,7 @@ from emulator.params import SensorConfig
 from emulator.scenario import Scenario, load_scenario, scenario_from_mapping
 from emulator.sensors import TpsReading, angle_from_tps, tps_adc, tps_analog
 from etcs_common.config import ConfigError, read_yaml
+from hil.logtrace import trace_from_log
 from hil.outputs import build_report
 from hil.run import RunResult, run_virtual
 from tests.conftest import SCENARIOS
@@ -455,6 +456,11 @@ def test_tps_disagreement_is_on_the_bus_and_the_ecu_goes_safe(tmp_path: Path) ->
     # status with its fail-safe: 0 V, Enable = 0, reason in ETC_ControllerDiag.
     assert trace["ecu_fail_safe"][300] > 0 and np.all(trace["u_request"][300:500] == 0.0)
     assert trace["ecu_fail_safe"][520] == 0 and abs(trace["theta"][-1] - 0.4) < 0.008  # recovered
+    # The bus log tells the same story: faults and the ECU's reason, row for row.
+    from_log = trace_from_log(tmp_path / "bus.log", _contract()).trace
+    assert len(from_log) == len(trace)
+    for column in ("faults_active", "ecu_fail_safe"):
+        assert np.array_equal(from_log[column], trace[column]), column
 
 
 def test_supply_sag_clips_the_step_and_flags_it(tmp_path: Path) -> None:

@@ -247,24 +247,23 @@ def test_a_burst_from_a_separate_process_is_dropped(contract: Contract, tmp_path
     assert metrics["max_abs_error_rad"] <= 0.3 + 2e-4
 
 
+def _two_runs(argv: list[str], tmp_path: Path) -> tuple[list[int], list[tuple[str, str]]]:
+    """Two ``etcs-hil run ARGV`` at once, each with its own --out: exit codes and (stdout, stderr)."""
+    runs = [
+        subprocess.Popen(_etcs("hil.cli", "run", *argv, "--out", str(tmp_path / f"rig{i}")), cwd=ROOT,
+                         stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, env=os.environ.copy())
+        for i in range(2)
+    ]  # fmt: skip
+    outcomes = [run.communicate(timeout=180) for run in runs]
+    return [run.returncode for run in runs], outcomes
+
+
 def test_two_rigs_on_one_channel_both_stop(tmp_path: Path) -> None:
     """Two ``etcs-hil run`` on the same multicast group at once: each sees the other."""
     group = _group()
     argv = [str(SCENARIOS / "case1.yaml"), "-i", "udp_multicast", "-c", group, "--clock", "realtime",
             "--duration", "3"]  # fmt: skip
-    runs = [
-        subprocess.Popen(
-            _etcs("hil.cli", "run", *argv, "--out", str(tmp_path / f"rig{i}")),
-            cwd=ROOT,
-            stdout=subprocess.PIPE,
-            stderr=subprocess.PIPE,
-            text=True,
-            env=os.environ.copy(),
-        )
-        for i in range(2)
-    ]
-    outcomes = [run.communicate(timeout=180) for run in runs]
-    codes = [run.returncode for run in runs]
+    codes, outcomes = _two_runs(argv, tmp_path)
     # The first rig to see four of the other's frames in sequence stops; the other then
     # may have seen fewer, and finishes saying so (never silently).
     assert EXIT_BAD_SETUP in codes, outcomes
@@ -279,21 +278,10 @@ def test_two_rigs_on_one_channel_both_stop(tmp_path: Path) -> None:
 def test_two_runs_without_a_channel_get_private_groups(tmp_path: Path) -> None:
     """Without ``-c``, each ``run`` on udp_multicast picks its own group and port: no collision."""
     argv = [str(SCENARIOS / "case1.yaml"), "-i", "udp_multicast", "--duration", "0.5", "--no-plot"]
-    runs = [
-        subprocess.Popen(
-            _etcs("hil.cli", "run", *argv, "--clock", "realtime", "--out", str(tmp_path / f"rig{i}")),
-            cwd=ROOT,
-            stdout=subprocess.PIPE,
-            stderr=subprocess.PIPE,
-            text=True,
-            env=os.environ.copy(),
-        )
-        for i in range(2)
-    ]
-    outcomes = [run.communicate(timeout=180) for run in runs]
+    codes, outcomes = _two_runs([*argv, "--clock", "realtime"], tmp_path)
     reports = []
-    for i, (run, (_, err)) in enumerate(zip(runs, outcomes, strict=True)):
-        assert run.returncode == 0, err
+    for i, (code, (_, err)) in enumerate(zip(codes, outcomes, strict=True)):
+        assert code == 0, err
         reports.append(json.loads((tmp_path / f"rig{i}" / "report.json").read_text()))
     for report in reports:
         assert report["channel"].startswith("239.74.") and 43200 <= report["bus_kwargs"]["port"] < 63200, report
