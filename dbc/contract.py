@@ -167,6 +167,10 @@ class ReceiveStats:
     #: real second sender makes one at once, random frames that pass the CRC (1 in 256) almost
     #: never (each continues a run with probability 1/16).
     foreign_sequence: int = 0
+    #: The longest run of accepted frames of one consumed message whose counters interleave
+    #: two sequences (two senders: two ECUs answering one emulator), and that message.
+    interleaved_sequence: int = 0
+    interleaved_message: str = ""
 
     def reject(self, reason: str) -> None:
         self.rejected[reason] = self.rejected.get(reason, 0) + 1
@@ -183,6 +187,7 @@ class ReceiveStats:
             "lost_frames": self.lost_frames,
             "foreign_own_frames": dict(sorted(self.foreign_own_frames.items())),
             "foreign_sequence": self.foreign_sequence,
+            "interleaved_sequence": self.interleaved_sequence,
         }
 
     @property
@@ -191,16 +196,18 @@ class ReceiveStats:
 
     @property
     def second_sender(self) -> bool:
-        """A second node in this node's role is on the bus (``SECOND_SENDER_RUN`` frames in sequence)."""
-        return self.foreign_sequence >= SECOND_SENDER_RUN
+        """A second node in this node's role, or in its peer's, is on the bus (``SECOND_SENDER_RUN`` in sequence)."""
+        return self.foreign_sequence >= SECOND_SENDER_RUN or self.interleaved_sequence >= SECOND_SENDER_RUN
 
     def second_sender_line(self, node: str) -> str:
-        counts = ", ".join(f"{n} {name}" for name, n in sorted(self.foreign_own_frames.items()))
-        return (
-            f"another node sends this {node}'s frames on the bus ({counts} valid frames it did not send, "
-            f"{self.foreign_sequence + 1} with consecutive counters): two rigs on one channel? "
-            "Give each its own channel"
-        )
+        if self.foreign_sequence >= SECOND_SENDER_RUN:
+            counts = ", ".join(f"{n} {name}" for name, n in sorted(self.foreign_own_frames.items()))
+            evidence = (f"another node sends this {node}'s frames on the bus ({counts} valid frames it did not send, "
+                        f"{self.foreign_sequence + 1} with consecutive counters)")  # fmt: skip
+        else:
+            evidence = (f"two nodes send {self.interleaved_message} on the bus ({self.interleaved_sequence + 2} "
+                        "frames whose alive counters interleave two sequences)")  # fmt: skip
+        return f"{evidence}: two rigs on one channel? Give each its own channel"
 
 
 class FrameReceiver:
@@ -226,6 +233,8 @@ class FrameReceiver:
         self._sent: dict[int, deque[bytes]] = {frame_id: deque(maxlen=_ECHO_WINDOW) for frame_id in self._own}
         self._foreign_counter: dict[int, int] = {}
         self._foreign_run: dict[int, int] = {}
+        self._counter_before_last: dict[int, int] = {}
+        self._interleave_run: dict[int, int] = {}
         self._last_counter: dict[int, int] = {}
         # Only signals whose DBC range is narrower than what their bits can carry need a
         # range check; for the others every decodable value is in range.
@@ -242,6 +251,22 @@ class FrameReceiver:
         """
         ids = sorted({*self._by_id, *self._own})
         return [CanFilter(can_id=frame_id, can_mask=0x7FF, extended=False) for frame_id in ids]
+
+    def _note_interleave(self, frame_id: int, counter: int, last: int, delta: int) -> None:
+        """Two senders of one consumed message: each frame continues the one *before* the last.
+
+        Interleaved A, B, A, B: A's next counter is the one-before-last + 1 and not the
+        last + 1. One sender that loses frames does that only when two gaps in a row add up
+        to 15 frames, so a run of them is a second sender.
+        """
+        before_last = self._counter_before_last.get(frame_id)
+        interleaved = before_last is not None and delta != 1 and (counter - before_last) % COUNTER_MODULO == 1
+        run = self._interleave_run.get(frame_id, 0) + 1 if interleaved else 0
+        self._interleave_run[frame_id] = run
+        self._counter_before_last[frame_id] = last
+        if run > self.stats.interleaved_sequence:
+            self.stats.interleaved_sequence = run
+            self.stats.interleaved_message = self._by_id[frame_id].name
 
     def _note_foreign(self, message: Message, payload: bytes) -> None:
         try:
@@ -310,6 +335,7 @@ class FrameReceiver:
                 self.stats.reject(f"{name}:stale_counter")
                 return None
             self.stats.lost_frames += delta - 1
+            self._note_interleave(msg.arbitration_id, counter, last, delta)
         self._last_counter[msg.arbitration_id] = counter
         self.stats.accepted[name] = self.stats.accepted.get(name, 0) + 1
         return name, values

@@ -274,11 +274,11 @@ class EmulatorNode:
             listener(msg)
         rejected_before = self.receiver.stats.rejected_total
         checked = self.receiver.check(msg)
+        if self.abort is None and self.receiver.stats.second_sender:
+            self.abort = Abort(self.receiver.stats.second_sender_line("emulator"), EXIT_BAD_SETUP)
         if checked is None:
             if msg.arbitration_id == self._command_id and self.receiver.stats.rejected_total > rejected_before:
                 self.command.rejected_since_status = True
-            if self.abort is None and self.receiver.stats.second_sender:
-                self.abort = Abort(self.receiver.stats.second_sender_line("emulator"), EXIT_BAD_SETUP)
             return False
         name, values = checked
         if name == CONTROLLER_DIAG:

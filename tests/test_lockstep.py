@@ -22,9 +22,11 @@ from pathlib import Path
 import can
 import numpy as np
 import pytest
+from hypothesis import given, settings
+from hypothesis import strategies as st
 
 from controller.node import ControllerNode
-from dbc.contract import COMMAND, STATUS, Contract
+from dbc.contract import COMMAND, STATUS, Contract, load_contract
 from emulator.node import EXIT_BAD_SETUP, EmulatorNode
 from emulator.runner import run_emulator
 from tests.conftest import ROOT, SCENARIOS, case
@@ -178,6 +180,36 @@ def test_its_own_frames_looped_back_are_not_a_second_emulator(contract: Contract
         sent.clear()
         node.advance()
     assert node.abort is None and node.receiver.stats.foreign_own_frames == {}
+
+
+def test_two_ecus_answering_one_emulator_stop_it(contract: Contract) -> None:
+    """Their commands' counters interleave two sequences: the emulator sees two senders."""
+    scenario, _ = case("case1")
+    node = EmulatorNode(scenario, contract, lambda m: None)
+    first, second = contract.encoder(COMMAND), contract.encoder(COMMAND)
+    second.counter = 7  # an ECU started at another time
+    for _ in range(4):
+        node.publish()
+        for encoder in (first, second):
+            node.handle(encoder.encode({"Enable": 1, "VoltageRequest": 0.5}))
+        if node.abort is not None:
+            break
+        node.advance()
+    assert node.abort is not None and node.abort.exit_code == EXIT_BAD_SETUP
+    assert "two nodes send ETC_Command on the bus" in node.abort.reason
+
+
+@settings(max_examples=200, deadline=None)
+@given(gaps=st.lists(st.integers(min_value=0, max_value=6), min_size=10, max_size=200))
+def test_one_sender_that_loses_frames_is_not_two(gaps: list[int]) -> None:
+    """Up to 6 frames lost at a time (two gaps in a row never add up to 15): never two senders."""
+    contract = load_contract()
+    receiver = contract.receiver([COMMAND])
+    encoder = contract.encoder(COMMAND)
+    for gap in gaps:
+        encoder.counter = (encoder.counter + gap) % 16
+        receiver.check(encoder.encode({"Enable": 1, "VoltageRequest": 0.5}))
+    assert not receiver.stats.second_sender and receiver.stats.interleaved_sequence == 0
 
 
 def test_a_second_controller_on_the_bus_raises(contract: Contract) -> None:
