@@ -133,7 +133,7 @@ def test_two_processes_over_a_real_os_socket(tmp_path: Path) -> None:
     multicast, so this runs on hosts without SocketCAN; the VM tests do the same on vcan0.
     """
     done = subprocess.run(
-        [console("etcs-hil"), "run", CASE1, "-i", "udp_multicast", "-c", "239.74.163.21", "--duration", "0.3",
+        [console("etcs-hil"), "run", CASE1, "-i", "udp_multicast", "--duration", "0.3",
          "--out", str(tmp_path)],
         capture_output=True, text=True, timeout=120, check=False, cwd=ROOT,
     )  # fmt: skip

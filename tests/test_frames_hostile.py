@@ -35,7 +35,19 @@ class Oracle:
         self._messages = {contract.message(n).frame_id: contract.message(n) for n in accept}
         self._own = {contract.message(n).frame_id: contract.message(n) for n in own}
         self._last: dict[int, int] = {}
+        self.accepted_counters: dict[int, list[int]] = {}
         self.foreign_own = 0
+
+    def two_sequences(self) -> bool:
+        """Some message's accepted counters interleave two sequences, 4 frames in a row (replays do that)."""
+        for counters in self.accepted_counters.values():
+            run = 0
+            for n in range(2, len(counters)):
+                follows_before_last = (counters[n] - counters[n - 2]) % 16 == 1
+                run = run + 1 if follows_before_last and (counters[n] - counters[n - 1]) % 16 != 1 else 0
+                if run >= 3:
+                    return True
+        return False
 
     def is_frame_of(self, msg: can.Message) -> bool:
         """A data or remote frame with the 11-bit ID of a message this node receives."""
@@ -57,6 +69,7 @@ class Oracle:
         if self._last.get(msg.arbitration_id) == values["Counter"]:
             return None
         self._last[msg.arbitration_id] = int(values["Counter"])
+        self.accepted_counters.setdefault(msg.arbitration_id, []).append(int(values["Counter"]))
         return values
 
 
@@ -218,7 +231,9 @@ def test_the_controller_never_acts_on_an_invalid_frame(data: st.DataObject) -> N
             try:
                 replies = node.on_batch([can.Message(**{k: getattr(frame, k) for k in _FIELDS})])
             except BusConflictError:
-                assert oracle.foreign_own >= 3  # valid frames of its own IDs it did not send: a second ECU
+                # Valid frames of its own IDs it did not send (a second ECU), or replayed frames
+                # whose counters interleave two sequences (a second sender of a message it reads).
+                assert oracle.foreign_own >= 3 or oracle.two_sequences()
                 return
             counted = oracle.is_frame_of(frame) and expected is None
             assert node.receiver.stats.rejected_total == before + counted, frame

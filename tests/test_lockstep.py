@@ -229,8 +229,11 @@ def test_a_second_controller_on_the_bus_raises(contract: Contract) -> None:
 pytest.importorskip("msgpack", reason="python-can's udp_multicast needs msgpack: pip install -e '.[test]'")
 
 
-def _group() -> str:
-    return f"239.{random.randint(1, 254)}.{random.randint(1, 254)}.{random.randint(1, 254)}"
+def _group() -> tuple[str, int]:
+    """A group and port of this test's own (two groups on one port cross-talk on Linux)."""
+    from hil.cli import private_multicast_group
+
+    return private_multicast_group()
 
 
 def _etcs(*argv: str) -> list[str]:
@@ -239,14 +242,14 @@ def _etcs(*argv: str) -> list[str]:
 
 def test_a_burst_from_a_separate_process_is_dropped(contract: Contract, tmp_path: Path) -> None:
     """etcs-emulator in its own process; this process is an ECU that bursts once."""
-    group = _group()
+    group, port = _group()
     _, params = case("case1")
-    ecu_bus = can.Bus(interface="udp_multicast", channel=group, ignore_config=True)
+    ecu_bus = can.Bus(interface="udp_multicast", channel=group, port=port, ignore_config=True)
     node = ControllerNode(params, contract)
     emulator = subprocess.Popen(
-        _etcs("emulator.cli", str(SCENARIOS / "case1.yaml"), "-i", "udp_multicast", "-c", group, "--clock",
-              "lockstep", "--duration", "0.3", "--out", str(tmp_path), "--quiet", "--no-plot",
-              "--lockstep-timeout", "5"),
+        _etcs("emulator.cli", str(SCENARIOS / "case1.yaml"), "-i", "udp_multicast", "-c", group, "--bus-kwargs",
+              f"port={port}", "--clock", "lockstep", "--duration", "0.3", "--out", str(tmp_path), "--quiet",
+              "--no-plot", "--lockstep-timeout", "5"),
         cwd=ROOT, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, env=os.environ.copy(),
     )  # fmt: skip
     statuses = 0
@@ -292,9 +295,9 @@ def _two_runs(argv: list[str], tmp_path: Path) -> tuple[list[int], list[tuple[st
 
 def test_two_rigs_on_one_channel_both_stop(tmp_path: Path) -> None:
     """Two ``etcs-hil run`` on the same multicast group at once: each sees the other."""
-    group = _group()
-    argv = [str(SCENARIOS / "case1.yaml"), "-i", "udp_multicast", "-c", group, "--clock", "realtime",
-            "--duration", "3"]  # fmt: skip
+    group, port = _group()
+    argv = [str(SCENARIOS / "case1.yaml"), "-i", "udp_multicast", "-c", group, "--bus-kwargs", f"port={port}",
+            "--clock", "realtime", "--duration", "3"]  # fmt: skip
     codes, outcomes = _two_runs(argv, tmp_path)
     # The first rig to see four of the other's frames in sequence stops; the other then
     # may have seen fewer, and finishes saying so (never silently).
