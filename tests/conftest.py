@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import os
 from pathlib import Path
 
 import pytest
@@ -13,6 +14,10 @@ from emulator.scenario import Scenario, load_scenario
 
 ROOT = Path(__file__).resolve().parent.parent
 SCENARIOS = ROOT / "scenarios"
+#: Real DBC files and CAN logs written by others (never part of the repository): where
+#: ``ETCS_REALDATA`` says, else the developers' data folder beside the checkout. Tests that
+#: read them skip, saying so, on a machine that has neither.
+REALDATA = Path(os.environ.get("ETCS_REALDATA") or ROOT.parent / "shared" / "realdata")
 CASES = ("case1", "case2", "case3")
 
 

@@ -27,9 +27,8 @@ from dbc.contract import (
 from emulator.params import Realism, SensorConfig
 from etcs_common.errors import ContractError, FrameError
 from etcs_common.throttle import PlantParams
-from tests.conftest import ROOT
+from tests.conftest import REALDATA
 
-REALDATA = ROOT.parent / "shared" / "realdata"
 E2E = {"CRC", "Counter"}
 
 
@@ -161,7 +160,7 @@ def test_a_dbc_that_lacks_our_signals_fails_fast(tmp_path: Path) -> None:
         load_contract(path)
 
 
-@pytest.mark.skipif(not REALDATA.exists(), reason="shared/realdata is not beside this checkout")
+@pytest.mark.skipif(not REALDATA.exists(), reason=f"no real data at {REALDATA} (set ETCS_REALDATA)")
 def test_real_cars_dbcs_are_refused_with_one_line() -> None:
     with pytest.raises(ContractError, match="message ETC_Command is missing") as info:
         load_contract(REALDATA / "dbc" / "opendbc" / "gm_global_a_powertrain_generated.dbc")

@@ -24,9 +24,8 @@ from dbc.contract import Contract, load_contract
 from etcs_common.errors import ConfigError
 from hil.logtrace import LogTrace, trace_from_log
 from hil.run import run_virtual
-from tests.conftest import ROOT, case
+from tests.conftest import REALDATA, case
 
-REALDATA = ROOT.parent / "shared" / "realdata"
 TEXT = (".log", ".asc", ".trc", ".csv")
 ALL = (*TEXT, ".blf", ".log.gz", ".asc.gz", ".trc.gz", ".blf.gz")
 ONE_LINE = 200
@@ -266,7 +265,7 @@ def small_logs(logs: dict[str, Path], tmp_path_factory: pytest.TempPathFactory) 
     return out
 
 
-@pytest.mark.skipif(not REALDATA.exists(), reason="shared/realdata (third-party logs) is not beside this checkout")
+@pytest.mark.skipif(not REALDATA.exists(), reason=f"no real data at {REALDATA} (set ETCS_REALDATA)")
 def test_every_real_log_gives_one_line_or_a_trace(contract: Contract) -> None:
     logs = sorted(p for p in (REALDATA / "logs").rglob("*") if p.is_file())
     assert len(logs) > 20

@@ -11,9 +11,7 @@ import pytest
 from emulator.trace import COLUMNS, Trace
 from hil.logtrace import trace_from_log
 from hil.metrics import compute_metrics, windows_of
-from tests.conftest import ROOT, case
-
-REALDATA = ROOT.parent / "shared" / "realdata"
+from tests.conftest import REALDATA, case
 
 
 def synthetic(theta: np.ndarray, ref: np.ndarray, dt: float = 1e-3, low: float = 0.0, high: float = 0.5) -> Trace:
@@ -67,7 +65,7 @@ def test_a_shift_is_measured_from_the_start_of_its_transition() -> None:
     assert len(windows_of(short)) == 2
 
 
-@pytest.mark.skipif(not REALDATA.exists(), reason="shared/realdata is not beside this checkout")
+@pytest.mark.skipif(not REALDATA.exists(), reason=f"no real data at {REALDATA} (set ETCS_REALDATA)")
 @pytest.mark.parametrize(
     "log",
     [
@@ -84,7 +82,7 @@ def test_foreign_logs_decode_to_no_rows_and_count_what_they_hold(log: str, contr
     assert result.receive.unknown_id + sum(result.receive.rejected.values()) <= result.frames
 
 
-@pytest.mark.skipif(not REALDATA.exists(), reason="shared/realdata is not beside this checkout")
+@pytest.mark.skipif(not REALDATA.exists(), reason=f"no real data at {REALDATA} (set ETCS_REALDATA)")
 @pytest.mark.parametrize(
     "log", ["logs/eldominio/civic8th_vsslogfiltered_busmaster.log", "logs/eldominio/civic8th_test_not_a_log.log"]
 )
