@@ -324,3 +324,24 @@ def test_two_runs_without_a_channel_get_private_groups(tmp_path: Path) -> None:
     for report in reports:
         assert report["bus"]["emulator_receive"]["foreign_own_frames"] == {}
         assert report["bus"]["emulator_receive"]["rejected"] == {}
+
+
+def test_a_plant_state_that_becomes_non_finite_aborts_the_run_and_keeps_the_rows(contract: Contract) -> None:
+    """A model the YAML rules would refuse (J = 1e-300 kg m²), built by hand: the node stops cleanly."""
+    from emulator.node import EXIT_FAILED
+
+    scenario, _ = case("case1")
+    scenario = replace(scenario, duration_s=0.05)
+    node = EmulatorNode(scenario, contract, lambda m: None)
+    node.model = replace(node.model, params=replace(node.model.params, inertia_kg_m2=1e-300))
+    encoder = contract.encoder(COMMAND)
+    while not node.finished and node.abort is None:
+        node.publish()
+        node.handle(encoder.encode({"Enable": 1, "VoltageRequest": 12.0}))
+        node.advance()
+    node.finish()
+    assert node.abort is not None and node.abort.exit_code == EXIT_FAILED
+    assert "non-finite" in node.abort.reason and len(node.abort.reason) < 300
+    trace = node.recorder.trace()
+    assert len(trace) == node.tick + 1  # every period up to the last finite state, and that state
+    assert np.all(np.isfinite(trace["theta"])) and np.all(np.isfinite(trace["omega"]))
