@@ -7,7 +7,7 @@ containers share that kernel. A Debian kernel has ``vcan`` as a module, so we
 boot it under QEMU (software emulation, because KVM guests hang here) with
 virtme-ng, which shares the host's ``/`` read-only over 9p: the guest sees the
 same Python, venv and work tree as the host, and only ``rwdir`` folders are
-writable. See ``/work/shared/notes/vcan-vm.md`` for the measured recipe.
+writable.
 
 Used two ways:
 
