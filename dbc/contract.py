@@ -54,8 +54,11 @@ COUNTER_MODULO = 16
 #: Foreign frames of one own ID that continue each other's alive counter before a node stops
 #: (4 frames in sequence): a second rig makes them within 4 ms; random frames need ~10^6.
 SECOND_SENDER_RUN = 3
-#: Frames per own ID remembered to recognise their echo (more than a period's worth).
-_ECHO_WINDOW = 8
+#: Frames per own ID remembered to recognise their echo. Behind a flood the echo comes back
+#: late (measured: more than 8 periods late at 1 kHz under 29 k frames/s on udp_multicast,
+#: and the emulator took its own frames for a second rig's). Echoes come back in order, so
+#: the one looked for is at the front and the search stays short.
+_ECHO_WINDOW = 1024
 
 
 def _crc_table() -> tuple[int, ...]:

@@ -154,7 +154,9 @@ def _stop(child: subprocess.Popen[str]) -> tuple[int, str]:
     return child.returncode, err
 
 
-def test_a_flood_from_another_process_is_rejected_counted_and_never_applied(tmp_path: Path) -> None:
+@pytest.mark.parametrize("clock", ["lockstep", "realtime"])
+def test_a_flood_from_another_process_is_rejected_counted_and_never_applied(clock: str, tmp_path: Path) -> None:
+    """Both clocks: in real time the period's figures (overruns, lateness) are reported, not asserted."""
     group, port = _group_and_port(random.Random())
     # The nodes' CLIs read the port from python-can's environment config (their own flags name only the group).
     env = {**os.environ, "CAN_CONFIG": json.dumps({"port": port})}
@@ -168,7 +170,8 @@ def test_a_flood_from_another_process_is_rejected_counted_and_never_applied(tmp_
                           f"flood({group!r}, {port}, {str(tmp_path / 'flooder.json')!r}, 6, 600)"], env)  # fmt: skip
         _wait_ready(flooder)
         emulator = subprocess.run(
-            [sys.executable, "-m", "emulator.cli", CASE1, *bus_args, "--clock", "lockstep", "--duration", "0.3",
+            [sys.executable, "-m", "emulator.cli", CASE1, *bus_args, "--clock", clock,
+             "--duration", "0.3" if clock == "lockstep" else "1.0",
              "--lockstep-timeout", "0.2", "--out", str(tmp_path), "--no-plot", "--quiet"],
             capture_output=True, text=True, env=env, cwd=ROOT, timeout=600, check=False,
         )  # fmt: skip
@@ -182,6 +185,9 @@ def test_a_flood_from_another_process_is_rejected_counted_and_never_applied(tmp_
     ecu = json.loads((tmp_path / "controller.json").read_text())
     flooded = json.loads((tmp_path / "flooder.json").read_text())
     assert report["bus"]["completed"] and report["bus"]["aborted"] is None
+    stats = report["clock"]
+    assert stats["periods"] == round((0.3 if clock == "lockstep" else 1.0) / stats["period_s"]), stats
+    assert 0 <= stats["resyncs"] <= stats["overruns"] <= stats["periods"], stats
     # Every frame the emulator received is in its bus.log: the oracle recounts its rejections.
     contract = load_contract()
     oracle = Oracle(contract, (COMMAND,))
