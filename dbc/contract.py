@@ -194,10 +194,6 @@ class ReceiveStats:
         }
 
     @property
-    def foreign_own_total(self) -> int:
-        return sum(self.foreign_own_frames.values())
-
-    @property
     def second_sender(self) -> bool:
         """A second node in this node's role, or in its peer's, is on the bus (``SECOND_SENDER_RUN`` in sequence)."""
         return self.foreign_sequence >= SECOND_SENDER_RUN or self.interleaved_sequence >= SECOND_SENDER_RUN

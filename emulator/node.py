@@ -56,6 +56,7 @@ from emulator.plant import motor_current_a, on_end_stop, substep
 from emulator.scenario import Scenario
 from emulator.sensors import tps_adc, tps_analog
 from emulator.trace import TraceRecorder
+from etcs_common.errors import EXIT_BAD_INPUT, EXIT_FAILED
 from etcs_common.signals import Reference
 
 Send = Callable[[can.Message], None]
@@ -63,8 +64,6 @@ Send = Callable[[can.Message], None]
 #: A command's timestamp is compared with the status time only when the two clocks agree
 #: this closely (a hardware adapter may stamp frames on a clock of its own).
 TIMESTAMP_TRUST_S = 60.0
-#: Exit codes of an aborted run (the CLIs' convention: 1 = ran but failed, 2 = bad setup).
-EXIT_FAILED, EXIT_BAD_SETUP = 1, 2
 
 
 @dataclass(frozen=True)
@@ -73,6 +72,15 @@ class Abort:
 
     reason: str
     exit_code: int
+
+    @classmethod
+    def plant_diverged(cls, t0_s: float, period_s: float, theta_rad: float, omega_rad_s: float) -> Abort:
+        """The plant state left the finite numbers in the period starting at ``t0_s``: the run failed."""
+        return cls(
+            f"the plant state became non-finite between t = {t0_s:.6g} s and {t0_s + period_s:.6g} s "
+            f"(angle {theta_rad!r} rad, rate {omega_rad_s!r} rad/s): check the plant parameters",
+            EXIT_FAILED,
+        )
 
 
 @dataclass
@@ -275,7 +283,7 @@ class EmulatorNode:
         rejected_before = self.receiver.stats.rejected_total
         checked = self.receiver.check(msg)
         if self.abort is None and self.receiver.stats.second_sender:
-            self.abort = Abort(self.receiver.stats.second_sender_line("emulator"), EXIT_BAD_SETUP)
+            self.abort = Abort(self.receiver.stats.second_sender_line("emulator"), EXIT_BAD_INPUT)
         if checked is None:
             if msg.arbitration_id == self._command_id and self.receiver.stats.rejected_total > rejected_before:
                 self.command.rejected_since_status = True
@@ -341,11 +349,7 @@ class EmulatorNode:
                 first_request, first_applied = request, applied
         if not (math.isfinite(theta) and math.isfinite(omega)):
             # Keep the last finite state (it is what the trace and the bus end with).
-            self.abort = Abort(
-                f"the plant state became non-finite between t = {t0:.6g} s and {t0 + sc.control_period_s:.6g} s "
-                f"(angle {theta!r} rad, rate {omega!r} rad/s): check the plant parameters",
-                EXIT_FAILED,
-            )
+            self.abort = Abort.plant_diverged(t0, sc.control_period_s, theta, omega)
             return  # finish() records the row of this tick, with the last finite state
         if switches:  # arrived after the last sub-step began: in force from the next period
             command.voltage_v = switches[-1][1]

@@ -19,7 +19,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
-from etcs_common.errors import BusSetupError, ConfigError, EtcsError, Interrupted, OutputError
+from etcs_common.errors import EXIT_BAD_INPUT, BusSetupError, ConfigError, EtcsError, Interrupted, OutputError
 
 DEFAULT_INTERFACE = "virtual"
 DEFAULT_VIRTUAL_CHANNEL = "etcs"
@@ -275,7 +275,7 @@ def _parse_and_run(
         if args.debug:
             traceback.print_exc()
         print(f"{parser.prog}: error: {_error_line(exc)}", file=sys.stderr)
-        return 2
+        return EXIT_BAD_INPUT
     except KeyboardInterrupt:
         return 130
     except BrokenPipeError:  # e.g. piped into `head`: not an error of ours

@@ -2,6 +2,11 @@
 
 from __future__ import annotations
 
+#: Exit codes of every command: a run that completed but failed its checks, and bad input or
+#: setup (a file, a flag, a bus that cannot be used). Signals give 128 + the signal number.
+EXIT_FAILED = 1
+EXIT_BAD_INPUT = 2
+
 
 class EtcsError(Exception):
     """Base of every error this project raises on purpose."""

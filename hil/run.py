@@ -25,12 +25,12 @@ from controller.node import ControllerNode
 from controller.params import ControllerParams
 from dbc.contract import Contract
 from emulator.clocks import RealTimeOptions
-from emulator.node import EXIT_BAD_SETUP, EXIT_FAILED, Abort
+from emulator.node import Abort
 from emulator.runner import EmulatorResult, run_emulator
 from emulator.scenario import Scenario
 from etcs_common.cli import DEFAULT_VIRTUAL_CHANNEL
 from etcs_common.config import shorten
-from etcs_common.errors import BusSetupError
+from etcs_common.errors import EXIT_BAD_INPUT, EXIT_FAILED, BusSetupError
 
 
 @dataclass(frozen=True)
@@ -132,7 +132,7 @@ def run_two_processes(
     if child.returncode not in _CONTROLLER_STOPPED_OK and result.abort is None:
         # The controller gave up (a second ECU on the bus, a bad setup): the run failed with it.
         last = shorten((err.strip().splitlines() or ["no output"])[-1], 160)
-        code = EXIT_BAD_SETUP if child.returncode == EXIT_BAD_SETUP else EXIT_FAILED
+        code = EXIT_BAD_INPUT if child.returncode == EXIT_BAD_INPUT else EXIT_FAILED
         result = replace(result, abort=Abort(f"etcs-controller exited with {child.returncode}: {last}", code))
     return RunResult(result, controller)
 

@@ -13,7 +13,7 @@ from dataclasses import dataclass
 
 from controller import laws
 from controller.params import ControllerParams
-from emulator.node import EXIT_FAILED, Abort
+from emulator.node import Abort
 from emulator.plant import applied_voltage, on_end_stop, substep
 from emulator.scenario import Scenario
 from emulator.trace import Trace, TraceRecorder
@@ -69,12 +69,7 @@ def simulate(scenario: Scenario, controller: ControllerParams, stop: threading.E
         if final:
             break
         if not (math.isfinite(theta) and math.isfinite(omega)):  # the row above is the last finite one
-            abort = Abort(
-                f"the plant state became non-finite between t = {t_tick:.6g} s and "
-                f"{t_tick + scenario.control_period_s:.6g} s (angle {theta!r} rad, rate {omega!r} rad/s): "
-                "check the plant parameters",
-                EXIT_FAILED,
-            )
+            abort = Abort.plant_diverged(t_tick, scenario.control_period_s, theta, omega)
             break
     completed = abort is None and tick == scenario.ticks
     return SimulationResult(recorder.trace(), state.barrier_exits, completed, abort)

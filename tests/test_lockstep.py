@@ -27,8 +27,9 @@ from hypothesis import strategies as st
 
 from controller.node import ControllerNode
 from dbc.contract import COMMAND, STATUS, Contract, load_contract
-from emulator.node import EXIT_BAD_SETUP, EmulatorNode
+from emulator.node import EmulatorNode
 from emulator.runner import run_emulator
+from etcs_common.errors import EXIT_BAD_INPUT, EXIT_FAILED
 from tests.conftest import ROOT, SCENARIOS, case
 
 BURST = 50
@@ -165,7 +166,7 @@ def test_a_second_emulator_on_the_bus_stops_the_run(contract: Contract) -> None:
     node.publish()
     for frame in frames:
         node.handle(frame)
-    assert node.abort is not None and node.abort.exit_code == EXIT_BAD_SETUP
+    assert node.abort is not None and node.abort.exit_code == EXIT_BAD_INPUT
     assert "another node sends this emulator's frames" in node.abort.reason
 
 
@@ -195,7 +196,7 @@ def test_two_ecus_answering_one_emulator_stop_it(contract: Contract) -> None:
         if node.abort is not None:
             break
         node.advance()
-    assert node.abort is not None and node.abort.exit_code == EXIT_BAD_SETUP
+    assert node.abort is not None and node.abort.exit_code == EXIT_BAD_INPUT
     assert "two nodes send ETC_Command on the bus" in node.abort.reason
 
 
@@ -301,10 +302,10 @@ def test_two_rigs_on_one_channel_both_stop(tmp_path: Path) -> None:
     codes, outcomes = _two_runs(argv, tmp_path)
     # The first rig to see four of the other's frames in sequence stops; the other then
     # may have seen fewer, and finishes saying so (never silently).
-    assert EXIT_BAD_SETUP in codes, outcomes
+    assert EXIT_BAD_INPUT in codes, outcomes
     for code, (_, err) in zip(codes, outcomes, strict=True):
         line = err.strip().splitlines()[-1]
-        if code == EXIT_BAD_SETUP:
+        if code == EXIT_BAD_INPUT:
             assert "two rigs on one channel" in line, err
         else:
             assert code == 0 and "warning: another node sent" in line, err
@@ -328,8 +329,6 @@ def test_two_runs_without_a_channel_get_private_groups(tmp_path: Path) -> None:
 
 def test_a_plant_state_that_becomes_non_finite_aborts_the_run_and_keeps_the_rows(contract: Contract) -> None:
     """A model the YAML rules would refuse (J = 1e-300 kg m²), built by hand: the node stops cleanly."""
-    from emulator.node import EXIT_FAILED
-
     scenario, _ = case("case1")
     scenario = replace(scenario, duration_s=0.05)
     node = EmulatorNode(scenario, contract, lambda m: None)
