@@ -81,7 +81,7 @@ def _body(args: argparse.Namespace) -> int:
         bus.shutdown()
     report = build_report(
         result.trace, scenario, mode="emulator", law="external", completed=result.completed,
-        aborted=result.abort.reason if result.abort else None,
+        aborted=result.abort.reason if result.abort else None, faults=result.faults,
         extra={"interface": args.interface, "clock": result.clock.summary(), "bus": result.summary()},
     )  # fmt: skip
     if out_dir is not None:

@@ -216,8 +216,8 @@ class EmulatorNode:
 
     def _note_status(self, frame: can.Message) -> None:
         """Track whether the ECU got a status it can answer (as its receiver will judge it)."""
-        if frame.data[0] != frame_crc(self._status_id, frame.data):
-            return
+        if self.faults.declared and frame.data[0] != frame_crc(self._status_id, frame.data):
+            return  # a bus fault corrupted it (without faults, the encoder's own CRC is right)
         counter = self._status_counter.read(frame.data)
         if counter != self._last_status_counter:
             self._last_status_counter = counter

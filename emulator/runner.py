@@ -37,7 +37,7 @@ class EmulatorResult:
     rig_commands: dict[str, Any] = field(default_factory=dict)  # ETC_RigFaultCommand: applied/ignored/refused
 
     def summary(self) -> dict[str, Any]:
-        """The run's summary; ``faults`` is the fault log that report.json lists at its top level."""
+        """The run's summary (report.json's ``bus``; the fault log goes to its top-level ``faults``)."""
         return {
             "completed": self.completed,
             "aborted": self.abort.reason if self.abort is not None else None,
@@ -47,7 +47,6 @@ class EmulatorResult:
             "end_stop_impacts": self.impacts,
             "peak_impact_speed_rad_s": self.peak_impact_speed_rad_s,
             "rig_commands": self.rig_commands,
-            "faults": [entry.as_dict() for entry in self.faults],
         }
 
 

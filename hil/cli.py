@@ -121,7 +121,7 @@ def _run(args: argparse.Namespace, scenario: Scenario, controller: ControllerPar
     abort = run.emulator.abort
     report = build_report(
         run.emulator.trace, scenario, mode="run", law=controller.law, completed=run.emulator.completed,
-        aborted=abort.reason if abort else None,
+        aborted=abort.reason if abort else None, faults=run.emulator.faults,
         extra={
             "interface": args.interface,
             "channel": channel_of(args) if args.interface != "virtual" else args.channel,

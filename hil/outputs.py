@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import sys
+from collections.abc import Sequence
 from pathlib import Path
 from typing import TYPE_CHECKING, Any
 
@@ -13,6 +14,7 @@ from hil.metrics import compute_metrics
 from hil.report import plot, write_json
 
 if TYPE_CHECKING:
+    from emulator.faults import FaultLogEntry
     from emulator.node import Abort
 
 #: What a run may write into its output folder (checked writable before the run starts).
@@ -27,9 +29,14 @@ def build_report(
     law: str,
     completed: bool,
     aborted: str | None = None,
+    faults: Sequence[FaultLogEntry] | None = None,
     extra: dict[str, Any] | None = None,
 ) -> dict[str, Any]:
-    """The report; ``completed`` False (a signal, an abort) says so at the top, with where the data ends."""
+    """The report; ``completed`` False (a signal, an abort) says so at the top, with where the data ends.
+
+    ``faults``: the emulator's fault log; None where no emulator ran (``simulate`` injects no
+    faults, so the scenario's are listed as not applied).
+    """
     t = trace["t"]
     report: dict[str, Any] = {
         "scenario": scenario.name,
@@ -51,22 +58,13 @@ def build_report(
         "metrics": compute_metrics(trace, scenario),
     }
     report.update(extra or {})
-    report["faults"] = fault_list(report, scenario)
+    report["faults"] = (
+        [entry.as_dict() for entry in faults]
+        if faults is not None
+        else [{"kind": f.kind, "target": f.target or None, "applied": False, "reason": f"{mode} injects no faults"}
+              for f in scenario.faults]
+    )  # fmt: skip
     return report
-
-
-def fault_list(report: dict[str, Any], scenario: Scenario) -> list[dict[str, Any]]:
-    """report.json's ``faults``: the emulator's fault log (it comes in its run summary, ``bus``).
-
-    Without an emulator (``simulate``) no fault is injected: the scenario's faults are listed as not applied.
-    """
-    bus = report.get("bus")
-    if isinstance(bus, dict) and "faults" in bus:
-        return list(bus.pop("faults"))
-    return [
-        {"kind": f.kind, "target": f.target or None, "applied": False, "reason": f"{report['mode']} injects no faults"}
-        for f in scenario.faults
-    ]
 
 
 def write_outputs(out_dir: Path, trace: Trace, report: dict[str, Any], *, plot_png: bool = True) -> dict[str, str]:

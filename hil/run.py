@@ -131,10 +131,15 @@ def run_two_processes(
         controller = json.loads(report_path.read_text()) if report_path.exists() else {}
     if child.returncode not in _CONTROLLER_STOPPED_OK and result.abort is None:
         # The controller gave up (a second ECU on the bus, a bad setup): the run failed with it.
-        last = shorten((err.strip().splitlines() or ["no output"])[-1], 160)
+        last = _last_line(err)
         code = EXIT_BAD_INPUT if child.returncode == EXIT_BAD_INPUT else EXIT_FAILED
         result = replace(result, abort=Abort(f"etcs-controller exited with {child.returncode}: {last}", code))
     return RunResult(result, controller)
+
+
+def _last_line(err: str) -> str:
+    """The child's last stderr line: its own one-line error (ours, so bounded; shortened in case)."""
+    return shorten((err.strip().splitlines() or ["no output"])[-1], 400)
 
 
 #: How the controller child ends when all went well: on its own, or by our SIGTERM.
@@ -161,7 +166,7 @@ def _wait_ready(child: subprocess.Popen[str], timeout_s: float) -> None:
         return
     child.kill()
     err = child.stderr.read() if child.stderr else ""
-    last = shorten((err.strip().splitlines() or ["no output"])[-1], 160)
+    last = _last_line(err)
     if not in_time:
         raise BusSetupError(f"etcs-controller did not get ready within {timeout_s:g} s: {last}")
     raise BusSetupError(f"etcs-controller exited with {child.wait()} before it was ready: {last}")

@@ -401,7 +401,7 @@ def _rows(trace: Any, column: str) -> list[int]:
 
 def _report_faults(scenario: Scenario, run: RunResult) -> list[dict[str, Any]]:
     report = build_report(run.emulator.trace, scenario, mode="run", law="ablf", completed=True,
-                          extra={"bus": run.emulator.summary()})  # fmt: skip
+                          faults=run.emulator.faults, extra={"bus": run.emulator.summary()})  # fmt: skip
     assert "faults" not in report["bus"]
     return report["faults"]
 
