@@ -8,6 +8,7 @@ handlers must be in place before that (see :func:`etcs_common.cli.run_cli`).
 from __future__ import annotations
 
 import argparse
+import importlib
 from collections.abc import Sequence
 from pathlib import Path
 from typing import TYPE_CHECKING, Any
@@ -41,7 +42,9 @@ def _parser() -> argparse.ArgumentParser:
         prog=PROG,
         description="Electronic throttle HIL: close the loop between the emulated throttle body and a controller.",
     )
-    sub = parser.add_subparsers(dest="command", required=True, metavar="{run,simulate,doctor}")
+    sub = parser.add_subparsers(
+        dest="command", required=True, metavar="{run,simulate,report,replay,resim,diff,doctor}"
+    )
     for name, help_text in (
         ("run", "emulator and controller nodes against each other over a python-can bus"),
         ("simulate", "plant and control law called directly, no bus, law at every RK4 step (the paper's method)"),
@@ -57,8 +60,15 @@ def _parser() -> argparse.ArgumentParser:
             add_bus_arguments(p)
         p.add_argument("--quiet", action="store_true", help="print only the output folder")
         p.add_argument("--no-plot", action="store_true", help="do not write plot.png (matplotlib is slow to start)")
+    for module in _LOG_COMMANDS.values():
+        importlib.import_module(module).add_parser(sub)
     doctor.add_parser(sub)
     return parser
+
+
+#: Subcommands over recorded logs, each a module with ``add_parser(subparsers)`` and
+#: ``run(args) -> exit code`` (light imports at module level: the parser imports them all).
+_LOG_COMMANDS = {"report": "hil.logreport", "replay": "hil.replay", "resim": "hil.resim", "diff": "hil.diff"}
 
 
 def _body(args: argparse.Namespace) -> int:
@@ -66,6 +76,8 @@ def _body(args: argparse.Namespace) -> int:
         from hil import doctor
 
         return doctor.run(args)
+    if args.command in _LOG_COMMANDS:
+        return int(importlib.import_module(_LOG_COMMANDS[args.command]).run(args))
     from controller.params import load_controller_params
     from emulator.scenario import load_scenario
     from hil.outputs import OUTPUT_FILES
