@@ -12,7 +12,9 @@ from pathlib import Path
 
 from etcs_common.cli import (
     add_bus_arguments,
+    add_log_argument,
     add_realtime_arguments,
+    add_verdict_arguments,
     channel_of,
     open_bus,
     prepare_out_dir,
@@ -26,6 +28,7 @@ PROG = "etcs-emulator"
 def _parser() -> argparse.ArgumentParser:
     from emulator.clocks import LOCKSTEP_COMMANDS
     from emulator.runner import CLOCKS
+    from hil.verdict import OPTIONAL_CHECKS
 
     parser = argparse.ArgumentParser(
         prog=PROG,
@@ -35,6 +38,7 @@ def _parser() -> argparse.ArgumentParser:
     parser.add_argument("scenario", type=Path, help="scenario YAML, e.g. scenarios/case1.yaml")
     parser.add_argument("--clock", choices=CLOCKS, default="realtime", help="realtime (default) or lockstep")
     parser.add_argument("--out", type=Path, default=None, help="write trace.csv, bus.log, report.json, plot.png here")
+    add_log_argument(parser)
     parser.add_argument("--duration", type=float, default=None, help="override the scenario's duration [s]")
     parser.add_argument(
         "--lockstep-timeout", type=float, default=1.0,
@@ -47,6 +51,7 @@ def _parser() -> argparse.ArgumentParser:
         "stream, e.g. played by canplayer)",
     )  # fmt: skip
     add_realtime_arguments(parser)
+    add_verdict_arguments(parser, OPTIONAL_CHECKS)
     parser.add_argument("--ready", action="store_true", help="print READY on stdout once the bus is open")
     parser.add_argument("--quiet", action="store_true", help="do not print the metrics table")
     parser.add_argument("--no-plot", action="store_true", help="do not write plot.png (matplotlib is slow to start)")
@@ -59,13 +64,15 @@ def _body(args: argparse.Namespace) -> int:
     from emulator.clocks import RealTimeOptions
     from emulator.runner import run_emulator
     from emulator.scenario import load_scenario
-    from hil.outputs import OUTPUT_FILES, build_report, end_of_run, write_outputs
+    from hil.outputs import OUTPUT_FILES, build_report, end_of_run, log_path_of, write_outputs
     from hil.report import metrics_table
+    from hil.verdict import clock_check, rejected_check
 
     scenario = load_scenario(args.scenario, duration_s=args.duration)
     out_dir = args.out
     if out_dir is not None:
         prepare_out_dir(out_dir, files=OUTPUT_FILES)
+    log_path = log_path_of(args, out_dir)
     contract = load_contract()
     stop = stop_on_signals()
     bus = open_bus(args)
@@ -73,24 +80,29 @@ def _body(args: argparse.Namespace) -> int:
         if args.ready:
             print("READY", flush=True)
         result = run_emulator(
-            bus, scenario, contract, args.clock, log_path=out_dir / "bus.log" if out_dir else None,
+            bus, scenario, contract, args.clock, log_path=log_path,
             channel_name=channel_of(args), stop=stop, lockstep_wall_timeout_s=args.lockstep_timeout,
             lockstep_commands=args.lockstep_commands, realtime=RealTimeOptions(args.rt_priority, args.busy_wait),
         )  # fmt: skip
     finally:
         bus.shutdown()
+    clock = result.clock.summary()
+    checks = [rejected_check(result.receive["rejected"])]
+    if args.clock == "realtime":
+        checks.append(clock_check(clock, args.max_overrun_share))
     report = build_report(
         result.trace, scenario, mode="emulator", law="external", completed=result.completed,
         aborted=result.abort.reason if result.abort else None, faults=result.faults,
-        extra={"interface": args.interface, "clock": result.clock.summary(), "bus": result.summary()},
+        extra={"interface": args.interface, "clock": clock, "bus": result.summary()},
+        checks=checks, fail_on=args.fail_on,
     )  # fmt: skip
     if out_dir is not None:
-        write_outputs(out_dir, result.trace, report, plot_png=not args.no_plot)
+        write_outputs(out_dir, result.trace, report, plot_png=not args.no_plot, bus_log=log_path)
     if not args.quiet:
         print(metrics_table(report))
     return end_of_run(
         PROG, result.trace, scenario.duration_s, result.abort, written=out_dir is not None,
-        foreign_frames=result.receive.get("foreign_own_frames"),
+        foreign_frames=result.receive.get("foreign_own_frames"), verdict_passed=report["verdict"] == "pass",
     )  # fmt: skip
 
 

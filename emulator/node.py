@@ -61,6 +61,11 @@ from etcs_common.signals import Reference
 
 Send = Callable[[can.Message], None]
 
+#: Lock-step frames are stamped with plant time from this epoch (2000-01-01 00:00:00 UTC):
+#: the same in every run (logs stay byte-identical), and never the zero seconds that
+#: can-utils' log2asc takes for "no timestamp".
+PLANT_TIME_EPOCH_S = 946_684_800.0
+
 #: A command's timestamp is compared with the status time only when the two clocks agree
 #: this closely (a hardware adapter may stamp frames on a clock of its own).
 TIMESTAMP_TRUST_S = 60.0
@@ -190,7 +195,9 @@ class EmulatorNode:
     # -- bus side -----------------------------------------------------------------------
     def _emit(self, msg: can.Message) -> None:
         msg.is_rx = False  # the bus log marks our own frames T, received ones R
-        msg.timestamp = self.t if self._plant_timestamps or self._wall_time is None else self._wall_time()
+        msg.timestamp = (
+            PLANT_TIME_EPOCH_S + self.t if self._plant_timestamps or self._wall_time is None else self._wall_time()
+        )
         self._send(msg)
         self.receiver.note_sent(msg)
         self.frames_sent += 1
@@ -277,7 +284,7 @@ class EmulatorNode:
         """
         stale = not_before is not None and _sent_before(msg.timestamp, not_before)
         if self._plant_timestamps:
-            msg.timestamp = self.t + min(max(offset_s, 0.0), self.scenario.control_period_s)
+            msg.timestamp = PLANT_TIME_EPOCH_S + self.t + min(max(offset_s, 0.0), self.scenario.control_period_s)
         for listener in self._listeners:
             listener(msg)
         rejected_before = self.receiver.stats.rejected_total

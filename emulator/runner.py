@@ -65,6 +65,32 @@ def make_clock(
     return RealTimeClock(scenario.control_period_s, options=realtime)
 
 
+#: Log formats python-can writes, by suffix (each also ``.gz`` but BLF); the suffix picks one.
+LOG_FORMATS = {".log": "candump -L", ".asc": "Vector ASC", ".blf": "Vector BLF", ".trc": "PEAK TRC", ".csv": "CSV"}
+
+
+def log_format_problem(path: Path) -> str | None:
+    """Why python-can cannot write a log at ``path`` (its suffix), or None."""
+    suffixes = [s.lower() for s in path.suffixes]
+    compressed = bool(suffixes) and suffixes[-1] == ".gz"
+    suffix = (suffixes[-2] if len(suffixes) > 1 else "") if compressed else (suffixes[-1] if suffixes else "")
+    if suffix in LOG_FORMATS and not (compressed and suffix == ".blf"):
+        return None
+    known = ", ".join(LOG_FORMATS)
+    return f"expected a log file name ending in {known} (or .gz of one but .blf), but got {path.name!r}"
+
+
+def open_log_writer(path: Path, channel_name: str) -> can.io.MessageWriter:
+    """python-can's writer for ``path``'s suffix (``can.Logger``); candump logs name ``channel_name``.
+
+    Only a candump log names its channel by text; ASC/BLF/TRC number channels, and a frame
+    without a channel gets the writer's default.
+    """
+    candump = [s.lower() for s in path.suffixes if s.lower() != ".gz"][-1:] == [".log"]
+    options = {"channel": channel_name} if candump else {}
+    return can.Logger(str(path), **options)
+
+
 def run_emulator(
     bus: can.BusABC,
     scenario: Scenario,
@@ -80,13 +106,13 @@ def run_emulator(
     realtime: RealTimeOptions = RealTimeOptions(),
 ) -> EmulatorResult:
     """Run the scenario to its end (or until ``stop``); the bus log is flushed in every case."""
-    writer = can.CanutilsLogWriter(str(log_path), channel=channel_name) if log_path is not None else None
+    writer = open_log_writer(log_path, channel_name) if log_path is not None else None
     listeners = []
     if writer is not None:
         log_frame = writer.on_message_received
 
         def log_with_our_channel_name(msg: can.Message) -> None:
-            msg.channel = None  # the writer then names the channel channel_name, stable across runs
+            msg.channel = None  # the writer then names the channel its own way, stable across runs
             log_frame(msg)
 
         listeners.append(log_with_our_channel_name)

@@ -9,6 +9,7 @@ from __future__ import annotations
 
 import argparse
 import contextlib
+import math
 import os
 import signal
 import sys
@@ -74,6 +75,47 @@ def add_bus_arguments(parser: argparse.ArgumentParser) -> None:
         "--python-can-config", action="store_true",
         help="also read python-can's configuration files and CAN_* environment variables",
     )  # fmt: skip
+
+
+def add_log_argument(parser: argparse.ArgumentParser) -> None:
+    parser.add_argument(
+        "--log", type=Path, default=None, metavar="FILE",
+        help="bus log to write; its suffix picks python-can's format: .log (candump -L), .asc, .blf, .trc, .csv, "
+        "and .gz of them but .blf (default: bus.log in the output folder)",
+    )  # fmt: skip
+
+
+def add_verdict_arguments(parser: argparse.ArgumentParser, checks: Sequence[str], *, clock: bool = True) -> None:
+    """``--fail-on`` (optional checks that gate the exit code too) and, for real-time runs, ``--max-overrun-share``."""
+
+    def check_list(text: str) -> list[str]:
+        names = [name.strip() for name in text.split(",") if name.strip()]
+        unknown = [name for name in names if name not in checks]
+        if unknown or not names:
+            raise argparse.ArgumentTypeError(f"expected some of {', '.join(checks)} (comma-separated), but got {text!r}")
+        return names
+
+    parser.add_argument(
+        "--fail-on", type=check_list, action="extend", default=[], metavar="CHECK,...",
+        help=f"also exit 1 when one of these checks fails ({', '.join(checks)}); the angle and error bounds always "
+        "gate",
+    )  # fmt: skip
+    if clock:
+        parser.add_argument(
+            "--max-overrun-share", type=_share, default=0.01, metavar="SHARE",
+            help="real-time clock: overrun periods beyond this share of all (default 0.01) fail the 'clock' check, "
+            "which gates only with --fail-on clock",
+        )  # fmt: skip
+
+
+def _share(text: str) -> float:
+    try:
+        value = float(text)
+    except ValueError:
+        value = math.nan
+    if not 0.0 <= value <= 1.0:
+        raise argparse.ArgumentTypeError(f"expected a share in [0, 1], but got {text!r}")
+    return value
 
 
 def add_realtime_arguments(parser: argparse.ArgumentParser) -> None:

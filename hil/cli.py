@@ -15,6 +15,8 @@ from typing import TYPE_CHECKING, Any
 
 from etcs_common.cli import (
     add_bus_arguments,
+    add_log_argument,
+    add_verdict_arguments,
     add_realtime_arguments,
     bus_argv,
     channel_of,
@@ -37,6 +39,7 @@ def _parser() -> argparse.ArgumentParser:
     from controller.params import LAWS
     from emulator.runner import CLOCKS
     from hil import doctor
+    from hil.verdict import OPTIONAL_CHECKS
 
     parser = argparse.ArgumentParser(
         prog=PROG,
@@ -56,8 +59,10 @@ def _parser() -> argparse.ArgumentParser:
         p.add_argument("--duration", type=float, default=None, help="override the scenario's duration [s]")
         if name == "run":
             p.add_argument("--clock", choices=CLOCKS, default="lockstep", help="lockstep (default) or realtime")
+            add_log_argument(p)
             add_realtime_arguments(p)
             add_bus_arguments(p)
+        add_verdict_arguments(p, OPTIONAL_CHECKS, clock=name == "run")
         p.add_argument("--quiet", action="store_true", help="print only the output folder")
         p.add_argument("--no-plot", action="store_true", help="do not write plot.png (matplotlib is slow to start)")
     for module in _LOG_COMMANDS.values():
@@ -100,19 +105,21 @@ def _simulate(args: argparse.Namespace, scenario: Scenario, controller: Controll
     report = build_report(
         result.trace, scenario, mode="simulate", law=controller.law, completed=result.completed,
         aborted=result.abort.reason if result.abort else None, extra={"barrier_exits": result.barrier_exits},
+        fail_on=args.fail_on,
     )  # fmt: skip
-    return _finish(args, scenario, out_dir, result.trace, report, result.abort)
+    return _finish(args, scenario, out_dir, result.trace, report, result.abort, None)
 
 
 def _run(args: argparse.Namespace, scenario: Scenario, controller: ControllerParams, out_dir: Path) -> int:
     from dbc.contract import load_contract
     from emulator.clocks import RealTimeOptions
-    from hil.outputs import build_report
+    from hil.outputs import build_report, log_path_of
     from hil.run import RunResult, run_two_processes, run_virtual
+    from hil.verdict import clock_check, rejected_check
 
     contract = load_contract()
     stop = stop_on_signals()
-    log_path = out_dir / "bus.log"
+    log_path = log_path_of(args, out_dir)
     realtime = RealTimeOptions(args.rt_priority, args.busy_wait)
     if args.interface == "virtual":
         run: RunResult = run_virtual(
@@ -131,6 +138,10 @@ def _run(args: argparse.Namespace, scenario: Scenario, controller: ControllerPar
         finally:
             bus.shutdown()
     abort = run.emulator.abort
+    clock = run.emulator.clock.summary()
+    checks = [rejected_check(run.emulator.receive["rejected"])]
+    if args.clock == "realtime":
+        checks.append(clock_check(clock, args.max_overrun_share))
     report = build_report(
         run.emulator.trace, scenario, mode="run", law=controller.law, completed=run.emulator.completed,
         aborted=abort.reason if abort else None, faults=run.emulator.faults,
@@ -138,12 +149,13 @@ def _run(args: argparse.Namespace, scenario: Scenario, controller: ControllerPar
             "interface": args.interface,
             "channel": channel_of(args) if args.interface != "virtual" else args.channel,
             "bus_kwargs": args.bus_kwargs,
-            "clock": run.emulator.clock.summary(),
+            "clock": clock,
             "bus": run.emulator.summary(),
             "controller_node": run.controller,
         },
+        checks=checks, fail_on=args.fail_on,
     )  # fmt: skip
-    return _finish(args, scenario, out_dir, run.emulator.trace, report, abort)
+    return _finish(args, scenario, out_dir, run.emulator.trace, report, abort, log_path)
 
 
 def private_multicast_group() -> tuple[str, int]:
@@ -166,19 +178,23 @@ def _finish(
     trace: Trace,
     report: dict[str, Any],
     abort: Abort | None,
+    log_path: Path | None,
 ) -> int:
     """Write the files (whatever happened), print the table, and say why the run ended early, if it did."""
     from hil.outputs import end_of_run, write_outputs
     from hil.report import metrics_table
 
-    files = write_outputs(out_dir, trace, report, plot_png=not args.no_plot)
+    files = write_outputs(out_dir, trace, report, plot_png=not args.no_plot, bus_log=log_path)
     if args.quiet:
         print(out_dir)
     else:
         print(metrics_table(report))
         print("wrote " + ", ".join(files.values()))
     foreign = report.get("bus", {}).get("emulator_receive", {}).get("foreign_own_frames")
-    return end_of_run(PROG, trace, scenario.duration_s, abort, written=True, foreign_frames=foreign)
+    return end_of_run(
+        PROG, trace, scenario.duration_s, abort, written=True, foreign_frames=foreign,
+        verdict_passed=report["verdict"] == "pass",
+    )  # fmt: skip
 
 
 def main(argv: Sequence[str] | None = None) -> int:

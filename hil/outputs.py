@@ -10,8 +10,10 @@ from typing import TYPE_CHECKING, Any
 from emulator.scenario import Scenario
 from emulator.trace import Trace
 from etcs_common.cli import received_signal
+from etcs_common.errors import EXIT_FAILED
 from hil.metrics import compute_metrics
 from hil.report import plot, write_json
+from hil.verdict import Check, judge
 
 if TYPE_CHECKING:
     from emulator.faults import FaultLogEntry
@@ -31,14 +33,26 @@ def build_report(
     aborted: str | None = None,
     faults: Sequence[FaultLogEntry] | None = None,
     extra: dict[str, Any] | None = None,
+    checks: Sequence[Check] = (),
+    fail_on: Sequence[str] = (),
 ) -> dict[str, Any]:
     """The report; ``completed`` False (a signal, an abort) says so at the top, with where the data ends.
 
     ``faults``: the emulator's fault log; None where no emulator ran (``simulate`` injects no
-    faults, so the scenario's are listed as not applied).
+    faults, so the scenario's are listed as not applied). The verdict (:mod:`hil.verdict`)
+    comes first: the bounds, the command timeouts, ``checks`` of the caller, and whether the
+    run reached its end (a run stopped early never passes).
     """
     t = trace["t"]
+    if completed:
+        ended = Check("completed", True, "the run reached the end of its scenario", gating=True)
+    else:
+        why = aborted or (f"stopped by {received_signal()}" if received_signal() else "stopped early")
+        data_end = f"t = {float(t[-1]):.3f} s" if len(t) else "t = 0"
+        ended = Check("completed", False, f"the run stopped at {data_end} of {scenario.duration_s:g} s: {why}", gating=True)
+    verdict = judge(trace, scenario.control_period_s, extra=[ended, *checks], fail_on=fail_on)
     report: dict[str, Any] = {
+        **verdict.as_dict(),
         "scenario": scenario.name,
         "mode": mode,
         "controller": law,
@@ -67,15 +81,17 @@ def build_report(
     return report
 
 
-def write_outputs(out_dir: Path, trace: Trace, report: dict[str, Any], *, plot_png: bool = True) -> dict[str, str]:
+def write_outputs(
+    out_dir: Path, trace: Trace, report: dict[str, Any], *, plot_png: bool = True, bus_log: Path | None = None
+) -> dict[str, str]:
     out_dir.mkdir(parents=True, exist_ok=True)
     files = {"trace": out_dir / "trace.csv", "report": out_dir / "report.json"}
     if plot_png:
         files["plot"] = out_dir / "plot.png"
     trace.write_csv(files["trace"])
     report["files"] = {k: str(v) for k, v in files.items()}
-    if (out_dir / "bus.log").exists() and report.get("mode") != "simulate":
-        report["files"]["bus_log"] = str(out_dir / "bus.log")
+    if bus_log is not None and bus_log.exists():
+        report["files"]["bus_log"] = str(bus_log)
     write_json(files["report"], report)
     title = f"{report['scenario']}: {report['controller'].upper()} ({report['mode']}, {report['plant_profile']} plant)"
     if plot_png:
@@ -83,11 +99,30 @@ def write_outputs(out_dir: Path, trace: Trace, report: dict[str, Any], *, plot_p
     return report["files"]
 
 
+def log_path_of(args: Any, out_dir: Path | None) -> Path | None:
+    """The bus log a run writes: ``--log FILE`` (its suffix picks the format), else ``bus.log`` in the output folder."""
+    from emulator.runner import log_format_problem
+    from etcs_common.cli import prepare_out_file
+    from etcs_common.config import shorten_path
+    from etcs_common.errors import ConfigError
+
+    path: Path | None = args.log if args.log is not None else (out_dir / "bus.log" if out_dir is not None else None)
+    if path is None:
+        return None
+    problem = log_format_problem(path)
+    if problem is not None:
+        raise ConfigError([f"--log {shorten_path(path)}: {problem}"])
+    return prepare_out_file(path, flag="--log")
+
+
 def end_of_run(
     prog: str, trace: Trace, duration_s: float, abort: Abort | None, *, written: bool,
-    foreign_frames: dict[str, int] | None = None,
+    foreign_frames: dict[str, int] | None = None, verdict_passed: bool = True,
 ) -> int:  # fmt: skip
     """The stderr line of a run that did not reach its end, and the exit code (0: run_cli makes a signal 130/143).
+
+    The exit code: the abort's, else 0 after a signal (run_cli makes it 130/143), else 1 when
+    the verdict failed (a bound was violated, or a check asked for with ``--fail-on``).
 
     ``foreign_frames``: valid frames of the emulator's own messages that another node sent,
     too few to prove a second rig (it may have stopped first, having seen ours): said, not
@@ -106,4 +141,5 @@ def end_of_run(
     signal_name = received_signal()
     if signal_name is not None:
         print(f"{prog}: stopped by {signal_name} at {end}", file=sys.stderr)
-    return 0
+        return 0
+    return 0 if verdict_passed else EXIT_FAILED

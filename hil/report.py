@@ -77,6 +77,9 @@ def metrics_table(report: dict[str, Any]) -> str:
         rows.append(("frames rejected (ETB)", str(sum(rej.values())) + (f" {rej}" if rej else "")))
     if not report.get("completed", True) and report.get("data_end_s") is not None:
         rows.insert(1, ("data ends at", f"{report['data_end_s']:.3f} s (the run stopped early: windows end there)"))
+    if "verdict" in report:
+        rows.append(("verdict", "pass" if report["verdict"] == "pass" else "FAIL"))
+        rows += [("", reason) for reason in report.get("reasons", [])]
     width = max(len(r[0]) for r in rows)
     return "\n".join(f"{name:<{width}}  {value}" for name, value in rows)
 

@@ -64,7 +64,9 @@ def test_run_over_the_virtual_bus_writes_all_four_files(law: str, tmp_path: Path
     assert report["controller"] == law and report["clock"]["kind"] == "lockstep"
     assert report["controller_node"]["commands"] == 300
     log_lines = (tmp_path / "bus.log").read_text().splitlines()
-    assert log_lines[0].startswith("(0.000000) etcs ")
+    # Plant time from 2000-01-01 UTC: never a zero seconds field (can-utils' log2asc takes it for unset).
+    assert log_lines[0].startswith("(946684800.000000) etcs ")
+    assert log_lines[-1].startswith("(946684800.300000) etcs ")
     assert sum(" 0F0#" in line for line in log_lines) == 300  # one command per period
     assert sum(" 110#" in line for line in log_lines) == 301  # one status per period, and the final state
 

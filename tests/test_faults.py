@@ -31,7 +31,7 @@ from emulator.faults import (
     is_active,
     release,
 )
-from emulator.node import EmulatorNode
+from emulator.node import PLANT_TIME_EPOCH_S, EmulatorNode
 from emulator.params import SensorConfig
 from emulator.scenario import Scenario, load_scenario, scenario_from_mapping
 from emulator.sensors import TpsReading, angle_from_tps, tps_adc, tps_analog
@@ -387,7 +387,8 @@ def _run(name: str, tmp_path: Path) -> tuple[Scenario, RunResult, dict[int, list
             message = contract.database.get_message_by_frame_id(msg.arbitration_id)
         except KeyError:
             continue
-        decoded.setdefault(msg.arbitration_id, []).append({"t": msg.timestamp, **_decode(message, msg)})
+        t = round(msg.timestamp - PLANT_TIME_EPOCH_S, 6)  # a lock-step log: plant time, to the microsecond
+        decoded.setdefault(msg.arbitration_id, []).append({"t": t, **_decode(message, msg)})
     return scenario, run, decoded
 
 
