@@ -92,7 +92,9 @@ def add_verdict_arguments(parser: argparse.ArgumentParser, checks: Sequence[str]
         names = [name.strip() for name in text.split(",") if name.strip()]
         unknown = [name for name in names if name not in checks]
         if unknown or not names:
-            raise argparse.ArgumentTypeError(f"expected some of {', '.join(checks)} (comma-separated), but got {text!r}")
+            raise argparse.ArgumentTypeError(
+                f"expected some of {', '.join(checks)} (comma-separated), but got {text!r}"
+            )
         return names
 
     parser.add_argument(

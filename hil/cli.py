@@ -16,8 +16,8 @@ from typing import TYPE_CHECKING, Any
 from etcs_common.cli import (
     add_bus_arguments,
     add_log_argument,
-    add_verdict_arguments,
     add_realtime_arguments,
+    add_verdict_arguments,
     bus_argv,
     channel_of,
     open_bus,
@@ -45,9 +45,7 @@ def _parser() -> argparse.ArgumentParser:
         prog=PROG,
         description="Electronic throttle HIL: close the loop between the emulated throttle body and a controller.",
     )
-    sub = parser.add_subparsers(
-        dest="command", required=True, metavar="{run,simulate,report,replay,resim,diff,doctor}"
-    )
+    sub = parser.add_subparsers(dest="command", required=True, metavar="{run,simulate,report,replay,resim,diff,doctor}")
     for name, help_text in (
         ("run", "emulator and controller nodes against each other over a python-can bus"),
         ("simulate", "plant and control law called directly, no bus, law at every RK4 step (the paper's method)"),

@@ -448,7 +448,8 @@ def compared_signals(contract: Contract, message: str) -> tuple[SignalSpec, ...]
             continue
         scale = float(signal.scale)
         discrete = (scale == 1.0 and float(signal.offset) == 0.0) or bool(signal.choices) or signal.length == 1
-        specs.append(SignalSpec(message, signal.name, signal.unit or "", abs(scale) or 1.0, discrete))
+        unit = "" if signal.unit in (None, "-") else str(signal.unit)  # "-": dimensionless, said so in the DBC
+        specs.append(SignalSpec(message, signal.name, unit, abs(scale) or 1.0, discrete))
     return tuple(specs)
 
 
@@ -698,8 +699,9 @@ def verdict_line(result: DiffResult) -> str:
                 f"({compared} frames of A compared)")  # fmt: skip
     failing = sum(not s.passed for s in signals)
     missing = sum(m.missing for m in result.messages)
-    line = f"diff: fail: {failing} signal{'s' * (failing != 1)} beyond tolerance"
-    line += f", {missing} message{'s' * (missing != 1)} with missing frames"
+    parts = [f"{failing} signal{'s' * (failing != 1)} beyond tolerance"] if failing else []
+    parts += [f"{missing} message{'s' * (missing != 1)} with missing frames"] if missing else []
+    line = "diff: fail: " + ", ".join(parts)
     if result.first is not None:
         first = result.first
         line += f"; first at t = {first.t_s:.6f} s, {first.message}.{first.signal} A {first.a:g} B {first.b:g}"
@@ -709,7 +711,7 @@ def verdict_line(result: DiffResult) -> str:
 def run(args: argparse.Namespace) -> int:
     from dbc.contract import load_contract
     from etcs_common.cli import prepare_out_file
-    from etcs_common.errors import EXIT_FAILED
+    from etcs_common.errors import EXIT_FAILED, ConfigError
     from hil.logdecode import decode_log
     from hil.report import write_json
 
@@ -723,6 +725,10 @@ def run(args: argparse.Namespace) -> int:
     log_a = decode(args.log_a, contract, options)
     log_b = decode(args.log_b, contract, options)
     result = compare_logs(log_a, log_b, contract, tolerances, messages=messages, window_s=args.time_window)
+    if not result.messages:
+        which = f" of {', '.join(messages)}" if messages else ""
+        raise ConfigError([f"{args.log_a} and {args.log_b}: expected accepted frames{which} of the contract in at "
+                           "least one of them, but got none (nothing to compare)"])  # fmt: skip
     if args.report is not None:
         write_json(args.report, diff_report(result, log_a, log_b))
     if not args.quiet:

@@ -49,7 +49,9 @@ def build_report(
     else:
         why = aborted or (f"stopped by {received_signal()}" if received_signal() else "stopped early")
         data_end = f"t = {float(t[-1]):.3f} s" if len(t) else "t = 0"
-        ended = Check("completed", False, f"the run stopped at {data_end} of {scenario.duration_s:g} s: {why}", gating=True)
+        ended = Check(
+            "completed", False, f"the run stopped at {data_end} of {scenario.duration_s:g} s: {why}", gating=True
+        )
     verdict = judge(trace, scenario.control_period_s, extra=[ended, *checks], fail_on=fail_on)
     report: dict[str, Any] = {
         **verdict.as_dict(),

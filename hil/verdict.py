@@ -108,7 +108,7 @@ def _episodes(kind: str, t: np.ndarray, depth: np.ndarray, period_s: float) -> l
     with np.errstate(invalid="ignore"):
         outside = depth >= 0
     return [
-        Episode(kind, float(t[a]), (b - a) * period_s, float(np.max(depth[a:b])))
+        Episode(kind, round(float(t[a]), 9), round((b - a) * period_s, 9), float(np.max(depth[a:b])))
         for a, b in _runs(outside)
     ]
 
@@ -123,10 +123,14 @@ def bound_episodes(trace: Trace, period_s: float) -> tuple[list[Episode], list[E
     violations = _episodes("angle_bound", t, angle_depth, period_s) + _episodes("error_bound", t, error_depth, period_s)
     violations.sort(key=lambda e: (e.start_s, e.kind))
     timeouts = [
-        Episode("command_timeout", float(t[a]), (b - a) * period_s)
+        Episode("command_timeout", round(float(t[a]), 9), round((b - a) * period_s, 9))
         for a, b in _runs(np.nan_to_num(trace["command_timeout"]) > 0)
     ]
     return violations, timeouts
+
+
+def _times(n: int) -> str:
+    return "once" if n == 1 else f"{n} times"
 
 
 def _bound_check(name: str, what: str, episodes: Sequence[Episode]) -> Check:
@@ -137,7 +141,7 @@ def _bound_check(name: str, what: str, episodes: Sequence[Episode]) -> Check:
     first = episodes[0]
     return Check(
         name, False,
-        f"{what} violated {len(episodes)} times for {total:.4g} s in all: first at t = {first.start_s:.4f} s "
+        f"{what} violated {_times(len(episodes))} for {total:.4g} s in all: first at t = {first.start_s:.4f} s "
         f"for {first.duration_s:.4g} s, deepest {worst.depth_rad:.4g} rad past it at t = {worst.start_s:.4f} s",
         gating=True,
     )  # fmt: skip
@@ -170,7 +174,7 @@ def judge(
         total = sum(e.duration_s for e in timeouts)
         checks.append(Check(
             "command_timeouts", False,
-            f"command timeout {len(timeouts)} times for {total:.4g} s in all (first at "
+            f"command timeout {_times(len(timeouts))} for {total:.4g} s in all (first at "
             f"t = {timeouts[0].start_s:.4f} s): the ECU's commands stopped coming",
         ))  # fmt: skip
     else:
