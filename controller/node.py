@@ -43,20 +43,31 @@ import math
 import threading
 import time
 from dataclasses import dataclass, field
-from typing import Any, NamedTuple
+from typing import Any, NamedTuple, cast
 
 import can
 
 from controller import laws
 from controller.params import LAWS, ControllerParams
 from controller.plausibility import REASONS, Reason, TpsVoltages, check_status
-from dbc.contract import COMMAND, CONTROLLER_DIAG, LIMITS, SENSORS, STATUS, TARGET, Contract
+from dbc.contract import COMMAND, CONTROLLER_DIAG, LIMITS, REJECTED, SENSORS, STATUS, TARGET, Contract
+from dbc.messages import (
+    DIAG_FAIL_SAFE,
+    Diag,
+    Limits,
+    Target,
+    command_signals,
+    diag_signals,
+    parse_limits,
+    parse_sensors,
+    parse_status,
+    parse_target,
+    reference_from,
+)  # fmt: skip
 from etcs_common.errors import BusConflictError, ContractError, FrameError
 from etcs_common.signals import Measurement, Reference
 
 LAW_CODES = {name: i + 1 for i, name in enumerate(LAWS)}
-#: ETC_ControllerDiag's signal carrying the fail-safe reason code (0 = normal).
-FAIL_SAFE_SIGNAL = "FailSafe"
 
 
 @dataclass
@@ -76,8 +87,8 @@ class _Status(NamedTuple):
     """A valid status with what the node knew when it came (frames after it belong to the next period)."""
 
     measurement: Measurement
-    target: tuple[float, float, float] | None
-    limits: tuple[float, float, float, float] | None
+    target: Target | None
+    limits: Limits | None
     tps: TpsVoltages | None  # None: no sensor frame since the previous status
     fault: Reason | None  # a timing fault found on its arrival (a gap before it, missing sensor frames)
 
@@ -93,13 +104,12 @@ class ControllerNode:
         self._diag = contract.encoder(CONTROLLER_DIAG)
         self._reason_codes = _reason_codes(contract)
         self._status_id = contract.message(STATUS).frame_id
-        self._stale_status_key = f"{STATUS}:stale_counter"
         self._stale_after = fail_safe.stale_after_periods if stale_after_periods is None else stale_after_periods
         self._limits_stale_after = max(self._stale_after, 10 * round(contract.cycle_time_s(LIMITS) / params.period_s))
         self.state = laws.initial_state(params)
         self.counters = ControllerCounters()
-        self._target: tuple[float, float, float] | None = None
-        self._limits: tuple[float, float, float, float] | None = None
+        self._target: Target | None = None
+        self._limits: Limits | None = None
         self._target_age = self._limits_age = 0
         self.last_output: laws.LawOutput | None = None
         # Fail-safe state.
@@ -128,29 +138,29 @@ class ControllerNode:
         batch_fault: Reason | None = None
         stats = self.receiver.stats
         for msg in msgs:
-            rejected_before, lost_before = stats.rejected_total, stats.lost_frames
-            stale_before = stats.rejected.get(self._stale_status_key, 0)
-            checked = self.receiver.check(msg)
-            if checked is None:
+            lost_before = stats.lost_frames
+            received = self.receiver.receive(msg)
+            if not received.accepted:
                 # One missed status per period, however many bad frames carry its ID: a flood of
                 # garbage on 0x110 must not count as ten periods without a status.
-                rejected = msg.arbitration_id == self._status_id and stats.rejected_total > rejected_before
+                rejected = received.outcome == REJECTED and received.message == STATUS
                 if rejected and not self._status_since_target:
                     self._status_since_target = True
-                    self._status_missed(frozen=stats.rejected.get(self._stale_status_key, 0) > stale_before)
+                    self._status_missed(frozen=received.reason == "stale_counter")
                 continue
-            name, v = checked
+            name, v = received.message, cast(dict[str, float], received.values)
             if name == TARGET:
                 if self._status_seen and not self._status_since_target:  # a whole period without a status
                     self._status_missed(frozen=False)
                 self._status_since_target = False
-                self._target = (v["TargetAngle"], v["TargetRate"], v["TargetAccel"])
+                self._target = parse_target(v)
                 self._target_age = 0
             elif name == LIMITS:
-                self._limits = (v["EnvelopeLow"], v["EnvelopeHigh"], v["BoundLow"], v["BoundHigh"])
+                self._limits = parse_limits(v)
                 self._limits_age = 0
             elif name == SENSORS:
-                self._tps = TpsVoltages(v["Tps1Voltage"], v["Tps2Voltage"])
+                sensors = parse_sensors(v)
+                self._tps = TpsVoltages(sensors.tps1_v, sensors.tps2_v)
                 self._tps_fresh = True
             elif name == STATUS:
                 if newest is not None:
@@ -160,7 +170,7 @@ class ControllerNode:
                 fault = self._arrival_fault(lost=stats.lost_frames - lost_before)
                 batch_fault = batch_fault or fault
                 newest = _Status(
-                    Measurement(v["ThrottleAngle"], v["AngularRate"]), self._fresh_target(), self._fresh_limits(),
+                    parse_status(v).measurement, self._fresh_target(), self._fresh_limits(),
                     self._tps if self._tps_fresh else None, batch_fault,
                 )  # fmt: skip
                 self._tps_fresh = False
@@ -227,32 +237,31 @@ class ControllerNode:
         self.counters.safe(self.reason)
         eta_hat = self.state.eta_hat if math.isfinite(self.state.eta_hat) else 0.0
         z1 = measurement.angle_rad - ref.angle_rad if ref is not None else 0.0
-        diag = {"EtaHat": eta_hat, "TrackingError": z1, "VirtualError": 0.0}
-        return self._answer(diag, enable=False, volts=0.0)
+        return self._answer(eta_hat, z1, 0.0, enable=False, volts=0.0)
 
-    def _answer(self, diag: dict[str, float], *, enable: bool, volts: float) -> list[can.Message]:
+    def _answer(
+        self, eta_hat: float, z1_rad: float, z2_rad_s: float, *, enable: bool, volts: float
+    ) -> list[can.Message]:
         code = self._reason_codes[self.reason] if self.reason is not None else 0
-        law = float(LAW_CODES[self.params.law])
+        diag = Diag(LAW_CODES[self.params.law], code, eta_hat, z1_rad, z2_rad_s)
         return [
-            self._diag.encode({"Law": law, FAIL_SAFE_SIGNAL: float(code), **diag}),
-            self._command.encode({"Enable": float(enable), "VoltageRequest": volts}),
+            self._diag.encode(diag_signals(diag)),
+            self._command.encode(command_signals(enable=enable, voltage_v=volts)),
         ]
 
     # -- control ----------------------------------------------------------------------------
-    def _fresh_target(self) -> tuple[float, float, float] | None:
+    def _fresh_target(self) -> Target | None:
         return self._target if self._target_age <= self._stale_after + 1 else None
 
-    def _fresh_limits(self) -> tuple[float, float, float, float] | None:
+    def _fresh_limits(self) -> Limits | None:
         return self._limits if self._limits_age <= self._limits_stale_after + 1 else None
 
-    def _reference(
-        self, target: tuple[float, float, float] | None, limits: tuple[float, float, float, float] | None
-    ) -> tuple[Reference | None, Reason | None]:
+    def _reference(self, target: Target | None, limits: Limits | None) -> tuple[Reference | None, Reason | None]:
         if target is None:
             return None, "no_fresh_target"
         if limits is None:
             return None, "no_fresh_limits"
-        ref = Reference(*target, *limits)
+        ref = reference_from(target, limits)
         k_a1, k_b1 = laws.error_limits(ref)
         if not (k_a1 > 0 and k_b1 > 0):
             return None, "limits_leave_no_room"
@@ -273,9 +282,8 @@ class ControllerNode:
         assert ref is not None
         out, self.state = laws.step(status.measurement, ref, self.params, self.state, self.params.period_s)
         self.last_output = out
-        diag = {"EtaHat": out.eta_hat, "TrackingError": out.z1_rad, "VirtualError": out.z2_rad_s}
         try:
-            frames = self._answer(diag, enable=True, volts=out.voltage_v)
+            frames = self._answer(out.eta_hat, out.z1_rad, out.z2_rad_s, enable=True, volts=out.voltage_v)
         except FrameError:
             self._fault("non_finite_output")
             return self._safe_answer(status.measurement, ref)
@@ -303,12 +311,12 @@ class ControllerNode:
 
 def _reason_codes(contract: Contract) -> dict[Reason, int]:
     """Each reason's code, from the DBC's value table of ETC_ControllerDiag.FailSafe (one definition)."""
-    signal = contract.message(CONTROLLER_DIAG).get_signal_by_name(FAIL_SAFE_SIGNAL)
+    signal = contract.message(CONTROLLER_DIAG).get_signal_by_name(DIAG_FAIL_SAFE)
     by_name = {str(name): int(code) for code, name in (signal.choices or {}).items()}
     missing = [reason for reason in REASONS if reason not in by_name]
     if missing or by_name.get("normal") != 0:
         raise ContractError(
-            f'the DBC does not fit the code: {CONTROLLER_DIAG}.{FAIL_SAFE_SIGNAL} needs 0 "normal" and a code for '
+            f'the DBC does not fit the code: {CONTROLLER_DIAG}.{DIAG_FAIL_SAFE} needs 0 "normal" and a code for '
             f"each of {', '.join(missing) or 'its reasons'} in its value table"
         )
     return {reason: by_name[reason] for reason in REASONS}

@@ -155,6 +155,37 @@ class FrameEncoder:
         )
 
 
+ACCEPTED = "accepted"
+NOT_FOR_ME = "not_for_me"
+REJECTED = "rejected"
+
+
+@dataclass(frozen=True)
+class Received:
+    """What a receiver made of one frame.
+
+    ``outcome``: ``"accepted"`` (a good frame of a consumed message: ``values`` holds its
+    decoded signals), ``"not_for_me"`` (someone else's frame, or outside the contract:
+    ``reason`` says which: ``unknown_id``, ``extended``, ``error``, ``remote``, ``other``,
+    ``own_echo``, ``own_foreign``) or ``"rejected"`` (a frame of a consumed message that
+    failed a check: ``reason`` is the check, as counted in ``ReceiveStats.rejected``).
+    """
+
+    outcome: str
+    message: str | None = None  # the contract's message name, when the ID is one
+    reason: str | None = None
+    values: dict[str, float] | None = None
+
+    @property
+    def accepted(self) -> bool:
+        return self.outcome == ACCEPTED
+
+
+_UNKNOWN = Received(NOT_FOR_ME, reason="unknown_id")
+_EXTENDED = Received(NOT_FOR_ME, reason="extended")
+_ERROR = Received(NOT_FOR_ME, reason="error")
+
+
 @dataclass
 class ReceiveStats:
     """What a receiver saw: accepted frames per message and rejections per reason."""
@@ -223,7 +254,7 @@ class FrameReceiver:
 
     def __init__(self, contract: Contract, accept: Iterable[str], own: Iterable[str] = ()) -> None:
         self._by_id: dict[int, Message] = {}
-        self._known_ids = {m.frame_id for m in contract.database.messages}
+        self._names = {m.frame_id: m.name for m in contract.database.messages}
         for name in accept:
             message = contract.message(name)
             self._by_id[message.frame_id] = message
@@ -287,57 +318,72 @@ class FrameReceiver:
             sent.append(bytes(msg.data))
 
     def check(self, msg: can.Message) -> tuple[str, dict[str, float]] | None:
-        """(message name, decoded signals) for a good frame of interest, else None."""
-        if msg.is_error_frame or msg.is_remote_frame or msg.is_extended_id:
-            if msg.is_extended_id or msg.arbitration_id not in self._known_ids:
+        """(message name, decoded signals) for an accepted frame, else None (see :meth:`receive`)."""
+        received = self.receive(msg)
+        return (cast(str, received.message), cast(dict[str, float], received.values)) if received.accepted else None
+
+    def receive(self, msg: can.Message) -> Received:
+        """Check one frame: accepted (with its decoded signals), not for this node, or rejected (and why)."""
+        if msg.is_error_frame:
+            if msg.is_extended_id or msg.arbitration_id not in self._names:
                 self.stats.unknown_id += 1
-            elif msg.is_remote_frame and not msg.is_error_frame and msg.arbitration_id in self._by_id:
-                # A remote frame where this node expects data: counted, like any other bad frame of its messages.
-                self.stats.reject(f"{self._by_id[msg.arbitration_id].name}:remote")
-            return None
+            return _ERROR
+        if msg.is_extended_id:
+            self.stats.unknown_id += 1
+            return _EXTENDED
         message = self._by_id.get(msg.arbitration_id)
         if message is None:
-            if msg.arbitration_id not in self._known_ids:
-                self.stats.unknown_id += 1
-            elif (mine := self._own.get(msg.arbitration_id)) is not None and _intact(msg, mine):
-                sent = self._sent[msg.arbitration_id]
-                payload = bytes(msg.data)
-                if payload in sent:
-                    sent.remove(payload)  # our own frame, looped back by the bus
-                else:
-                    self.stats.foreign_own_frames[mine.name] = self.stats.foreign_own_frames.get(mine.name, 0) + 1
-                    self._note_foreign(mine, payload)
-            return None
+            return self._not_mine(msg)
         name = message.name
+        if msg.is_remote_frame:
+            # A remote frame where this node expects data: counted, like any other bad frame of its messages.
+            return self._reject(name, "remote")
         data = msg.data
         if len(data) != message.length or msg.is_fd:
-            self.stats.reject(f"{name}:length")
-            return None
+            return self._reject(name, "length")
         if data[0] != frame_crc(msg.arbitration_id, data):
-            self.stats.reject(f"{name}:crc")
-            return None
+            return self._reject(name, "crc")
         try:
             values = cast(dict[str, float], message.decode(bytes(data), decode_choices=False, scaling=True))
         except Exception:  # cantools raises several types on malformed payloads
-            self.stats.reject(f"{name}:decode")
-            return None
+            return self._reject(name, "decode")
         for signal, low, high in self._ranges[msg.arbitration_id]:
             value = float(values[signal])
             if not (math.isfinite(value) and low <= value <= high):
-                self.stats.reject(f"{name}:range")
-                return None
+                return self._reject(name, "range")
         counter = int(values[COUNTER_SIGNAL])
         last = self._last_counter.get(msg.arbitration_id)
         if last is not None:
             delta = (counter - last) % COUNTER_MODULO
             if delta == 0:
-                self.stats.reject(f"{name}:stale_counter")
-                return None
+                return self._reject(name, "stale_counter")
             self.stats.lost_frames += delta - 1
             self._note_interleave(msg.arbitration_id, counter, last, delta)
         self._last_counter[msg.arbitration_id] = counter
         self.stats.accepted[name] = self.stats.accepted.get(name, 0) + 1
-        return name, values
+        return Received(ACCEPTED, name, values=values)
+
+    def _reject(self, name: str, reason: str) -> Received:
+        self.stats.reject(f"{name}:{reason}")
+        return Received(REJECTED, name, reason)
+
+    def _not_mine(self, msg: can.Message) -> Received:
+        """A standard frame of an ID this node does not consume."""
+        known = self._names.get(msg.arbitration_id)
+        if known is None:
+            self.stats.unknown_id += 1
+            return _UNKNOWN
+        mine = self._own.get(msg.arbitration_id)
+        if mine is None or msg.is_remote_frame or not _intact(msg, mine):
+            return Received(NOT_FOR_ME, known, "remote" if msg.is_remote_frame else "other")
+        sent = self._sent[msg.arbitration_id]
+        payload = bytes(msg.data)
+        if payload in sent:
+            sent.remove(payload)  # our own frame, looped back by the bus
+            return Received(NOT_FOR_ME, known, "own_echo")
+        self.stats.foreign_own_frames[known] = self.stats.foreign_own_frames.get(known, 0) + 1
+        self._note_foreign(mine, payload)
+        return Received(NOT_FOR_ME, known, "own_foreign")
 
 
 def _intact(msg: can.Message, message: Message) -> bool:

@@ -38,6 +38,7 @@ import numpy as np
 from cantools.database.can import Message
 
 from dbc.contract import COUNTER_SIGNAL, LIMITS, RIG_FAULT_COMMAND, SENSORS, STATUS, TARGET, frame_crc
+from dbc.messages import RIG_KIND, RIG_VALUE, RigFaultCommand
 from emulator.params import SensorConfig
 from emulator.plant import NO_IMPACT, Impact, PlantModel, applied_voltage, substep
 from emulator.sensors import TpsReading, Track, tps_analog, track_slope_v_per_rad
@@ -397,21 +398,21 @@ def _copy(frame: can.Message, data: bytes | bytearray) -> can.Message:
 
 
 # -- run-time commands -------------------------------------------------------------------------
-def spec_from_command(values: Mapping[str, float], start_s: float) -> FaultSpec:
+def spec_from_command(command: RigFaultCommand, start_s: float) -> FaultSpec:
     """The fault an ETC_RigFaultCommand (Activate = 1) asks for, checked like a scenario's; or ConfigError."""
-    code = round(values["FaultKind"])
-    kind = KIND_BY_CODE.get(code)
+    kind = KIND_BY_CODE.get(command.kind_code)
     if kind is None:
-        raise ConfigError([f"{RIG_FAULT_COMMAND}: key 'FaultKind': expected a fault kind code in 1..{len(KINDS)}, "
-                           f"but got {code}"])  # fmt: skip
-    data: dict[str, Any] = {"kind": kind, "target": TARGET_BY_CODE[round(values["FaultTarget"])], "start_s": start_s}
-    if values["Duration"] > 0:
-        data["duration_s"] = values["Duration"]
-    if values["ValueGiven"] >= 0.5:
+        raise ConfigError([f"{RIG_FAULT_COMMAND}: key '{RIG_KIND}': expected a fault kind code in 1..{len(KINDS)}, "
+                           f"but got {command.kind_code}"])  # fmt: skip
+    data: dict[str, Any] = {"kind": kind, "target": TARGET_BY_CODE[command.target_code], "start_s": start_s}
+    if command.duration_s is not None:
+        data["duration_s"] = command.duration_s
+    if command.value is not None:
         name = KINDS[kind].parameter
         if name is None:
-            raise ConfigError([f"{RIG_FAULT_COMMAND}: key 'Value': a '{kind}' fault takes no value, but one was given"])
-        value = values["Value"]
+            raise ConfigError([f"{RIG_FAULT_COMMAND}: key '{RIG_VALUE}': a '{kind}' fault takes no value, "
+                               "but one was given"])  # fmt: skip
+        value = command.value
         data[name] = round(value) if name in _INT_PARAMETERS else value
     return build(FaultSpec, data, source=RIG_FAULT_COMMAND)
 
@@ -578,21 +579,21 @@ class FaultInjector:
         return out
 
     # -- rig commands ----------------------------------------------------------------------
-    def command(self, values: Mapping[str, float], next_period_s: float) -> str:
+    def command(self, command: RigFaultCommand, next_period_s: float) -> str:
         """Obey (or not) an ETC_RigFaultCommand; it takes effect at ``next_period_s``. Returns the result."""
         if not self._rig_control.accept_fault_commands:
             result = "ignored"
-        elif values["Activate"] >= 0.5:
+        elif command.activate:
             try:
-                self._add(spec_from_command(values, next_period_s), "bus")
+                self._add(spec_from_command(command, next_period_s), "bus")
                 result = "applied"
             except ConfigError as exc:
                 result = "refused"
                 if len(self.refusals) < _REFUSALS_KEPT:
                     self.refusals.append(f"t = {next_period_s:.6g} s: {'; '.join(exc.problems)}")
         else:
-            kind = KIND_BY_CODE.get(round(values["FaultKind"]))
-            target = TARGET_BY_CODE[round(values["FaultTarget"])]
+            kind = KIND_BY_CODE.get(command.kind_code)
+            target = TARGET_BY_CODE[command.target_code]
             for run in self.runs:
                 if run.active and (kind is None or (run.spec.kind == kind and run.spec.target == target)):
                     run.stop_s = next_period_s if run.stop_s is None else min(run.stop_s, next_period_s)

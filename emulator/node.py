@@ -34,7 +34,7 @@ from __future__ import annotations
 import math
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field
-from typing import Any
+from typing import Any, cast
 
 import can
 import numpy as np
@@ -44,12 +44,27 @@ from dbc.contract import (
     CONTROLLER_DIAG,
     FAULT_STATUS,
     LIMITS,
+    REJECTED,
     RIG_FAULT_COMMAND,
     SENSORS,
     STATUS,
     TARGET,
     Contract,
     frame_crc,
+)  # fmt: skip
+from dbc.messages import (
+    FaultStatus,
+    Sensors,
+    Status,
+    commanded_voltage,
+    fault_status_signals,
+    limits_raw,
+    limits_signals,
+    parse_diag,
+    parse_rig_fault_command,
+    sensors_signals,
+    status_signals,
+    target_signals,
 )  # fmt: skip
 from emulator.faults import CounterField, FaultInjector, stuck_substep
 from emulator.plant import motor_current_a, on_end_stop, substep
@@ -131,7 +146,7 @@ class EmulatorNode:
         published = (STATUS, SENSORS, TARGET, LIMITS, FAULT_STATUS)
         self._encoders = {name: contract.encoder(name) for name in published}
         self.receiver = contract.receiver((COMMAND, CONTROLLER_DIAG, RIG_FAULT_COMMAND), own=published)
-        self._command_id = contract.message(COMMAND).frame_id
+        self._contract = contract
         self._rng = np.random.default_rng(scenario.seed)
         # Messages sent every N periods and whenever a value changed: N, and the raw values last sent.
         self._every = {
@@ -235,42 +250,25 @@ class EmulatorNode:
         faults = self._faults_now()
         ref = self._reference_now()
         self.awaits_answer = False
-        rig = {
-            "RigControl": float(self.scenario.rig_control.accept_fault_commands),
-            "LastRigCommand": float(faults.last_rig_command),
-            "ActiveFaults": float(faults.mask),
-            "ActiveCount": float(len(faults.active)),
-        }
-        if self._due(FAULT_STATUS, tuple(map(int, rig.values()))):
-            self._emit(self._encoders[FAULT_STATUS].encode(rig))  # never faulted: the rig's own report
-        limits = {
-            "EnvelopeLow": ref.envelope_low_rad,
-            "EnvelopeHigh": ref.envelope_high_rad,
-            "BoundLow": ref.bound_low_rad,
-            "BoundHigh": ref.bound_high_rad,
-        }
-        if self._due(LIMITS, tuple(round(v / 0.0002) for v in limits.values())):
-            self._send_message(LIMITS, limits)
-        self._send_message(
-            TARGET, {"TargetAngle": ref.angle_rad, "TargetRate": ref.rate_rad_s, "TargetAccel": ref.accel_rad_s2}
+        rig = FaultStatus(
+            self.scenario.rig_control.accept_fault_commands, faults.last_rig_command, faults.mask, len(faults.active)
         )
+        if self._due(FAULT_STATUS, tuple(map(int, rig))):
+            self._emit(self._encoders[FAULT_STATUS].encode(fault_status_signals(rig)))  # never faulted: the rig's own
+        if self._due(LIMITS, limits_raw(self._contract, ref)):
+            self._send_message(LIMITS, limits_signals(ref))
+        self._send_message(TARGET, target_signals(ref))
         sensors = self.model.realism.sensors
         analog = tps_analog(self.theta, sensors, self._rng)
         tps = tps_adc(faults.sensors(analog, self.t, sensors) if faults.declared else analog, sensors)
         current = 0.0 if faults.open_load else motor_current_a(self.applied_v, self.omega, self.model.params)
-        self._send_message(SENSORS, {"Tps1Voltage": tps.tps1_v, "Tps2Voltage": tps.tps2_v, "MotorCurrent": current})
-        self._send_message(
-            STATUS,
-            {
-                "CommandTimeout": float(self.timeout_active),
-                "SupplySaturated": float(self.saturated),
-                "EndStopContact": float(on_end_stop(self.theta, self.model.realism)),
-                "CommandRejected": float(self.command.rejected_since_status),
-                "ThrottleAngle": self.theta,
-                "AngularRate": self.omega,
-                "AppliedVoltage": self.applied_v,
-            },
-        )
+        self._send_message(SENSORS, sensors_signals(Sensors(tps.tps1_v, tps.tps2_v, current)))
+        status = Status(
+            self.theta, self.omega, self.applied_v, command_timeout=self.timeout_active,
+            supply_saturated=self.saturated, end_stop_contact=on_end_stop(self.theta, self.model.realism),
+            command_rejected=self.command.rejected_since_status,
+        )  # fmt: skip
+        self._send_message(STATUS, status_signals(status))
         self.command.rejected_since_status = False
         self.commands_this_period = 0
         self._published_tick = self.tick
@@ -287,27 +285,29 @@ class EmulatorNode:
             msg.timestamp = PLANT_TIME_EPOCH_S + self.t + min(max(offset_s, 0.0), self.scenario.control_period_s)
         for listener in self._listeners:
             listener(msg)
-        rejected_before = self.receiver.stats.rejected_total
-        checked = self.receiver.check(msg)
+        received = self.receiver.receive(msg)
         if self.abort is None and self.receiver.stats.second_sender:
             self.abort = Abort(self.receiver.stats.second_sender_line("emulator"), EXIT_BAD_INPUT)
-        if checked is None:
-            if msg.arbitration_id == self._command_id and self.receiver.stats.rejected_total > rejected_before:
+        if not received.accepted:
+            if received.outcome == REJECTED and received.message == COMMAND:
                 self.command.rejected_since_status = True
             return False
-        name, values = checked
-        if name == CONTROLLER_DIAG:
-            self.diag_eta_hat = values["EtaHat"]
-            self.diag_fail_safe = values["FailSafe"]
-            self.diag_z2 = values["VirtualError"]
+        values = cast(dict[str, float], received.values)
+        if received.message == CONTROLLER_DIAG:
+            diag = parse_diag(values)
+            self.diag_eta_hat, self.diag_fail_safe, self.diag_z2 = (
+                diag.eta_hat,
+                diag.fail_safe_code,
+                diag.virtual_error_rad_s,
+            )
             return False
-        if name == RIG_FAULT_COMMAND:  # in force from the next period (this one is published already)
-            self.faults.command(values, (self.tick + 1) * self.scenario.control_period_s)
+        if received.message == RIG_FAULT_COMMAND:  # in force from the next period (this one is published already)
+            self.faults.command(parse_rig_fault_command(values), (self.tick + 1) * self.scenario.control_period_s)
             return False
         if stale:
             self.stale_commands += 1
             return False
-        voltage = values["VoltageRequest"] if values["Enable"] >= 0.5 else 0.0
+        voltage = commanded_voltage(values)
         self.command.pending.append((min(max(offset_s, 0.0), self.scenario.control_period_s), voltage))
         self.commands_this_period += 1
         return True

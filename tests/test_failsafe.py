@@ -20,10 +20,11 @@ import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from controller.node import FAIL_SAFE_SIGNAL, ControllerNode, serve
+from controller.node import ControllerNode, serve
 from controller.params import ControllerParams, FailSafeParams, load_controller_params
 from controller.plausibility import REASONS, TpsVoltages, check_status, track_angles
 from dbc.contract import COMMAND, CONTROLLER_DIAG, LIMITS, SENSORS, STATUS, TARGET, Contract
+from dbc.messages import DIAG_FAIL_SAFE as FAIL_SAFE_SIGNAL
 from emulator.params import SensorConfig
 from emulator.scenario import load_scenario
 from emulator.sensors import tps_voltages
