@@ -33,21 +33,6 @@ CONTROLLER_DIAG = "ETC_ControllerDiag"
 RIG_FAULT_COMMAND = "ETC_RigFaultCommand"
 FAULT_STATUS = "ETC_FaultStatus"
 
-#: Signals the code reads or writes, per message: checked once at load time.
-REQUIRED_SIGNALS: dict[str, tuple[str, ...]] = {
-    COMMAND: ("Enable", "VoltageRequest"),
-    STATUS: (
-        "CommandTimeout", "SupplySaturated", "EndStopContact", "CommandRejected",
-        "ThrottleAngle", "AngularRate", "AppliedVoltage",
-    ),
-    SENSORS: ("Tps1Voltage", "Tps2Voltage", "MotorCurrent"),
-    TARGET: ("TargetAngle", "TargetRate", "TargetAccel"),
-    LIMITS: ("EnvelopeLow", "EnvelopeHigh", "BoundLow", "BoundHigh"),
-    CONTROLLER_DIAG: ("Law", "FailSafe", "EtaHat", "TrackingError", "VirtualError"),
-    RIG_FAULT_COMMAND: ("Activate", "ValueGiven", "FaultKind", "FaultTarget", "Value", "Duration"),
-    FAULT_STATUS: ("RigControl", "LastRigCommand", "ActiveFaults", "ActiveCount"),
-}  # fmt: skip
-
 CRC_SIGNAL = "CRC"
 COUNTER_SIGNAL = "Counter"
 COUNTER_MODULO = 16
@@ -419,9 +404,11 @@ class Contract:
     """The loaded DBC, with every message and signal the code uses checked to exist."""
 
     def __init__(self, database: Database) -> None:
+        from dbc.messages import SIGNALS  # the message layer builds on this module
+
         self.database = database
         problems = []
-        for name, signals in REQUIRED_SIGNALS.items():
+        for name, signals in SIGNALS.items():
             try:
                 message = database.get_message_by_name(name)
             except KeyError:

@@ -11,7 +11,17 @@ from __future__ import annotations
 from collections.abc import Mapping
 from typing import NamedTuple
 
-from dbc.contract import COMMAND, CONTROLLER_DIAG, FAULT_STATUS, LIMITS, SENSORS, STATUS, TARGET, Contract
+from dbc.contract import (
+    COMMAND,
+    CONTROLLER_DIAG,
+    FAULT_STATUS,
+    LIMITS,
+    RIG_FAULT_COMMAND,
+    SENSORS,
+    STATUS,
+    TARGET,
+    Contract,
+)
 from etcs_common.signals import Measurement, Reference
 
 Signals = Mapping[str, float]
@@ -259,4 +269,5 @@ SIGNALS: dict[str, tuple[str, ...]] = {
     LIMITS: LIMITS_SIGNALS,
     CONTROLLER_DIAG: (DIAG_LAW, DIAG_FAIL_SAFE, DIAG_ETA_HAT, DIAG_TRACKING_ERROR, DIAG_VIRTUAL_ERROR),
     FAULT_STATUS: (FAULT_STATUS_RIG_CONTROL, FAULT_STATUS_LAST_COMMAND, FAULT_STATUS_ACTIVE, FAULT_STATUS_COUNT),
+    RIG_FAULT_COMMAND: (RIG_ACTIVATE, RIG_VALUE_GIVEN, RIG_KIND, RIG_TARGET, RIG_VALUE, RIG_DURATION),
 }  # fmt: skip
