@@ -20,7 +20,9 @@ overrides both):
 Two bit-identical logs compare equal exactly (every frame is its own partner). Tolerances
 are in the signal's unit (``--tol ThrottleAngle=0.001``, or ``=3lsb``); the default is one
 LSB (the signal's DBC scale) for scaled signals, which absorbs a rounding of equal physical
-values, and 0 for flags and codes (scale 1, no offset), where one LSB would hide everything.
+values, and 0 for flags and codes (scale 1, no offset), where one LSB would hide everything
+(``*=VALUE`` sets the scaled signals' default; flags and codes change only when named).
+The runs differ (exit 1) when a signal differs beyond its tolerance or a frame is missing.
 """
 
 from __future__ import annotations
@@ -33,6 +35,7 @@ import sys
 from collections.abc import Callable, Mapping, Sequence
 from dataclasses import dataclass
 from pathlib import Path
+from signal import Signals
 from typing import TYPE_CHECKING, Any
 
 if TYPE_CHECKING:
@@ -67,7 +70,7 @@ class Tolerance:
 
 @dataclass(frozen=True)
 class Tolerances:
-    """Tolerances by (message, signal), a ``*`` default, else the built-in default (see :func:`default_tolerance`)."""
+    """Tolerances by (message, signal), else a ``*`` default for scaled signals, else :func:`default_tolerance`."""
 
     by_signal: Mapping[tuple[str, str], Tolerance]
     default: Tolerance | None = None
@@ -76,7 +79,8 @@ class Tolerances:
         found = self.by_signal.get((message, signal))
         if found is not None:
             return found
-        return self.default if self.default is not None else default_tolerance(discrete)
+        # '*' is for physical values: a flag or a code keeps 0 unless named (±1 would hide a flipped flag).
+        return self.default if self.default is not None and not discrete else default_tolerance(discrete)
 
 
 def default_tolerance(discrete: bool) -> Tolerance:
@@ -403,7 +407,6 @@ def compare_message(
             compared += len(matched)
             if not len(matched):
                 continue
-
             top = int(matched[np.argmax(diff[matched])])  # argmax: the earliest of equal maxima
             if (
                 max_diff is None
@@ -590,7 +593,8 @@ def add_parser(subparsers: Any) -> argparse.ArgumentParser:
     p.add_argument(
         "--tol", action="append", default=[], metavar="SIGNAL=VALUE",
         help="allowed |A - B| for a signal (Message.Signal, or a signal name unique in the contract; '*' for every "
-        "signal not named), in the signal's unit or as N lsb. Default: 1 lsb for scaled signals, 0 for flags and codes",
+        "scaled signal not named), in the signal's unit or as N lsb. Default: 1 lsb for scaled signals, 0 for flags "
+        "and codes (scale 1), which '*' leaves alone",
     )  # fmt: skip
     p.add_argument("--messages", default=None, metavar="NAME,...", help="compare only these messages")
     p.add_argument(
@@ -710,7 +714,7 @@ def verdict_line(result: DiffResult) -> str:
 
 def run(args: argparse.Namespace) -> int:
     from dbc.contract import load_contract
-    from etcs_common.cli import prepare_out_file
+    from etcs_common.cli import exit_code_of_signal, prepare_out_file, received_signal, stop_on_signals
     from etcs_common.errors import EXIT_FAILED, ConfigError
     from hil.logdecode import decode_log
     from hil.report import write_json
@@ -722,8 +726,16 @@ def run(args: argparse.Namespace) -> int:
     options = _decoder_options(args, lambda key: key in parameters)
     if args.report is not None:
         prepare_out_file(args.report, flag="--report")
+    stop = stop_on_signals()
+    if "stop" in parameters:
+        options["stop"] = stop.is_set  # a long log's read ends at a signal instead of running on
     log_a = decode(args.log_a, contract, options)
-    log_b = decode(args.log_b, contract, options)
+    log_b = decode(args.log_b, contract, options) if not stop.is_set() else log_a
+    signal_name = received_signal()
+    if stop.is_set() and signal_name is not None:
+        # Half-read logs would differ in their missing frames: nothing is compared.
+        print(f"etcs-hil diff: stopped by {signal_name} while reading the logs; nothing compared", file=sys.stderr)
+        return exit_code_of_signal(Signals[signal_name].value)
     result = compare_logs(log_a, log_b, contract, tolerances, messages=messages, window_s=args.time_window)
     if not result.messages:
         which = f" of {', '.join(messages)}" if messages else ""
