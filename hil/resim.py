@@ -32,6 +32,7 @@ from __future__ import annotations
 
 import argparse
 import math
+import sys
 from dataclasses import dataclass
 from pathlib import Path
 from typing import TYPE_CHECKING, Any
@@ -49,12 +50,22 @@ TIME_BASES = ("auto", "log", "cycle")
 RESIM_FILES = ("resim.json", "resim.csv", "resim.png", "fitted.yaml")
 #: Where simulated and recorded angle part: the first |residual| beyond this many ThrottleAngle LSBs.
 PART_THRESHOLD_LSB = 10.0
+#: The resolution of the timestamps of the logs read (candump and ASC write microseconds).
+TIMESTAMP_RESOLUTION_S = 1e-6
 #: A simulated angle that left the finite numbers (a fit probing an unstable plant) counts as this residual.
 DIVERGED_RESIDUAL_RAD = 10.0
-#: The first difference step of the Jacobian, relative to the parameter factor.
-JACOBIAN_STEP = 1e-6
+#: The forward-difference step of the Jacobian, relative to the parameter factor. Not smaller:
+#: the paper's plant chatters on sgn(omega) Coulomb friction at rest, which makes the residual
+#: rough at the 1e-6 scale (measured on case 1: two parameters that act only as k_t / R_a then
+#: correlate at 0.994 instead of 1, and the fit ends 0.2 % further from the truth).
+JACOBIAN_STEP = 1e-4
 #: JᵀJ with a condition number beyond this is singular: some parameter is not identifiable.
 SINGULAR_CONDITION = 1e12
+#: Two parameters whose estimates correlate beyond this are not told apart by the log (only a
+#: combination of them acts, as k_t / R_a does in the paper's plant: a finite-difference
+#: Jacobian leaves such a JᵀJ invertible, but not meaningfully so). Measured on case 1:
+#: k_t and R_a 0.999999; spring stiffness and Coulomb friction, told apart to 0.2 %, -0.9992.
+TIED_CORRELATION = 0.99999
 
 
 def add_parser(subparsers: Any) -> argparse.ArgumentParser:
@@ -112,7 +123,7 @@ def ticks_from_counters(counters: np.ndarray, modulo: int = 16) -> np.ndarray:
     """Period index of each status from its alive counter (a gap of d frames is d periods; 0 means 16)."""
     import numpy as np
 
-    steps = np.diff(counters.astype(np.int64)) % modulo
+    steps = np.mod(np.diff(counters.astype(np.int64)), modulo)
     steps[steps == 0] = modulo  # the receiver rejects a repeated counter: a 0 step is a full wrap
     return np.concatenate(([0], np.cumsum(steps))).astype(np.int64)
 
@@ -170,7 +181,10 @@ def command_slots(
     if at_period_start:
         offsets = np.zeros(len(command_ts))
     else:
-        after = command_ts - status_ts[safe]
+        # Logs stamp to the microsecond (candump, ASC), on an epoch near 1e9 s where a float64
+        # keeps 0.1 us: the difference is rounded back to whole microseconds, or a command at
+        # 200 us would fall into the sub-step after 200 us.
+        after = np.round((command_ts - status_ts[safe]) / TIMESTAMP_RESOLUTION_S) * TIMESTAMP_RESOLUTION_S
         next_tick = np.append(status_ticks[1:], np.iinfo(np.int64).max)[safe]
         extra = np.minimum(np.floor(after / period_s + 1e-9).astype(np.int64), next_tick - ticks - 1)
         extra = np.maximum(extra, 0)
@@ -276,7 +290,7 @@ class OpenLoop:
     diverged_at_tick: int | None  # the first period whose state became non-finite
 
 
-class _Stopped(Exception):
+class _StopRequestedError(Exception):
     """A signal asked the re-simulation to stop."""
 
 
@@ -301,13 +315,13 @@ def open_loop(
     omega_out = np.full(periods + 1, np.nan)
     first = np.full(periods, np.nan)
     last = np.full(periods, np.nan)
-    theta, omega = theta0, omega0
+    theta, omega = float(theta0), float(omega0)  # Python floats: the plant's scalar path
     theta_out[0], omega_out[0] = theta, omega
     requests = request_v.tolist()  # Python floats: the scalar path of the plant, bit for bit the emulator's
     diverged = None
     for tick in range(periods):
         if stop is not None and tick % 1000 == 0 and stop.is_set():
-            raise _Stopped
+            raise _StopRequestedError
         t0 = tick * period_s
         base = tick * substeps
         applied = math.nan
@@ -359,7 +373,7 @@ def applied_voltage_check(sim: OpenLoop, recorded: RecordedRun, lsb_v: float) ->
     return {
         "compared": int(later.sum()),
         "max_abs_diff_v": float(np.max(diff)) if len(diff) else 0.0,
-        "mismatches": int(len(wrong)),
+        "mismatches": len(wrong),
         "tolerance_v": 0.5 * lsb_v,
         "first_mismatch_tick": first,
     }
@@ -480,11 +494,14 @@ def fit_parameters(
     jac = np.asarray(solution.jac)
     singular_values = np.linalg.svd(jac, compute_uv=False)
     condition = float(singular_values[0] / singular_values[-1]) ** 2 if singular_values[-1] > 0 else math.inf
-    identifiable = condition < SINGULAR_CONDITION and n > p
+    invertible = condition < SINGULAR_CONDITION and n > p
     std: np.ndarray | None = None
-    if identifiable:
-        s2 = float(after @ after) / (n - p)
-        std = np.sqrt(np.diag(s2 * np.linalg.inv(jac.T @ jac))) * nominal
+    correlation: np.ndarray | None = None
+    if invertible:
+        cov = float(after @ after) / (n - p) * np.linalg.inv(jac.T @ jac)
+        scale = np.sqrt(np.diag(cov))
+        std = scale * nominal
+        correlation = cov / np.outer(scale, scale) if np.all(scale > 0) else None
     quantile = float(stats.t.ppf(0.975, max(n - p, 1)))
     fitted = []
     for i, name in enumerate(names):
@@ -494,14 +511,19 @@ def fit_parameters(
             name, float(nominal[i]), value, err,
             value - quantile * err if err is not None else None, value + quantile * err if err is not None else None,
         ))  # fmt: skip
+    tied = [] if correlation is None else [
+        f"{names[i]} ~ {names[j]} ({correlation[i, j]:+.5f})"
+        for i in range(p) for j in range(i + 1, p) if abs(correlation[i, j]) > TIED_CORRELATION
+    ]  # fmt: skip
     note = None
-    if not identifiable:
-        note = (
-            f"JᵀJ is singular (condition number {condition:.3g}): {', '.join(names)} not identifiable "
-            "together from this log (no confidence intervals)"
-            if n > p
-            else f"{n} statuses for {p} parameters: no confidence intervals"
-        )
+    if n <= p:
+        note = f"{n} statuses for {p} parameters: no confidence intervals"
+    elif not invertible:
+        note = (f"JᵀJ is singular (condition number {condition:.3g}): {', '.join(names)} are not identifiable "
+                "together from this log (no confidence intervals)")  # fmt: skip
+    elif tied:
+        note = ("not separately identifiable from this log (correlation beyond "
+                f"{TIED_CORRELATION}; their intervals mean little): " + "; ".join(tied))  # fmt: skip
     summary = {
         "cost": float(solution.cost),
         "residual_rms_before_rad": float(np.sqrt(np.mean(before * before))),
@@ -515,7 +537,8 @@ def fit_parameters(
         "message": str(solution.message),
         "success": bool(solution.success),
         "jtj_condition_number": condition,
-        "identifiable": identifiable,
+        "identifiable": invertible and not tied,
+        "correlation": correlation.tolist() if correlation is not None else None,
         "note": note,
         "factor_bounds": {name: list(b) for name, b in zip(names, bounds, strict=True)},
     }
@@ -578,20 +601,30 @@ def write_plot(path: Path, t_s: np.ndarray, recorded: np.ndarray, simulated: dic
     plt.close(fig)
 
 
-def _decode(args: argparse.Namespace, contract: Any) -> tuple[DecodedLog, list[str]]:
-    """decode_log with the options it accepts; the flags it does not take yet are named in the notes."""
+def _decode(
+    args: argparse.Namespace, contract: Any, period_s: float, stop: threading.Event
+) -> tuple[DecodedLog, list[str]]:
+    """decode_log with the options it accepts; the flags it does not take yet are named in the notes.
+
+    Its own time base (``t``) is not used: the re-simulation places commands on the plant's
+    sub-steps from the timestamps and the status counters itself (see the module docstring).
+    """
     import inspect
 
     from hil.logdecode import decode_log
 
     accepted = inspect.signature(decode_log).parameters
-    wanted = {"channel": args.channel, "skip_bad": args.skip_bad}
+    wanted: dict[str, Any] = {"channel": args.channel, "skip_bad": args.skip_bad}
     options = {k: v for k, v in wanted.items() if k in accepted}
     notes = [
         f"--{k.replace('_', '-')} not applied: this decode_log does not take it"
         for k, v in wanted.items()
         if k not in accepted and v not in (None, False)
     ]
+    if "cycle_s" in accepted:
+        options["cycle_s"] = period_s
+    if "stop" in accepted:
+        options["stop"] = stop.is_set
     return decode_log(args.log, contract, **options), notes
 
 
@@ -612,7 +645,11 @@ def run(args: argparse.Namespace) -> int:
     stem = args.log.name[: -len(".gz")] if args.log.name.lower().endswith(".gz") else args.log.name
     out_dir = prepare_out_dir(args.out or Path("out") / f"{Path(stem).stem}-resim", files=RESIM_FILES)
     contract = load_contract()
-    decoded, notes = _decode(args, contract)
+    stop = stop_on_signals()
+    decoded, notes = _decode(args, contract, scenario.control_period_s, stop)
+    if stop.is_set():
+        print(f"etcs-hil resim: stopped by {received_signal() or 'a signal'}; nothing written", file=sys.stderr)
+        return 0  # run_cli turns it into 130/143
     recorded = recorded_run(decoded, scenario, args.time_base)
     status_message = contract.message(STATUS)
     angle_lsb = float(status_message.get_signal_by_name("ThrottleAngle").scale)
@@ -623,7 +660,6 @@ def run(args: argparse.Namespace) -> int:
     active_faults = decoded.messages[FAULT_STATUS].signals["ActiveFaults"]
     if np.any(active_faults != 0):
         notes.append("the log's ETC_FaultStatus reports active faults: the re-simulation applies none")
-    stop = stop_on_signals()
     model = scenario.plant_model()
     theta0, omega0 = float(recorded.angle_rad[0]), float(recorded.rate_rad_s[0])
     period, n = scenario.control_period_s, scenario.substeps
@@ -631,8 +667,8 @@ def run(args: argparse.Namespace) -> int:
     try:
         sim = open_loop(model, recorded.request_v, theta0, omega0, period_s=period, substeps=n, stop=stop)
         fit = fit_parameters(scenario, recorded, names, stop=stop) if names else None
-    except _Stopped:
-        print(f"etcs-hil resim: stopped by {received_signal() or 'a signal'}; nothing written")
+    except _StopRequestedError:
+        print(f"etcs-hil resim: stopped by {received_signal() or 'a signal'}; nothing written", file=sys.stderr)
         return 0  # run_cli turns it into 130/143
     residual = angle_residual(sim, recorded)
     result: dict[str, Any] = residual_summary(t_s, residual, threshold)
@@ -662,9 +698,13 @@ def run(args: argparse.Namespace) -> int:
         },
         applied_voltage_check=applied_voltage_check(sim, recorded, voltage_lsb),
         decode={
-            "frames": decoded.frames, "receive": decoded.receive, "foreign": decoded.foreign,
-            "channel": decoded.channel, "unreadable": decoded.unreadable, "malformed_lines": decoded.malformed_lines,
-        },  # fmt: skip
+            "frames": decoded.frames,
+            "receive": decoded.receive,
+            "foreign": decoded.foreign,
+            "channel": decoded.channel,
+            "unreadable": decoded.unreadable,
+            "malformed_lines": decoded.malformed_lines,
+        },
         notes=notes,
     )
     columns = {
@@ -754,10 +794,13 @@ def _summary_text(result: dict[str, Any], fit: FitResult | None, lsb: float) -> 
                      f"{s['residual_rms_before_rad']:.3g} -> {s['residual_rms_after_rad']:.3g} rad "
                      f"({s['residual_rms_after_rad'] / lsb:.3g} LSB); {s['message']}")  # fmt: skip
         for p in fit.params:
-            lines.append(f"  {p.name} = {p.value:.6g} (x{p.value / p.nominal:.4f} of {p.nominal:.6g}), 95 % CI {_ci_text(p)}")
+            lines.append(
+                f"  {p.name} = {p.value:.6g} (x{p.value / p.nominal:.4f} of {p.nominal:.6g}), 95 % CI {_ci_text(p)}"
+            )
         if s["note"]:
             lines.append("  " + s["note"])
     lines += [f"note: {note}" for note in result["notes"]]
     if "verdict" in result:
-        lines.append(f"verdict: {result['verdict']} (largest |residual| against --max-residual {result['max_residual_rad']:g} rad)")
+        limit = result["max_residual_rad"]
+        lines.append(f"verdict: {result['verdict']} (largest |residual| against --max-residual {limit:g} rad)")
     return "\n".join(lines)
