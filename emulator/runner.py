@@ -10,6 +10,7 @@ from pathlib import Path
 from typing import Any, Literal
 
 import can
+from can.io.generic import MessageWriter
 
 from dbc.contract import Contract
 from emulator.clocks import ClockStats, LockStepClock, RealTimeClock, RealTimeOptions
@@ -80,7 +81,7 @@ def log_format_problem(path: Path) -> str | None:
     return f"expected a log file name ending in {known} (or .gz of one but .blf), but got {path.name!r}"
 
 
-def open_log_writer(path: Path, channel_name: str) -> can.io.MessageWriter:
+def open_log_writer(path: Path, channel_name: str) -> MessageWriter:
     """python-can's writer for ``path``'s suffix (``can.Logger``); candump logs name ``channel_name``.
 
     Only a candump log names its channel by text; ASC/BLF/TRC number channels, and a frame

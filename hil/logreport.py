@@ -1,14 +1,260 @@
-"""Placeholder until its issue lands: `etcs-hil logreport` (see hil/cli.py _LOG_COMMANDS)."""
+"""``etcs-hil report LOG``: a recorded bus judged as ``run`` judges its own, from any CAN log.
+
+The log is decoded through the contract (:func:`hil.logdecode.decode_log`: every frame
+checked as a receiver checks it, frames outside the contract counted by kind), the trace
+rebuilt one row per ETC_Status (:func:`hil.logtrace.trace_of`), and the same files as
+``run`` written: ``trace.csv``, ``report.json``, ``plot.png``. With ``--scenario`` the
+metrics use the scenario's windows and settling band; without, one window over the whole
+log and a 2 % band, the control period from the log (see ``time_base``).
+
+Besides the metrics, ``report.json`` holds ``verdict``, ``reasons``, ``violations`` and
+``timeouts`` (:mod:`hil.verdict`), ``receive``, ``foreign``, ``cycle_times``, ``provenance``,
+``time_base`` and ``channel``. The ``cycle_times`` check: a cyclic message keeps its
+``GenMsgCycleTime`` T when its mean period is within 10 % of T and the 99th percentile of
+its intervals' deviation from T is at most T / 2 (for a ``CyclicAndOnChange`` message only
+lateness counts, an early frame being a change); ``OnEvent`` messages are not checked, nor
+is any message of a lock-step capture (its timestamps are wall time of a loop that waits
+for each answer, not the period).
+
+Exit code: 0 when every gating check held, 1 when not (all files still written), 2 for
+bad input (one line on stderr).
+"""
 
 from __future__ import annotations
 
 import argparse
-from typing import Any
+from pathlib import Path
+from typing import TYPE_CHECKING, Any
+
+from etcs_common.cli import add_verdict_arguments, prepare_out_dir, prepare_out_file, stop_on_signals
+
+if TYPE_CHECKING:
+    from dbc.contract import Contract
+    from hil.logdecode import DecodedLog
+    from hil.verdict import Check
+
+#: Checks --fail-on may name for a log (a log has no real-time clock of ours to judge).
+REPORT_CHECKS = ("command_timeouts", "rejected_frames", "cycle_times")
+#: The cycle-time check's tolerances, as shares of the message's GenMsgCycleTime.
+CYCLE_MEAN_SHARE = 0.10
+CYCLE_JITTER_SHARE = 0.5
+OUTPUT_FILES = ("trace.csv", "report.json", "plot.png")
 
 
 def add_parser(subparsers: Any) -> argparse.ArgumentParser:
-    return subparsers.add_parser("logreport", help="(not built yet)")
+    help_text = "judge a recorded CAN log (candump -L, .asc, .blf, .trc, .csv, .gz): metrics, verdict, exit code"
+    p: argparse.ArgumentParser = subparsers.add_parser("report", help=help_text, description=help_text)
+    p.add_argument("log", type=Path, help="the CAN log, e.g. out/case1-run-ablf/bus.log or a candump -L capture")
+    p.add_argument("--dbc", type=Path, default=None, help="another copy of the contract (default: the packaged one)")
+    p.add_argument(
+        "--scenario", type=Path, default=None,
+        help="the scenario the log ran: its windows, settling band and period (default: one window over the log)",
+    )  # fmt: skip
+    p.add_argument("--channel", default=None, help="the channel to decode (default: the one carrying the contract)")
+    p.add_argument(
+        "--time-base", choices=("auto", "log", "cycle"), default="auto",
+        help="plant time from the log's timestamps, or from the status count x the period (default: auto, "
+        "which takes 'cycle' for a lock-step capture)",
+    )  # fmt: skip
+    p.add_argument("--out", type=Path, default=None, help="output folder (default: out/<log name>-report)")
+    p.add_argument("--junit", type=Path, default=None, metavar="FILE", help="also write the checks as JUnit XML")
+    p.add_argument(
+        "--skip-bad", action="store_true",
+        help="count and skip lines that cannot be parsed, and keep what a damaged file holds (default: exit 2)",
+    )  # fmt: skip
+    add_verdict_arguments(p, REPORT_CHECKS, clock=False)
+    p.add_argument("--no-plot", action="store_true", help="do not write plot.png")
+    p.add_argument("--quiet", action="store_true", help="print only the output folder")
+    return p
 
 
 def run(args: argparse.Namespace) -> int:
-    raise NotImplementedError
+    from dbc.contract import load_contract
+    from emulator.scenario import load_scenario
+    from hil.logdecode import decode_log
+    from hil.logtrace import log_trace
+    from hil.metrics import DEFAULT_SETTLING_BAND_FRACTION, compute_metrics, metrics_of, whole_window
+    from hil.outputs import write_outputs
+    from hil.report import metrics_table
+    from hil.verdict import judge, rejected_check, write_junit
+
+    path: Path = args.log
+    contract = load_contract(args.dbc)
+    scenario = load_scenario(args.scenario) if args.scenario is not None else None
+    out_dir = prepare_out_dir(args.out or Path("out") / f"{_stem(path)}-report", files=OUTPUT_FILES)
+    if args.junit is not None:
+        prepare_out_file(args.junit, flag="--junit")
+    stop = stop_on_signals()
+    decoded = decode_log(
+        path, contract, channel=args.channel, time_base=args.time_base, skip_bad=args.skip_bad,
+        cycle_s=scenario.control_period_s if scenario is not None else None, stop=stop.is_set,
+    )  # fmt: skip
+    logged = log_trace(decoded)
+    trace = logged.trace
+    period = decoded.cycle_s if decoded.cycle_s > 0 else 1e-3
+    if scenario is not None:
+        metrics = compute_metrics(trace, scenario)
+    else:
+        metrics = metrics_of(
+            trace, period_s=period, windows=whole_window(trace), settling_band_fraction=DEFAULT_SETTLING_BAND_FRACTION
+        )
+    cycles = cycle_times(decoded, contract)
+    checks = [rejected_check(decoded.receive["rejected"]), cycle_check(cycles)]
+    verdict = judge(trace, period, extra=checks, fail_on=args.fail_on)
+    t = trace["t"]
+    report: dict[str, Any] = {
+        **verdict.as_dict(),
+        "scenario": scenario.name if scenario is not None else _stem(path),
+        "mode": "report",
+        "controller": _law(decoded),
+        "completed": decoded.unreadable is None,
+        "data_end_s": float(t[-1]) if len(t) else None,
+        "rows": len(trace),
+        "plant_profile": scenario.plant.profile if scenario is not None else "recorded",
+        "control_period_s": period,
+        "metrics": metrics,
+        "time_base": decoded.time_base,
+        "channel": decoded.channel,
+        "frames": decoded.frames,
+        "receive": decoded.receive,
+        "foreign": decoded.foreign,
+        "channels": decoded.channels,
+        "unreadable": decoded.unreadable,
+        "malformed_lines": decoded.malformed_lines,
+        "cycle_times": cycles,
+        "provenance": provenance(path),
+    }
+    files = write_outputs(out_dir, trace, report, plot_png=not args.no_plot)
+    if args.junit is not None:
+        write_junit(str(args.junit), verdict, suite=f"report.{_stem(path)}")
+    if args.quiet:
+        print(out_dir)
+    else:
+        print(metrics_table(report))
+        foreign = sum(decoded.foreign.values())
+        print(f"frames: {decoded.frames} read, {sum(decoded.receive['accepted'].values())} accepted, "
+              f"{sum(decoded.receive['rejected'].values())} rejected, {foreign} outside the contract "
+              f"(channel {decoded.channel}, time base {decoded.time_base})")  # fmt: skip
+        print(f"verdict: {report['verdict']}" + "".join(f"\n  {reason}" for reason in report["reasons"]))
+        print("wrote " + ", ".join([*files.values(), *([str(args.junit)] if args.junit else [])]))
+    return 0 if verdict.passed else 1
+
+
+def _stem(path: Path) -> str:
+    name = path.name
+    for suffix in reversed(path.suffixes):
+        name = name.removesuffix(suffix)
+    return name or "log"
+
+
+def _law(decoded: DecodedLog) -> str:
+    """The law the ECU reports in ETC_ControllerDiag (the most frequent), else "ecu"."""
+    import numpy as np
+
+    from controller.params import LAWS
+
+    codes = decoded.messages["ETC_ControllerDiag"].signals.get("Law")
+    if codes is None or not len(codes):
+        return "ecu"
+    values, counts = np.unique(codes.astype(int), return_counts=True)
+    code = int(values[np.argmax(counts)])
+    return LAWS[code - 1] if 1 <= code <= len(LAWS) else "ecu"
+
+
+def lockstep_capture(decoded: DecodedLog) -> bool:
+    """Whether the statuses' log intervals are far from the period: a lock-step loop stamped on wall time."""
+    import numpy as np
+
+    from hil.logdecode import LOCKSTEP_MEDIAN_SHARE, status_periods
+
+    status = decoded.messages["ETC_Status"]
+    if len(status) < 2 or decoded.cycle_s <= 0:
+        return False
+    per_period = np.diff(status.timestamp) / np.diff(status_periods(status.signals["Counter"]))
+    return bool(abs(float(np.median(per_period)) - decoded.cycle_s) > LOCKSTEP_MEDIAN_SHARE * decoded.cycle_s)
+
+
+def cycle_times(decoded: DecodedLog, contract: Contract) -> dict[str, Any]:
+    """Per contract message: mean period and jitter (p99, max) of its accepted frames against GenMsgCycleTime."""
+    import numpy as np
+
+    lockstep = lockstep_capture(decoded)
+    out: dict[str, Any] = {}
+    for name, frames in decoded.messages.items():
+        message = contract.message(name)
+        cycle_s = (message.cycle_time or 0) / 1000.0
+        send_type = str(message.send_type or "Cyclic")
+        entry: dict[str, Any] = {"cycle_ms": cycle_s * 1e3, "send_type": send_type, "frames": len(frames)}
+        note = None
+        if cycle_s <= 0 or send_type == "OnEvent":
+            note = "sent on event: no cycle time to keep"
+        elif len(frames) < 2:
+            note = "fewer than 2 frames"
+        elif lockstep:
+            note = "lock-step capture: the log's timestamps are the loop's wall time, not the period"
+        if len(frames) >= 2:
+            intervals = np.diff(frames.timestamp)
+            deviation = intervals - cycle_s
+            if send_type == "CyclicAndOnChange":
+                deviation = np.maximum(deviation, 0.0)  # an early frame is a change, not jitter
+            deviation = np.abs(deviation)
+            entry.update({
+                "mean_period_ms": float(np.mean(intervals)) * 1e3,
+                "jitter_p99_ms": float(np.percentile(deviation, 99)) * 1e3,
+                "jitter_max_ms": float(np.max(deviation)) * 1e3,
+            })  # fmt: skip
+        entry["meaningful"] = note is None
+        if note is not None:
+            entry["note"] = note
+        else:
+            mean_ok = (
+                send_type != "Cyclic" or abs(entry["mean_period_ms"] / 1e3 - cycle_s) <= CYCLE_MEAN_SHARE * cycle_s
+            )
+            entry["kept"] = bool(mean_ok and entry["jitter_p99_ms"] / 1e3 <= CYCLE_JITTER_SHARE * cycle_s)
+        out[name] = entry
+    return out
+
+
+def cycle_check(cycles: dict[str, Any]) -> Check:
+    from hil.verdict import Check
+
+    checked = {name: entry for name, entry in cycles.items() if entry["meaningful"]}
+    late = {name: entry for name, entry in checked.items() if not entry["kept"]}
+    if not checked:
+        notes = sorted({entry.get("note", "") for entry in cycles.values()})
+        return Check("cycle_times", True, "cycle times not checked: " + "; ".join(notes)[:160])
+    if not late:
+        return Check("cycle_times", True, f"{len(checked)} messages kept their DBC cycle times")
+    detail = ", ".join(
+        f"{name} mean {e['mean_period_ms']:.3g} ms, p99 jitter {e['jitter_p99_ms']:.3g} ms against {e['cycle_ms']:g} ms"
+        for name, e in list(late.items())[:3]
+    )
+    return Check("cycle_times", False, f"{len(late)} messages missed their DBC cycle times ({detail})")
+
+
+def provenance(path: Path) -> dict[str, Any]:
+    """What the report was made from and with: versions, the input and its SHA-256, the time (UTC, ISO 8601)."""
+    import datetime
+    import hashlib
+    from importlib import metadata
+
+    digest = hashlib.sha256()
+    with path.open("rb") as f:
+        while chunk := f.read(1 << 20):
+            digest.update(chunk)
+
+    def version(package: str) -> str | None:
+        try:
+            return metadata.version(package)
+        except metadata.PackageNotFoundError:
+            return None
+
+    return {
+        "etcs_hil": version("etcs-hil"),
+        "python_can": version("python-can"),
+        "cantools": version("cantools"),
+        "input": str(path.resolve()),
+        "input_bytes": path.stat().st_size,
+        "input_sha256": digest.hexdigest(),
+        "report_time_utc": datetime.datetime.now(datetime.timezone.utc).isoformat(timespec="seconds"),
+    }

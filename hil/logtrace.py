@@ -23,9 +23,9 @@ import logging
 import math
 from collections.abc import Iterator
 from contextlib import contextmanager, suppress
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from pathlib import Path
-from typing import IO, Any, cast
+from typing import IO, TYPE_CHECKING, Any, cast
 
 import can
 import numpy as np
@@ -34,6 +34,9 @@ from can.io.generic import BinaryIOMessageReader, TextIOMessageReader
 from dbc.contract import COMMAND, CONTROLLER_DIAG, FAULT_STATUS, LIMITS, STATUS, TARGET, Contract, ReceiveStats
 from emulator.trace import COLUMNS, Trace
 from etcs_common.errors import ConfigError
+
+if TYPE_CHECKING:
+    from hil.logdecode import DecodedLog, TimeBase
 
 _NAN = math.nan
 #: Characters per line of a text log: real lines are a few hundred; a longer one is
@@ -60,58 +63,100 @@ class LogTrace:
     receive: ReceiveStats
     unreadable: str | None  # one line: where reading stopped early, or which lines were skipped; None if all read
     malformed_lines: int = 0  # lines of a candump log that could not be parsed, skipped
+    foreign: dict[str, int] = field(default_factory=dict)  # frames outside the contract, by kind (hil.logdecode)
+    time_base: str = "log"
+    channel: str | None = None
 
 
-def trace_from_log(path: str | Path, contract: Contract) -> LogTrace:
-    """Decode a bus log into a Trace (times relative to the first ETC_Status)."""
-    path = Path(path)
-    receiver = contract.receiver((STATUS, TARGET, LIMITS, COMMAND, CONTROLLER_DIAG, FAULT_STATUS))
-    rows: list[list[float]] = []
-    target: dict[str, float] = {}
-    limits: dict[str, float] = {}
-    diag: dict[str, float] = {}
-    fault_status: dict[str, float] = {}  # the rig's report of its injected faults (before the status)
-    pending: list[float] | None = None
-    t0: float | None = None
-    log = _LogFrames(path)
-    try:
-        for msg in log:
-            checked = receiver.check(msg)
-            if checked is None:
-                continue
-            name, v = checked
-            if name == TARGET:
-                target = v
-            elif name == LIMITS:
-                limits = v
-            elif name == FAULT_STATUS:
-                fault_status = v
-            elif name == CONTROLLER_DIAG:
-                diag = v
-                if pending is not None:
-                    pending[COLUMNS.index("z2")] = v["VirtualError"]
-                    pending[COLUMNS.index("eta_hat")] = v["EtaHat"]
-                    pending[COLUMNS.index("ecu_fail_safe")] = v["FailSafe"]
-            elif name == COMMAND and pending is not None:
-                request = v["VoltageRequest"] if v["Enable"] >= 0.5 else 0.0
-                if math.isnan(pending[COLUMNS.index("u_request")]):
-                    pending[COLUMNS.index("u_request")] = request
-            elif name == STATUS:
-                if pending is not None:
-                    rows.append(pending)
-                t0 = msg.timestamp if t0 is None else t0
-                pending = _row(msg.timestamp - t0, v, target, limits, diag)
-                pending[COLUMNS.index("faults_active")] = fault_status.get("ActiveFaults", _NAN)
-    finally:
-        log.close()
-    if pending is not None:
-        rows.append(pending)
-    data = np.array(rows, dtype=float).reshape(-1, len(COLUMNS))
+def trace_from_log(
+    path: str | Path,
+    contract: Contract,
+    *,
+    channel: str | None = None,
+    time_base: TimeBase = "auto",
+    skip_bad: bool = True,
+    cycle_s: float | None = None,
+) -> LogTrace:
+    """Decode a bus log into a Trace (times relative to the first ETC_Status, on the time base found or given).
+
+    Lenient by default (``skip_bad=True``): a damaged log gives the rows read, and
+    ``unreadable`` says what was lost; see :func:`hil.logdecode.decode_log` for the rest.
+    """
+    from hil.logdecode import decode_log
+
+    decoded = decode_log(path, contract, channel=channel, time_base=time_base, skip_bad=skip_bad, cycle_s=cycle_s)
+    return log_trace(decoded)
+
+
+def log_trace(decoded: DecodedLog) -> LogTrace:
+    """The trace of a decoded log, and its counts."""
+    receive = ReceiveStats(
+        accepted=dict(decoded.receive["accepted"]),
+        rejected=dict(decoded.receive["rejected"]),
+        unknown_id=sum(n for kind, n in decoded.foreign.items() if kind != "other_channel"),
+        lost_frames=int(decoded.receive["lost_frames"]),
+    )
+    return LogTrace(
+        trace_of(decoded), decoded.frames, receive, decoded.unreadable, decoded.malformed_lines,
+        foreign=dict(decoded.foreign), time_base=decoded.time_base, channel=decoded.channel,
+    )  # fmt: skip
+
+
+def _latest(before: np.ndarray, index: np.ndarray, column: np.ndarray) -> np.ndarray:
+    """Per position in ``before``: the value of the last frame (file position ``index``) before it, NaN if none."""
+    k = np.searchsorted(index, before) - 1
+    out = np.full(len(before), _NAN)
+    found = k >= 0
+    out[found] = column[k[found]]
+    return out
+
+
+def trace_of(decoded: DecodedLog) -> Trace:
+    """One row per accepted ETC_Status (vectorised over the file positions of the frames).
+
+    The latest ETC_Target, ETC_Limits and ETC_FaultStatus before the status; the first
+    ETC_Command after it and before the next status (its request, 0 V when not enabled);
+    the last ETC_ControllerDiag before the next status (the answer to this one, or the
+    latest before it).
+    """
+    status = decoded.messages[STATUS]
+    n = len(status)
+    data = np.full((n, len(COLUMNS)), _NAN)
+    col = {c: i for i, c in enumerate(COLUMNS)}
+    at = status.index
+    upto = np.append(at[1:], np.iinfo(np.int64).max) if n else at  # each status's period ends at the next status
+    s = status.signals
+    data[:, col["t"]] = status.t
+    data[:, col["theta"]] = s["ThrottleAngle"]
+    data[:, col["omega"]] = s["AngularRate"]
+    data[:, col["u_applied"]] = s["AppliedVoltage"]
+    data[:, col["command_timeout"]] = s["CommandTimeout"]
+    data[:, col["end_stop_contact"]] = s["EndStopContact"]
+    data[:, col["impact_speed"]] = 0.0
+    for message, pairs in (
+        (TARGET, (("theta_ref", "TargetAngle"), ("theta_ref_dot", "TargetRate"))),
+        (LIMITS, (("bound_low", "BoundLow"), ("bound_high", "BoundHigh"),
+                  ("envelope_low", "EnvelopeLow"), ("envelope_high", "EnvelopeHigh"))),
+        (FAULT_STATUS, (("faults_active", "ActiveFaults"),)),
+    ):  # fmt: skip
+        frames = decoded.messages[message]
+        for column, signal in pairs:
+            data[:, col[column]] = _latest(at, frames.index, frames.signals[signal])
+    diag = decoded.messages[CONTROLLER_DIAG]
+    for column, signal in (("z2", "VirtualError"), ("eta_hat", "EtaHat"), ("ecu_fail_safe", "FailSafe")):
+        data[:, col[column]] = _latest(upto, diag.index, diag.signals[signal])
+    command = decoded.messages[COMMAND]
+    first = np.searchsorted(command.index, at)
+    answered = first < len(command)
+    answered[answered] &= command.index[first[answered]] < upto[answered]
+    request = np.where(command.signals["Enable"] >= 0.5, command.signals["VoltageRequest"], 0.0)
+    data[answered, col["u_request"]] = request[first[answered]]
+    data[:, col["z1"]] = data[:, col["theta"]] - data[:, col["theta_ref"]]
     # An impact is a rising edge of EndStopContact; its speed is the rate just before it.
-    contact = data[:, COLUMNS.index("end_stop_contact")] > 0
+    contact = data[:, col["end_stop_contact"]] > 0
     edges = np.nonzero(contact[1:] & ~contact[:-1])[0]
-    data[edges + 1, COLUMNS.index("impact_speed")] = np.abs(data[edges, COLUMNS.index("omega")])
-    return LogTrace(Trace(data), log.frames, receiver.stats, log.summary(), log.malformed)
+    data[edges + 1, col["impact_speed"]] = np.abs(data[edges, col["omega"]])
+    return Trace(data)
 
 
 class _FileError(Exception):
@@ -195,15 +240,8 @@ class _LogFrames:
         self.malformed = 0
         self._first_malformed: str | None = None
         self._stopped: str | None = None
-        suffixes = [s.lower() for s in path.suffixes]
-        compressed = bool(suffixes) and suffixes[-1] == ".gz"
-        suffix = suffixes[-2] if compressed and len(suffixes) > 1 else (suffixes[-1] if suffixes else "")
-        if not path.exists():
-            raise ConfigError([f"{path}: no such file"])
-        reader_class = can.io.MESSAGE_READERS.get(suffix)
-        if reader_class is None or (compressed and suffix not in _FORMATS):
-            known = ", ".join(_FORMATS)
-            raise ConfigError([f"{path}: expected a CAN log ({known}, or one of them .gz), but got {path.name!r}"])
+        suffix, compressed = log_format(path)
+        reader_class = can.io.MESSAGE_READERS[suffix]
         self.kind = _FORMATS.get(suffix, suffix)
         self._candump = suffix == ".log"
         self._lines: _Lines | None = None
@@ -233,14 +271,7 @@ class _LogFrames:
         return self._open_gzip() if compressed else self.path.open("rb")
 
     def _open_gzip(self) -> gzip.GzipFile:
-        stream = gzip.GzipFile(self.path, "rb")
-        try:
-            stream.peek(1)  # reads the gzip header: a file that is not gzip fails here, not mid-way
-        except Exception as exc:
-            stream.close()
-            problem = f"{self.path}: expected a gzip-compressed {self.kind} log, but got {_reason(exc)}"
-            raise ConfigError([problem]) from None
-        return stream
+        return _open_gzip(self.path, self.kind)
 
     def __iter__(self) -> Iterator[can.Message]:
         with _quiet_readers():
@@ -295,17 +326,7 @@ class _LogFrames:
         self._stopped = f"stopped after {self.frames} frames{where}: {reason}"
 
     def summary(self) -> str | None:
-        lines = "line" if self.malformed == 1 else "lines"
-        skipped = (
-            f"skipped {self.malformed} malformed {lines} (first: {self._first_malformed})" if self.malformed else ""
-        )
-        if self._stopped is not None:
-            text = f"{self._stopped}; {skipped}" if skipped else self._stopped
-        elif skipped:
-            text = skipped
-        else:
-            return None
-        return text if len(text) <= _SUMMARY_CHARS else text[: _SUMMARY_CHARS - 1] + "…"
+        return _summary(self.malformed, self._first_malformed, self._stopped)
 
     def close(self) -> None:
         reader = getattr(self, "_reader", None)
@@ -313,6 +334,44 @@ class _LogFrames:
             if (close := getattr(owner, method, None)) is not None:
                 with suppress(Exception):  # closing a damaged gzip stream may raise again; nothing is left to read
                     close()
+
+
+def log_format(path: Path) -> tuple[str, bool]:
+    """(the format's suffix, gzip-compressed) of a log python-can reads; ConfigError if none or missing."""
+    suffixes = [s.lower() for s in path.suffixes]
+    compressed = bool(suffixes) and suffixes[-1] == ".gz"
+    suffix = suffixes[-2] if compressed and len(suffixes) > 1 else (suffixes[-1] if suffixes else "")
+    if not path.exists():
+        raise ConfigError([f"{path}: no such file"])
+    if path.is_dir():
+        raise ConfigError([f"{path}: expected a CAN log file, but got a folder"])
+    if can.io.MESSAGE_READERS.get(suffix) is None or (compressed and suffix not in _FORMATS):
+        known = ", ".join(_FORMATS)
+        raise ConfigError([f"{path}: expected a CAN log ({known}, or one of them .gz), but got {path.name!r}"])
+    return suffix, compressed
+
+
+def _open_gzip(path: Path, kind: str) -> gzip.GzipFile:
+    stream = gzip.GzipFile(path, "rb")
+    try:
+        stream.peek(1)  # reads the gzip header: a file that is not gzip fails here, not mid-way
+    except Exception as exc:
+        stream.close()
+        raise ConfigError([f"{path}: expected a gzip-compressed {kind} log, but got {_reason(exc)}"]) from None
+    return stream
+
+
+def _summary(malformed: int, first_malformed: str | None, stopped: str | None) -> str | None:
+    """One line: where the read stopped, and how many malformed lines were skipped; None if neither."""
+    lines = "line" if malformed == 1 else "lines"
+    skipped = f"skipped {malformed} malformed {lines} (first: {first_malformed})" if malformed else ""
+    if stopped is not None:
+        text = f"{stopped}; {skipped}" if skipped else stopped
+    elif skipped:
+        text = skipped
+    else:
+        return None
+    return text if len(text) <= _SUMMARY_CHARS else text[: _SUMMARY_CHARS - 1] + "…"
 
 
 def _reason(exc: BaseException) -> str:
@@ -335,31 +394,3 @@ def _quiet_readers() -> Iterator[None]:
         yield
     finally:
         logger.setLevel(level)
-
-
-def _row(
-    t: float, status: dict[str, float], target: dict[str, float], limits: dict[str, float], diag: dict[str, float]
-) -> list[float]:
-    theta = status["ThrottleAngle"]
-    theta_ref = target.get("TargetAngle", _NAN)
-    values = {
-        "t": t,
-        "theta": theta,
-        "omega": status["AngularRate"],
-        "theta_ref": theta_ref,
-        "theta_ref_dot": target.get("TargetRate", _NAN),
-        "u_request": _NAN,
-        "u_applied": status["AppliedVoltage"],
-        "z1": theta - theta_ref,
-        "z2": diag.get("VirtualError", _NAN),
-        "eta_hat": diag.get("EtaHat", _NAN),
-        "ecu_fail_safe": diag.get("FailSafe", _NAN),
-        "bound_low": limits.get("BoundLow", _NAN),
-        "bound_high": limits.get("BoundHigh", _NAN),
-        "envelope_low": limits.get("EnvelopeLow", _NAN),
-        "envelope_high": limits.get("EnvelopeHigh", _NAN),
-        "command_timeout": status["CommandTimeout"],
-        "end_stop_contact": status["EndStopContact"],
-        "impact_speed": 0.0,
-    }
-    return [values.get(c, _NAN) for c in COLUMNS]  # columns the contract does not carry (yet) stay NaN

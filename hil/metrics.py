@@ -95,9 +95,31 @@ def window_metrics(trace: Trace, window: Window, settling_band_fraction: float) 
     }
 
 
+#: The settling band of a log measured without a scenario (the scenarios' default).
+DEFAULT_SETTLING_BAND_FRACTION = 0.02
+
+
 def compute_metrics(trace: Trace, scenario: Scenario) -> dict[str, Any]:
+    t = trace["t"]
+    phases = windows_of(scenario) if not len(t) else clip_windows(windows_of(scenario), float(t[-1]))
+    return metrics_of(
+        trace, period_s=scenario.control_period_s, windows=phases,
+        settling_band_fraction=scenario.metrics.settling_band_fraction,
+    )  # fmt: skip
+
+
+def whole_window(trace: Trace) -> list[Window]:
+    """One window over the whole trace, for a log without a scenario: from its first row to its last."""
+    t = trace["t"]
+    return [Window(0, float(t[0]), float(t[0]), float(t[-1]))] if len(t) else []
+
+
+def metrics_of(
+    trace: Trace, *, period_s: float, windows: list[Window], settling_band_fraction: float
+) -> dict[str, Any]:
+    """The metrics over ``windows``, samples counted as ``period_s`` each (see the module's docstring)."""
     t, theta, z1 = trace["t"], trace["theta"], trace["z1"]
-    dt = scenario.control_period_s
+    dt = period_s
     k_a1 = trace["envelope_low"] - trace["bound_low"]
     k_b1 = trace["bound_high"] - trace["envelope_high"]
     angle_out = (theta <= trace["bound_low"]) | (theta >= trace["bound_high"])
@@ -105,9 +127,8 @@ def compute_metrics(trace: Trace, scenario: Scenario) -> dict[str, Any]:
     u = trace["u_applied"]
     u_valid = u[np.isfinite(u)]
     impacts = trace["impact_speed"]
-    phases = windows_of(scenario) if not len(t) else clip_windows(windows_of(scenario), float(t[-1]))
-    windows = [window_metrics(trace, w, scenario.metrics.settling_band_fraction) for w in phases]
-    first = windows[0] if windows else {}
+    measured = [window_metrics(trace, w, settling_band_fraction) for w in windows]
+    first = measured[0] if measured else {}
     return {
         "settling_time_s": first.get("settling_time_s"),
         "overshoot_pct": first.get("overshoot_pct"),
@@ -128,5 +149,5 @@ def compute_metrics(trace: Trace, scenario: Scenario) -> dict[str, Any]:
         },
         "command_timeout_time_s": float(np.sum(trace["command_timeout"] > 0) * dt),
         "duration_s": float(t[-1] - t[0]) if len(t) else 0.0,
-        "windows": windows,
+        "windows": measured,
     }

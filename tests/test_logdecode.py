@@ -1,0 +1,297 @@
+"""The fast log decoder equals the frame-by-frame reference, frame for frame and count for count.
+
+Logs are made of random frame sequences: good frames of every contract message, a broken
+CRC, a wrong length, a repeated or jumping alive counter, out-of-range values with a valid
+CRC, foreign IDs, extended, remote, error and FD frames, several channels, odd but valid
+lines (upper/lower case, `` R``/`` T``, blank lines) and malformed ones.
+"""
+
+from __future__ import annotations
+
+import math
+from pathlib import Path
+from typing import cast
+
+import can
+import cantools
+import numpy as np
+import pytest
+from cantools.database.can import Database
+from hypothesis import HealthCheck, given, settings
+from hypothesis import strategies as st
+
+from dbc.contract import COMMAND, STATUS, Contract, frame_crc, load_contract
+from etcs_common.errors import ConfigError
+from hil import logdecode
+from hil.logdecode import (
+    LOG_MESSAGES,
+    DecodedLog,
+    _Signal,
+    _signal_layout,
+    decode_log,
+    decode_log_reference,
+    decode_signals,
+)
+
+CONTRACT = load_contract()
+KINDS = (
+    "good", "good", "good", "good", "bad_crc", "short", "repeat", "jump", "out_of_range", "foreign_id",
+    "extended", "remote", "remote_foreign", "error", "fd", "fd_foreign", "other_channel", "copy", "blank",
+    "malformed", "lower_case", "direction",
+)  # fmt: skip
+
+
+def encoded(contract: Contract, name: str, counter: int, rng: np.random.Generator) -> bytearray:
+    """A valid frame of ``name`` with random in-range values and the given counter."""
+    message = contract.message(name)
+    values = {}
+    for sig in message.signals:
+        low = sig.minimum if sig.minimum is not None else 0
+        high = sig.maximum if sig.maximum is not None else 1
+        values[sig.name] = round(float(rng.uniform(low, high)) / sig.scale) * sig.scale
+        values[sig.name] = min(max(values[sig.name], low), high)
+    values["Counter"] = counter
+    data = bytearray(message.encode(values, scaling=True, padding=False, strict=False))
+    data[0] = frame_crc(message.frame_id, data)
+    return data
+
+
+def line(ts: float, channel: str, ident: str, data: str, suffix: str = "") -> str:
+    return f"({ts:.6f}) {channel} {ident}#{data}{suffix}\n"
+
+
+def random_log(kinds: list[str], seed: int) -> str:
+    """A candump -L log of the contract's frames on can0, damaged and mixed as ``kinds`` says."""
+    rng = np.random.default_rng(seed)
+    counters = dict.fromkeys(LOG_MESSAGES, 0)
+    out = []
+    ts = 946684800.0
+    last: dict[str, bytearray] = {}
+    for kind in kinds:
+        ts += float(rng.choice([0.0, 0.0001, 0.001, 0.0013]))
+        name = LOG_MESSAGES[int(rng.integers(len(LOG_MESSAGES)))]
+        message = CONTRACT.message(name)
+        ident = f"{message.frame_id:03X}"
+        if kind == "repeat" and name in last:
+            out.append(line(ts, "can0", ident, last[name].hex().upper()))
+            continue
+        if kind == "jump":
+            counters[name] = (counters[name] + int(rng.integers(1, 15))) % 16
+        data = encoded(CONTRACT, name, counters[name], rng)
+        counters[name] = (counters[name] + 1) % 16
+        if kind == "bad_crc":
+            data[0] ^= 1 << int(rng.integers(8))
+        elif kind == "short":
+            data = data[: len(data) - 1]
+        elif kind == "out_of_range" and name in (STATUS, COMMAND):
+            data[2:4] = (30000).to_bytes(2, "little", signed=True)  # 3 rad, 30 V: outside the DBC range
+            data[0] = frame_crc(message.frame_id, data)
+        if kind not in ("bad_crc", "short", "out_of_range", "repeat") or name not in last:
+            last[name] = data
+        payload = data.hex().upper()
+        if kind == "foreign_id":
+            out.append(line(ts, "can0", f"{int(rng.integers(0x200, 0x7FF)):03X}", payload))
+        elif kind == "extended":
+            out.append(line(ts, "can0", f"{message.frame_id:08X}", payload))
+        elif kind == "remote":
+            out.append(line(ts, "can0", ident, "R"))
+        elif kind == "remote_foreign":
+            out.append(line(ts, "can0", "7A1", "R8"))
+        elif kind == "error":
+            out.append(line(ts, "can0", "20000080", "0000000000000000"))
+        elif kind == "fd":
+            out.append(line(ts, "can0", ident, "#1" + payload))
+        elif kind == "fd_foreign":
+            out.append(line(ts, "can0", "7B2", "#3" + payload))
+        elif kind == "other_channel":
+            out.append(line(ts, "vcan1", ident, payload))
+        elif kind == "copy":  # the same frame on another channel too
+            out += [line(ts, "can0", ident, payload), line(ts, "can1", ident, payload)]
+        elif kind == "blank":
+            out.append("\n" if rng.integers(2) else "   \n")
+        elif kind == "malformed":
+            out.append(["(1.5) can0 110#XYZ\n", "garbage\n", "(abc) can0 110#00\n"][int(rng.integers(3))])
+        elif kind == "lower_case":
+            out.append(line(ts, "can0", ident.lower(), payload.lower()))
+        elif kind == "direction":
+            out.append(line(ts, "can0", ident, payload, " R" if rng.integers(2) else " T"))
+        else:
+            out.append(line(ts, "can0", ident, payload))
+    return "".join(out)
+
+
+def assert_same(fast: DecodedLog, reference: DecodedLog) -> None:
+    assert fast.frames == reference.frames
+    assert fast.receive == reference.receive
+    assert fast.foreign == reference.foreign
+    assert (fast.channel, fast.time_base, fast.cycle_s) == (reference.channel, reference.time_base, reference.cycle_s)
+    assert (fast.unreadable, fast.malformed_lines) == (reference.unreadable, reference.malformed_lines)
+    assert fast.channels == reference.channels
+    assert set(fast.messages) == set(reference.messages) == set(LOG_MESSAGES)
+    for name, ours in fast.messages.items():
+        theirs = reference.messages[name]
+        np.testing.assert_array_equal(ours.index, theirs.index, err_msg=name)
+        np.testing.assert_array_equal(ours.timestamp, theirs.timestamp, err_msg=name)
+        np.testing.assert_array_equal(ours.t, theirs.t, err_msg=name)
+        assert set(ours.signals) == set(theirs.signals)
+        for signal, values in ours.signals.items():
+            np.testing.assert_array_equal(values, theirs.signals[signal], err_msg=f"{name}.{signal}")
+
+
+@settings(max_examples=120, deadline=None, suppress_health_check=[HealthCheck.function_scoped_fixture])
+@given(kinds=st.lists(st.sampled_from(KINDS), min_size=0, max_size=120), seed=st.integers(0, 2**32 - 1))
+def test_the_fast_decoder_equals_the_reference(kinds: list[str], seed: int, tmp_path: Path) -> None:
+    path = tmp_path / "random.log"
+    path.write_text(random_log(kinds, seed))
+    for channel in (None, "can1"):
+        try:
+            reference = decode_log_reference(path, CONTRACT, skip_bad=True, channel=channel)
+        except ConfigError:
+            with pytest.raises(ConfigError):
+                decode_log(path, CONTRACT, skip_bad=True, channel=channel)
+            continue
+        assert_same(decode_log(path, CONTRACT, skip_bad=True, channel=channel), reference)
+
+
+@settings(max_examples=25, deadline=None, suppress_health_check=[HealthCheck.function_scoped_fixture])
+@given(kinds=st.lists(st.sampled_from(KINDS), min_size=1, max_size=200), seed=st.integers(0, 2**32 - 1))
+def test_state_carries_across_chunks(
+    kinds: list[str], seed: int, tmp_path: Path, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    """Counters, channels and line numbers go on from one block to the next (blocks of ~300 bytes)."""
+    path = tmp_path / "chunks.log"
+    path.write_text(random_log(kinds, seed))
+    whole = decode_log(path, CONTRACT, skip_bad=True)
+    with monkeypatch.context() as patch:
+        patch.setattr(logdecode, "CHUNK_BYTES", 300)
+        patch.setattr(logdecode, "CHUNK_FRAMES", 7)
+        assert_same(decode_log(path, CONTRACT, skip_bad=True), whole)
+
+
+def test_other_formats_go_through_python_cans_readers(tmp_path: Path) -> None:
+    text = random_log(["good"] * 60 + ["bad_crc", "repeat", "jump", "error", "extended", "remote", "copy"] * 5, 3)
+    source = tmp_path / "mixed.log"
+    source.write_text(text)
+    frames = list(can.LogReader(str(source)))
+    for suffix in (".asc", ".blf", ".log.gz", ".trc"):
+        path = tmp_path / f"mixed{suffix}"
+        with can.Logger(path) as writer:
+            for frame in frames:
+                writer.on_message_received(frame)
+        assert_same(decode_log(path, CONTRACT, skip_bad=True), decode_log_reference(path, CONTRACT, skip_bad=True))
+
+
+def test_a_malformed_line_names_its_line_unless_skipped(tmp_path: Path) -> None:
+    path = tmp_path / "bad.log"
+    path.write_text(random_log(["good"] * 30, 1) + "(1.5) can0 110#XYZ\n" + random_log(["good"] * 5, 2))
+    with pytest.raises(ConfigError, match=r"bad.log: line 31: .*--skip-bad") as raised:
+        decode_log(path, CONTRACT)
+    assert "\n" not in str(raised.value)
+    skipped = decode_log(path, CONTRACT, skip_bad=True)
+    assert skipped.malformed_lines == 1 and skipped.unreadable is not None and "line 31" in skipped.unreadable
+
+
+def test_a_foreign_first_line_means_not_a_candump_log(tmp_path: Path) -> None:
+    path = tmp_path / "other.log"
+    path.write_text("**BUSMASTER log\n" + random_log(["good"] * 5, 1))
+    with pytest.raises(ConfigError, match="line 1"):
+        decode_log(path, CONTRACT)
+    lenient = decode_log(path, CONTRACT, skip_bad=True)
+    assert lenient.frames == 0 and (lenient.unreadable or "").startswith("stopped after 0 frames (line 1): not a")
+
+
+def test_crlf_and_an_unterminated_last_line_read_like_lf(tmp_path: Path) -> None:
+    text = random_log(["good"] * 80, 5)
+    lf, crlf = tmp_path / "lf.log", tmp_path / "crlf.log"
+    lf.write_text(text)
+    crlf.write_bytes(text.rstrip("\n").replace("\n", "\r\n").encode())
+    assert_same(decode_log(crlf, CONTRACT), decode_log(lf, CONTRACT))
+
+
+SIGNALS_DBC = """VERSION ""
+BS_:
+BU_: A
+BO_ 100 Mixed: 8 A
+ SG_ Little : 3|11@1- (0.5,-3) [-600|600] "" A
+ SG_ Big : 12|13@0+ (0.25,1) [0|3000] "" A
+ SG_ BigSigned : 39|16@0- (1,0) [-32768|32767] "" A
+ SG_ Tail : 56|8@1+ (2,0) [0|510] "" A
+BO_ 101 Floats: 8 A
+ SG_ Single : 0|32@1- (1,0) [0|0] "" A
+ SG_ Half : 39|32@0- (2,1) [0|0] "" A
+BO_ 102 Double: 8 A
+ SG_ Wide : 0|64@1- (1,0) [0|0] "" A
+SIG_VALTYPE_ 101 Single : 1;
+SIG_VALTYPE_ 101 Half : 1;
+SIG_VALTYPE_ 102 Wide : 2;
+"""
+
+
+@settings(max_examples=60, deadline=None)
+@given(payloads=st.lists(st.binary(min_size=8, max_size=8), min_size=1, max_size=20))
+def test_signals_decode_as_cantools_decodes_them(payloads: list[bytes]) -> None:
+    """Little and big endian, signed, scaled and IEEE float signals, against cantools on random payloads."""
+    db = cast(Database, cantools.database.load_string(SIGNALS_DBC, database_format="dbc", strict=False))  # overlaps
+    for message in [*db.messages, *CONTRACT.database.messages]:
+        layout = tuple(_signal_layout(s) for s in message.signals)
+        array = np.frombuffer(b"".join(p[: message.length].ljust(8, b"\0") for p in payloads), np.uint8)
+        ours = decode_signals(layout, array.reshape(-1, 8))
+        for row, payload in enumerate(payloads):
+            theirs = cast(dict[str, float], message.decode(payload[: message.length], decode_choices=False))
+            for column, sig in enumerate(layout):
+                assert_equal_value(ours[row, column], float(theirs[sig.name]), sig)
+
+
+def assert_equal_value(ours: float, theirs: float, sig: _Signal) -> None:
+    if math.isnan(theirs):
+        assert math.isnan(ours), sig
+    else:
+        assert ours == theirs, (sig, ours, theirs)
+
+
+def lockstep_log(periods: int, *, seconds_per_period: float, jitter: float, start: float, seed: int = 0) -> str:
+    """A closed loop's frames, one status per period, stamped on a clock that runs ``seconds_per_period`` a period."""
+    rng = np.random.default_rng(seed)
+    counters = dict.fromkeys(LOG_MESSAGES, 0)
+    out = []
+    for k in range(periods):
+        base = start + k * seconds_per_period + float(rng.uniform(0, jitter))
+        for offset, name in ((0.0, "ETC_Target"), (0.00001, STATUS), (0.3, COMMAND)):
+            data = encoded(CONTRACT, name, counters[name], rng)
+            counters[name] = (counters[name] + 1) % 16
+            ts = base + offset * seconds_per_period
+            out.append(line(ts, "vcan0", f"{CONTRACT.message(name).frame_id:03X}", data.hex().upper()))
+    return "".join(out)
+
+
+def test_a_lockstep_capture_on_wall_time_is_counted_in_periods(tmp_path: Path) -> None:
+    path = tmp_path / "capture.log"
+    path.write_text(lockstep_log(400, seconds_per_period=0.027, jitter=0.01, start=1.7e9))
+    decoded = decode_log(path, CONTRACT)
+    assert decoded.time_base == "cycle"
+    np.testing.assert_allclose(decoded.messages[STATUS].t, np.arange(400) * 1e-3, rtol=0, atol=0)
+    command_t = decoded.messages[COMMAND].t
+    assert np.all((command_t > decoded.messages[STATUS].t) & (command_t < decoded.messages[STATUS].t + 1e-3))
+    assert decode_log(path, CONTRACT, time_base="log").time_base == "log"
+
+
+def test_a_real_time_capture_keeps_its_timestamps(tmp_path: Path) -> None:
+    path = tmp_path / "realtime.log"
+    path.write_text(lockstep_log(400, seconds_per_period=0.001, jitter=0.0002, start=1.7e9))
+    decoded = decode_log(path, CONTRACT)
+    status = decoded.messages[STATUS]
+    assert decoded.time_base == "log"
+    np.testing.assert_array_equal(status.t, status.timestamp - status.timestamp[0])
+    assert decode_log(path, CONTRACT, time_base="cycle").time_base == "cycle"
+
+
+def test_a_plant_time_log_with_a_lost_status_is_on_the_cycle(tmp_path: Path) -> None:
+    lines = lockstep_log(300, seconds_per_period=0.001, jitter=0.0, start=946684800.0).splitlines(keepends=True)
+    del lines[3 * 100 + 1]  # status 100 never made it
+    path = tmp_path / "plant.log"
+    path.write_text("".join(lines))
+    decoded = decode_log(path, CONTRACT)
+    assert decoded.time_base == "cycle"
+    expected = np.delete(np.arange(300), 100) * 1e-3
+    np.testing.assert_array_equal(decoded.messages[STATUS].t, expected)
+    assert decoded.receive["lost_frames"] == 1
