@@ -135,7 +135,7 @@ def _bucket_floor_us(bucket: int) -> int:
 class LatenessHistogram:
     """How late each frame went out after its deadline: exact per µs below 1 ms, within 0.2 % above.
 
-    A fixed 85 KiB whatever the log's length (one float per frame would be 80 MB for 10^7 frames).
+    A fixed 172 KiB whatever the log's length (one float per frame would be 80 MB for 10^7 frames).
     Early sends (none with a monotonic clock) count as 0 µs.
     """
 
@@ -562,6 +562,7 @@ def run(args: argparse.Namespace) -> int:
     bus = open_bus(args)
     where = f"{args.interface} {channel_of(args)!r}"
     try:
+        stop = stop_on_signals()  # before the start line: a signal after it stops the replay, summary and all
         if not args.quiet:
             passes = f"{args.loop} passes" if args.loop > 1 else "1 pass"
             pace = "as fast as the bus takes them" if pacing.speed is None else f"speed {pacing.speed:g}"
@@ -570,7 +571,7 @@ def run(args: argparse.Namespace) -> int:
                 file=sys.stderr,
                 flush=True,
             )
-        result = replay(source, bus_sender(bus), selection, pacing, passes=args.loop, stop=stop_on_signals())
+        result = replay(source, bus_sender(bus), selection, pacing, passes=args.loop, stop=stop)
     finally:
         bus.shutdown()
     report = {
@@ -593,7 +594,7 @@ def run(args: argparse.Namespace) -> int:
     }
     if args.report is not None:
         args.report.write_text(json.dumps(report, indent=2, allow_nan=False) + "\n", encoding="utf-8")
-    if not args.quiet:
+    if not args.quiet and (result.read or source.fatal is None):
         print(summary_text(report, where))
     if source.fatal is not None:
         raise ConfigError([source.fatal])
@@ -622,15 +623,18 @@ def summary_text(report: dict[str, Any], where: str) -> str:
     skipped = report["skipped"]
     if any(skipped.values()):
         lines.append("left out: " + ", ".join(f"{n} by {why.replace('_', ' ')}" for why, n in skipped.items() if n))
+    if skipped["log_channel"] and not report["sent"]:
+        channels = ", ".join(f"{name[:40]!r} ({n})" for name, n in report["log_channels"].items())
+        lines.append(f"no frame on log channel {report['selection']['log_channel']!r}; the log's channels: {channels}")
     not_sendable = {kind: n for kind, n in report["not_sendable"].items() if n}
     if not_sendable or report["refused_data"]:
         parts = [f"{n} {kind} frame{'s' * (n != 1)} the bus cannot carry" for kind, n in not_sendable.items()]
         if report["refused_data"]:
             parts.append(f"{report['refused_data']} data frames refused")
         lines.append(f"not sent: {', '.join(parts)} (first: {report['first_refusal']})")
-    if report["malformed_lines"]:
-        lines.append(f"skipped {report['malformed_lines']} malformed lines of the log")
-    if report["unreadable"] and not report["bad_input"]:
+    if report["bad_input"]:
+        lines.append("stopped where the log is damaged (see the error below)")
+    elif report["unreadable"]:
         lines.append(f"log: {report['unreadable']}")
     if report["aborted"]:
         lines.append(f"gave up: {report['aborted']}")
