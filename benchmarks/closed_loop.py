@@ -184,7 +184,7 @@ def bench_costs() -> dict[str, object]:
     try:
         costs = {
             "encode_frame": best(lambda: status.encode(values)),
-            "check_and_decode_frame": best(lambda: receiver.check(next(frame_iter)), 1500),
+            "check_and_decode_frame": best(lambda: receiver.receive(next(frame_iter)), 1500),
             "virtual_send_and_recv": best(lambda: (a.send(frames[0]), b.recv(0.0))),
             "plant_period_10_substeps": best(node.advance, 500),
             "control_law": best(lambda: laws.step(Measurement(0.3, 0.1), ref, params, state, 1e-3)),

@@ -11,6 +11,8 @@ from __future__ import annotations
 from collections.abc import Mapping
 from typing import NamedTuple
 
+import numpy as np
+
 from dbc.contract import (
     COMMAND,
     CONTROLLER_DIAG,
@@ -167,6 +169,11 @@ def command_signals(*, enable: bool, voltage_v: float) -> dict[str, float]:
 def commanded_voltage(values: Signals) -> float:
     """The Enable rule: the requested voltage with the H-bridge enabled, else 0 V."""
     return values[COMMAND_VOLTAGE] if values[COMMAND_ENABLE] >= _SET else 0.0
+
+
+def commanded_voltages(signals: Mapping[str, np.ndarray]) -> np.ndarray:
+    """The Enable rule over decoded columns of ETC_Command (a log's commands at once)."""
+    return np.where(signals[COMMAND_ENABLE] >= _SET, signals[COMMAND_VOLTAGE], 0.0)
 
 
 class Diag(NamedTuple):

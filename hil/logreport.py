@@ -165,12 +165,13 @@ def lockstep_capture(decoded: DecodedLog) -> bool:
     """Whether the statuses' log intervals are far from the period: a lock-step loop stamped on wall time."""
     import numpy as np
 
+    from dbc.contract import COUNTER_SIGNAL, STATUS
     from hil.logdecode import LOCKSTEP_MEDIAN_SHARE, status_periods
 
-    status = decoded.messages["ETC_Status"]
+    status = decoded.messages[STATUS]
     if len(status) < 2 or decoded.cycle_s <= 0:
         return False
-    per_period = np.diff(status.timestamp) / np.diff(status_periods(status.signals["Counter"]))
+    per_period = np.diff(status.timestamp) / np.diff(status_periods(status.signals[COUNTER_SIGNAL]))
     return bool(abs(float(np.median(per_period)) - decoded.cycle_s) > LOCKSTEP_MEDIAN_SHARE * decoded.cycle_s)
 
 

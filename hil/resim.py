@@ -241,9 +241,9 @@ def request_schedule(
 
 def recorded_run(decoded: DecodedLog, scenario: Scenario, time_base: str) -> RecordedRun:
     """The log's statuses and commands on the scenario's sub-step grid; ConfigError if it holds too few."""
-    import numpy as np
 
     from dbc.contract import COMMAND, COUNTER_SIGNAL, STATUS
+    from dbc.messages import STATUS_ANGLE, STATUS_APPLIED_VOLTAGE, STATUS_RATE, commanded_voltages
     from etcs_common.config import ConfigError
 
     status, command = decoded.messages[STATUS], decoded.messages[COMMAND]
@@ -258,7 +258,7 @@ def recorded_run(decoded: DecodedLog, scenario: Scenario, time_base: str) -> Rec
     slot_ticks, offsets = command_slots(
         status.timestamp, ticks, command.timestamp, period, at_period_start=base == "cycle"
     )
-    volts = np.where(command.signals["Enable"] >= 0.5, command.signals["VoltageRequest"], 0.0)
+    volts = commanded_voltages(command.signals)
     periods = int(ticks[-1])
     before = slot_ticks < 0
     after = slot_ticks >= periods
@@ -269,8 +269,8 @@ def recorded_run(decoded: DecodedLog, scenario: Scenario, time_base: str) -> Rec
         step_s=scenario.step_s, timeout_s=scenario.command_timeout_s, initial_v=initial_v,
     )  # fmt: skip
     return RecordedRun(
-        time_base=base, time_base_reason=why, status_ticks=ticks, angle_rad=status.signals["ThrottleAngle"],
-        rate_rad_s=status.signals["AngularRate"], applied_v=status.signals["AppliedVoltage"],
+        time_base=base, time_base_reason=why, status_ticks=ticks, angle_rad=status.signals[STATUS_ANGLE],
+        rate_rad_s=status.signals[STATUS_RATE], applied_v=status.signals[STATUS_APPLIED_VOLTAGE],
         request_v=request, timeout=timeout, commands_used=int(used.sum()),
         commands_before_first_status=int(before.sum()), commands_after_last_status=int(after.sum()),
     )  # fmt: skip
@@ -632,6 +632,7 @@ def run(args: argparse.Namespace) -> int:
     import numpy as np
 
     from dbc.contract import FAULT_STATUS, STATUS, load_contract
+    from dbc.messages import FAULT_STATUS_ACTIVE, STATUS_ANGLE, STATUS_APPLIED_VOLTAGE
     from emulator.scenario import load_scenario
     from etcs_common.cli import prepare_out_dir, received_signal, stop_on_signals
     from etcs_common.config import ConfigError
@@ -652,12 +653,12 @@ def run(args: argparse.Namespace) -> int:
         return 0  # run_cli turns it into 130/143
     recorded = recorded_run(decoded, scenario, args.time_base)
     status_message = contract.message(STATUS)
-    angle_lsb = float(status_message.get_signal_by_name("ThrottleAngle").scale)
-    voltage_lsb = float(status_message.get_signal_by_name("AppliedVoltage").scale)
+    angle_lsb = float(status_message.get_signal_by_name(STATUS_ANGLE).scale)
+    voltage_lsb = float(status_message.get_signal_by_name(STATUS_APPLIED_VOLTAGE).scale)
     threshold = PART_THRESHOLD_LSB * angle_lsb
     if scenario.faults:
         notes.append(f"the scenario declares {len(scenario.faults)} fault(s): the re-simulation applies none")
-    active_faults = decoded.messages[FAULT_STATUS].signals["ActiveFaults"]
+    active_faults = decoded.messages[FAULT_STATUS].signals[FAULT_STATUS_ACTIVE]
     if np.any(active_faults != 0):
         notes.append("the log's ETC_FaultStatus reports active faults: the re-simulation applies none")
     model = scenario.plant_model()

@@ -18,6 +18,7 @@ from dbc.contract import (
     STATUS,
     TARGET,
     Contract,
+    Received,
     _narrow_ranges,
     crc8_j1850,
     dbc_path,
@@ -84,9 +85,9 @@ def test_every_message_round_trips(data) -> None:
     # The same payload through cantools' strict encoder (every range checked).
     strict = message.encode({**values, "CRC": frame.data[0], "Counter": (encoder.counter - 1) % 16}, strict=True)
     assert strict == bytes(frame.data)
-    checked = contract.receiver([message.name]).check(frame)
-    assert checked is not None
-    name, decoded = checked
+    received = contract.receiver([message.name]).receive(frame)
+    assert received.accepted and received.values is not None
+    name, decoded = received.message, received.values
     assert name == message.name
     for key, value in values.items():
         assert decoded[key] == pytest.approx(value, abs=message.get_signal_by_name(key).scale / 2)
@@ -100,7 +101,9 @@ def test_any_flipped_bit_is_rejected(bit: int, name: str) -> None:
     data = bytearray(frame.data)
     data[bit // 8] ^= 1 << (bit % 8)
     receiver = contract.receiver([name])
-    assert receiver.check(can.Message(arbitration_id=frame.arbitration_id, data=data, is_extended_id=False)) is None
+    assert not receiver.receive(
+        can.Message(arbitration_id=frame.arbitration_id, data=data, is_extended_id=False)
+    ).accepted
     assert receiver.stats.rejected == {f"{name}:crc": 1}
 
 
@@ -110,11 +113,11 @@ def test_counter_wraps_and_stale_frames_are_rejected(contract: Contract) -> None
     frames = [encoder.encode({"Enable": 1, "VoltageRequest": 1.0}) for _ in range(40)]
     counters = [f.data[1] & 0x0F for f in frames]
     assert counters[:18] == [*range(16), 0, 1]
-    assert all(receiver.check(f) is not None for f in frames)
-    assert receiver.check(frames[-1]) is None  # the same frame again: stale counter
+    assert all(receiver.receive(f).accepted for f in frames)
+    assert not receiver.receive(frames[-1]).accepted  # the same frame again: stale counter
     assert receiver.stats.rejected == {f"{COMMAND}:stale_counter": 1}
-    assert receiver.check(frames[5]) is not None  # an old counter that is not the last one passes (4 bits)
-    assert receiver.check(encoder.encode({"Enable": 1})) is not None
+    assert receiver.receive(frames[5]).accepted  # an old counter that is not the last one passes (4 bits)
+    assert receiver.receive(encoder.encode({"Enable": 1})).accepted
     assert receiver.stats.lost_frames > 0
 
 
@@ -122,19 +125,22 @@ def test_lost_frames_are_counted(contract: Contract) -> None:
     encoder = contract.encoder(TARGET)
     receiver = contract.receiver([TARGET])
     frames = [encoder.encode({}) for _ in range(5)]
-    receiver.check(frames[0])
-    receiver.check(frames[3])
+    receiver.receive(frames[0])
+    receiver.receive(frames[3])
     assert receiver.stats.lost_frames == 2
 
 
 def test_length_unknown_ids_and_foreign_frames(contract: Contract) -> None:
     receiver = contract.receiver([COMMAND])
     good = contract.encoder(COMMAND).encode({"Enable": 1, "VoltageRequest": 2.0})
-    assert receiver.check(can.Message(arbitration_id=good.arbitration_id, data=bytes(good.data) + b"\0",
-                                      is_extended_id=False)) is None  # fmt: skip
-    assert receiver.check(can.Message(arbitration_id=0x7FF, data=b"\1\2", is_extended_id=False)) is None
-    assert receiver.check(can.Message(arbitration_id=0x1234567, data=b"", is_extended_id=True)) is None
-    assert receiver.check(contract.encoder(STATUS).encode({})) is None  # someone else's frame: ignored
+    too_long = can.Message(arbitration_id=good.arbitration_id, data=bytes(good.data) + b"\0", is_extended_id=False)
+    assert receiver.receive(too_long) == Received("rejected", COMMAND, "length")
+    unknown = can.Message(arbitration_id=0x7FF, data=b"\1\2", is_extended_id=False)
+    assert receiver.receive(unknown) == Received("not_for_me", None, "unknown_id")
+    extended = can.Message(arbitration_id=0x1234567, data=b"", is_extended_id=True)
+    assert receiver.receive(extended) == Received("not_for_me", None, "extended")
+    # Someone else's frame of the contract: ignored, and said so.
+    assert receiver.receive(contract.encoder(STATUS).encode({})) == Received("not_for_me", STATUS, "other")
     assert receiver.stats.rejected == {f"{COMMAND}:length": 1}
     assert receiver.stats.unknown_id == 2
 
@@ -145,7 +151,7 @@ def test_encoder_clips_to_the_signal_range_and_refuses_non_finite(contract: Cont
     for asked, clipped in ((1e6, volts.maximum), (-1e6, volts.minimum)):
         frame = encoder.encode({"Enable": 1, "VoltageRequest": asked})
         assert contract.message(COMMAND).decode(bytes(frame.data))["VoltageRequest"] == clipped
-        assert contract.receiver([COMMAND]).check(frame) is not None  # a saturated value is still in range
+        assert contract.receiver([COMMAND]).receive(frame).accepted  # a saturated value is still in range
     for bad in (math.nan, math.inf, -math.inf):
         with pytest.raises(FrameError, match="expected a finite value"):
             encoder.encode({"VoltageRequest": bad})
@@ -238,11 +244,12 @@ def test_out_of_range_frames_with_a_valid_crc_and_counter_are_rejected(data) -> 
     payload[0] = frame_crc(message.frame_id, payload)
     frame = can.Message(arbitration_id=message.frame_id, data=payload, is_extended_id=False)
     receiver = contract.receiver([name])
-    checked = receiver.check(frame)
+    received = receiver.receive(frame)
     if signal.minimum <= value <= signal.maximum:
-        assert checked is not None and receiver.stats.rejected == {}
+        assert received.accepted and receiver.stats.rejected == {}
     else:
-        assert checked is None and receiver.stats.rejected == {f"{name}:range": 1}
+        assert received.outcome == "rejected" and received.reason == "range"
+        assert receiver.stats.rejected == {f"{name}:range": 1}
 
 
 def test_range_ends_encode_to_frames_the_receivers_accept(contract: Contract) -> None:
@@ -250,4 +257,5 @@ def test_range_ends_encode_to_frames_the_receivers_accept(contract: Contract) ->
     for name, signals in PHYSICAL.items():
         for signal in map(contract.message(name).get_signal_by_name, signals):
             for value in (signal.minimum, signal.maximum, signal.minimum - 1e3, signal.maximum + 1e3):
-                assert contract.receiver([name]).check(contract.encoder(name).encode({signal.name: value})), signal.name
+                frame = contract.encoder(name).encode({signal.name: value})
+                assert contract.receiver([name]).receive(frame).accepted, signal.name

@@ -246,7 +246,7 @@ def test_bus_faults_are_what_a_real_receiver_sees(
     out = _through(spec(kind=kind, target=STATUS, **extra), _status_frames(contract, 10), contract)
     receiver = contract.receiver([STATUS])
     for frame in out:
-        receiver.check(frame)
+        receiver.receive(frame)
     assert receiver.stats.rejected == rejected and receiver.stats.lost_frames == lost
 
 

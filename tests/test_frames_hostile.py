@@ -265,9 +265,9 @@ def test_residual_risk_of_the_contracts_protection(contract: Contract, tmp_path:
     outcomes: dict[str, int] = {}
     for payload in passing:
         receiver = contract.receiver([COMMAND])
-        receiver.check(primer)
+        receiver.receive(primer)
         frame = can.Message(arbitration_id=ident, data=bytes(payload), is_extended_id=False)
-        key = "accepted" if receiver.check(frame) else next(iter(receiver.stats.rejected))
+        key = "accepted" if receiver.receive(frame).accepted else next(iter(receiver.stats.rejected))
         outcomes[key] = outcomes.get(key, 0) + 1
     assert set(outcomes) == {"accepted", f"{COMMAND}:stale_counter", f"{COMMAND}:range"}
     assert sum(outcomes.values()) == len(passing)
@@ -277,9 +277,9 @@ def test_residual_risk_of_the_contracts_protection(contract: Contract, tmp_path:
     replays_accepted = 0
     for k in range(1, 33):
         receiver = contract.receiver([COMMAND])
-        receiver.check(frames[k])
-        replays_accepted += receiver.check(frames[0]) is not None if k % 16 else 0
-        assert (receiver.check(frames[0]) is None) or k % 16  # a second copy is stale
+        receiver.receive(frames[k])
+        replays_accepted += receiver.receive(frames[0]).accepted if k % 16 else 0
+        assert (not receiver.receive(frames[0]).accepted) or k % 16  # a second copy is stale
     assert replays_accepted == 30
     figures = {
         "random_frames": samples,
@@ -298,12 +298,12 @@ def test_residual_risk_of_the_contracts_protection(contract: Contract, tmp_path:
 def test_remote_and_flagged_frames_of_a_nodes_messages_are_counted(contract: Contract) -> None:
     receiver = contract.receiver([COMMAND])
     good = contract.encoder(COMMAND).encode({"Enable": 1, "VoltageRequest": 1.0})
-    receiver.check(can.Message(arbitration_id=good.arbitration_id, is_remote_frame=True, dlc=4, is_extended_id=False))
-    receiver.check(can.Message(arbitration_id=good.arbitration_id, data=good.data, is_fd=True, is_extended_id=False))
-    receiver.check(can.Message(arbitration_id=good.arbitration_id, data=good.data, is_extended_id=True))
+    receiver.receive(can.Message(arbitration_id=good.arbitration_id, is_remote_frame=True, dlc=4, is_extended_id=False))
+    receiver.receive(can.Message(arbitration_id=good.arbitration_id, data=good.data, is_fd=True, is_extended_id=False))
+    receiver.receive(can.Message(arbitration_id=good.arbitration_id, data=good.data, is_extended_id=True))
     assert receiver.stats.rejected == {f"{COMMAND}:remote": 1, f"{COMMAND}:length": 1}
     assert receiver.stats.unknown_id == 1  # an extended ID is another identifier
-    assert receiver.check(good) is not None
+    assert receiver.receive(good).accepted
 
 
 @pytest.mark.parametrize("node_kind", ["emulator", "controller"])

@@ -209,7 +209,7 @@ def test_one_sender_that_loses_frames_is_not_two(gaps: list[int]) -> None:
     encoder = contract.encoder(COMMAND)
     for gap in gaps:
         encoder.counter = (encoder.counter + gap) % 16
-        receiver.check(encoder.encode({"Enable": 1, "VoltageRequest": 0.5}))
+        receiver.receive(encoder.encode({"Enable": 1, "VoltageRequest": 0.5}))
     assert not receiver.stats.second_sender and receiver.stats.interleaved_sequence == 0
 
 

@@ -49,9 +49,9 @@ class StatusWatcher:
             msg = self.bus.recv(timeout=timeout_s)
             if msg is None:
                 raise ProcessFailedError(f"no ETC_Status within {timeout_s:g} s (after {len(self.seen)} statuses)")
-            checked = self.receiver.check(msg)
-            if checked is not None:
-                status = Status(msg.timestamp, checked[1])
+            received = self.receiver.receive(msg)
+            if received.accepted and received.values is not None:
+                status = Status(msg.timestamp, received.values)
                 self.seen.append(status)
                 return status
 
@@ -59,9 +59,9 @@ class StatusWatcher:
         """Read what is queued (without waiting): the next status is then a fresh one."""
         latest = None
         while (msg := self.bus.recv(timeout=0.0)) is not None:
-            checked = self.receiver.check(msg)
-            if checked is not None:
-                latest = Status(msg.timestamp, checked[1])
+            received = self.receiver.receive(msg)
+            if received.accepted and received.values is not None:
+                latest = Status(msg.timestamp, received.values)
                 self.seen.append(latest)
         return latest
 
