@@ -605,7 +605,13 @@ def add_parser(subparsers: Any) -> argparse.ArgumentParser:
         "--time-base", choices=("auto", "log", "cycle"), default=None,
         help="plant time from the log's timestamps or from the status count and cycle time (default: the decoder's)",
     )  # fmt: skip
-    p.add_argument("--channel", default=None, help="the channel to compare in both logs (default: the contract's)")
+    p.add_argument(
+        "--channel",
+        "--log-channel",
+        dest="channel",
+        default=None,
+        help="the channel to compare in both logs (default: the contract's)",
+    )
     p.add_argument("--skip-bad", action="store_true", help="count and skip log lines that cannot be parsed")
     p.add_argument("--report", type=Path, default=None, metavar="FILE", help="write the comparison as JSON")
     p.add_argument("--quiet", action="store_true", help="print only the verdict line")

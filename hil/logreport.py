@@ -50,7 +50,13 @@ def add_parser(subparsers: Any) -> argparse.ArgumentParser:
         "--scenario", type=Path, default=None,
         help="the scenario the log ran: its windows, settling band and period (default: one window over the log)",
     )  # fmt: skip
-    p.add_argument("--channel", default=None, help="the channel to decode (default: the one carrying the contract)")
+    p.add_argument(
+        "--channel",
+        "--log-channel",
+        dest="channel",
+        default=None,
+        help="the channel to decode (default: the one carrying the contract)",
+    )
     p.add_argument(
         "--time-base", choices=("auto", "log", "cycle"), default="auto",
         help="plant time from the log's timestamps, or from the status count x the period (default: auto, "

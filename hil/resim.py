@@ -84,7 +84,13 @@ def add_parser(subparsers: Any) -> argparse.ArgumentParser:
         "period start (lock-step captured on the wall clock); auto (default): log when the timestamps agree "
         "with the counters",
     )  # fmt: skip
-    p.add_argument("--channel", default=None, help="the log's channel to read (default: the one with the contract)")
+    p.add_argument(
+        "--channel",
+        "--log-channel",
+        dest="channel",
+        default=None,
+        help="the log's channel to read (default: the one with the contract)",
+    )
     p.add_argument("--skip-bad", action="store_true", help="skip and count lines that cannot be parsed")
     p.add_argument(
         "--max-residual", type=float, default=None, metavar="RAD",
