@@ -110,14 +110,40 @@ def add_verdict_arguments(parser: argparse.ArgumentParser, checks: Sequence[str]
         )  # fmt: skip
 
 
-def _share(text: str) -> float:
-    try:
-        value = float(text)
-    except ValueError:
-        value = math.nan
-    if not 0.0 <= value <= 1.0:
-        raise argparse.ArgumentTypeError(f"expected a share in [0, 1], but got {text!r}")
-    return value
+def number(*, gt: float | None = None, ge: float | None = None, le: float | None = None) -> Callable[[str], float]:
+    """An argparse ``type``: a finite number in the range given (``gt``/``ge`` below, ``le`` above), or one line."""
+    low = f"> {gt:g}" if gt is not None else (f">= {ge:g}" if ge is not None else "")
+    rule = " and ".join(part for part in (low, f"<= {le:g}" if le is not None else "") if part)
+    wanted = f"a finite number {rule}".rstrip()
+
+    def parse(text: str) -> float:
+        try:
+            value = float(text)
+        except ValueError:
+            value = math.nan
+        inside = (
+            math.isfinite(value)
+            and (gt is None or value > gt)
+            and (ge is None or value >= ge)
+            and (le is None or value <= le)
+        )
+        if not inside:
+            raise argparse.ArgumentTypeError(f"expected {wanted}, but got {text[:40]!r}")
+        return value
+
+    return parse
+
+
+_share = number(ge=0.0, le=1.0)
+
+
+def add_log_input_arguments(parser: argparse.ArgumentParser, *, channel_help: str) -> None:
+    """The flags of every command that reads a log: which of its channels, and what to do with bad lines."""
+    parser.add_argument("--channel", "--log-channel", dest="channel", default=None, metavar="CH", help=channel_help)
+    parser.add_argument(
+        "--skip-bad", action="store_true",
+        help="count and skip lines that cannot be parsed, and keep what a damaged file holds (default: exit 2)",
+    )  # fmt: skip
 
 
 def add_realtime_arguments(parser: argparse.ArgumentParser) -> None:

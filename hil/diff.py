@@ -38,6 +38,8 @@ from pathlib import Path
 from signal import Signals
 from typing import TYPE_CHECKING, Any
 
+from etcs_common.cli import add_log_input_arguments, number
+
 if TYPE_CHECKING:
     import numpy as np
 
@@ -570,16 +572,6 @@ def parse_messages(text: str | None, contract: Contract) -> tuple[str, ...] | No
     return names
 
 
-def _positive_seconds(text: str) -> float:
-    try:
-        value = float(text)
-    except ValueError:
-        value = math.nan
-    if not (math.isfinite(value) and value >= 0):
-        raise argparse.ArgumentTypeError(f"expected a time in seconds >= 0, but got {text[:40]!r}")
-    return value
-
-
 def add_parser(subparsers: Any) -> argparse.ArgumentParser:
     description = (
         "Compare two recorded runs signal by signal, aligned in plant time: exit 0 when every signal agrees "
@@ -598,21 +590,14 @@ def add_parser(subparsers: Any) -> argparse.ArgumentParser:
     )  # fmt: skip
     p.add_argument("--messages", default=None, metavar="NAME,...", help="compare only these messages")
     p.add_argument(
-        "--time-window", type=_positive_seconds, default=None, metavar="S",
+        "--time-window", type=number(ge=0.0), default=None, metavar="S",
         help="a frame's partner is looked for within ±S seconds (default: half the message's cycle time)",
     )  # fmt: skip
     p.add_argument(
         "--time-base", choices=("auto", "log", "cycle"), default=None,
         help="plant time from the log's timestamps or from the status count and cycle time (default: the decoder's)",
     )  # fmt: skip
-    p.add_argument(
-        "--channel",
-        "--log-channel",
-        dest="channel",
-        default=None,
-        help="the channel to compare in both logs (default: the contract's)",
-    )
-    p.add_argument("--skip-bad", action="store_true", help="count and skip log lines that cannot be parsed")
+    add_log_input_arguments(p, channel_help="the channel to compare in both logs (default: the contract's)")
     p.add_argument("--report", type=Path, default=None, metavar="FILE", help="write the comparison as JSON")
     p.add_argument("--quiet", action="store_true", help="print only the verdict line")
     return p

@@ -26,7 +26,13 @@ import argparse
 from pathlib import Path
 from typing import TYPE_CHECKING, Any
 
-from etcs_common.cli import add_verdict_arguments, prepare_out_dir, prepare_out_file, stop_on_signals
+from etcs_common.cli import (
+    add_log_input_arguments,
+    add_verdict_arguments,
+    prepare_out_dir,
+    prepare_out_file,
+    stop_on_signals,
+)
 
 if TYPE_CHECKING:
     from dbc.contract import Contract
@@ -50,13 +56,7 @@ def add_parser(subparsers: Any) -> argparse.ArgumentParser:
         "--scenario", type=Path, default=None,
         help="the scenario the log ran: its windows, settling band and period (default: one window over the log)",
     )  # fmt: skip
-    p.add_argument(
-        "--channel",
-        "--log-channel",
-        dest="channel",
-        default=None,
-        help="the channel to decode (default: the one carrying the contract)",
-    )
+    add_log_input_arguments(p, channel_help="the channel to decode (default: the one carrying the contract)")
     p.add_argument(
         "--time-base", choices=("auto", "log", "cycle"), default="auto",
         help="plant time from the log's timestamps, or from the status count x the period (default: auto, "
@@ -64,10 +64,6 @@ def add_parser(subparsers: Any) -> argparse.ArgumentParser:
     )  # fmt: skip
     p.add_argument("--out", type=Path, default=None, help="output folder (default: out/<log name>-report)")
     p.add_argument("--junit", type=Path, default=None, metavar="FILE", help="also write the checks as JUnit XML")
-    p.add_argument(
-        "--skip-bad", action="store_true",
-        help="count and skip lines that cannot be parsed, and keep what a damaged file holds (default: exit 2)",
-    )  # fmt: skip
     add_verdict_arguments(p, REPORT_CHECKS, clock=False)
     p.add_argument("--no-plot", action="store_true", help="do not write plot.png")
     p.add_argument("--quiet", action="store_true", help="print only the output folder")

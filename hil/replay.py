@@ -25,6 +25,8 @@ from dataclasses import asdict, dataclass, field
 from pathlib import Path
 from typing import TYPE_CHECKING, Any
 
+from etcs_common.cli import number
+
 if TYPE_CHECKING:
     import can
 
@@ -394,7 +396,7 @@ def add_parser(subparsers: Any) -> argparse.ArgumentParser:
     p.add_argument("log", type=Path, metavar="LOG", help="the CAN log to replay")
     p.add_argument(
         "--speed",
-        type=_positive,
+        type=number(gt=0.0),
         default=1.0,
         metavar="X",
         help="play X times as fast as recorded (default 1; 0.5 is half speed)",
@@ -422,13 +424,17 @@ def add_parser(subparsers: Any) -> argparse.ArgumentParser:
     )
     p.add_argument(
         "--start",
-        type=_seconds,
+        type=number(ge=0.0),
         default=0.0,
         metavar="S",
         help="skip the frames before S seconds after the log's first frame",
     )
     p.add_argument(
-        "--stop", type=_seconds, default=math.inf, metavar="S", help="end at S seconds after the log's first frame"
+        "--stop",
+        type=number(ge=0.0),
+        default=math.inf,
+        metavar="S",
+        help="end at S seconds after the log's first frame",
     )
     p.add_argument(
         "--log-channel",
@@ -451,26 +457,6 @@ def add_parser(subparsers: Any) -> argparse.ArgumentParser:
     p.add_argument("--quiet", action="store_true", help="print nothing but errors")
     add_bus_arguments(p)
     return p
-
-
-def _positive(text: str) -> float:
-    try:
-        value = float(text)
-    except ValueError:
-        value = math.nan
-    if not (math.isfinite(value) and value > 0.0):
-        raise argparse.ArgumentTypeError(f"expected a finite number > 0, but got {text[:40]!r}")
-    return value
-
-
-def _seconds(text: str) -> float:
-    try:
-        value = float(text)
-    except ValueError:
-        value = math.nan
-    if not (math.isfinite(value) and value >= 0.0):
-        raise argparse.ArgumentTypeError(f"expected seconds >= 0, but got {text[:40]!r}")
-    return value
 
 
 def _count(text: str) -> int:

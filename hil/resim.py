@@ -37,6 +37,8 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import TYPE_CHECKING, Any
 
+from etcs_common.cli import add_log_input_arguments
+
 if TYPE_CHECKING:
     import threading
 
@@ -84,14 +86,7 @@ def add_parser(subparsers: Any) -> argparse.ArgumentParser:
         "period start (lock-step captured on the wall clock); auto (default): log when the timestamps agree "
         "with the counters",
     )  # fmt: skip
-    p.add_argument(
-        "--channel",
-        "--log-channel",
-        dest="channel",
-        default=None,
-        help="the log's channel to read (default: the one with the contract)",
-    )
-    p.add_argument("--skip-bad", action="store_true", help="skip and count lines that cannot be parsed")
+    add_log_input_arguments(p, channel_help="the log's channel to read (default: the one with the contract)")
     p.add_argument(
         "--max-residual", type=float, default=None, metavar="RAD",
         help="exit 1 when the largest |residual| (after the fit, with --fit) exceeds RAD",

@@ -12,9 +12,11 @@ period, as before.
 from __future__ import annotations
 
 import json
+import sys
 from pathlib import Path
 
 import numpy as np
+import pytest
 from canproc import BUS_ARGS, IN_VM_ONLY, ExecProc, start_node
 from loops import FRAME_LINE, LoopRuns
 
@@ -28,8 +30,9 @@ pytestmark = IN_VM_ONLY
 REPLAY_LOCKSTEP_TIMEOUT_S = 30.0
 
 
-def test_canplayer_replay_of_the_commands_reproduces_the_trajectory(
-    loop_runs: LoopRuns, work: Path, contract: Contract
+@pytest.mark.parametrize("player", ["canplayer", "etcs-hil replay"])
+def test_a_replay_of_the_commands_reproduces_the_trajectory(
+    loop_runs: LoopRuns, work: Path, contract: Contract, player: str
 ) -> None:
     original = loop_runs.get("case1-lockstep")
     command_id = contract.message("ETC_Command").frame_id
@@ -41,7 +44,7 @@ def test_canplayer_replay_of_the_commands_reproduces_the_trajectory(
     ticks = original.scenario.ticks
     # One command per period, and the controller's answer to the final state's status.
     assert len(recorded) == ticks + 1, f"expected {ticks + 1} recorded commands, but got {len(recorded)}"
-    out = work / "replay"
+    out = work / ("replay-canplayer" if player == "canplayer" else "replay-ours")
     out.mkdir()
     commands = out / "commands.log"
     commands.write_text("\n".join(recorded) + "\n")
@@ -54,9 +57,14 @@ def test_canplayer_replay_of_the_commands_reproduces_the_trajectory(
         out / "emulator.out",
     )  # fmt: skip
     try:
-        # -I keeps the recorded gaps; vcan0=vcan0 maps the log's interface to ours.
-        player = ExecProc("canplayer", ["canplayer", "-I", str(commands), "vcan0=vcan0"], out / "canplayer.out")
-        assert player.wait(timeout_s=120.0) == 0, player.details()
+        if player == "canplayer":
+            # -I keeps the recorded gaps; vcan0=vcan0 maps the log's interface to ours.
+            argv = ["canplayer", "-I", str(commands), "vcan0=vcan0"]
+        else:  # ours, on its absolute deadlines
+            argv = [sys.executable, "-m", "hil.cli", "replay", str(commands), *BUS_ARGS, "--quiet",
+                    "--report", str(out / "replay.json")]  # fmt: skip
+        proc = ExecProc(player, argv, out / "player.out")
+        assert proc.wait(timeout_s=120.0) == 0, proc.details()
         assert emulator.wait(timeout_s=120.0) == 0, emulator.details()
     finally:
         emulator.kill()
@@ -66,6 +74,9 @@ def test_canplayer_replay_of_the_commands_reproduces_the_trajectory(
     assert received["accepted"] == {"ETC_Command": ticks}, received
     assert received["rejected"] == {}, received
     assert report["clock"]["command_waits_timed_out"] == 0, report["clock"]
+    if player != "canplayer":
+        summary = json.loads((out / "replay.json").read_text())
+        assert summary["sent"] == ticks + 1 and summary["lateness_us"] is not None, summary
     replayed = Trace.read_csv(out / "emulator" / "trace.csv")
     assert len(replayed) == len(original.trace)
     # Bit for bit: same commands, same sub-steps, same arithmetic (trace.csv holds repr floats).
