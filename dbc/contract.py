@@ -302,11 +302,6 @@ class FrameReceiver:
         if sent is not None:
             sent.append(bytes(msg.data))
 
-    def check(self, msg: can.Message) -> tuple[str, dict[str, float]] | None:
-        """(message name, decoded signals) for an accepted frame, else None (see :meth:`receive`)."""
-        received = self.receive(msg)
-        return (cast(str, received.message), cast(dict[str, float], received.values)) if received.accepted else None
-
     def receive(self, msg: can.Message) -> Received:
         """Check one frame: accepted (with its decoded signals), not for this node, or rejected (and why)."""
         if msg.is_error_frame:
