@@ -71,14 +71,14 @@ def add_parser(subparsers: Any) -> argparse.ArgumentParser:
 
 
 def run(args: argparse.Namespace) -> int:
-    from dbc.contract import load_contract
+    from dbc.contract import STATUS, load_contract
     from emulator.scenario import load_scenario
     from hil.logdecode import decode_log
     from hil.logtrace import log_trace
     from hil.metrics import DEFAULT_SETTLING_BAND_FRACTION, compute_metrics, metrics_of, whole_window
     from hil.outputs import write_outputs
     from hil.report import metrics_table
-    from hil.verdict import judge, rejected_check, write_junit
+    from hil.verdict import Check, judge, rejected_check, write_junit
 
     path: Path = args.log
     contract = load_contract(args.dbc)
@@ -101,7 +101,13 @@ def run(args: argparse.Namespace) -> int:
             trace, period_s=period, windows=whole_window(trace), settling_band_fraction=DEFAULT_SETTLING_BAND_FRACTION
         )
     cycles = cycle_times(decoded, contract)
-    checks = [rejected_check(decoded.receive["rejected"]), cycle_check(cycles)]
+    statuses = len(decoded.messages[STATUS])
+    checks = [
+        Check("statuses", statuses > 0, f"{statuses} ETC_Status frames accepted" if statuses else
+              "no ETC_Status accepted in the log: nothing to judge the bounds by", gating=True),
+        rejected_check(decoded.receive["rejected"]),
+        cycle_check(cycles),
+    ]  # fmt: skip
     verdict = judge(trace, period, extra=checks, fail_on=args.fail_on)
     t = trace["t"]
     report: dict[str, Any] = {
@@ -137,7 +143,6 @@ def run(args: argparse.Namespace) -> int:
         print(f"frames: {decoded.frames} read, {sum(decoded.receive['accepted'].values())} accepted, "
               f"{sum(decoded.receive['rejected'].values())} rejected, {foreign} outside the contract "
               f"(channel {decoded.channel}, time base {decoded.time_base})")  # fmt: skip
-        print(f"verdict: {report['verdict']}" + "".join(f"\n  {reason}" for reason in report["reasons"]))
         print("wrote " + ", ".join([*files.values(), *([str(args.junit)] if args.junit else [])]))
     return 0 if verdict.passed else 1
 
@@ -154,8 +159,10 @@ def _law(decoded: DecodedLog) -> str:
     import numpy as np
 
     from controller.params import LAWS
+    from dbc.contract import CONTROLLER_DIAG
+    from dbc.messages import DIAG_LAW
 
-    codes = decoded.messages["ETC_ControllerDiag"].signals.get("Law")
+    codes = decoded.messages[CONTROLLER_DIAG].signals.get(DIAG_LAW)
     if codes is None or not len(codes):
         return "ecu"
     values, counts = np.unique(codes.astype(int), return_counts=True)
