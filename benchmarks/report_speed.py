@@ -1,32 +1,40 @@
 """How fast `etcs-hil report` decodes a big candump log, against `cantools decode`, and its peak memory.
 
-    python benchmarks/report_speed.py [--frames 1000000] [--cantools-frames N] [--memory-frames 2000000]
+    python benchmarks/report_speed.py [--frames 1000000] [--cantools-frames N] [--memory-frames 2000000] [--repeat 3]
 
 A lock-step run's bus.log (case 1, 1 s) is tiled into a log of ``--frames`` frames: each
-tile's timestamps shifted on, every frame's alive counter continued and its CRC made
-again, so the whole log is one valid run of the contract. Then, in one run:
+tile's timestamps shifted on (from a real capture's epoch), every frame's alive counter
+continued and its CRC made again, so the whole log is one valid run of the contract. Then, in one run:
 
 * ``python -m cantools decode etcs.dbc < log`` (cantools' own command line), frames/s;
 * the report's work in-process (decode_log, the trace, the metrics), frames/s, start-up
-  excluded; and the whole ``etcs-hil report --no-plot`` command, less the same command
-  on a one-frame log (start-up);
-* the ratio of the two;
-* the peak memory (max RSS of a child process) of the report's work on ``--memory-frames``.
+  excluded; and the whole ``etcs-hil report --no-plot`` command, less the same command on
+  a one-frame log (start-up); each the best of ``--repeat`` runs;
+* both ratios to cantools (the goal: >= 20x);
+* the peak memory (max RSS of the child process, interpreter and imports included) of the
+  whole ``etcs-hil report --no-plot`` command and of the report's work alone, on a log of
+  ``--memory-frames`` frames (the goal: < 300 MB on 2 million).
 """
 
 from __future__ import annotations
 
 import argparse
-import resource
+import math
+import os
 import subprocess
 import sys
 import tempfile
 import time
+from collections.abc import Callable
 from dataclasses import replace
 from pathlib import Path
 
 ROOT = Path(__file__).resolve().parent.parent
 sys.path.insert(0, str(ROOT))
+
+
+#: Where the big log's timestamps start: a real capture's epoch seconds (10 digits + 6 decimals).
+EPOCH_S = 1742339270.0
 
 
 def make_log(path: Path, frames: int, tile: Path) -> None:
@@ -51,7 +59,7 @@ def make_log(path: Path, frames: int, tile: Path) -> None:
                 data[1] = (data[1] & 0xF0) | counter
                 counters[msg.arbitration_id] = (counter + 1) % 16
                 data[0] = frame_crc(msg.arbitration_id, data)
-                ts = start + shift + (msg.timestamp - start)
+                ts = EPOCH_S + shift + (msg.timestamp - start)
                 lines.append(f"({ts:.6f}) etcs {msg.arbitration_id:03X}#{data.hex().upper()}\n")
             f.write("".join(lines))
             written += len(lines)
@@ -71,16 +79,29 @@ def report_work(path: Path) -> int:
     return len(trace)
 
 
+def best_of(repeat: int, work: Callable[[], int]) -> tuple[float, int]:
+    """The shortest wall time of ``repeat`` runs of ``work`` [s], and what it returned."""
+    best = math.inf
+    result = 0
+    for _ in range(max(repeat, 1)):
+        start = time.perf_counter()
+        result = work()
+        best = min(best, time.perf_counter() - start)
+    return best, result
+
+
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--frames", type=int, default=1_000_000)
     parser.add_argument("--cantools-frames", type=int, default=None, help="time cantools on this prefix only")
     parser.add_argument("--memory-frames", type=int, default=2_000_000)
+    parser.add_argument(
+        "--repeat", type=int, default=3, help="runs of ours timed; the fastest counts (noise is one-sided)"
+    )
     parser.add_argument("--child", type=Path, default=None, help=argparse.SUPPRESS)
     args = parser.parse_args()
     if args.child is not None:  # the memory measurement's child: its own peak
         report_work(args.child)
-        print(resource.getrusage(resource.RUSAGE_SELF).ru_maxrss)
         return
 
     from controller.params import load_controller_params
@@ -112,32 +133,43 @@ def main() -> None:
     cantools_rate = cantools_frames / cantools_s
     print(f"cantools decode:         {cantools_rate:12,.0f} frames/s ({cantools_frames} frames in {cantools_s:.1f} s)")
 
-    start = time.perf_counter()
-    rows = report_work(log)
-    ours_s = time.perf_counter() - start
+    ours_s, rows = best_of(args.repeat, lambda: report_work(log))
     ours_rate = args.frames / ours_s
     print(f"report (in-process):     {ours_rate:12,.0f} frames/s ({args.frames} frames in {ours_s:.2f} s, {rows} rows)")
 
     one = folder / "one.log"
     one.write_text(log.open().readline())
     command = [sys.executable, "-m", "hil.cli", "report", "--no-plot", "--quiet"]
-    times = []
-    for path in (one, log):
-        start = time.perf_counter()
-        subprocess.run([*command, str(path), "--out", str(folder / path.stem)], cwd=ROOT, check=False,
-                       stdout=subprocess.DEVNULL)  # fmt: skip
-        times.append(time.perf_counter() - start)
-    command_rate = args.frames / (times[1] - times[0])
-    print(f"etcs-hil report command: {command_rate:12,.0f} frames/s ({times[1]:.2f} s, start-up {times[0]:.2f} s)")
+
+    def report_command(path: Path) -> int:
+        run = [*command, str(path), "--out", str(folder / path.stem)]
+        return subprocess.run(run, cwd=ROOT, check=False, stdout=subprocess.DEVNULL).returncode
+
+    startup_s, _ = best_of(args.repeat, lambda: report_command(one))
+    whole_s, _ = best_of(args.repeat, lambda: report_command(log))
+    command_rate = args.frames / (whole_s - startup_s)
+    print(f"etcs-hil report command: {command_rate:12,.0f} frames/s ({whole_s:.2f} s, start-up {startup_s:.2f} s)")
     print(f"ratio report / cantools: {ours_rate / cantools_rate:.1f}x in-process, "
           f"{command_rate / cantools_rate:.1f}x as a command (goal >= 20x)")  # fmt: skip
 
     big = folder / "memory.log"
     make_log(big, args.memory_frames, tile)
-    child = subprocess.run([sys.executable, __file__, "--child", str(big)], check=True, capture_output=True, text=True)
-    peak_kib = int(child.stdout.split()[-1])
-    print(f"peak memory on {args.memory_frames} frames: {peak_kib / 1024:.0f} MB max RSS, interpreter and imports "
-          f"included (log {big.stat().st_size / 1e6:.0f} MB; goal < 300 MB)")  # fmt: skip
+    size = f"log {big.stat().st_size / 1e6:.0f} MB"
+    command_kib = peak_rss_kib([*command, str(big), "--out", str(folder / "memory")])
+    print(f"peak memory on {args.memory_frames} frames: {command_kib / 1024:.0f} MB max RSS of the command ({size}; "
+          "goal < 300 MB)")  # fmt: skip
+    work_kib = peak_rss_kib([sys.executable, __file__, "--child", str(big)])
+    print(f"                                 {work_kib / 1024:.0f} MB of the report's work alone (no files)")
+
+
+def peak_rss_kib(command: list[str]) -> int:
+    """Max RSS of a child process running ``command`` [KiB], interpreter and imports included."""
+    child = subprocess.Popen(command, cwd=ROOT, stdout=subprocess.DEVNULL)
+    _, status, usage = os.wait4(child.pid, 0)
+    child.returncode = os.waitstatus_to_exitcode(status)
+    if child.returncode not in (0, 1):
+        raise SystemExit(f"{' '.join(command)}: exit {child.returncode}")
+    return int(usage.ru_maxrss)
 
 
 if __name__ == "__main__":

@@ -11,6 +11,7 @@ import math
 from collections.abc import Sequence
 from dataclasses import dataclass
 from pathlib import Path
+from typing import cast
 
 import numpy as np
 
@@ -54,11 +55,15 @@ class Trace:
         return int(self.data.shape[0])
 
     def write_csv(self, path: str | Path) -> None:
+        """CSV as ``csv.writer`` writes it (``\\r\\n`` line ends), every value ``repr(float(v))``, NaN as ``nan``.
+
+        A block of rows at a time, column by column: a value is formatted once per distinct
+        value of its block's column (traces repeat values: quantised signals, flags).
+        """
         with Path(path).open("w", newline="", encoding="utf-8") as f:
-            writer = csv.writer(f)
-            writer.writerow(COLUMNS)
-            for row in self.data:
-                writer.writerow([_format(v) for v in row])
+            f.write(",".join(COLUMNS) + _LINE_END)
+            for start in range(0, len(self), _CSV_BLOCK_ROWS):
+                f.write(_block_text(self.data[start : start + _CSV_BLOCK_ROWS]))
 
     @classmethod
     def read_csv(cls, path: str | Path) -> Trace:
@@ -70,11 +75,47 @@ class Trace:
         return cls(np.array(rows, dtype=float).reshape(-1, len(COLUMNS)))
 
 
-def _format(value: float) -> str:
-    if math.isnan(value):
-        return "nan"
-    # repr round-trips a float64 exactly: lock-step traces compare byte for byte.
-    return repr(float(value))
+_LINE_END = "\r\n"  # csv.writer's
+#: Rows formatted at once: the text of one block is held, never the whole file's.
+_CSV_BLOCK_ROWS = 1 << 15
+
+
+def _block_text(block: np.ndarray) -> str:
+    """Rows of the CSV, each ending in a line end; neighbouring columns constant over the block are joined once."""
+    parts: list[list[str]] = []
+    constant: list[str] = []  # the texts of the constant columns since the last varying one
+    for j in range(block.shape[1]):
+        column = block[:, j]
+        bits = np.ascontiguousarray(column, dtype=np.float64).view(np.uint64)
+        if len(bits) and bool(np.all(bits == bits[0])):
+            constant.append(repr(float(column[0])))
+            continue
+        if constant:
+            parts.append([",".join(constant)] * len(block))
+            constant = []
+        parts.append(column_text(column))
+    if constant:
+        parts.append([",".join(constant)] * len(block))
+    return _LINE_END.join(map(",".join, zip(*parts, strict=True))) + _LINE_END
+
+
+def column_text(column: np.ndarray) -> list[str]:
+    """Each value as ``repr(float(v))`` (NaN: ``nan``), formatted once per distinct value (by bit pattern).
+
+    repr round-trips a float64 exactly: lock-step traces compare byte for byte. Distinct by
+    bits, so -0.0 stays ``-0.0``; every NaN is ``nan``, as repr writes it.
+    """
+    values = np.ascontiguousarray(column, dtype=np.float64)
+    if len(values) < 2:
+        return [repr(v) for v in values.tolist()]
+    bits = values.view(np.uint64)
+    starts = np.flatnonzero(np.concatenate(([True], bits[1:] != bits[:-1])))  # runs of one value
+    if len(starts) > len(values) // 2:  # few repeats (time): sorting would cost more than it saves
+        return [repr(v) for v in values.tolist()]
+    distinct, which = np.unique(bits[starts], return_inverse=True)
+    texts = np.array([repr(v) for v in distinct.view(np.float64).tolist()], dtype=object)
+    runs = np.diff(np.append(starts, len(values)))
+    return cast(list[str], np.repeat(texts[which], runs).tolist())
 
 
 class TraceRecorder:

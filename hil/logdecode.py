@@ -6,16 +6,20 @@ would (length, CRC, counter, range), and returns, per message, the accepted fram
 times and physical signal values as numpy arrays.
 
 **Streaming and vectorised.** A candump ``-L`` log (``.log``, ``.log.gz``) is read about
-1 MiB at a time and parsed with numpy: lines of one layout (the same field widths) are
-cut into columns and converted together; a line outside the strict layout
-``(seconds.fraction) channel id#hexdata[ R|T]`` goes through python-can's own
+1 MiB at a time and parsed with numpy. Lines are grouped by width; a group's first line
+gives the shape of the strict layout ``(seconds.fraction) channel id#hexdata[ R|T]`` (where
+its delimiters are), and every byte of every line of that width is checked against it at
+once, the fields read by column (digits as int64 arithmetic, hex through a lookup table).
+Lines of other shapes try the next few shapes, then a parser that searches each line for
+its delimiters; a line outside the strict layout goes through python-can's own
 ``CanutilsLogReader``, so every line reads as python-can reads it. Other formats are read
 by python-can's readers (:class:`hil.logtrace._LogFrames`) and gathered into the same
 arrays, 64 k frames at a time. The checks then run per message over a chunk's frames, from
-the DBC's layout: length, CRC-8 (table lookups over a column of bytes), the signals
-(shift and mask of the payload as a 64-bit integer), ranges, and the alive counter, with
-each message's last counter carried from chunk to chunk. Memory holds one chunk and the
-accepted values.
+the DBC's layout: length, CRC-8 (table lookups over a column of bytes), the counter and the
+narrow-range signals (shift and mask of the payload as a 64-bit integer), ranges, and the
+alive counter, with each message's last counter carried from chunk to chunk. Memory holds
+one chunk and, per accepted frame, its timestamp, position and payload (24 bytes); a
+message's signals are decoded from its payloads when first read (:class:`DecodedSignals`).
 
 **What counts as what**, per frame in this order (``FrameReceiver``'s rules for the
 contract's IDs, kinds of its own for the rest, counted in ``foreign``):
@@ -70,7 +74,7 @@ from __future__ import annotations
 
 import io
 import math
-from collections.abc import Callable, Iterator
+from collections.abc import Callable, Iterator, Mapping
 from contextlib import suppress
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -122,7 +126,7 @@ class MessageArrays:
     name: str
     timestamp: np.ndarray  # the log's timestamps [s]
     t: np.ndarray  # plant time relative to the first accepted ETC_Status [s]
-    signals: dict[str, np.ndarray]
+    signals: Mapping[str, np.ndarray]  # by name; see DecodedSignals
     #: Each frame's position in the log (0 = its first frame, of any channel or kind): the
     #: file's order, which timestamps alone do not give (a plant-time log stamps a period's
     #: frames alike).
@@ -223,11 +227,25 @@ for _i, _c in enumerate(b"0123456789abcdef"):
     _HEX[_c] = _i
 for _i, _c in enumerate(b"ABCDEF"):
     _HEX[_c] = 10 + _i
+
+
+def _hex_pair_table() -> np.ndarray:
+    """Two characters, read as one native uint16, to the byte their hex digits spell (-1: not two hex digits)."""
+    pairs = np.stack(np.meshgrid(np.arange(256), np.arange(256), indexing="ij"), axis=-1).reshape(-1, 2)
+    high, low = _HEX[pairs[:, 0]].astype(np.int16), _HEX[pairs[:, 1]].astype(np.int16)
+    table = np.full(1 << 16, -1, dtype=np.int16)
+    valid = (high != 255) & (low != 255)
+    table[pairs.astype(np.uint8).view(np.uint16)[:, 0][valid]] = (high << 4 | low)[valid]
+    return table
+
+
+_HEX_PAIR = _hex_pair_table()
 _DIRECTION = np.zeros(256, dtype=bool)
 _DIRECTION[list(b"RTrt")] = True
 #: Longest line the array parser takes (longer ones go through python-can, or are overlong).
 _FAST_LINE = 250
-_MAX_EXACT = float(1 << 53)
+#: Digits of a timestamp read as one int64 (then one division, exact below 2**53; python-can: float(text)).
+_TIMESTAMP_DIGITS = 18
 
 
 def _first(positions: np.ndarray, line_of: np.ndarray, n: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
@@ -249,8 +267,11 @@ class _Block:
     slow: np.ndarray  # line indices python-can must read
 
 
-def _parse_block(block: bytes, channels: _Channels) -> tuple[_Block, int]:
-    """Parse ``block`` (whole lines, each ending in a newline) with numpy; returns it and its line count."""
+def _parse_general(block: bytes, channels: _Channels) -> tuple[_Block, int]:
+    """Parse ``block`` (whole lines of any shapes, each ending in a newline) with numpy; returns it and its line count.
+
+    Every line is searched for its delimiters: the fallback of :func:`_parse_block` for lines of rare shapes.
+    """
     buf = np.frombuffer(block, dtype=np.uint8)
     ends = np.flatnonzero(buf == 10)
     n = len(ends)
@@ -298,7 +319,7 @@ def _parse_block(block: bytes, channels: _Channels) -> tuple[_Block, int]:
     fast &= (hash_pos > sp2 + 1) & (hash_pos - sp2 - 1 <= 8) & (frame_end >= hash_pos + 1)
     fast &= ((frame_end - hash_pos - 1) % 2 == 0) & (frame_end - hash_pos - 1 <= 16)
     fast &= (space_count == 2) | (ends == sp3 + 2)
-    fast &= (dot - starts - 1) + (close - dot - 1) <= 15  # exact as integer / 10**k
+    fast &= (dot - starts - 1) + (close - dot - 1) <= _TIMESTAMP_DIGITS  # no int64 overflow
     blank = length == 0
     rel = np.stack([length, dot - starts, close - starts, sp2 - starts, hash_pos - starts, frame_end - starts])
     keys = rel[0] | rel[1] << 8 | rel[2] << 16 | rel[3] << 24 | rel[4] << 32 | rel[5] << 40
@@ -311,7 +332,7 @@ def _parse_block(block: bytes, channels: _Channels) -> tuple[_Block, int]:
         rows = buf[starts[lines][:, None] + np.arange(width + 1)]
         digits = np.concatenate([rows[:, 1:d], rows[:, d + 1 : c]], axis=1).astype(np.int64) - 48
         nibbles_id = _HEX[rows[:, s2 + 1 : h]]
-        nibbles = _HEX[rows[:, h + 1 : e]]
+        nibbles = np.take(_HEX, rows[:, h + 1 : e])
         good = np.all((digits >= 0) & (digits <= 9), axis=1)
         good &= np.all(nibbles_id != 255, axis=1) & np.all(nibbles != 255, axis=1)
         if e != width:
@@ -349,6 +370,192 @@ def _parse_block(block: bytes, channels: _Channels) -> tuple[_Block, int]:
         lengths, payload,
     )  # fmt: skip
     return _Block(frames, is_frame, slow), n
+
+
+#: Line shapes tried per line width in a block; lines of other shapes go to :func:`_parse_general`.
+_SHAPES_PER_WIDTH = 4
+#: Bytes a channel name may hold: printable, none of the line's delimiters.
+_CHANNEL_CHAR = np.zeros(256, dtype=bool)
+_CHANNEL_CHAR[0x21:0x7F] = True
+_CHANNEL_CHAR[list(b"().#")] = False
+_Shape = tuple[int, int, int, int, int, int]
+
+
+def _line_shape(line: bytes) -> _Shape | None:
+    """(width, dot, close, second space, hash, data end) of a line in the strict layout, None if it is not in it.
+
+    The positions only: :func:`_read_shape` checks every byte of the lines of that shape.
+    """
+    width = len(line)
+    if not 0 < width <= _FAST_LINE or line[0] != ord("("):
+        return None
+    dot, close = line.find(b"."), line.find(b")")
+    if dot < 2 or close < dot + 2 or line[close + 1 : close + 2] != b" ":
+        return None
+    space = line.find(b" ", close + 2)
+    hash_pos = line.find(b"#", space)
+    if space < close + 3 or hash_pos < space + 2 or hash_pos - space - 1 > 8:
+        return None
+    direction = line.find(b" ", hash_pos)
+    end = width if direction < 0 else direction
+    data = end - hash_pos - 1
+    digits = (dot - 1) + (close - dot - 1)
+    if data % 2 or data > 16 or (end != width and width != end + 2) or digits > _TIMESTAMP_DIGITS:
+        return None
+    return width, dot, close, space, hash_pos, end
+
+
+@dataclass(frozen=True)
+class _ShapeRead:
+    """Lines of one shape read as frames; entries where ``ok`` is False are garbage."""
+
+    ok: np.ndarray
+    timestamp: np.ndarray
+    identifier: np.ndarray  # int64, the ID field with its error and extended flags
+    payload: np.ndarray  # (rows, bytes) uint8
+    names: np.ndarray  # (rows, characters) uint8: the channel field
+
+
+def _read_shape(rows: np.ndarray, shape: _Shape) -> _ShapeRead:
+    """Check every byte of ``rows`` (lines of one width, as a (lines, width) array) against ``shape`` and read them."""
+    width, d, c, s2, h, e = shape
+    ok = (rows[:, 0] == ord("(")) & (rows[:, d] == ord(".")) & (rows[:, c] == ord(")"))
+    ok &= (rows[:, c + 1] == ord(" ")) & (rows[:, s2] == ord(" ")) & (rows[:, h] == ord("#"))
+    if e != width:
+        ok &= (rows[:, e] == ord(" ")) & _DIRECTION[rows[:, e + 1]]
+    digits = rows[:, 1:c] - np.uint8(ord("0"))  # wraps below "0": every non-digit is > 9
+    digits[:, d - 1] = 0  # the dot, checked above
+    _keep_rows_without(ok, digits > 9)
+    total = np.zeros(len(rows), dtype=np.int64)
+    for j in (*range(d - 1), *range(d, c - 1)):
+        total *= 10
+        total += digits[:, j]
+    ok &= total < (1 << 53)  # exact as a float64: epoch microseconds (16 digits) are, up to the year 2255
+    timestamp = total / float(10 ** (c - d - 1))  # one correctly rounded division: float("digits") exactly
+    nibbles = np.take(_HEX, rows[:, s2 + 1 : h])
+    _keep_rows_without(ok, nibbles == 255)
+    identifier = np.zeros(len(rows), dtype=np.int64)
+    for j in range(h - s2 - 1):
+        identifier <<= 4
+        identifier |= nibbles[:, j]
+    # Two hex digits at once: a byte's value (or -1) by the pair's 16 bits.
+    pairs = np.take(_HEX_PAIR, np.ascontiguousarray(rows[:, h + 1 : e]).view(np.uint16))
+    _keep_rows_without(ok, pairs < 0)
+    names = rows[:, c + 2 : s2]
+    if len(names) and bool(np.all(names == names[0])):  # one channel (most logs): its name checked once
+        if not _CHANNEL_CHAR[names[0]].all():
+            ok[:] = False
+    else:
+        _keep_rows_without(ok, ~_CHANNEL_CHAR[names])
+    return _ShapeRead(ok, timestamp, identifier, pairs.astype(np.uint8), names)
+
+
+def _keep_rows_without(ok: np.ndarray, bad: np.ndarray) -> None:
+    """Clear ``ok`` of the rows with a bad entry (one test of the whole array first: most blocks have none)."""
+    if bad.any():
+        ok &= ~bad.any(axis=1)
+
+
+def _empty_frames(n: int) -> _Frames:
+    """Frames for ``n`` lines: every frame line writes its timestamp, channel, ID, extended flag and length."""
+    return _Frames(
+        np.empty(n), np.empty(n, dtype=np.int32), np.empty(n, dtype=np.int64), np.empty(n, dtype=bool),
+        np.zeros(n, dtype=bool), np.zeros(n, dtype=bool), np.zeros(n, dtype=bool), np.empty(n, dtype=np.int64),
+        np.zeros((n, 8), dtype=np.uint8),
+    )  # fmt: skip
+
+
+def _store_shape(read: _ShapeRead, shape: _Shape, lines: np.ndarray, out: _Frames, channels: _Channels) -> None:
+    """Put the good lines of one shape into their places in ``out``."""
+    _, _, c, s2, h, e = shape
+    ok = read.ok
+    if not ok.all():
+        read = _ShapeRead(ok[ok], read.timestamp[ok], read.identifier[ok], read.payload[ok], read.names[ok])
+        lines = lines[ok]
+    identifier = read.identifier
+    error = ((identifier & _ERR_FLAG) != 0) & ((identifier & _ERR_BUSERROR) != 0)
+    names = read.names
+    code: int | np.ndarray
+    if len(names) and bool(np.all(names == names[0])):
+        code = channels.code(_candump_channel(names[0].tobytes()))
+    else:
+        distinct, which = np.unique(np.ascontiguousarray(names).view(f"V{s2 - c - 2}").ravel(), return_inverse=True)
+        code = np.array([channels.code(_candump_channel(bytes(v))) for v in distinct], dtype=np.int32)[which]
+    size = (e - h - 1) // 2
+    out.timestamp[lines] = read.timestamp
+    if not error.any():
+        out.channel[lines] = code
+        out.can_id[lines] = identifier & 0x1FFFFFFF
+        out.extended[lines] = h - s2 - 1 > 3
+        out.length[lines] = size
+        if size:
+            out.payload[lines, :size] = read.payload
+        return
+    # python-can's candump reader keeps no channel, ID, data or length for an error frame
+    code = np.where(error, channels.code(None), code).astype(np.int32)
+    out.channel[lines] = code
+    out.can_id[lines] = np.where(error, 0, identifier & 0x1FFFFFFF)
+    out.extended[lines] = (h - s2 - 1 > 3) & ~error
+    out.length[lines] = np.where(error, 0, size)
+    if size:
+        out.payload[lines, :size] = np.where(error[:, None], 0, read.payload)
+    out.error[lines[error]] = True
+
+
+def _parse_block(block: bytes, channels: _Channels) -> tuple[_Block, int]:
+    """Parse ``block`` (whole lines, each ending in a newline) with numpy; returns it and its line count.
+
+    Lines are grouped by width; in each group the first line's shape (its delimiters'
+    positions) is taken as the shape of all, and every byte of every line checked against
+    it. A line of another shape tries the next shape; after a few, and for lines of no
+    shape, :func:`_parse_general` searches each line for its delimiters.
+    """
+    buf = np.frombuffer(block, dtype=np.uint8)
+    ends = np.flatnonzero(buf == 10)
+    n = len(ends)
+    starts = np.empty(n, dtype=np.int64)
+    starts[:1] = 0
+    starts[1:] = ends[:-1] + 1
+    width = ends - starts
+    out = _empty_frames(n)
+    is_frame = np.zeros(n, dtype=bool)
+    rest: list[np.ndarray] = []
+    by_width = np.argsort(width, kind="stable")
+    groups = np.split(by_width, np.flatnonzero(np.diff(width[by_width])) + 1) if n else []
+    for lines in groups:
+        w = int(width[lines[0]])
+        if w == 0:
+            continue  # blank lines
+        if w > _FAST_LINE:
+            rest.append(lines)
+            continue
+        rows = np.lib.stride_tricks.sliding_window_view(buf, w)[starts[lines]]  # (lines, w): one copy of the bytes
+        pending = lines
+        for _ in range(_SHAPES_PER_WIDTH):
+            if not len(pending):
+                break
+            shape = _line_shape(rows[0].tobytes())
+            read = _read_shape(rows, shape) if shape is not None else None
+            if shape is None or read is None or not read.ok[0]:
+                rest.append(pending[:1])  # not a line of the strict layout: the general parser (then python-can)
+                pending, rows = pending[1:], rows[1:]
+                continue
+            _store_shape(read, shape, pending, out, channels)
+            is_frame[pending[read.ok]] = True
+            pending, rows = pending[~read.ok], rows[~read.ok]
+        if len(pending):
+            rest.append(pending)
+    slow = np.zeros(0, dtype=np.int64)
+    if rest:
+        rest_lines = np.sort(np.concatenate(rest))
+        spans = zip(starts[rest_lines].tolist(), ends[rest_lines].tolist(), strict=True)
+        rest_block = b"".join(block[a : b + 1] for a, b in spans)
+        parsed, _ = _parse_general(rest_block, channels)
+        for name in _Frames.__dataclass_fields__:
+            getattr(out, name)[rest_lines] = getattr(parsed.frames, name)
+        is_frame[rest_lines] = parsed.is_frame
+        slow = rest_lines[parsed.slow]
+    return _Block(out, is_frame, slow), n
 
 
 def _candump_channel(raw: bytes) -> str:
@@ -473,9 +680,10 @@ class _CandumpChunks:
             self.lines += stop_at + 1
         else:
             self.lines += n
-        if np.any(keep):
-            self.frames += int(np.count_nonzero(keep))
-            yield _select(parsed.frames, keep)
+        kept = int(np.count_nonzero(keep))
+        if kept:
+            self.frames += kept
+            yield parsed.frames if kept == n else _select(parsed.frames, keep)
 
     def _finish_slow(self, frames: _Frames, extra: dict[int, Any]) -> None:
         """Put the frames python-can read into their lines' places."""
@@ -607,26 +815,37 @@ def _signal_layout(sig: Any) -> _Signal:
     return _Signal(sig.name, shift, big, sig.length, sig.is_signed, sig.is_float, sig.scale, sig.offset)
 
 
-def decode_signals(signals: tuple[_Signal, ...], payload: np.ndarray) -> np.ndarray:
-    """Physical values (rows, signals) of (rows, 8) payloads, as cantools decodes them with scaling."""
+def _decode_signal(s: _Signal, little: np.ndarray, big: np.ndarray) -> np.ndarray:
+    """One signal's physical values from the payloads read as 64-bit integers (little and big endian)."""
+    word = big if s.big_endian else little
+    mask = np.uint64((1 << s.length) - 1)
+    raw = (word >> np.uint64(s.shift)) & mask if s.shift >= 0 else word & mask
+    if s.is_float:
+        with np.errstate(invalid="ignore"):  # a signalling NaN stays a NaN, as in cantools
+            value = (raw.astype(np.uint32).view(np.float32) if s.length == 32 else raw.view(np.float64)).astype(float)
+    elif s.signed:
+        as_int = raw.astype(np.int64)
+        if s.length < 64:
+            as_int = np.where(as_int >= (1 << (s.length - 1)), as_int - (1 << s.length), as_int)
+        value = as_int.astype(float)
+    else:
+        value = raw.astype(float)
+    return value * s.scale + s.offset if (s.scale != 1 or s.offset != 0) else value
+
+
+def _words(signals: tuple[_Signal, ...], payload: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     words = np.ascontiguousarray(payload, dtype=np.uint8)
     little = words.view("<u8")[:, 0]
     big = words.view(">u8")[:, 0].astype(np.uint64) if any(s.big_endian for s in signals) else little
+    return little, big
+
+
+def decode_signals(signals: tuple[_Signal, ...], payload: np.ndarray) -> np.ndarray:
+    """Physical values (rows, signals) of (rows, 8) payloads, as cantools decodes them with scaling."""
+    little, big = _words(signals, payload)
     out = np.empty((len(payload), len(signals)))
     for j, s in enumerate(signals):
-        word = big if s.big_endian else little
-        mask = np.uint64((1 << s.length) - 1)
-        raw = (word >> np.uint64(s.shift)) & mask if s.shift >= 0 else word & mask
-        if s.is_float:
-            value = (raw.astype(np.uint32).view(np.float32) if s.length == 32 else raw.view(np.float64)).astype(float)
-        elif s.signed:
-            as_int = raw.astype(np.int64)
-            if s.length < 64:
-                as_int = np.where(as_int >= (1 << (s.length - 1)), as_int - (1 << s.length), as_int)
-            value = as_int.astype(float)
-        else:
-            value = raw.astype(float)
-        out[:, j] = value * s.scale + s.offset if (s.scale != 1 or s.offset != 0) else value
+        out[:, j] = _decode_signal(s, little, big)
     return out
 
 
@@ -636,18 +855,21 @@ class _Layout:
     frame_id: int
     length: int
     signals: tuple[_Signal, ...]
-    counter: int  # column of the alive counter
-    ranges: tuple[tuple[int, float, float], ...]  # (column, low, high) of the narrow signals
+    #: The signals the checks read: the alive counter first, then the narrow ones, with their ranges.
+    checked: tuple[_Signal, ...]
+    ranges: tuple[tuple[int, float, float], ...]  # (column of ``checked``, low, high)
     crc_seed: int  # the CRC after the identifier's two bytes
 
     @classmethod
     def of(cls, message: Any) -> _Layout:
         signals = tuple(_signal_layout(s) for s in message.signals)
-        names = [s.name for s in signals]
-        ranges = tuple((names.index(name), low, high) for name, low, high in _narrow_ranges(message))
+        by_name = {s.name: s for s in signals}
+        narrow = _narrow_ranges(message)
+        checked = (by_name[COUNTER_SIGNAL], *(by_name[name] for name, _, _ in narrow))
+        ranges = tuple((1 + k, low, high) for k, (_, low, high) in enumerate(narrow))
         frame_id = message.frame_id
         seed = _CRC_TABLE[_CRC_TABLE[0xFF ^ (frame_id & 0xFF)] ^ ((frame_id >> 8) & 0xFF)]
-        return cls(message.name, frame_id, message.length, signals, names.index(COUNTER_SIGNAL), ranges, seed)
+        return cls(message.name, frame_id, message.length, signals, checked, ranges, seed)
 
 
 def _crc_ok(layout: _Layout, payload: np.ndarray) -> np.ndarray:
@@ -657,15 +879,54 @@ def _crc_ok(layout: _Layout, payload: np.ndarray) -> np.ndarray:
     return (crc ^ 0xFF) == payload[:, 0]
 
 
-# -- per channel: the checks and the accepted values ------------------------------------------
+class DecodedSignals(Mapping[str, np.ndarray]):
+    """A message's signals by name (in the DBC's order), each decoded from the accepted payloads when first read.
+
+    The payloads (8 bytes a frame) stay; a signal's values (float64, as cantools decodes
+    them with scaling) are made once, then kept: a command that reads a few signals of a
+    long log holds those only.
+    """
+
+    def __init__(self, signals: tuple[_Signal, ...], payload: np.ndarray) -> None:
+        self._layout = {s.name: s for s in signals}
+        self._payload = np.ascontiguousarray(payload, dtype=np.uint8)
+        self._values: dict[str, np.ndarray] = {}
+
+    def __getitem__(self, name: str) -> np.ndarray:
+        values = self._values.get(name)
+        if values is None:
+            signal = self._layout[name]
+            little, big = _words((signal,), self._payload)
+            values = self._values[name] = _decode_signal(signal, little, big)
+        return values
+
+    def __iter__(self) -> Iterator[str]:
+        return iter(self._layout)
+
+    def __len__(self) -> int:
+        return len(self._layout)
+
+    def __repr__(self) -> str:
+        return f"DecodedSignals({', '.join(self._layout)}; {len(self._payload)} frames)"
+
+
+# -- per channel: the checks and the accepted frames ------------------------------------------
 
 
 @dataclass
 class _Accepted:
+    """A message's accepted frames, chunk by chunk: 24 bytes a frame (the payload, not its decoded values)."""
+
     timestamp: list[np.ndarray] = field(default_factory=list)
     index: list[np.ndarray] = field(default_factory=list)
-    values: list[np.ndarray] = field(default_factory=list)
+    payload: list[np.ndarray] = field(default_factory=list)  # (frames, 8) uint8
     last_counter: int | None = None
+
+    def take(self) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """(timestamps, indices, payloads), each one array; the chunks are let go."""
+        whole = tuple(np.concatenate(chunks) for chunks in (self.timestamp, self.index, self.payload))
+        self.timestamp, self.index, self.payload = [], [], []
+        return whole[0], whole[1], whole[2]
 
 
 @dataclass
@@ -683,104 +944,110 @@ class _ChannelState:
             self.rejected[key] = self.rejected.get(key, 0) + n
 
 
+def _count(mask: np.ndarray, where: np.ndarray | None) -> int:
+    return int(np.count_nonzero(mask if where is None else mask & where))
+
+
 class _Checker:
     """The contract's checks over chunks of frames, state per channel and message carried across chunks."""
 
     def __init__(self, contract: Contract) -> None:
         self.layouts = {name: _Layout.of(contract.message(name)) for name in LOG_MESSAGES}
-        self._by_id = {layout.frame_id: layout for layout in self.layouts.values()}
-        self._lut = np.full(2048, -1, dtype=np.int64)
         self._order = list(self.layouts.values())
+        # The message (its place in _order) of each standard ID; 2048 stands for "not a standard data frame".
+        self._lut = np.full(2049, -1, dtype=np.int8)
         for i, layout in enumerate(self._order):
             self._lut[layout.frame_id] = i
-        self.known_ids = {m.frame_id for m in contract.database.messages}
         self.channels: dict[int, _ChannelState] = {}
         self.errors = 0
         self.position = 0  # frames seen so far: the next frame's index
 
-    def _state(self, code: int) -> _ChannelState:
-        state = self.channels.get(code)
-        if state is None:
-            state = self.channels[code] = _ChannelState(first_seen=self.position)
-        return state
+    def _present(self, codes: np.ndarray, error: np.ndarray, errors: int) -> list[tuple[int, int]]:
+        """(channel code, first frame) of the chunk's channels (error frames aside), in order of first frame."""
+        if not errors and len(codes) and bool(np.all(codes == codes[0])):
+            return [(int(codes[0]), 0)]
+        data_rows = np.flatnonzero(~error)
+        distinct, first = np.unique(codes[data_rows], return_index=True)
+        return sorted(zip(distinct.tolist(), data_rows[first].tolist(), strict=True), key=lambda cf: cf[1])
 
     def feed(self, frames: _Frames) -> None:
         n = len(frames)
-        index = self.position + np.arange(n, dtype=np.int64)
-        error = frames.error
-        self.errors += int(np.count_nonzero(error))
-        data = ~error
-        standard = data & ~frames.extended
-        small = standard & (frames.can_id < 2048)
-        which = np.full(n, -1, dtype=np.int64)
-        which[small] = self._lut[frames.can_id[small]]
-        contract = which >= 0
-        codes = frames.channel
-        present = np.unique(codes[data])
-        for code in present.tolist():
-            # channels appear in order of their first frame: make their states in that order
-            first = int(np.flatnonzero(data & (codes == code))[0])
+        error, extended = frames.error, frames.extended
+        errors = int(np.count_nonzero(error))
+        self.errors += errors
+        present = self._present(frames.channel, error, errors)
+        for code, first in present:
             if code not in self.channels:
                 self.channels[code] = _ChannelState(first_seen=self.position + first)
-        for code in present.tolist():
+        not_standard = extended | error if errors else extended
+        which = self._lut[np.where(not_standard | (frames.can_id >= 2048), 2048, frames.can_id)]
+        contract = which >= 0
+        foreign = ~contract & ~not_standard
+        for code, _ in present:
             state = self.channels[code]
-            here = data & (codes == code)
-            state.frames += int(np.count_nonzero(here))
-            state.foreign["extended"] += int(np.count_nonzero(here & frames.extended))
-            std_here = here & standard
-            foreign_here = std_here & ~contract
-            state.foreign["remote"] += int(np.count_nonzero(foreign_here & frames.remote))
-            state.foreign["fd"] += int(np.count_nonzero(foreign_here & ~frames.remote & frames.fd))
-            state.foreign["unknown_id"] += int(np.count_nonzero(foreign_here & ~frames.remote & ~frames.fd))
-            ours = std_here & contract
-            if not np.any(ours):
+            here = None if len(present) == 1 and not errors else (frames.channel == code) & ~error
+            state.frames += n if here is None else int(np.count_nonzero(here))
+            state.foreign["extended"] += _count(extended, here)
+            foreign_here = foreign if here is None else foreign & here
+            state.foreign["remote"] += _count(frames.remote, foreign_here)
+            state.foreign["fd"] += _count(frames.fd & ~frames.remote, foreign_here)
+            state.foreign["unknown_id"] += _count(~frames.fd & ~frames.remote, foreign_here)
+            rows = np.flatnonzero(contract if here is None else contract & here)
+            if not len(rows):
                 continue
-            for i in np.unique(which[ours]).tolist():
-                rows = np.flatnonzero(ours & (which == i))
-                self._check(state, self._order[i], frames, rows, index[rows])
+            message = which[rows]
+            by_message = np.argsort(message, kind="stable")
+            bounds = np.cumsum(np.bincount(message, minlength=len(self._order)))
+            for i, (start, stop) in enumerate(zip((0, *bounds[:-1].tolist()), bounds.tolist(), strict=True)):
+                if stop > start:
+                    self._check(state, self._order[i], frames, rows[by_message[start:stop]])
         self.position += n
 
-    def _check(
-        self, state: _ChannelState, layout: _Layout, frames: _Frames, rows: np.ndarray, index: np.ndarray
-    ) -> None:
+    def _check(self, state: _ChannelState, layout: _Layout, frames: _Frames, rows: np.ndarray) -> None:
         name = layout.name
         remote = frames.remote[rows]
-        state.reject(f"{name}:remote", int(np.count_nonzero(remote)))
-        rows, index = rows[~remote], index[~remote]
-        bad_length = (frames.length[rows] != layout.length) | frames.fd[rows]
-        state.reject(f"{name}:length", int(np.count_nonzero(bad_length)))
-        rows, index = rows[~bad_length], index[~bad_length]
+        if remote.any():
+            state.reject(f"{name}:remote", int(np.count_nonzero(remote)))
+            rows = rows[~remote]
+        good_length = (frames.length[rows] == layout.length) & ~frames.fd[rows]
+        if not good_length.all():
+            state.reject(f"{name}:length", int(np.count_nonzero(~good_length)))
+            rows = rows[good_length]
         payload = frames.payload[rows]
         crc = _crc_ok(layout, payload)
-        state.reject(f"{name}:crc", int(np.count_nonzero(~crc)))
-        rows, index, payload = rows[crc], index[crc], payload[crc]
-        values = decode_signals(layout.signals, payload)
-        in_range = np.ones(len(rows), dtype=bool)
-        for column, low, high in layout.ranges:
-            v = values[:, column]
-            in_range &= np.isfinite(v) & (v >= low) & (v <= high)
-        state.reject(f"{name}:range", int(np.count_nonzero(~in_range)))
-        rows, index, values = rows[in_range], index[in_range], values[in_range]
+        if not crc.all():
+            state.reject(f"{name}:crc", int(np.count_nonzero(~crc)))
+            rows, payload = rows[crc], payload[crc]
+        checked = decode_signals(layout.checked, payload)
+        if layout.ranges:
+            in_range = np.ones(len(rows), dtype=bool)
+            for column, low, high in layout.ranges:
+                v = checked[:, column]
+                in_range &= np.isfinite(v) & (v >= low) & (v <= high)
+            if not in_range.all():
+                state.reject(f"{name}:range", int(np.count_nonzero(~in_range)))
+                rows, payload, checked = rows[in_range], payload[in_range], checked[in_range]
         if not len(rows):
             return
         accepted = state.messages.setdefault(name, _Accepted())
         # After any frame that passed the checks so far, the last accepted counter is that
         # frame's (a stale frame repeats it): so a frame is stale when it repeats the one before.
-        counter = values[:, layout.counter].astype(np.int64)
+        counter = checked[:, 0].astype(np.int64)
         previous = np.empty_like(counter)
         previous[1:] = counter[:-1]
         previous[0] = -1 if accepted.last_counter is None else accepted.last_counter
         stale = counter == previous
-        state.reject(f"{name}:stale_counter", int(np.count_nonzero(stale)))
         jumps = (counter - previous) % COUNTER_MODULO
         counted = ~stale & (previous >= 0)
         state.lost_frames += int(np.sum(jumps[counted] - 1))
         accepted.last_counter = int(counter[-1])
-        keep = ~stale
-        state.accepted[name] = state.accepted.get(name, 0) + int(np.count_nonzero(keep))
-        accepted.timestamp.append(frames.timestamp[rows[keep]])
-        accepted.index.append(index[keep])
-        accepted.values.append(values[keep])
+        if stale.any():
+            state.reject(f"{name}:stale_counter", int(np.count_nonzero(stale)))
+            rows, payload = rows[~stale], payload[~stale]
+        state.accepted[name] = state.accepted.get(name, 0) + len(rows)
+        accepted.timestamp.append(frames.timestamp[rows])
+        accepted.index.append(self.position + rows)
+        accepted.payload.append(payload)
 
 
 # -- choosing the channel and the time base (shared by both implementations) ------------------
@@ -831,54 +1098,49 @@ def plant_times(
     span = float(status_ts[-1] - status_ts[0])
     scale = float(status_t[-1] - status_t[0]) / span if span > 0 else 1.0
     k = np.searchsorted(status_index, index, side="right") - 1  # the status before each frame
-    out = np.empty(len(index))
+    last_status = len(status_index) - 1
+    # Every frame as if between two statuses (most are); the frames before the first and after the last after.
+    ki = np.clip(k, 0, max(last_status - 1, 0))
+    kn = np.minimum(ki + 1, last_status)
+    gap = status_ts[kn] - status_ts[ki]
+    share = np.where(gap > 0, (timestamp - status_ts[ki]) / np.where(gap > 0, gap, 1.0), 0.0)
+    out = status_t[ki] + np.clip(share, 0.0, 1.0) * (status_t[kn] - status_t[ki])
     before = k < 0
-    out[before] = status_t[0] + (timestamp[before] - status_ts[0]) * scale
-    last = k == len(status_index) - 1
-    out[last] = status_t[-1] + np.maximum(timestamp[last] - status_ts[-1], 0.0) * scale
-    inner = ~before & ~last
-    ki = k[inner]
-    gap = status_ts[ki + 1] - status_ts[ki]
-    share = np.where(gap > 0, (timestamp[inner] - status_ts[ki]) / np.where(gap > 0, gap, 1.0), 0.0)
-    out[inner] = status_t[ki] + np.clip(share, 0.0, 1.0) * (status_t[ki + 1] - status_t[ki])
+    if before.any():
+        out[before] = status_t[0] + (timestamp[before] - status_ts[0]) * scale
+    last = k == last_status
+    if last.any():
+        out[last] = status_t[-1] + np.maximum(timestamp[last] - status_ts[-1], 0.0) * scale
     return out
 
 
 def _assemble(
     path: Path,
     contract: Contract,
-    per_message: dict[str, tuple[np.ndarray, np.ndarray, list[np.ndarray]]],
+    per_message: dict[str, tuple[np.ndarray, np.ndarray, Mapping[str, np.ndarray]]],
+    status_counter: np.ndarray,
     *,
     time_base: str,
     cycle_s: float | None,
 ) -> tuple[dict[str, MessageArrays], str, float]:
-    """MessageArrays with plant time, from each message's (timestamps, indices, values (rows, signals))."""
+    """MessageArrays with plant time, from each message's (timestamps, indices, signals) and the statuses' counters."""
     period = cycle_s if cycle_s is not None else contract.cycle_time_s(STATUS)
-    status_ts, status_index, status_chunks = per_message[STATUS]
-    names = [s.name for s in contract.message(STATUS).signals]
-    column = names.index(COUNTER_SIGNAL)
-    counter = np.concatenate([c[:, column] for c in status_chunks]) if status_chunks else np.zeros(0)
+    status_ts, status_index, _ = per_message[STATUS]
     if time_base not in TIME_BASES:
         raise ConfigError([f"{path}: time base: expected one of {', '.join(TIME_BASES)}, but got {time_base!r}"])
-    base = detect_time_base(status_ts, counter, period) if time_base == "auto" else time_base
+    base = detect_time_base(status_ts, status_counter, period) if time_base == "auto" else time_base
     if base == "cycle" and period <= 0:
         raise ConfigError([f"{path}: --time-base cycle: ETC_Status has no GenMsgCycleTime and no period was given"])
     messages = {}
     if base == "cycle" and len(status_ts):
-        status_t = status_periods(counter) * period
+        status_t = status_periods(status_counter) * period
     else:
         status_t = status_ts - (status_ts[0] if len(status_ts) else 0.0)
-    for name, (ts, index, chunks) in per_message.items():
+    for name, (ts, index, signals) in per_message.items():
         if base == "cycle" and len(status_ts):
             t = status_t if name == STATUS else plant_times(index, ts, status_index, status_ts, status_t)
         else:
             t = ts - (status_ts[0] if len(status_ts) else 0.0)
-        signal_names = [s.name for s in contract.message(name).signals]
-        # Column by column, the chunks freed once read: memory holds one message's values twice at most.
-        signals = {
-            s: np.concatenate([c[:, j] for c in chunks]) if chunks else np.zeros(0) for j, s in enumerate(signal_names)
-        }
-        chunks.clear()
         messages[name] = MessageArrays(name, ts, t, signals, index)
     return messages, base, float(period)
 
@@ -899,6 +1161,8 @@ def decode_log(
     """Decode ``path`` (any format python-can reads, by suffix): streaming, vectorised (see the module's docstring).
 
     ``stop``: asked between chunks; True ends the read there (a signal), keeping what was read.
+    Each message's signals are decoded from its accepted payloads when first read
+    (:class:`DecodedSignals`): memory holds 24 bytes a frame, and 8 a value read.
     """
     from hil.logtrace import log_format
 
@@ -927,16 +1191,19 @@ def decode_log(
     state = states.get(chosen.name) if chosen is not None else None
     for other in states.values():
         if other is not state:
-            other.messages.clear()  # another channel's values are not reported: let them go now
-    per_message: dict[str, tuple[np.ndarray, np.ndarray, list[np.ndarray]]] = {}
-    for name in checker.layouts:
+            other.messages.clear()  # another channel's frames are not reported: let them go now
+    per_message: dict[str, tuple[np.ndarray, np.ndarray, Mapping[str, np.ndarray]]] = {}
+    for name, layout in checker.layouts.items():
         acc = state.messages.get(name) if state is not None else None
         if acc is None or not acc.timestamp:
-            per_message[name] = (np.zeros(0), np.zeros(0, dtype=np.int64), [])
+            ts, index, payload = np.zeros(0), np.zeros(0, dtype=np.int64), np.zeros((0, 8), dtype=np.uint8)
         else:
-            per_message[name] = (np.concatenate(acc.timestamp), np.concatenate(acc.index), acc.values)
-            acc.timestamp, acc.index, acc.values = [], [], []  # the chunks go as the whole arrays come
-    messages, base, period = _assemble(path, contract, per_message, time_base=time_base, cycle_s=cycle_s)
+            ts, index, payload = acc.take()
+        per_message[name] = (ts, index, DecodedSignals(layout.signals, payload))
+    status_counter = per_message[STATUS][2][COUNTER_SIGNAL]
+    messages, base, period = _assemble(
+        path, contract, per_message, status_counter, time_base=time_base, cycle_s=cycle_s
+    )
     foreign = dict.fromkeys(FOREIGN_KINDS, 0)
     if state is not None:
         foreign.update({k: v for k, v in state.foreign.items() if k != "other_channel"})
@@ -1013,10 +1280,9 @@ def decode_log_reference(
             elif not contract_id:
                 foreign[name]["unknown_id"] += 1
             else:
-                checked = receivers[name].check(msg)
-                if checked is not None:
-                    message, values = checked
-                    rows[name][message].append((msg.timestamp, index, values))
+                received = receivers[name].receive(msg)
+                if received.accepted:
+                    rows[name][received.message].append((msg.timestamp, index, received.values))
     finally:
         log.close()
     problem = log.summary()
@@ -1030,16 +1296,17 @@ def decode_log_reference(
         for name in receivers
     ]  # fmt: skip
     chosen = _pick(path, summaries, channel)
-    per_message: dict[str, tuple[np.ndarray, np.ndarray, list[np.ndarray]]] = {}
+    per_message: dict[str, tuple[np.ndarray, np.ndarray, Mapping[str, np.ndarray]]] = {}
     for message in LOG_MESSAGES:
-        signal_names = [s.name for s in contract.message(message).signals]
         got = rows[chosen.name][message] if chosen is not None else []
         per_message[message] = (
             np.array([ts for ts, _, _ in got], dtype=float),
             np.array([i for _, i, _ in got], dtype=np.int64),
-            [np.array([[v[s] for s in signal_names] for _, _, v in got], dtype=float).reshape(-1, len(signal_names))],
+            {s.name: np.array([v[s.name] for _, _, v in got], dtype=float) for s in contract.message(message).signals},
         )
-    messages, base, period = _assemble(path, contract, per_message, time_base=time_base, cycle_s=cycle_s)
+    statuses = rows[chosen.name][STATUS] if chosen is not None else []
+    counter = np.array([v[COUNTER_SIGNAL] for _, _, v in statuses], dtype=float)
+    messages, base, period = _assemble(path, contract, per_message, counter, time_base=time_base, cycle_s=cycle_s)
     counts = dict.fromkeys(FOREIGN_KINDS, 0)
     stats = receivers[chosen.name].stats if chosen is not None else None
     if chosen is not None:

@@ -32,6 +32,21 @@ import numpy as np
 from can.io.generic import BinaryIOMessageReader, TextIOMessageReader
 
 from dbc.contract import COMMAND, CONTROLLER_DIAG, FAULT_STATUS, LIMITS, STATUS, TARGET, Contract, ReceiveStats
+from dbc.messages import (
+    DIAG_ETA_HAT,
+    DIAG_FAIL_SAFE,
+    DIAG_VIRTUAL_ERROR,
+    FAULT_STATUS_ACTIVE,
+    LIMITS_SIGNALS,
+    STATUS_ANGLE,
+    STATUS_APPLIED_VOLTAGE,
+    STATUS_END_STOP,
+    STATUS_RATE,
+    STATUS_TIMEOUT,
+    TARGET_ANGLE,
+    TARGET_RATE,
+    commanded_voltages,
+)
 from emulator.trace import COLUMNS, Trace
 from etcs_common.errors import ConfigError
 
@@ -102,12 +117,18 @@ def log_trace(decoded: DecodedLog) -> LogTrace:
     )  # fmt: skip
 
 
-def _latest(before: np.ndarray, index: np.ndarray, column: np.ndarray) -> np.ndarray:
-    """Per position in ``before``: the value of the last frame (file position ``index``) before it, NaN if none."""
+def _last_before(before: np.ndarray, index: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Per position in ``before``: whether a frame (file positions ``index``) precedes it, and the last one's row."""
     k = np.searchsorted(index, before) - 1
-    out = np.full(len(before), _NAN)
     found = k >= 0
-    out[found] = column[k[found]]
+    return found, k[found]
+
+
+def _latest(preceding: tuple[np.ndarray, np.ndarray], column: np.ndarray) -> np.ndarray:
+    """The values of :func:`_last_before`'s frames, NaN where none precedes."""
+    where, rows = preceding
+    out = np.full(len(where), _NAN)
+    out[where] = column[rows]
     return out
 
 
@@ -121,36 +142,38 @@ def trace_of(decoded: DecodedLog) -> Trace:
     """
     status = decoded.messages[STATUS]
     n = len(status)
-    data = np.full((n, len(COLUMNS)), _NAN)
+    data = np.full((n, len(COLUMNS)), _NAN, order="F")  # filled, and written to CSV, column by column
     col = {c: i for i, c in enumerate(COLUMNS)}
     at = status.index
     upto = np.append(at[1:], np.iinfo(np.int64).max) if n else at  # each status's period ends at the next status
     s = status.signals
     data[:, col["t"]] = status.t
-    data[:, col["theta"]] = s["ThrottleAngle"]
-    data[:, col["omega"]] = s["AngularRate"]
-    data[:, col["u_applied"]] = s["AppliedVoltage"]
-    data[:, col["command_timeout"]] = s["CommandTimeout"]
-    data[:, col["end_stop_contact"]] = s["EndStopContact"]
+    data[:, col["theta"]] = s[STATUS_ANGLE]
+    data[:, col["omega"]] = s[STATUS_RATE]
+    data[:, col["u_applied"]] = s[STATUS_APPLIED_VOLTAGE]
+    data[:, col["command_timeout"]] = s[STATUS_TIMEOUT]
+    data[:, col["end_stop_contact"]] = s[STATUS_END_STOP]
     data[:, col["impact_speed"]] = 0.0
+    envelope_low, envelope_high, bound_low, bound_high = LIMITS_SIGNALS
     for message, pairs in (
-        (TARGET, (("theta_ref", "TargetAngle"), ("theta_ref_dot", "TargetRate"))),
-        (LIMITS, (("bound_low", "BoundLow"), ("bound_high", "BoundHigh"),
-                  ("envelope_low", "EnvelopeLow"), ("envelope_high", "EnvelopeHigh"))),
-        (FAULT_STATUS, (("faults_active", "ActiveFaults"),)),
+        (TARGET, (("theta_ref", TARGET_ANGLE), ("theta_ref_dot", TARGET_RATE))),
+        (LIMITS, (("bound_low", bound_low), ("bound_high", bound_high),
+                  ("envelope_low", envelope_low), ("envelope_high", envelope_high))),
+        (FAULT_STATUS, (("faults_active", FAULT_STATUS_ACTIVE),)),
     ):  # fmt: skip
         frames = decoded.messages[message]
+        preceding = _last_before(at, frames.index)
         for column, signal in pairs:
-            data[:, col[column]] = _latest(at, frames.index, frames.signals[signal])
+            data[:, col[column]] = _latest(preceding, frames.signals[signal])
     diag = decoded.messages[CONTROLLER_DIAG]
-    for column, signal in (("z2", "VirtualError"), ("eta_hat", "EtaHat"), ("ecu_fail_safe", "FailSafe")):
-        data[:, col[column]] = _latest(upto, diag.index, diag.signals[signal])
+    preceding = _last_before(upto, diag.index)
+    for column, signal in (("z2", DIAG_VIRTUAL_ERROR), ("eta_hat", DIAG_ETA_HAT), ("ecu_fail_safe", DIAG_FAIL_SAFE)):
+        data[:, col[column]] = _latest(preceding, diag.signals[signal])
     command = decoded.messages[COMMAND]
     first = np.searchsorted(command.index, at)
     answered = first < len(command)
     answered[answered] &= command.index[first[answered]] < upto[answered]
-    request = np.where(command.signals["Enable"] >= 0.5, command.signals["VoltageRequest"], 0.0)
-    data[answered, col["u_request"]] = request[first[answered]]
+    data[answered, col["u_request"]] = commanded_voltages(command.signals)[first[answered]]
     data[:, col["z1"]] = data[:, col["theta"]] - data[:, col["theta_ref"]]
     # An impact is a rising edge of EndStopContact; its speed is the rate just before it.
     contact = data[:, col["end_stop_contact"]] > 0

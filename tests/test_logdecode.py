@@ -20,18 +20,21 @@ from cantools.database.can import Database
 from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
-from dbc.contract import COMMAND, STATUS, Contract, frame_crc, load_contract
+from dbc.contract import COMMAND, COUNTER_SIGNAL, STATUS, TARGET, Contract, frame_crc, load_contract
 from etcs_common.errors import ConfigError
 from hil import logdecode
 from hil.logdecode import (
     LOG_MESSAGES,
     DecodedLog,
+    DecodedSignals,
     _Signal,
     _signal_layout,
     decode_log,
     decode_log_reference,
     decode_signals,
+    plant_times,
 )
+from tests.conftest import REALDATA
 
 CONTRACT = load_contract()
 KINDS = (
@@ -50,7 +53,7 @@ def encoded(contract: Contract, name: str, counter: int, rng: np.random.Generato
         high = sig.maximum if sig.maximum is not None else 1
         values[sig.name] = round(float(rng.uniform(low, high)) / sig.scale) * sig.scale
         values[sig.name] = min(max(values[sig.name], low), high)
-    values["Counter"] = counter
+    values[COUNTER_SIGNAL] = counter
     data = bytearray(message.encode(values, scaling=True, padding=False, strict=False))
     data[0] = frame_crc(message.frame_id, data)
     return data
@@ -256,7 +259,7 @@ def lockstep_log(periods: int, *, seconds_per_period: float, jitter: float, star
     out = []
     for k in range(periods):
         base = start + k * seconds_per_period + float(rng.uniform(0, jitter))
-        for offset, name in ((0.0, "ETC_Target"), (0.00001, STATUS), (0.3, COMMAND)):
+        for offset, name in ((0.0, TARGET), (0.00001, STATUS), (0.3, COMMAND)):
             data = encoded(CONTRACT, name, counters[name], rng)
             counters[name] = (counters[name] + 1) % 16
             ts = base + offset * seconds_per_period
@@ -295,3 +298,139 @@ def test_a_plant_time_log_with_a_lost_status_is_on_the_cycle(tmp_path: Path) -> 
     expected = np.delete(np.arange(300), 100) * 1e-3
     np.testing.assert_array_equal(decoded.messages[STATUS].t, expected)
     assert decoded.receive["lost_frames"] == 1
+
+
+@st.composite
+def odd_shaped_lines(draw: st.DrawFn) -> list[str]:
+    """Lines of many shapes that share widths: timestamps of any precision, channel names of any length."""
+    rng = np.random.default_rng(draw(st.integers(0, 2**32 - 1)))
+    counters = dict.fromkeys(LOG_MESSAGES, 0)
+    out = []
+    for _ in range(draw(st.integers(1, 150))):
+        # Up to 21 digits: int64 and exact below 2**53 (epoch microseconds), python-can's float(text) beyond.
+        seconds = "".join(draw(st.sampled_from("0123456789")) for _ in range(draw(st.integers(1, 12))))
+        fraction = "".join(draw(st.sampled_from("0123456789")) for _ in range(draw(st.integers(1, 9))))
+        channel = draw(st.sampled_from(["can0", "can1", "vcan10", "x", "7", "etcs", "c(0", "c#1"]))
+        name = LOG_MESSAGES[draw(st.integers(0, len(LOG_MESSAGES) - 1))]
+        message = CONTRACT.message(name)
+        data = encoded(CONTRACT, name, counters[name], rng)
+        counters[name] = (counters[name] + draw(st.sampled_from([0, 1, 1, 1, 2]))) % 16
+        ident = f"{message.frame_id:03X}" if draw(st.integers(0, 5)) else f"{message.frame_id:08x}"
+        payload = data.hex() if draw(st.booleans()) else data[: draw(st.integers(0, len(data)))].hex().upper()
+        suffix = draw(st.sampled_from(["", "", " R", " T", " x", "  R", " "]))
+        out.append(f"({seconds}.{fraction}) {channel} {ident}#{payload}{suffix}\n")
+    return out
+
+
+@settings(max_examples=60, deadline=None, suppress_health_check=[HealthCheck.function_scoped_fixture])
+@given(lines=odd_shaped_lines())
+def test_lines_of_many_shapes_read_as_python_can_reads_them(lines: list[str], tmp_path: Path) -> None:
+    """Per width, the first few shapes are read as arrays; the rest, and lines of no shape, search for delimiters."""
+    path = tmp_path / "shapes.log"
+    path.write_text("".join(lines))
+    try:
+        reference = decode_log_reference(path, CONTRACT, skip_bad=True)
+    except ConfigError:
+        with pytest.raises(ConfigError):
+            decode_log(path, CONTRACT, skip_bad=True)
+        return
+    assert_same(decode_log(path, CONTRACT, skip_bad=True), reference)
+
+
+def test_more_shapes_of_one_width_than_are_tried_still_read(tmp_path: Path) -> None:
+    """Six shapes of one width (seconds digits against channel name length): the last two by the general parser."""
+    rng = np.random.default_rng(7)
+    lines = []
+    for k in range(60):
+        digits = 1 + k % 6
+        data = encoded(CONTRACT, STATUS, k % 16, rng).hex().upper()
+        ident = f"{CONTRACT.message(STATUS).frame_id:03X}"
+        lines.append(f"({'1' * digits}.000000) {'c' * (8 - digits)} {ident}#{data}\n")
+    assert len({len(text) for text in lines}) == 1 and logdecode._SHAPES_PER_WIDTH < 6
+    path = tmp_path / "widths.log"
+    path.write_text("".join(lines))
+    decoded = decode_log(path, CONTRACT, channel="cc")
+    assert_same(decoded, decode_log_reference(path, CONTRACT, channel="cc"))
+    assert len(decoded.channels) == 6 and decoded.messages[STATUS].timestamp.tolist() == [111111.0] * 10
+
+
+def test_signals_are_decoded_when_first_read_and_kept(tmp_path: Path) -> None:
+    path = tmp_path / "lazy.log"
+    path.write_text(random_log(["good"] * 200, 11))
+    signals = decode_log(path, CONTRACT).messages[STATUS].signals
+    assert isinstance(signals, DecodedSignals)
+    assert list(signals) == [s.name for s in CONTRACT.message(STATUS).signals] and len(signals) == len(list(signals))
+    assert signals[COUNTER_SIGNAL] is signals[COUNTER_SIGNAL]  # decoded once
+    assert "NoSuchSignal" not in signals and signals.get("NoSuchSignal") is None
+    with pytest.raises(KeyError):
+        signals["NoSuchSignal"]
+    reference = decode_log_reference(path, CONTRACT).messages[STATUS].signals
+    assert {k: v.tolist() for k, v in signals.items()} == {k: v.tolist() for k, v in reference.items()}
+
+
+def test_epoch_microseconds_are_read_exactly_as_arrays(tmp_path: Path) -> None:
+    """A real capture's timestamps (10 + 6 digits) take the array path and equal python-can's float(text)."""
+    path = tmp_path / "epoch.log"
+    path.write_text(lockstep_log(200, seconds_per_period=0.001, jitter=0.0003, start=1742339270.0))
+    lines = path.read_text().splitlines()
+    parsed, n = logdecode._parse_block(path.read_bytes(), logdecode._Channels())
+    assert n == len(lines) and parsed.is_frame.all() and not len(parsed.slow)
+    expected = [float(text[1 : text.index(")")]) for text in lines]
+    assert parsed.frames.timestamp.tolist() == expected
+    assert_same(decode_log(path, CONTRACT), decode_log_reference(path, CONTRACT))
+
+
+@pytest.mark.skipif(not REALDATA.exists(), reason=f"no real data at {REALDATA} (set ETCS_REALDATA)")
+def test_every_real_log_decodes_as_the_reference() -> None:
+    """Third-party captures (epoch timestamps, foreign IDs, other formats) equal the frame-by-frame reading."""
+    compared = 0
+    for path in sorted(p for p in (REALDATA / "logs").rglob("*") if p.is_file()):
+        try:
+            reference = decode_log_reference(path, CONTRACT, skip_bad=True)
+        except ConfigError:
+            with pytest.raises(ConfigError):
+                decode_log(path, CONTRACT, skip_bad=True)
+            continue
+        assert_same(decode_log(path, CONTRACT, skip_bad=True), reference)
+        compared += 1
+    assert compared >= 10
+
+
+def plant_time_of_one(
+    position: int, ts: float, status_index: list[int], status_ts: list[float], status_t: list[float]
+) -> float:
+    """plant_times for one frame, case by case as the module's docstring says."""
+    span = status_ts[-1] - status_ts[0]
+    scale = (status_t[-1] - status_t[0]) / span if span > 0 else 1.0
+    k = sum(1 for i in status_index if i <= position) - 1
+    if k < 0:
+        return status_t[0] + (ts - status_ts[0]) * scale
+    if k == len(status_index) - 1:
+        return status_t[-1] + max(ts - status_ts[-1], 0.0) * scale
+    gap = status_ts[k + 1] - status_ts[k]
+    share = (ts - status_ts[k]) / gap if gap > 0 else 0.0
+    return status_t[k] + min(max(share, 0.0), 1.0) * (status_t[k + 1] - status_t[k])
+
+
+@given(
+    statuses=st.lists(st.tuples(st.integers(0, 3), st.floats(0, 0.01), st.integers(1, 3)), min_size=1, max_size=12),
+    frames=st.lists(st.tuples(st.integers(0, 40), st.floats(-0.01, 0.2)), max_size=40),
+)
+def test_plant_times_place_each_frame_in_its_period(
+    statuses: list[tuple[int, float, int]], frames: list[tuple[int, float]]
+) -> None:
+    """Statuses at increasing file positions, times and periods; frames anywhere between, before and after them."""
+    status_index, status_ts, status_t = [], [], []
+    position, ts, t = 0, 0.0, 0.0
+    for step, interval, periods in statuses:
+        position, ts, t = position + 2 * step + 1, ts + interval, t + periods * 1e-3
+        status_index.append(position)
+        status_ts.append(ts)
+        status_t.append(t)
+    taken = set(status_index)
+    frames = sorted({p: x for p, x in frames if p not in taken}.items())
+    index = np.array([p for p, _ in frames], dtype=np.int64)
+    stamps = np.array([x for _, x in frames], dtype=float)
+    ours = plant_times(index, stamps, np.array(status_index), np.array(status_ts), np.array(status_t))
+    expected = [plant_time_of_one(p, x, status_index, status_ts, status_t) for p, x in frames]
+    assert ours.tolist() == expected
