@@ -4,8 +4,11 @@ from __future__ import annotations
 
 import json
 import math
+import warnings
 from pathlib import Path
 from typing import Any
+
+import numpy as np
 
 from emulator.trace import Trace
 
@@ -84,30 +87,61 @@ def metrics_table(report: dict[str, Any]) -> str:
     return "\n".join(f"{name:<{width}}  {value}" for name, value in rows)
 
 
+#: Points drawn per line: a figure 990 px wide shows no more, and matplotlib's time and memory
+#: grow with every point (a 2-million-frame log's trace drew 385 000 per line, 435 MB).
+MAX_PLOT_POINTS = 4000
+
+
+def envelope(t: np.ndarray, *columns: np.ndarray, max_points: int = MAX_PLOT_POINTS) -> tuple[np.ndarray, ...]:
+    """``t`` and ``columns`` thinned to at most ``max_points``: each bucket's min and max, in that order.
+
+    What a plot of every row shows (the extremes, spikes and bound crossings included) is kept;
+    short traces come back unchanged. A bucket with no finite value stays NaN (a gap).
+    """
+    rows = len(t)
+    if rows <= max_points:
+        return (t, *columns)
+    size = math.ceil(rows / (max_points // 2))
+    buckets = math.ceil(rows / size)
+    pad = buckets * size - rows
+    times = np.repeat(t[::size], 2)
+    out = [times]
+    for column in columns:
+        blocks = np.concatenate([column, np.full(pad, np.nan)]).reshape(buckets, size)
+        with warnings.catch_warnings():
+            warnings.simplefilter("ignore", RuntimeWarning)  # an all-NaN bucket is a gap, not an error
+            low, high = np.nanmin(blocks, axis=1), np.nanmax(blocks, axis=1)
+        out.append(np.column_stack([low, high]).ravel())
+    return tuple(out)
+
+
 def plot(trace: Trace, path: Path, title: str) -> None:
     import matplotlib
 
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
-    t = trace["t"]
+    k_a1 = trace["envelope_low"] - trace["bound_low"]
+    k_b1 = trace["bound_high"] - trace["envelope_high"]
+    t, theta, theta_ref, high, low, z1, k_b1, minus_k_a1, u_request, u_applied = envelope(
+        trace["t"], trace["theta"], trace["theta_ref"], trace["bound_high"], trace["bound_low"], trace["z1"],
+        k_b1, -k_a1, trace["u_request"], trace["u_applied"],
+    )  # fmt: skip
     fig, (ax1, ax2, ax3) = plt.subplots(3, 1, figsize=(9, 9), sharex=True)
-    ax1.plot(t, trace["theta"], label="θ (throttle)", lw=1.6)
-    ax1.plot(t, trace["theta_ref"], "--", label="θ* (target)", lw=1.2)
-    ax1.plot(t, trace["bound_high"], "r:", label="k_c high / low", lw=1.2)
-    ax1.plot(t, trace["bound_low"], "r:", lw=1.2)
+    ax1.plot(t, theta, label="θ (throttle)", lw=1.6)
+    ax1.plot(t, theta_ref, "--", label="θ* (target)", lw=1.2)
+    ax1.plot(t, high, "r:", label="k_c high / low", lw=1.2)
+    ax1.plot(t, low, "r:", lw=1.2)
     ax1.set_ylabel("angle [rad]")
     ax1.legend(loc="best", fontsize=8)
     ax1.set_title(title)
-    k_a1 = trace["envelope_low"] - trace["bound_low"]
-    k_b1 = trace["bound_high"] - trace["envelope_high"]
-    ax2.plot(t, trace["z1"], label="z1 = θ - θ*", lw=1.4)
+    ax2.plot(t, z1, label="z1 = θ - θ*", lw=1.4)
     ax2.plot(t, k_b1, "r:", label="k_b1 / -k_a1", lw=1.2)
-    ax2.plot(t, -k_a1, "r:", lw=1.2)
+    ax2.plot(t, minus_k_a1, "r:", lw=1.2)
     ax2.set_ylabel("tracking error [rad]")
     ax2.legend(loc="best", fontsize=8)
-    ax3.plot(t, trace["u_request"], label="requested", lw=1.0)
-    ax3.plot(t, trace["u_applied"], "--", label="applied", lw=1.0)
+    ax3.plot(t, u_request, label="requested", lw=1.0)
+    ax3.plot(t, u_applied, "--", label="applied", lw=1.0)
     ax3.set_ylabel("voltage [V]")
     ax3.set_xlabel("time [s]")
     ax3.legend(loc="best", fontsize=8)
