@@ -280,6 +280,19 @@ def prepare_out_dir(path: Path, *, flag: str = "--out", files: Iterable[str] = (
     return path
 
 
+def log_out_dir(log: Path, kind: str) -> Path:
+    """The default output folder of a command over ``log``: ``out/<log's folder>-<log name>-<kind>``.
+
+    Every run's log is ``bus.log``: the folder it is in tells two apart, and nothing is ever
+    written next to the input (it may be read-only, or someone else's data).
+    """
+    name = log.name
+    for suffix in reversed(log.suffixes):
+        name = name.removesuffix(suffix)
+    parent = log.resolve().parent.name
+    return Path("out") / "-".join(part for part in (parent, name or "log", kind) if part)
+
+
 def prepare_out_file(path: Path, *, flag: str) -> Path:
     """An output file's folder created and writable, and the file not a folder (see :func:`prepare_out_dir`)."""
     prepare_out_dir(path.parent, flag=f"{flag} {path.name}: folder", files=(path.name,))

@@ -29,6 +29,7 @@ from typing import TYPE_CHECKING, Any
 from etcs_common.cli import (
     add_log_input_arguments,
     add_verdict_arguments,
+    log_out_dir,
     prepare_out_dir,
     prepare_out_file,
     stop_on_signals,
@@ -62,7 +63,9 @@ def add_parser(subparsers: Any) -> argparse.ArgumentParser:
         help="plant time from the log's timestamps, or from the status count x the period (default: auto, "
         "which takes 'cycle' for a lock-step capture)",
     )  # fmt: skip
-    p.add_argument("--out", type=Path, default=None, help="output folder (default: out/<log name>-report)")
+    p.add_argument(
+        "--out", type=Path, default=None, help="output folder (default: out/<log's folder>-<log name>-report)"
+    )
     p.add_argument("--junit", type=Path, default=None, metavar="FILE", help="also write the checks as JUnit XML")
     add_verdict_arguments(p, REPORT_CHECKS, clock=False)
     p.add_argument("--no-plot", action="store_true", help="do not write plot.png")
@@ -83,7 +86,7 @@ def run(args: argparse.Namespace) -> int:
     path: Path = args.log
     contract = load_contract(args.dbc)
     scenario = load_scenario(args.scenario) if args.scenario is not None else None
-    out_dir = prepare_out_dir(args.out or Path("out") / f"{_stem(path)}-report", files=OUTPUT_FILES)
+    out_dir = prepare_out_dir(args.out or log_out_dir(path, "report"), files=OUTPUT_FILES)
     if args.junit is not None:
         prepare_out_file(args.junit, flag="--junit")
     stop = stop_on_signals()

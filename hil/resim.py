@@ -75,7 +75,9 @@ def add_parser(subparsers: Any) -> argparse.ArgumentParser:
     p: argparse.ArgumentParser = subparsers.add_parser("resim", help=text, description=text)
     p.add_argument("log", type=Path, help="CAN log (.log, .asc, .blf, .trc, .csv, optionally .gz)")
     p.add_argument("--scenario", type=Path, required=True, help="scenario YAML whose plant re-runs the commands")
-    p.add_argument("--out", type=Path, default=None, help="output folder (default: out/<log stem>-resim)")
+    p.add_argument(
+        "--out", type=Path, default=None, help="output folder (default: out/<log's folder>-<log name>-resim)"
+    )
     p.add_argument(
         "--fit", default=None, metavar="PARAM,PARAM,...",
         help="plant.params keys to estimate by least squares, e.g. spring_stiffness_nm_per_rad,inertia_kg_m2",
@@ -635,7 +637,7 @@ def run(args: argparse.Namespace) -> int:
     from dbc.contract import FAULT_STATUS, STATUS, load_contract
     from dbc.messages import FAULT_STATUS_ACTIVE, STATUS_ANGLE, STATUS_APPLIED_VOLTAGE
     from emulator.scenario import load_scenario
-    from etcs_common.cli import prepare_out_dir, received_signal, stop_on_signals
+    from etcs_common.cli import log_out_dir, prepare_out_dir, received_signal, stop_on_signals
     from etcs_common.config import ConfigError
     from etcs_common.errors import EXIT_FAILED
     from hil.report import write_json
@@ -644,8 +646,7 @@ def run(args: argparse.Namespace) -> int:
         raise ConfigError([f"--max-residual: expected a positive number of radians, but got {args.max_residual:g}"])
     scenario = load_scenario(args.scenario)
     names = parse_fit_names(args.fit, scenario, str(args.scenario)) if args.fit is not None else ()
-    stem = args.log.name[: -len(".gz")] if args.log.name.lower().endswith(".gz") else args.log.name
-    out_dir = prepare_out_dir(args.out or Path("out") / f"{Path(stem).stem}-resim", files=RESIM_FILES)
+    out_dir = prepare_out_dir(args.out or log_out_dir(args.log, "resim"), files=RESIM_FILES)
     contract = load_contract()
     stop = stop_on_signals()
     decoded, notes = _decode(args, contract, scenario.control_period_s, stop)
