@@ -215,3 +215,14 @@ def test_the_command_runs_as_a_process(run_dir: Path, tmp_path: Path) -> None:
     )  # fmt: skip
     assert good.returncode == 0, good.stderr
     assert good.stdout.strip() == str(tmp_path / "out")
+
+
+def test_the_default_folder_names_the_runs_folder(
+    run_dir: Path, tmp_path: Path, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    """Every run's log is bus.log: the default output folder tells them apart, and is never beside the input."""
+    monkeypatch.chdir(tmp_path)
+    before = sorted(p.name for p in run_dir.iterdir())
+    assert main(["report", str(run_dir / "bus.log"), "--no-plot", "--quiet"]) == 0
+    assert (tmp_path / "out" / f"{run_dir.name}-bus-report" / "report.json").is_file()
+    assert sorted(p.name for p in run_dir.iterdir()) == before
