@@ -115,19 +115,29 @@ def envelope(t: np.ndarray, *columns: np.ndarray, max_points: int = MAX_PLOT_POI
     return tuple(out)
 
 
+def new_figure(**kwargs: Any) -> Any:
+    """A matplotlib Figure on the Agg canvas, without pyplot (no global figure registry, no GUI backend).
+
+    Imported here, not at module level: matplotlib takes about half a second to import and
+    only a plot needs it.
+    """
+    from matplotlib.backends.backend_agg import FigureCanvasAgg
+    from matplotlib.figure import Figure
+
+    figure = Figure(**kwargs)
+    FigureCanvasAgg(figure)
+    return figure
+
+
 def plot(trace: Trace, path: Path, title: str) -> None:
-    import matplotlib
-
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
-
     k_a1 = trace["envelope_low"] - trace["bound_low"]
     k_b1 = trace["bound_high"] - trace["envelope_high"]
     t, theta, theta_ref, high, low, z1, k_b1, minus_k_a1, u_request, u_applied = envelope(
         trace["t"], trace["theta"], trace["theta_ref"], trace["bound_high"], trace["bound_low"], trace["z1"],
         k_b1, -k_a1, trace["u_request"], trace["u_applied"],
     )  # fmt: skip
-    fig, (ax1, ax2, ax3) = plt.subplots(3, 1, figsize=(9, 9), sharex=True)
+    fig = new_figure(figsize=(9, 9))
+    ax1, ax2, ax3 = fig.subplots(3, 1, sharex=True)
     ax1.plot(t, theta, label="θ (throttle)", lw=1.6)
     ax1.plot(t, theta_ref, "--", label="θ* (target)", lw=1.2)
     ax1.plot(t, high, "r:", label="k_c high / low", lw=1.2)
@@ -149,4 +159,3 @@ def plot(trace: Trace, path: Path, title: str) -> None:
         ax.grid(alpha=0.3)
     fig.tight_layout()
     fig.savefig(path, dpi=110)
-    plt.close(fig)

@@ -582,16 +582,18 @@ def write_csv(path: Path, columns: dict[str, np.ndarray]) -> None:
 
 def write_plot(path: Path, t_s: np.ndarray, recorded: np.ndarray, simulated: dict[str, np.ndarray],
                threshold_rad: float, title: str) -> None:  # fmt: skip
-    import matplotlib
+    from hil.report import envelope, new_figure
 
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
-
-    fig, (top, bottom) = plt.subplots(2, 1, sharex=True, figsize=(9, 6), height_ratios=(2, 1))
+    fig = new_figure(figsize=(9, 6))
+    top, bottom = fig.subplots(2, 1, sharex=True, height_ratios=(2, 1))
+    labels = list(simulated)
+    residuals = [simulated[label] - recorded for label in labels]
+    # A long log is drawn as its envelope (the residual's own, not a difference of envelopes).
+    t_s, recorded, *columns = envelope(t_s, recorded, *simulated.values(), *residuals)
     top.plot(t_s, recorded, color="black", lw=1.2, label="recorded")
-    for label, angle in simulated.items():
+    for label, angle, residual in zip(labels, columns[: len(labels)], columns[len(labels) :], strict=True):
         top.plot(t_s, angle, lw=1.0, ls="--", label=label)
-        bottom.plot(t_s, angle - recorded, lw=0.8, label=label)
+        bottom.plot(t_s, residual, lw=0.8, label=label)
     for sign in (1, -1):
         bottom.axhline(sign * threshold_rad, color="grey", lw=0.6, ls=":")
     top.set_ylabel("angle [rad]")
@@ -601,7 +603,6 @@ def write_plot(path: Path, t_s: np.ndarray, recorded: np.ndarray, simulated: dic
     bottom.set_xlabel("plant time [s]")
     fig.tight_layout()
     fig.savefig(path, dpi=110)
-    plt.close(fig)
 
 
 def _decode(
