@@ -70,7 +70,7 @@ from emulator.faults import CounterField, FaultInjector, stuck_substep
 from emulator.plant import motor_current_a, on_end_stop, substep
 from emulator.scenario import Scenario
 from emulator.sensors import tps_adc, tps_analog
-from emulator.trace import TraceRecorder
+from emulator.trace import TraceRecorder, TraceRow
 from etcs_common.errors import EXIT_BAD_INPUT, EXIT_FAILED
 from etcs_common.signals import Reference
 
@@ -361,14 +361,12 @@ class EmulatorNode:
         if switches:  # arrived after the last sub-step began: in force from the next period
             command.voltage_v = switches[-1][1]
             command.last_valid_substep = first_sub + n
-        self.recorder.record(
-            t=t0, theta=theta0, omega=omega0, theta_ref=ref.angle_rad, theta_ref_dot=ref.rate_rad_s,
-            u_request=first_request, u_applied=first_applied, z1=theta0 - ref.angle_rad,
-            z2=self.diag_z2, eta_hat=self.diag_eta_hat, bound_low=ref.bound_low_rad, bound_high=ref.bound_high_rad,
-            envelope_low=ref.envelope_low_rad, envelope_high=ref.envelope_high_rad,
-            command_timeout=self.timeout_active, end_stop_contact=on_end_stop(theta0, self.model.realism),
-            impact_speed=period_impact, faults_active=faults.mask, ecu_fail_safe=self.diag_fail_safe,
-        )  # fmt: skip
+        self.recorder.append(TraceRow.at(
+            t0, theta0, omega0, ref, u_request=first_request, u_applied=first_applied, z1=theta0 - ref.angle_rad,
+            z2=self.diag_z2, eta_hat=self.diag_eta_hat, command_timeout=self.timeout_active,
+            end_stop_contact=on_end_stop(theta0, self.model.realism), impact_speed=period_impact,
+            faults_active=faults.mask, ecu_fail_safe=self.diag_fail_safe,
+        ))  # fmt: skip
         self.theta, self.omega = theta, omega
         self.applied_v = applied
         self.saturated = saturated
@@ -384,14 +382,12 @@ class EmulatorNode:
             self.publish()
         faults = self._faults_now()
         ref = self.scenario.reference(self.t)
-        self.recorder.record(
-            t=self.t, theta=self.theta, omega=self.omega, theta_ref=ref.angle_rad, theta_ref_dot=ref.rate_rad_s,
-            u_request=self.command.voltage_v, u_applied=self.applied_v, z1=self.theta - ref.angle_rad,
-            z2=self.diag_z2, eta_hat=self.diag_eta_hat, bound_low=ref.bound_low_rad, bound_high=ref.bound_high_rad,
-            envelope_low=ref.envelope_low_rad, envelope_high=ref.envelope_high_rad,
+        self.recorder.append(TraceRow.at(
+            self.t, self.theta, self.omega, ref, u_request=self.command.voltage_v, u_applied=self.applied_v,
+            z1=self.theta - ref.angle_rad, z2=self.diag_z2, eta_hat=self.diag_eta_hat,
             command_timeout=self.timeout_active, end_stop_contact=on_end_stop(self.theta, self.model.realism),
             impact_speed=0.0, faults_active=faults.mask, ecu_fail_safe=self.diag_fail_safe,
-        )  # fmt: skip
+        ))  # fmt: skip
 
 
 def _sent_before(timestamp: float, not_before: float) -> bool:

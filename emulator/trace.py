@@ -11,34 +11,57 @@ import math
 from collections.abc import Sequence
 from dataclasses import dataclass
 from pathlib import Path
-from typing import cast
+from typing import NamedTuple, cast
 
 import numpy as np
 
-#: Column order of trace.csv. Units: s, rad, rad/s, V; flags are 0/1. ``faults_active`` is
-#: the bit mask of the emulator's injected faults in force (0 = none); ``ecu_fail_safe`` the
-#: fail-safe reason code the ECU reports in ETC_ControllerDiag (0 = normal, NaN = not sent).
-COLUMNS: tuple[str, ...] = (
-    "t",
-    "theta",
-    "omega",
-    "theta_ref",
-    "theta_ref_dot",
-    "u_request",
-    "u_applied",
-    "z1",
-    "z2",
-    "eta_hat",
-    "bound_low",
-    "bound_high",
-    "envelope_low",
-    "envelope_high",
-    "command_timeout",
-    "end_stop_contact",
-    "impact_speed",
-    "faults_active",
-    "ecu_fail_safe",
-)
+from etcs_common.signals import Reference
+
+
+class TraceRow(NamedTuple):
+    """One row of the trace: its fields are trace.csv's columns, in order.
+
+    Units: s, rad, rad/s, V; flags are 0/1. ``faults_active`` is the bit mask of the
+    emulator's injected faults in force (0 = none); ``ecu_fail_safe`` the fail-safe reason
+    code the ECU reports in ETC_ControllerDiag (0 = normal, NaN = not sent).
+    """
+
+    t: float
+    theta: float
+    omega: float
+    theta_ref: float
+    theta_ref_dot: float
+    u_request: float
+    u_applied: float
+    z1: float
+    z2: float
+    eta_hat: float
+    bound_low: float
+    bound_high: float
+    envelope_low: float
+    envelope_high: float
+    command_timeout: float
+    end_stop_contact: float
+    impact_speed: float
+    faults_active: float = 0.0
+    ecu_fail_safe: float = math.nan
+
+    @classmethod
+    def at(
+        cls, t: float, theta: float, omega: float, ref: Reference, *, u_request: float, u_applied: float, z1: float,
+        z2: float, eta_hat: float, command_timeout: bool, end_stop_contact: bool, impact_speed: float,
+        faults_active: int = 0, ecu_fail_safe: float = math.nan,
+    ) -> TraceRow:  # fmt: skip
+        """The row of the state (t, theta, omega) under the reference ``ref``."""
+        return cls(
+            t, theta, omega, ref.angle_rad, ref.rate_rad_s, u_request, u_applied, z1, z2, eta_hat,
+            ref.bound_low_rad, ref.bound_high_rad, ref.envelope_low_rad, ref.envelope_high_rad,
+            float(command_timeout), float(end_stop_contact), impact_speed, float(faults_active), ecu_fail_safe,
+        )  # fmt: skip
+
+
+#: Column order of trace.csv (the row's fields).
+COLUMNS: tuple[str, ...] = TraceRow._fields
 _INDEX = {name: i for i, name in enumerate(COLUMNS)}
 
 
@@ -124,36 +147,12 @@ class TraceRecorder:
     def __init__(self) -> None:
         self._rows: list[Sequence[float]] = []
 
-    def record(
-        self,
-        *,
-        t: float,
-        theta: float,
-        omega: float,
-        theta_ref: float,
-        theta_ref_dot: float,
-        u_request: float,
-        u_applied: float,
-        z1: float,
-        z2: float,
-        eta_hat: float,
-        bound_low: float,
-        bound_high: float,
-        envelope_low: float,
-        envelope_high: float,
-        command_timeout: bool,
-        end_stop_contact: bool,
-        impact_speed: float,
-        faults_active: int = 0,
-        ecu_fail_safe: float = math.nan,
-    ) -> None:
-        self._rows.append(
-            (
-                t, theta, omega, theta_ref, theta_ref_dot, u_request, u_applied, z1, z2, eta_hat,
-                bound_low, bound_high, envelope_low, envelope_high,
-                float(command_timeout), float(end_stop_contact), impact_speed, float(faults_active), ecu_fail_safe,
-            )
-        )  # fmt: skip
+    def append(self, row: TraceRow) -> None:
+        self._rows.append(row)
+
+    def record(self, **fields: float) -> None:
+        """A row from its columns by name (flags may be bools)."""
+        self._rows.append(TraceRow(**fields))
 
     def __len__(self) -> int:
         return len(self._rows)
