@@ -5,8 +5,9 @@ one run. Prints one JSON object per line:
 
   {"name": "realtime_1khz", "p50_us": ..., "p99_us": ..., "max_us": ..., "overruns": ...}
   {"name": "send_periodic_1ms", ...same keys...}
-  {"name": "lockstep_speed", "case": "case1", "realtime_factor": ...}
+  {"name": "lockstep_speed", "case": "case1", "bus": "virtual", "realtime_factor": ...}  (and "bus": "etcs_local")
   {"name": "simulate_speed", "case": "case1", "realtime_factor": ...}
+  {"name": "lockstep_cost_us", "bus": "virtual", ...per frame and per period...}  (and "bus": "etcs_local")
 
 Period error: for our clock, how late each wake-up came after its absolute deadline (what
 the clock itself reports); for send_periodic, which sends the moment it wakes, |interval
@@ -15,6 +16,7 @@ each frame. Our ETC_Status frame intervals are reported beside (they add the per
 The real-time run is ``etcs-hil run --clock realtime`` (emulator and ECU in this process).
 
     python benchmarks/closed_loop.py --seconds 10
+    python benchmarks/closed_loop.py --skip-realtime      # only lock-step, simulate and the costs
 """
 
 from __future__ import annotations
@@ -24,8 +26,10 @@ import json
 import sys
 import time
 import uuid
+from collections.abc import Callable
 from dataclasses import replace
 from pathlib import Path
+from typing import cast
 
 import can
 import numpy as np
@@ -33,11 +37,12 @@ import numpy as np
 ROOT = Path(__file__).resolve().parent.parent
 sys.path.insert(0, str(ROOT))
 
-from controller.params import load_controller_params  # noqa: E402
-from dbc.contract import STATUS, load_contract  # noqa: E402
+from controller.params import ControllerParams, load_controller_params  # noqa: E402
+from dbc.contract import STATUS, Contract, load_contract  # noqa: E402
 from emulator.clocks import RealTimeOptions, raise_priority  # noqa: E402
-from emulator.scenario import load_scenario  # noqa: E402
-from hil.run import run_virtual  # noqa: E402
+from emulator.scenario import Scenario, load_scenario  # noqa: E402
+from hil.localbus import INTERFACE as LOCAL_INTERFACE  # noqa: E402
+from hil.run import RunResult, run_virtual  # noqa: E402
 from hil.simulate import simulate  # noqa: E402
 
 CASES = ("case1", "case2", "case3")
@@ -134,31 +139,102 @@ def _send_periodic(seconds: float) -> dict[str, object]:
     return summary("send_periodic_1ms", errors, overruns)
 
 
-def bench_speeds() -> list[dict[str, object]]:
+#: The in-process buses lock-step is timed on: python-can's, and the project's (hil/localbus.py).
+BUSES = ("virtual", LOCAL_INTERFACE)
+
+
+def lockstep_run(scenario: Scenario, params: ControllerParams, contract: Contract, bus: str) -> RunResult:
+    return run_virtual(scenario, params, contract, "lockstep", interface=bus)
+
+
+def frames_per_period(run: RunResult) -> float:
+    """Frames on the bus per period: the emulator's, and the controller's as the emulator received them."""
+    received = run.emulator.receive
+    from_ecu = sum(received["accepted"].values()) + sum(received["rejected"].values()) + received["unknown_id"]
+    return (run.emulator.frames_sent + from_ecu) / run.emulator.clock.periods
+
+
+def bench_speeds(repeats: int) -> tuple[list[dict[str, object]], dict[str, dict[str, float]]]:
+    """Lock-step on each bus (the buses alternate, best of ``repeats``) and ``simulate``, per case.
+
+    Also returns, per bus, case 3's wall time per period and frames per period for the cost line.
+    """
     contract = load_contract()
-    out = []
+    out: list[dict[str, object]] = []
+    periods: dict[str, dict[str, float]] = {}
     for name in CASES:
         path = ROOT / "scenarios" / f"{name}.yaml"
         scenario, params = load_scenario(path), load_controller_params(path)
-        run = run_virtual(scenario, params, contract, "lockstep")
-        out.append({"name": "lockstep_speed", "case": name,
-                    "realtime_factor": round(run.emulator.clock.summary()["realtime_factor"], 2)})  # fmt: skip
+        best: dict[str, RunResult] = {}
+        for _ in range(repeats):
+            for bus in BUSES:
+                run = lockstep_run(scenario, params, contract, bus)
+                if bus not in best or run.emulator.clock.wall_s < best[bus].emulator.clock.wall_s:
+                    best[bus] = run
+        for bus in BUSES:
+            clock = best[bus].emulator.clock
+            out.append({"name": "lockstep_speed", "case": name, "bus": bus,
+                        "realtime_factor": round(clock.summary()["realtime_factor"], 2)})  # fmt: skip
+            if name == COST_CASE:
+                periods[bus] = {"period_us": clock.wall_s / clock.periods * 1e6, "frames": frames_per_period(best[bus])}
         start = time.perf_counter()
         simulate(scenario, params)
         wall = time.perf_counter() - start
         out.append({"name": "simulate_speed", "case": name, "realtime_factor": round(scenario.duration_s / wall, 2),
                     "law_evaluations_per_s": round(scenario.ticks * scenario.substeps / wall)})  # fmt: skip
-    return out
+    return out, periods
 
 
-def bench_costs() -> dict[str, object]:
-    """Where a lock-step period goes: each piece timed alone (best of 5), in microseconds."""
+#: The case whose lock-step periods are broken down into costs.
+COST_CASE = "case3"
+
+
+def best_us(fn: Callable[[], object], n: int = 2000) -> float:
+    """Microseconds per call, the best of 5 rounds of ``n`` (the least disturbed by the machine)."""
+    times = []
+    for _ in range(5):
+        start = time.perf_counter()
+        for _ in range(n):
+            fn()
+        times.append((time.perf_counter() - start) / n * 1e6)
+    return round(min(times), 2)
+
+
+def send_and_recv_us(interface: str, frame: can.Message, filters: list[dict[str, int]]) -> float:
+    """One frame sent by one bus object and read by another (with the emulator's kind of filters)."""
+    channel = f"bench-{uuid.uuid4().hex[:6]}"
+    a = can.Bus(interface=interface, channel=channel, ignore_config=True)
+    b = can.Bus(interface=interface, channel=channel, ignore_config=True, can_filters=filters)
+    try:
+        return best_us(lambda: (a.send(frame), b.recv(0.0)))
+    finally:
+        a.shutdown()
+        b.shutdown()
+
+
+def empty_recv_us(interface: str) -> float:
+    """A poll of an empty queue (``recv(0.0)``), which the one-process loop does about once per frame."""
+    bus = can.Bus(interface=interface, channel=f"bench-{uuid.uuid4().hex[:6]}", ignore_config=True)
+    try:
+        return best_us(lambda: bus.recv(0.0))
+    finally:
+        bus.shutdown()
+
+
+def bench_costs(periods: dict[str, dict[str, float]]) -> list[dict[str, object]]:
+    """Where a lock-step period goes, per bus: each piece timed alone (best of 5), in microseconds.
+
+    Per period: the codec (encode + check and decode, once per frame), the bus (send + recv
+    once per frame: the floor no faster codec or physics can go below), the plant's period,
+    the law once, and the rest of the measured period (nodes, clock, receiver counters):
+    bookkeeping.
+    """
     from controller import laws
     from emulator.node import EmulatorNode
     from etcs_common.signals import Measurement
 
     contract = load_contract()
-    path = ROOT / "scenarios" / "case3.yaml"
+    path = ROOT / "scenarios" / f"{COST_CASE}.yaml"
     scenario, params = load_scenario(path), load_controller_params(path)
     status = contract.encoder(STATUS)
     values = {"ThrottleAngle": 0.3, "AngularRate": 0.1, "AppliedVoltage": 1.0}
@@ -167,34 +243,39 @@ def bench_costs() -> dict[str, object]:
     node = EmulatorNode(scenario, contract, lambda msg: None)
     ref = scenario.reference(0.1)
     state = laws.initial_state(params)
-    channel = f"bench-{uuid.uuid4().hex[:6]}"
-    a = can.Bus(interface="virtual", channel=channel, ignore_config=True)
-    b = can.Bus(interface="virtual", channel=channel, ignore_config=True)
     frame_iter = iter(frames)
-
-    def best(fn, n: int = 2000) -> float:
-        times = []
-        for _ in range(5):
-            start = time.perf_counter()
-            for _ in range(n):
-                fn()
-            times.append((time.perf_counter() - start) / n * 1e6)
-        return round(min(times), 2)
-
-    try:
-        costs = {
-            "encode_frame": best(lambda: status.encode(values)),
-            "check_and_decode_frame": best(lambda: receiver.receive(next(frame_iter)), 1500),
-            "virtual_send_and_recv": best(lambda: (a.send(frames[0]), b.recv(0.0))),
-            "plant_period_10_substeps": best(node.advance, 500),
-            "control_law": best(lambda: laws.step(Measurement(0.3, 0.1), ref, params, state, 1e-3)),
+    filters = cast(list[dict[str, int]], node.receiver.can_filters())
+    pieces = {
+        "encode_frame": best_us(lambda: status.encode(values)),
+        "check_and_decode_frame": best_us(lambda: receiver.receive(next(frame_iter)), 1500),
+        **{f"{bus}_send_and_recv": send_and_recv_us(bus, frames[0], filters) for bus in BUSES},
+        **{f"{bus}_empty_recv": empty_recv_us(bus) for bus in BUSES},
+        "plant_period_10_substeps": best_us(node.advance, 500),
+        "control_law": best_us(lambda: laws.step(Measurement(0.3, 0.1), ref, params, state, 1e-3)),
+    }
+    out: list[dict[str, object]] = []
+    for bus in BUSES:
+        per_frame = pieces["encode_frame"] + pieces["check_and_decode_frame"]
+        n = periods[bus]["frames"]
+        per_period = {
+            "codec": n * per_frame,
+            "bus": n * pieces[f"{bus}_send_and_recv"],
+            "plant": pieces["plant_period_10_substeps"],
+            "law": pieces["control_law"],
         }
-    finally:
-        a.shutdown()
-        b.shutdown()
-    per_frame = costs["encode_frame"] + costs["check_and_decode_frame"] + costs["virtual_send_and_recv"]
-    return {"name": "lockstep_cost_us", **costs, "frames_per_period": 5.1,
-            "codec_and_bus_per_period": round(5.1 * per_frame, 1)}  # fmt: skip
+        measured = periods[bus]["period_us"]
+        per_period["bookkeeping"] = measured - sum(per_period.values())
+        out.append({
+            "name": "lockstep_cost_us", "bus": bus, "case": COST_CASE, **pieces,
+            "frames_per_period": round(n, 2),
+            "codec_and_bus_per_period": round(per_period["codec"] + per_period["bus"], 1),
+            "period_measured": round(measured, 1),
+            **{f"{piece}_per_period": round(us, 1) for piece, us in per_period.items()},
+            # Bus send + recv for every frame of a period: lock-step cannot run faster on this bus.
+            "bus_floor_per_period": round(per_period["bus"], 1),
+            "bus_floor_realtime_factor": round(scenario.control_period_s * 1e6 / per_period["bus"], 1),
+        })  # fmt: skip
+    return out
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -204,16 +285,24 @@ def main(argv: list[str] | None = None) -> int:
         "--rt-priority", type=int, default=20,
         help="also time both contenders at this SCHED_FIFO priority (0 = only at normal priority; default 20)",
     )  # fmt: skip
+    parser.add_argument(
+        "--repeats", type=int, default=3, help="lock-step runs per case and bus, the best kept (default 3)"
+    )
+    parser.add_argument(
+        "--skip-realtime", action="store_true", help="only the lock-step, simulate and cost lines (no real-time runs)"
+    )
     args = parser.parse_args(argv)
-    priorities = [0] if args.rt_priority <= 0 else [0, args.rt_priority]
-    for priority in priorities:
-        for record in (
-            bench_realtime(args.seconds, RealTimeOptions(rt_priority=priority)),
-            bench_send_periodic(args.seconds, priority),
-        ):
-            print(json.dumps(record), flush=True)
-    print(json.dumps(bench_realtime(args.seconds, RealTimeOptions(busy_wait=True))), flush=True)
-    for record in (*bench_speeds(), bench_costs()):
+    if not args.skip_realtime:
+        priorities = [0] if args.rt_priority <= 0 else [0, args.rt_priority]
+        for priority in priorities:
+            for record in (
+                bench_realtime(args.seconds, RealTimeOptions(rt_priority=priority)),
+                bench_send_periodic(args.seconds, priority),
+            ):
+                print(json.dumps(record), flush=True)
+        print(json.dumps(bench_realtime(args.seconds, RealTimeOptions(busy_wait=True))), flush=True)
+    speeds, periods = bench_speeds(max(args.repeats, 1))
+    for record in (*speeds, *bench_costs(periods)):
         print(json.dumps(record), flush=True)
     return 0
 

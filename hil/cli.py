@@ -112,17 +112,17 @@ def _run(args: argparse.Namespace, scenario: Scenario, controller: ControllerPar
     from dbc.contract import load_contract
     from emulator.clocks import RealTimeOptions
     from hil.outputs import build_report, log_path_of
-    from hil.run import RunResult, run_two_processes, run_virtual
+    from hil.run import IN_PROCESS_INTERFACES, RunResult, run_two_processes, run_virtual
     from hil.verdict import clock_check, rejected_check
 
     contract = load_contract()
     stop = stop_on_signals()
     log_path = log_path_of(args, out_dir)
     realtime = RealTimeOptions(args.rt_priority, args.busy_wait)
-    if args.interface == "virtual":
+    if args.interface in IN_PROCESS_INTERFACES:
         run: RunResult = run_virtual(
             scenario, controller, contract, args.clock, log_path=log_path,
-            channel=args.channel, stop=stop, realtime=realtime,
+            channel=args.channel, stop=stop, realtime=realtime, interface=args.interface,
         )  # fmt: skip
     else:
         if args.interface == "udp_multicast" and args.channel is None and "port" not in args.bus_kwargs:
@@ -145,7 +145,7 @@ def _run(args: argparse.Namespace, scenario: Scenario, controller: ControllerPar
         aborted=abort.reason if abort else None, faults=run.emulator.faults,
         extra={
             "interface": args.interface,
-            "channel": channel_of(args) if args.interface != "virtual" else args.channel,
+            "channel": channel_of(args) if args.interface not in IN_PROCESS_INTERFACES else args.channel,
             "bus_kwargs": args.bus_kwargs,
             "clock": clock,
             "bus": run.emulator.summary(),

@@ -1,8 +1,9 @@
 """Closing the loop over a real python-can bus.
 
-On the ``virtual`` interface both nodes run in this process, each on its own bus object
-(the controller in a thread). On any other interface the controller runs as a separate
-process (``etcs-controller``), so the frames really cross the OS's CAN stack.
+On an in-process interface (python-can's ``virtual``, or this project's ``etcs_local``,
+:mod:`hil.localbus`) both nodes run in this process, each on its own bus object, the
+controller served in the emulator's thread. On any other interface the controller runs as a
+separate process (``etcs-controller``), so the frames really cross the OS's CAN stack.
 """
 
 from __future__ import annotations
@@ -31,6 +32,10 @@ from emulator.scenario import Scenario
 from etcs_common.cli import DEFAULT_VIRTUAL_CHANNEL
 from etcs_common.config import shorten
 from etcs_common.errors import EXIT_BAD_INPUT, EXIT_FAILED, BusSetupError
+from hil.localbus import INTERFACE as LOCAL_INTERFACE
+
+#: The interfaces whose buses reach only this process: ``run`` closes the loop here on them.
+IN_PROCESS_INTERFACES: tuple[str, ...] = ("virtual", LOCAL_INTERFACE)
 
 
 @dataclass(frozen=True)
@@ -49,12 +54,20 @@ def run_virtual(
     channel: str | None = None,
     stop: threading.Event | None = None,
     realtime: RealTimeOptions = RealTimeOptions(),
+    interface: str = "virtual",
 ) -> RunResult:
-    """Both nodes in this process on a python-can virtual bus (a fresh channel by default)."""
+    """Both nodes in this process on an in-process bus, ``virtual`` or ``etcs_local`` (a fresh channel by default).
+
+    The two interfaces give the same frames in the same order, so a lock-step run's trace and
+    bus log are byte-identical on either; ``etcs_local`` only copies less.
+    """
+    if interface not in IN_PROCESS_INTERFACES:
+        known = ", ".join(IN_PROCESS_INTERFACES)
+        raise ValueError(f"expected an in-process interface ({known}), but got {interface!r}")
     log_channel = channel or DEFAULT_VIRTUAL_CHANNEL
     channel = channel or f"etcs-{uuid.uuid4().hex[:8]}"  # a private bus unless the user named one
-    emu_bus = can.Bus(interface="virtual", channel=channel, ignore_config=True)
-    ecu_bus = can.Bus(interface="virtual", channel=channel, ignore_config=True)
+    emu_bus = can.Bus(interface=interface, channel=channel, ignore_config=True)
+    ecu_bus = can.Bus(interface=interface, channel=channel, ignore_config=True)
     ecu = ControllerNode(controller_params, contract)
     peer = _SameThreadPeer(emu_bus, ecu_bus, ecu)
     try:
@@ -71,7 +84,7 @@ def run_virtual(
 class _SameThreadPeer:
     """The controller served in the emulator's thread, whenever the emulator waits for frames.
 
-    Every frame still goes through python-can's virtual bus (encoded, copied, queued,
+    Every frame still goes through the bus (encoded, copied, queued,
     received, checked); only the scheduling differs. Two threads in one interpreter fight
     over the GIL: a thread hand-off costs tens of microseconds twice a period (capping
     lock-step at a few times real time) and a busy controller thread delays the real-time
