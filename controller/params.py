@@ -133,6 +133,15 @@ class ControllerParams:
     pid: PidGains = field(default_factory=PidGains)
     fail_safe: FailSafeParams = field(default_factory=FailSafeParams)
 
+    def validate(self, problems: list[str], source: str, key: str) -> None:
+        # Every law divides by the nominal input gain g = (torque per volt) / J: zero would be a traceback.
+        model = self.model.params
+        gain = model.torque_per_volt(self.model.profile) / model.inertia_kg_m2
+        where = f"{key}.model.params" if key else "model.params"
+        check(problems, gain > 0, source, f"{where}.torque_constant_nm_per_a",
+              "expected a nominal model that the motor can move (g = torque per volt / J > 0), "
+              f"but got g = {gain:g}")  # fmt: skip
+
     def with_law(self, law: str | None) -> ControllerParams:
         return self if law is None else replace(self, law=law)  # type: ignore[arg-type]
 

@@ -9,6 +9,7 @@ from __future__ import annotations
 
 import argparse
 import importlib
+import sys
 from collections.abc import Sequence
 from pathlib import Path
 from typing import TYPE_CHECKING, Any
@@ -55,6 +56,12 @@ def _parser() -> argparse.ArgumentParser:
         p.add_argument("--controller", choices=LAWS, default=None, help="control law (default: the scenario's)")
         p.add_argument("--out", type=Path, default=None, help="output folder (default: out/<scenario>-<mode>-<law>)")
         p.add_argument("--duration", type=float, default=None, help="override the scenario's duration [s]")
+        if name == "simulate":
+            p.add_argument(
+                "--reference", action="store_true",
+                help="the pure-Python plant and law (the readable definition) instead of the compiled kernels; "
+                "the results are the same bit for bit, about 80x slower",
+            )  # fmt: skip
         if name == "run":
             p.add_argument("--clock", choices=CLOCKS, default="lockstep", help="lockstep (default) or realtime")
             add_log_argument(p)
@@ -99,10 +106,13 @@ def _simulate(args: argparse.Namespace, scenario: Scenario, controller: Controll
     from hil.outputs import build_report
     from hil.simulate import simulate
 
-    result = simulate(scenario, controller, stop=stop_on_signals())
+    result = simulate(scenario, controller, stop=stop_on_signals(), reference=args.reference)
+    if result.engine_note:
+        print(f"{PROG}: note: {result.engine_note}", file=sys.stderr)
     report = build_report(
         result.trace, scenario, mode="simulate", law=controller.law, completed=result.completed,
-        aborted=result.abort.reason if result.abort else None, extra={"barrier_exits": result.barrier_exits},
+        aborted=result.abort.reason if result.abort else None,
+        extra={"barrier_exits": result.barrier_exits, "engine": result.engine, "engine_note": result.engine_note},
         fail_on=args.fail_on,
     )  # fmt: skip
     return _finish(args, scenario, out_dir, result.trace, report, result.abort, None)

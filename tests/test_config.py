@@ -234,3 +234,16 @@ def test_all_shipped_scenarios_still_load() -> None:
     for path in files:
         load_scenario(path)
         load_controller_params(path)
+
+
+@pytest.mark.parametrize("key", ["torque_constant_nm_per_a", "gear_ratio: 1, torque_constant_nm_per_a"])
+def test_a_nominal_model_the_motor_cannot_move_is_refused(tmp_path: Path, key: str) -> None:
+    """Every law divides by g = torque per volt / J: g = 0 was a ZeroDivisionError, now one line."""
+    path = tmp_path / "s.yaml"
+    path.write_text(f"base: {SCENARIOS / 'case1.yaml'}\ncontroller:\n  model: {{params: {{{key}: 0}}}}\n")
+    with pytest.raises(ConfigError) as exc:
+        load_controller_params(path)
+    assert exc.value.problems == [
+        f"{path}: key 'controller.model.params.torque_constant_nm_per_a': expected a nominal model that the motor "
+        "can move (g = torque per volt / J > 0), but got g = 0"
+    ]

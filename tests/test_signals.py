@@ -103,10 +103,12 @@ def test_etcs_hil_run_stopped_by_a_signal(moment: float | None, tmp_path: Path) 
 
 
 @pytest.mark.slow
-@pytest.mark.parametrize(("sig", "moment"), [("SIGINT", 0.2), ("SIGTERM", 2.0)])
-def test_etcs_hil_simulate_stopped_by_a_signal(sig: str, moment: float, tmp_path: Path) -> None:
+@pytest.mark.parametrize(("sig", "moment", "engine"), [("SIGINT", 0.2, []), ("SIGTERM", 2.0, ["--reference"])])
+def test_etcs_hil_simulate_stopped_by_a_signal(sig: str, moment: float, engine: list[str], tmp_path: Path) -> None:
     out = tmp_path / "out"
-    code, err = signal_at([console("etcs-hil"), "simulate", CASE2, "--duration", "600", "--out", str(out)], sig, moment)
+    # 600 s: a minute of work on the reference path (the compiled default ends it in about a second).
+    argv = [console("etcs-hil"), "simulate", CASE2, "--duration", "600", *engine, "--out", str(out)]
+    code, err = signal_at(argv, sig, moment)
     assert code == CODES[sig], err
     check_outputs(out, err, "etcs-hil", sig)
 
