@@ -150,10 +150,6 @@ class TraceRecorder:
     def append(self, row: TraceRow) -> None:
         self._rows.append(row)
 
-    def record(self, **fields: float) -> None:
-        """A row from its columns by name (flags may be bools)."""
-        self._rows.append(TraceRow(**fields))
-
     def __len__(self) -> int:
         return len(self._rows)
 
