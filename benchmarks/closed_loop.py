@@ -177,11 +177,14 @@ def bench_speeds(repeats: int) -> tuple[list[dict[str, object]], dict[str, dict[
                         "realtime_factor": round(clock.summary()["realtime_factor"], 2)})  # fmt: skip
             if name == COST_CASE:
                 periods[bus] = {"period_us": clock.wall_s / clock.periods * 1e6, "frames": frames_per_period(best[bus])}
-        start = time.perf_counter()
-        simulate(scenario, params)
-        wall = time.perf_counter() - start
-        out.append({"name": "simulate_speed", "case": name, "realtime_factor": round(scenario.duration_s / wall, 2),
-                    "law_evaluations_per_s": round(scenario.ticks * scenario.substeps / wall)})  # fmt: skip
+        simulate(replace(scenario, duration_s=0.01), params)  # the kernels' compile or cache load, not timed
+        for engine in ("compiled", "reference"):
+            start = time.perf_counter()
+            result = simulate(scenario, params, reference=engine == "reference")
+            wall = time.perf_counter() - start
+            out.append({"name": "simulate_speed", "case": name, "engine": result.engine,
+                        "realtime_factor": round(scenario.duration_s / wall, 2),
+                        "law_evaluations_per_s": round(scenario.ticks * scenario.substeps / wall)})  # fmt: skip
     return out, periods
 
 
