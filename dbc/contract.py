@@ -1,27 +1,34 @@
 """Encode and check frames of the contract, with alive counters and CRC-8.
 
-Every byte layout, scale and range comes from ``etcs.dbc`` through cantools; this module
-adds only the end-to-end protection the DBC comment specifies (counter + CRC) and the
-receiver-side bookkeeping (what was rejected, and why).
+Every byte layout, scale and range comes from ``etcs.dbc`` through cantools' signal objects,
+compiled per message into a codec at load time (:mod:`dbc.codec`, byte for byte what cantools
+encodes and decodes); this module adds the end-to-end protection the DBC comment specifies
+(counter + CRC) and the receiver-side bookkeeping (what was rejected, and why).
 """
 
 from __future__ import annotations
 
-import math
 from collections import deque
-from collections.abc import Iterable, Mapping
+from collections.abc import Callable, Iterable, Mapping
 from dataclasses import dataclass, field
 from functools import cache
 from importlib import resources
 from pathlib import Path
-from typing import Any, cast
+from typing import Any
 
 import can
 import cantools
 from can.typechecking import CanFilter
 from cantools.database.can import Database, Message
 
-from etcs_common.errors import ContractError, FrameError
+from dbc import codec as _codec
+from dbc.codec import COUNTER_SIGNAL, CRC_SIGNAL, MessageCodec, frame_crc, message_codec
+from etcs_common.errors import ContractError
+
+# The CRC lives with the codec; these names stay importable from the contract (hil.logdecode vectorises the table).
+crc8_j1850 = _codec.crc8_j1850
+_CRC_TABLE = _codec._CRC_TABLE
+_narrow_ranges = _codec.narrow_ranges
 
 COMMAND = "ETC_Command"
 STATUS = "ETC_Status"
@@ -33,8 +40,6 @@ CONTROLLER_DIAG = "ETC_ControllerDiag"
 RIG_FAULT_COMMAND = "ETC_RigFaultCommand"
 FAULT_STATUS = "ETC_FaultStatus"
 
-CRC_SIGNAL = "CRC"
-COUNTER_SIGNAL = "Counter"
 COUNTER_MODULO = 16
 #: Foreign frames of one own ID that continue each other's alive counter before a node stops
 #: (4 frames in sequence): a second rig makes them within 4 ms; random frames need ~10^6.
@@ -44,36 +49,6 @@ SECOND_SENDER_RUN = 3
 #: and the emulator took its own frames for a second rig's). Echoes come back in order, so
 #: the one looked for is at the front and the search stays short.
 _ECHO_WINDOW = 1024
-
-
-def _crc_table() -> tuple[int, ...]:
-    table = []
-    for byte in range(256):
-        crc = byte
-        for _ in range(8):
-            crc = ((crc << 1) ^ 0x1D) & 0xFF if crc & 0x80 else (crc << 1) & 0xFF
-        table.append(crc)
-    return tuple(table)
-
-
-_CRC_TABLE = _crc_table()
-
-
-def crc8_j1850(data: Iterable[int]) -> int:
-    """CRC-8 SAE J1850 (poly 0x1D, init 0xFF, final XOR 0xFF), as AUTOSAR's Crc_CalculateCRC8."""
-    crc = 0xFF
-    for byte in data:
-        crc = _CRC_TABLE[crc ^ byte]
-    return crc ^ 0xFF
-
-
-def frame_crc(arbitration_id: int, payload: bytes | bytearray) -> int:
-    """The contract's CRC: identifier (2 bytes, little endian), then payload bytes 1.. (byte 0 is the CRC)."""
-    table = _CRC_TABLE
-    crc = table[table[0xFF ^ (arbitration_id & 0xFF)] ^ ((arbitration_id >> 8) & 0xFF)]
-    for byte in payload[1:]:
-        crc = table[crc ^ byte]
-    return crc ^ 0xFF
 
 
 def dbc_path() -> Path:
@@ -103,41 +78,17 @@ class FrameEncoder:
     never put on the bus.
     """
 
-    def __init__(self, message: Message) -> None:
+    def __init__(self, message: Message, codec: Callable[[Message], MessageCodec] = message_codec) -> None:
         self.message = message
         self.name = message.name
         self.counter = 0
-        self._limits = {
-            s.name: (
-                s.minimum if s.minimum is not None else -math.inf,
-                s.maximum if s.maximum is not None else math.inf,
-            )
-            for s in message.signals
-        }
-        self._zero = {s.name: 0 for s in message.signals}
+        self._frame_id = message.frame_id
+        self._encode = codec(message).encode
 
     def encode(self, values: Mapping[str, float], *, timestamp: float = 0.0) -> can.Message:
-        data: dict[str, float] = dict(self._zero)
-        for name, value in values.items():
-            low, high = self._limits[name]
-            if low <= value <= high:
-                data[name] = value
-            elif math.isfinite(value):
-                data[name] = low if value < low else high
-            else:
-                raise FrameError(f"{self.name}.{name}: expected a finite value, but got {value!r}")
-        data[COUNTER_SIGNAL] = self.counter
-        # Values are clipped to their ranges above, so cantools' strict re-check is redundant
-        # here (and a third of the encoding time); tests encode with strict=True.
-        payload = bytearray(self.message.encode(data, scaling=True, padding=False, strict=False))
-        payload[0] = frame_crc(self.message.frame_id, payload)
+        payload = self._encode(values, self.counter)
         self.counter = (self.counter + 1) % COUNTER_MODULO
-        return can.Message(
-            arbitration_id=self.message.frame_id,
-            is_extended_id=False,
-            data=payload,
-            timestamp=timestamp,
-        )
+        return can.Message(arbitration_id=self._frame_id, is_extended_id=False, data=payload, timestamp=timestamp)
 
 
 ACCEPTED = "accepted"
@@ -237,13 +188,16 @@ class FrameReceiver:
     ``foreign_own_frames``.
     """
 
-    def __init__(self, contract: Contract, accept: Iterable[str], own: Iterable[str] = ()) -> None:
-        self._by_id: dict[int, Message] = {}
+    def __init__(
+        self,
+        contract: Contract,
+        accept: Iterable[str],
+        own: Iterable[str] = (),
+        codec: Callable[[Message], MessageCodec] = message_codec,
+    ) -> None:
+        self._by_id: dict[int, MessageCodec] = {m.frame_id: codec(m) for m in map(contract.message, accept)}
         self._names = {m.frame_id: m.name for m in contract.database.messages}
-        for name in accept:
-            message = contract.message(name)
-            self._by_id[message.frame_id] = message
-        self._own = {m.frame_id: m for m in map(contract.message, own)}
+        self._own = {m.frame_id: codec(m) for m in map(contract.message, own)}
         # The last frames sent per own ID (counter and CRC make each payload distinct for 16 frames).
         self._sent: dict[int, deque[bytes]] = {frame_id: deque(maxlen=_ECHO_WINDOW) for frame_id in self._own}
         self._foreign_counter: dict[int, int] = {}
@@ -251,9 +205,6 @@ class FrameReceiver:
         self._counter_before_last: dict[int, int] = {}
         self._interleave_run: dict[int, int] = {}
         self._last_counter: dict[int, int] = {}
-        # Only signals whose DBC range is narrower than what their bits can carry need a
-        # range check; for the others every decodable value is in range.
-        self._ranges = {m.frame_id: _narrow_ranges(m) for m in self._by_id.values()}
         self.stats = ReceiveStats()
 
     def can_filters(self) -> list[CanFilter]:
@@ -283,10 +234,9 @@ class FrameReceiver:
             self.stats.interleaved_sequence = run
             self.stats.interleaved_message = self._by_id[frame_id].name
 
-    def _note_foreign(self, message: Message, payload: bytes) -> None:
+    def _note_foreign(self, message: MessageCodec, payload: bytes) -> None:
         try:
-            decoded = cast(dict[str, float], message.decode(payload, decode_choices=False, scaling=False))
-            counter = int(decoded[COUNTER_SIGNAL])
+            counter = int(message.decode_raw(payload)[COUNTER_SIGNAL])
         except Exception:  # cantools raises several types on malformed payloads
             return
         frame_id = message.frame_id
@@ -321,16 +271,9 @@ class FrameReceiver:
         data = msg.data
         if len(data) != message.length or msg.is_fd:
             return self._reject(name, "length")
-        if data[0] != frame_crc(msg.arbitration_id, data):
-            return self._reject(name, "crc")
-        try:
-            values = cast(dict[str, float], message.decode(bytes(data), decode_choices=False, scaling=True))
-        except Exception:  # cantools raises several types on malformed payloads
-            return self._reject(name, "decode")
-        for signal, low, high in self._ranges[msg.arbitration_id]:
-            value = float(values[signal])
-            if not (math.isfinite(value) and low <= value <= high):
-                return self._reject(name, "range")
+        values = message.check(data)  # CRC, decode, then the ranges narrower than the bits
+        if isinstance(values, str):
+            return self._reject(name, values)
         counter = int(values[COUNTER_SIGNAL])
         last = self._last_counter.get(msg.arbitration_id)
         if last is not None:
@@ -354,7 +297,7 @@ class FrameReceiver:
             self.stats.unknown_id += 1
             return _UNKNOWN
         mine = self._own.get(msg.arbitration_id)
-        if mine is None or msg.is_remote_frame or not _intact(msg, mine):
+        if mine is None or msg.is_remote_frame or not _intact(msg, mine.length):
             return Received(NOT_FOR_ME, known, "remote" if msg.is_remote_frame else "other")
         sent = self._sent[msg.arbitration_id]
         payload = bytes(msg.data)
@@ -366,42 +309,25 @@ class FrameReceiver:
         return Received(NOT_FOR_ME, known, "own_foreign")
 
 
-def _intact(msg: can.Message, message: Message) -> bool:
-    """Right length and CRC: a frame of ``message`` that some node really sent."""
+def _intact(msg: can.Message, length: int) -> bool:
+    """Right length and CRC: a frame of a message of ``length`` bytes that some node really sent."""
     data = msg.data
-    return len(data) == message.length and not msg.is_fd and data[0] == frame_crc(msg.arbitration_id, data)
-
-
-def _narrow_ranges(message: Message) -> list[tuple[str, float, float]]:
-    out = []
-    for sig in message.signals:
-        if sig.is_float:
-            out.append(
-                (
-                    sig.name,
-                    sig.minimum if sig.minimum is not None else -math.inf,
-                    sig.maximum if sig.maximum is not None else math.inf,
-                )
-            )
-            continue
-        raw_low = -(1 << (sig.length - 1)) if sig.is_signed else 0
-        raw_high = (1 << (sig.length - 1)) - 1 if sig.is_signed else (1 << sig.length) - 1
-        ends = sorted((raw_low * sig.scale + sig.offset, raw_high * sig.scale + sig.offset))
-        low = sig.minimum if sig.minimum is not None else ends[0]
-        high = sig.maximum if sig.maximum is not None else ends[1]
-        tolerance = abs(sig.scale) * 1e-6
-        if low > ends[0] + tolerance or high < ends[1] - tolerance:
-            out.append((sig.name, low, high))
-    return out
+    return len(data) == length and not msg.is_fd and data[0] == frame_crc(msg.arbitration_id, data)
 
 
 class Contract:
-    """The loaded DBC, with every message and signal the code uses checked to exist."""
+    """The loaded DBC, with every message and signal the code uses checked to exist.
 
-    def __init__(self, database: Database) -> None:
+    ``codec`` builds each message's codec once, when an encoder or receiver first needs it:
+    the generated one, or :func:`dbc.codec.reference_codec` (cantools) to compare against.
+    """
+
+    def __init__(self, database: Database, codec: Callable[[Message], MessageCodec] = message_codec) -> None:
         from dbc.messages import SIGNALS  # the message layer builds on this module
 
         self.database = database
+        self._build_codec = codec
+        self._codecs: dict[str, MessageCodec] = {}
         problems = []
         for name, signals in SIGNALS.items():
             try:
@@ -423,17 +349,25 @@ class Contract:
     def message(self, name: str) -> Message:
         return self.database.get_message_by_name(name)
 
+    def codec(self, message: Message) -> MessageCodec:
+        codec = self._codecs.get(message.name)
+        if codec is None:
+            codec = self._codecs[message.name] = self._build_codec(message)
+        return codec
+
     def encoder(self, name: str) -> FrameEncoder:
-        return FrameEncoder(self.message(name))
+        return FrameEncoder(self.message(name), self.codec)
 
     def receiver(self, accept: Iterable[str], own: Iterable[str] = ()) -> FrameReceiver:
-        return FrameReceiver(self, accept, own)
+        return FrameReceiver(self, accept, own, self.codec)
 
     def cycle_time_s(self, name: str) -> float:
         cycle = self.message(name).cycle_time
         return (cycle or 0) / 1000.0
 
 
-def load_contract(path: str | Path | None = None) -> Contract:
-    """The contract from ``path``, or the packaged ``etcs.dbc``."""
-    return Contract(_load_database(str(path if path is not None else dbc_path())))
+def load_contract(
+    path: str | Path | None = None, *, codec: Callable[[Message], MessageCodec] = message_codec
+) -> Contract:
+    """The contract from ``path``, or the packaged ``etcs.dbc`` (``codec``: see :class:`Contract`)."""
+    return Contract(_load_database(str(path if path is not None else dbc_path())), codec)
