@@ -1103,7 +1103,8 @@ def plant_times(
     ki = np.clip(k, 0, max(last_status - 1, 0))
     kn = np.minimum(ki + 1, last_status)
     gap = status_ts[kn] - status_ts[ki]
-    share = np.where(gap > 0, (timestamp - status_ts[ki]) / np.where(gap > 0, gap, 1.0), 0.0)
+    with np.errstate(over="ignore"):  # a gap of a few ulps on a huge timestamp: the share is clipped below
+        share = np.where(gap > 0, (timestamp - status_ts[ki]) / np.where(gap > 0, gap, 1.0), 0.0)
     out = status_t[ki] + np.clip(share, 0.0, 1.0) * (status_t[kn] - status_t[ki])
     before = k < 0
     if before.any():
