@@ -8,7 +8,7 @@ use these; nothing else spells a signal name. Layout, scale and range stay in th
 
 from __future__ import annotations
 
-from collections.abc import Mapping
+from collections.abc import Callable, Mapping
 from typing import NamedTuple
 
 import numpy as np
@@ -257,13 +257,18 @@ def rig_fault_command_signals(command: RigFaultCommand) -> dict[str, float]:
     }
 
 
-def limits_raw(contract: Contract, ref: Reference) -> tuple[int, ...]:
-    """ETC_Limits' raw values for ``ref`` (what the bus would carry), to tell whether a value changed."""
+def limits_raw(contract: Contract) -> Callable[[Reference], tuple[int, ...]]:
+    """ETC_Limits' raw values for a Reference (what the bus would carry), to tell whether a value changed.
+
+    The signals' offsets and scales are read from the DBC once, here, not in every period.
+    """
     message = contract.message(LIMITS)
-    return tuple(
-        round((value - (signal := message.get_signal_by_name(name)).offset) / signal.scale)
-        for name, value in limits_signals(ref).items()
-    )
+    layout = [(s.offset, s.scale) for s in map(message.get_signal_by_name, LIMITS_SIGNALS)]
+
+    def raw(ref: Reference) -> tuple[int, ...]:
+        return tuple(round((value - offset) / scale) for value, (offset, scale) in zip(ref[3:], layout, strict=True))
+
+    return raw
 
 
 #: Every message, its builder's signal names: checked against the DBC when the contract loads.

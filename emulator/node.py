@@ -146,7 +146,7 @@ class EmulatorNode:
         published = (STATUS, SENSORS, TARGET, LIMITS, FAULT_STATUS)
         self._encoders = {name: contract.encoder(name) for name in published}
         self.receiver = contract.receiver((COMMAND, CONTROLLER_DIAG, RIG_FAULT_COMMAND), own=published)
-        self._contract = contract
+        self._limits_raw = limits_raw(contract)
         self._rng = np.random.default_rng(scenario.seed)
         # Messages sent every N periods and whenever a value changed: N, and the raw values last sent.
         self._every = {
@@ -255,7 +255,7 @@ class EmulatorNode:
         )
         if self._due(FAULT_STATUS, tuple(map(int, rig))):
             self._emit(self._encoders[FAULT_STATUS].encode(fault_status_signals(rig)))  # never faulted: the rig's own
-        if self._due(LIMITS, limits_raw(self._contract, ref)):
+        if self._due(LIMITS, self._limits_raw(ref)):
             self._send_message(LIMITS, limits_signals(ref))
         self._send_message(TARGET, target_signals(ref))
         sensors = self.model.realism.sensors

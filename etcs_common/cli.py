@@ -286,11 +286,16 @@ def log_out_dir(log: Path, kind: str) -> Path:
     Every run's log is ``bus.log``: the folder it is in tells two apart, and nothing is ever
     written next to the input (it may be read-only, or someone else's data).
     """
+    parent = log.resolve().parent.name
+    return Path("out") / "-".join(part for part in (parent, log_stem(log), kind) if part)
+
+
+def log_stem(log: Path) -> str:
+    """A log's name without its suffixes (``bus.log.gz`` -> ``bus``), or ``log``."""
     name = log.name
     for suffix in reversed(log.suffixes):
         name = name.removesuffix(suffix)
-    parent = log.resolve().parent.name
-    return Path("out") / "-".join(part for part in (parent, name or "log", kind) if part)
+    return name or "log"
 
 
 def prepare_out_file(path: Path, *, flag: str) -> Path:

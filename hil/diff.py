@@ -28,7 +28,6 @@ The runs differ (exit 1) when a signal differs beyond its tolerance or a frame i
 from __future__ import annotations
 
 import argparse
-import hashlib
 import inspect
 import math
 import sys
@@ -628,14 +627,12 @@ def decode(path: Path, contract: Contract, options: Mapping[str, Any]) -> Decode
 
 
 def _sha256(path: Path) -> str | None:
-    digest = hashlib.sha256()
+    from hil.logdecode import file_sha256
+
     try:
-        with path.open("rb") as stream:
-            while chunk := stream.read(1 << 20):
-                digest.update(chunk)
+        return file_sha256(path)
     except OSError:
         return None
-    return digest.hexdigest()
 
 
 def _log_summary(log: DecodedLog) -> dict[str, Any]:

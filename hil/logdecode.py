@@ -72,6 +72,7 @@ one :class:`~dbc.contract.FrameReceiver` per channel): the tests hold the two eq
 
 from __future__ import annotations
 
+import hashlib
 import io
 import math
 from collections.abc import Callable, Iterator, Mapping
@@ -1073,13 +1074,28 @@ def detect_time_base(status_ts: np.ndarray, counter: np.ndarray, cycle_s: float)
     """Whether plant time is the status count ("cycle": a lock-step capture or a plant-time log) or "log"."""
     if len(status_ts) < 2 or cycle_s <= 0:
         return "log"
-    intervals = np.diff(status_ts)
-    periods = status_periods(counter)
-    if abs(float(np.median(intervals / np.diff(periods))) - cycle_s) > LOCKSTEP_MEDIAN_SHARE * cycle_s:
+    if off_the_cycle(status_ts, counter, cycle_s):
         return "cycle"
-    if np.all(np.abs(intervals - np.diff(periods) * cycle_s) <= PLANT_TIME_TOLERANCE_S):
+    if np.all(np.abs(np.diff(status_ts) - np.diff(status_periods(counter)) * cycle_s) <= PLANT_TIME_TOLERANCE_S):
         return "cycle"
     return "log"
+
+
+def off_the_cycle(status_ts: np.ndarray, counter: np.ndarray, cycle_s: float) -> bool:
+    """Whether the median log time per status period is more than 50 % off the cycle: a lock-step loop on wall time."""
+    if len(status_ts) < 2 or cycle_s <= 0:
+        return False
+    per_period = np.diff(status_ts) / np.diff(status_periods(counter))
+    return bool(abs(float(np.median(per_period)) - cycle_s) > LOCKSTEP_MEDIAN_SHARE * cycle_s)
+
+
+def file_sha256(path: Path) -> str:
+    """The SHA-256 of a file, read a MiB at a time (a log may be gigabytes)."""
+    digest = hashlib.sha256()
+    with path.open("rb") as stream:
+        while chunk := stream.read(1 << 20):
+            digest.update(chunk)
+    return digest.hexdigest()
 
 
 def status_periods(counter: np.ndarray) -> np.ndarray:

@@ -30,6 +30,7 @@ from etcs_common.cli import (
     add_log_input_arguments,
     add_verdict_arguments,
     log_out_dir,
+    log_stem,
     prepare_out_dir,
     prepare_out_file,
     stop_on_signals,
@@ -115,7 +116,7 @@ def run(args: argparse.Namespace) -> int:
     t = trace["t"]
     report: dict[str, Any] = {
         **verdict.as_dict(),
-        "scenario": scenario.name if scenario is not None else _stem(path),
+        "scenario": scenario.name if scenario is not None else log_stem(path),
         "mode": "report",
         "controller": _law(decoded),
         "completed": decoded.unreadable is None,
@@ -137,7 +138,7 @@ def run(args: argparse.Namespace) -> int:
     }
     files = write_outputs(out_dir, trace, report, plot_png=not args.no_plot)
     if args.junit is not None:
-        write_junit(str(args.junit), verdict, suite=f"report.{_stem(path)}")
+        write_junit(str(args.junit), verdict, suite=f"report.{log_stem(path)}")
     if args.quiet:
         print(out_dir)
     else:
@@ -148,13 +149,6 @@ def run(args: argparse.Namespace) -> int:
               f"(channel {decoded.channel}, time base {decoded.time_base})")  # fmt: skip
         print("wrote " + ", ".join([*files.values(), *([str(args.junit)] if args.junit else [])]))
     return 0 if verdict.passed else 1
-
-
-def _stem(path: Path) -> str:
-    name = path.name
-    for suffix in reversed(path.suffixes):
-        name = name.removesuffix(suffix)
-    return name or "log"
 
 
 def _law(decoded: DecodedLog) -> str:
@@ -175,16 +169,11 @@ def _law(decoded: DecodedLog) -> str:
 
 def lockstep_capture(decoded: DecodedLog) -> bool:
     """Whether the statuses' log intervals are far from the period: a lock-step loop stamped on wall time."""
-    import numpy as np
-
     from dbc.contract import COUNTER_SIGNAL, STATUS
-    from hil.logdecode import LOCKSTEP_MEDIAN_SHARE, status_periods
+    from hil.logdecode import off_the_cycle
 
     status = decoded.messages[STATUS]
-    if len(status) < 2 or decoded.cycle_s <= 0:
-        return False
-    per_period = np.diff(status.timestamp) / np.diff(status_periods(status.signals[COUNTER_SIGNAL]))
-    return bool(abs(float(np.median(per_period)) - decoded.cycle_s) > LOCKSTEP_MEDIAN_SHARE * decoded.cycle_s)
+    return off_the_cycle(status.timestamp, status.signals[COUNTER_SIGNAL], decoded.cycle_s)
 
 
 def cycle_times(decoded: DecodedLog, contract: Contract) -> dict[str, Any]:
@@ -248,13 +237,9 @@ def cycle_check(cycles: dict[str, Any]) -> Check:
 def provenance(path: Path) -> dict[str, Any]:
     """What the report was made from and with: versions, the input and its SHA-256, the time (UTC, ISO 8601)."""
     import datetime
-    import hashlib
     from importlib import metadata
 
-    digest = hashlib.sha256()
-    with path.open("rb") as f:
-        while chunk := f.read(1 << 20):
-            digest.update(chunk)
+    from hil.logdecode import file_sha256
 
     def version(package: str) -> str | None:
         try:
@@ -268,6 +253,6 @@ def provenance(path: Path) -> dict[str, Any]:
         "cantools": version("cantools"),
         "input": str(path.resolve()),
         "input_bytes": path.stat().st_size,
-        "input_sha256": digest.hexdigest(),
+        "input_sha256": file_sha256(path),
         "report_time_utc": datetime.datetime.now(datetime.timezone.utc).isoformat(timespec="seconds"),
     }

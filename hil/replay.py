@@ -15,7 +15,6 @@ from __future__ import annotations
 
 import argparse
 import array
-import json
 import math
 import sys
 import threading
@@ -536,6 +535,7 @@ def run(args: argparse.Namespace) -> int:
     from etcs_common.config import shorten_path
     from etcs_common.errors import EXIT_FAILED, ConfigError
     from hil.logtrace import _LogFrames
+    from hil.report import write_json
 
     if args.start >= args.stop:
         raise ConfigError([f"--start {args.start:g}: expected a time before --stop {args.stop:g}"])
@@ -579,7 +579,7 @@ def run(args: argparse.Namespace) -> int:
         "completed": not (result.stopped or result.aborted or source.fatal),
     }
     if args.report is not None:
-        args.report.write_text(json.dumps(report, indent=2, allow_nan=False) + "\n", encoding="utf-8")
+        write_json(args.report, report)
     if not args.quiet and (result.read or source.fatal is None):
         print(summary_text(report, where))
     if source.fatal is not None:

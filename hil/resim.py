@@ -122,22 +122,15 @@ class RecordedRun:
         return int(self.status_ticks[-1])
 
 
-def ticks_from_counters(counters: np.ndarray, modulo: int = 16) -> np.ndarray:
-    """Period index of each status from its alive counter (a gap of d frames is d periods; 0 means 16)."""
-    import numpy as np
-
-    steps = np.mod(np.diff(counters.astype(np.int64)), modulo)
-    steps[steps == 0] = modulo  # the receiver rejects a repeated counter: a 0 step is a full wrap
-    return np.concatenate(([0], np.cumsum(steps))).astype(np.int64)
-
-
 def choose_time_base(
     timestamps: np.ndarray, counters: np.ndarray, period_s: float, requested: str
 ) -> tuple[str, np.ndarray, str]:
     """(time base, period index of each status, why) for the statuses' timestamps and counters."""
     import numpy as np
 
-    by_counter = ticks_from_counters(counters)
+    from hil.logdecode import status_periods
+
+    by_counter = status_periods(counters)
     elapsed = (timestamps - timestamps[0]) / period_s
     by_time = np.rint(elapsed).astype(np.int64)
     agree = bool(np.all(np.diff(by_time) >= 1) and np.all((by_time - by_counter) % 16 == 0))

@@ -272,7 +272,6 @@ def test_entry_point_unknown_fit_name(case1_run: Path, tmp_path: Path) -> None:
 
 def test_time_base_choice_and_counter_ticks() -> None:
     counters = np.array([14, 15, 0, 2, 3])  # one status lost between 0 and 2
-    assert resim.ticks_from_counters(counters).tolist() == [0, 1, 2, 4, 5]
     stamps = np.array([0.0, 0.001, 0.002, 0.004, 0.005]) + 5.0
     base, ticks, _ = resim.choose_time_base(stamps, counters, 0.001, "auto")
     assert base == "log" and ticks.tolist() == [0, 1, 2, 4, 5]
