@@ -104,8 +104,11 @@ class LockStepClock:
     still queued once period k has been advanced, answers an earlier status. It is
     dropped and counted (the node's ``stale_commands``), so an ECU that sends a burst of
     extra commands, or answers after a wall timeout, never puts the plant behind it for
-    the rest of the run. With ``commands="stream"`` every valid command advances one
-    period in the order it arrives.
+    the rest of the run. A burst frame that arrives after status k went out cannot be
+    told from status k's answer (the frame says nothing of the status it answers), so
+    across processes it advances period k; an ECU that answers only its newest status
+    is back in step at its next answer. With ``commands="stream"`` every valid command
+    advances one period in the order it arrives.
     """
 
     kind = "lockstep"

@@ -241,8 +241,18 @@ def _etcs(*argv: str) -> list[str]:
     return [sys.executable, "-m", *argv]
 
 
-def test_a_burst_from_a_separate_process_is_dropped(contract: Contract, tmp_path: Path) -> None:
-    """etcs-emulator in its own process; this process is an ECU that bursts once."""
+@pytest.mark.parametrize("spacing_s", [0.0, 0.0005], ids=["back-to-back", "spread"])
+def test_a_burst_from_a_separate_process_is_dropped(contract: Contract, tmp_path: Path, spacing_s: float) -> None:
+    """etcs-emulator in its own process; this process is an ECU that bursts once.
+
+    Across processes the race is real: a burst frame that arrives after the emulator
+    published its next status is, to the emulator, that status's answer (nothing in the
+    frame says otherwise). The ECU serves like ``controller.node.serve``, answering only
+    the newest status it has queued, so such a period shows up as a skipped status on
+    the ECU's side. Every command is accounted for: stale + skipped == BURST exactly,
+    and a lasting lag (the ECU answering old statuses) would break the equality. The
+    spread burst (one frame every 0.5 ms) makes that race happen on purpose.
+    """
     group, port = _group()
     _, params = case("case1")
     ecu_bus = can.Bus(interface="udp_multicast", channel=group, port=port, ignore_config=True)
@@ -253,30 +263,39 @@ def test_a_burst_from_a_separate_process_is_dropped(contract: Contract, tmp_path
               "--no-plot", "--lockstep-timeout", "5"),
         cwd=ROOT, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, env=os.environ.copy(),
     )  # fmt: skip
-    statuses = 0
+    command_id = contract.message(COMMAND).frame_id
+    burst_sent = False
     try:
         deadline = time.monotonic() + 120
         while emulator.poll() is None and time.monotonic() < deadline:
-            frame = ecu_bus.recv(0.05)
-            if frame is None or frame.arbitration_id == contract.message(COMMAND).frame_id:
-                continue  # (udp_multicast loops our own commands back, the burst too)
-            replies = node.on_message(frame)
+            batch = [frame] if (frame := ecu_bus.recv(0.05)) is not None else []
+            while batch and (more := ecu_bus.recv(0.0)) is not None:
+                batch.append(more)
+            # (udp_multicast loops our own commands back, the burst too)
+            replies = node.on_batch([frame for frame in batch if frame.arbitration_id != command_id])
             for reply in replies:
                 ecu_bus.send(reply)
-            if replies and frame.arbitration_id == contract.message(STATUS).frame_id:
-                statuses += 1
-                if statuses == 10:
-                    volts = node.last_output.voltage_v if node.last_output else 0.0
-                    for _ in range(BURST):
-                        ecu_bus.send(node._command.encode({"Enable": 1.0, "VoltageRequest": volts}))
+            if replies and node.counters.statuses >= 10 and not burst_sent:
+                volts = node.last_output.voltage_v if node.last_output else 0.0
+                for _ in range(BURST):
+                    ecu_bus.send(node._command.encode({"Enable": 1.0, "VoltageRequest": volts}))
+                    time.sleep(spacing_s)
+                burst_sent = True
         _, err = emulator.communicate(timeout=30)
     finally:
         emulator.kill()
         ecu_bus.shutdown()
-    assert emulator.returncode == 0, err
     report = json.loads((tmp_path / "report.json").read_text())
-    assert report["bus"]["stale_commands"] == BURST
+    skipped = node.counters.skipped_statuses
+    assert burst_sent and report["completed"]
+    assert report["bus"]["stale_commands"] == BURST - skipped
     assert report["clock"]["command_waits_timed_out"] == 0
+    if spacing_s:
+        # Each burst frame that came after a status advanced the plant on the held voltage,
+        # open loop for those periods: the race happened, and the verdict may fail on it.
+        assert 0 < skipped < BURST and emulator.returncode in (0, 1), err
+        return
+    assert emulator.returncode == 0, err
     metrics = report["metrics"]
     assert metrics["angle_bound_violations"]["samples"] == 0
     assert metrics["error_bound_violations"]["samples"] == 0
