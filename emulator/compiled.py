@@ -250,3 +250,28 @@ def reference(table: PhaseTable, t: float) -> ReferenceTuple:
         start[3] + frac * (end[3] - start[3]), start[4] + frac * (end[4] - start[4]),
         start[5] + frac * (end[5] - start[5]), start[6] + frac * (end[6] - start[6]),
     )  # fmt: skip
+
+
+@compiled
+def integrate_period(
+    c: PlantConstants, t0: float, h: float, theta: float, omega: float, bridge_v: np.ndarray, stuck: bool,
+    stuck_angle: float, impacts: np.ndarray,
+) -> tuple[float, float, float, float, bool, int]:  # fmt: skip
+    """``emulator.period.integrate_period``: (theta, omega, first and last applied, saturated, impacts written)."""
+    first = applied = math.nan
+    saturated = False
+    count = 0
+    for sub in range(len(bridge_v)):
+        request = bridge_v[sub]
+        if stuck:
+            theta, omega, applied = stuck_angle, 0.0, applied_voltage(c, request)
+        else:
+            theta, omega, applied, impact, _ = substep(c, t0 + sub * h, theta, omega, request, h)
+            if impact > 0:
+                impacts[count] = impact
+                count += 1
+        if applied != request:
+            saturated = True
+        if sub == 0:
+            first = applied
+    return theta, omega, first, applied, saturated, count

@@ -40,7 +40,7 @@ from cantools.database.can import Message
 from dbc.contract import COUNTER_SIGNAL, LIMITS, RIG_FAULT_COMMAND, SENSORS, STATUS, TARGET, frame_crc
 from dbc.messages import RIG_KIND, RIG_VALUE, RigFaultCommand
 from emulator.params import SensorConfig
-from emulator.plant import NO_IMPACT, Impact, PlantModel, applied_voltage, substep
+from emulator.plant import PlantModel
 from emulator.sensors import TpsReading, Track, tps_analog, track_slope_v_per_rad
 from etcs_common.config import ConfigError, build, check, param
 
@@ -280,15 +280,6 @@ def faulty_model(model: PlantModel, faults: Iterable[FaultSpec]) -> PlantModel:
 def bridge_voltage(request_v: float, faults: Iterable[FaultSpec]) -> float:
     """What the H-bridge is asked to apply: 0 V while it is disabled, whatever the ECU asks."""
     return 0.0 if any(spec.kind == "hbridge_disabled" for spec in faults) else request_v
-
-
-def stuck_substep(
-    t: float, theta: float, omega: float, request_v: float, h: float, model: PlantModel, stuck_angle_rad: float | None
-) -> tuple[float, float, float, Impact]:
-    """:func:`emulator.plant.substep`, or, for a stuck plate, the plate held still at its angle."""
-    if stuck_angle_rad is None:
-        return substep(t, theta, omega, request_v, h, model)
-    return stuck_angle_rad, 0.0, applied_voltage(request_v, model.realism), NO_IMPACT
 
 
 # -- bus ------------------------------------------------------------------------------------

@@ -66,8 +66,9 @@ from dbc.messages import (
     status_signals,
     target_signals,
 )  # fmt: skip
-from emulator.faults import CounterField, FaultInjector, stuck_substep
-from emulator.plant import motor_current_a, on_end_stop, substep
+from emulator.faults import CounterField, FaultInjector
+from emulator.period import PeriodIntegrator, period_requests
+from emulator.plant import motor_current_a, on_end_stop
 from emulator.scenario import Scenario
 from emulator.sensors import tps_adc, tps_analog
 from emulator.trace import TraceRecorder, TraceRow
@@ -136,8 +137,11 @@ class EmulatorNode:
         listeners: Sequence[Callable[[can.Message], Any]] = (),
         plant_timestamps: bool = False,
         wall_time: Callable[[], float] | None = None,
+        integrator: PeriodIntegrator | None = None,
     ) -> None:
         self.scenario = scenario
+        #: Advances the plant one period (compiled when numba runs; ``PeriodIntegrator(reference=True)``: pure Python).
+        self.integrator = integrator if integrator is not None else PeriodIntegrator()
         self.model = scenario.plant_model()
         self._send = send
         self._listeners = tuple(listeners)
@@ -317,59 +321,42 @@ class EmulatorNode:
         """Integrate one control period with the commands received in it; record a row."""
         sc = self.scenario
         faults = self._faults_now()
-        model = faults.model(self.model)
-        stuck_angle = faults.stuck_angle_rad
         h, n = sc.step_s, sc.substeps
         t0 = self.t
         ref = self._reference_now()
-        theta0 = theta = self.theta
-        omega0 = omega = self.omega
+        theta0, omega0 = self.theta, self.omega
         command = self.command
         # Each command takes over at the first sub-step that starts at or after its arrival;
         # of two in the same sub-step the later one wins (the sort is stable: arrival order).
         switches = sorted(((math.ceil(offset / h - 1e-9), volts) for offset, volts in command.pending),
                           key=lambda switch: switch[0])  # fmt: skip
         command.pending = []
-        first_sub = self.tick * n
-        timeout_subs = round(sc.command_timeout_s / h)
-        first_request = first_applied = applied = math.nan
-        saturated = False
-        period_impact = 0.0
-        for sub in range(n):
-            while switches and switches[0][0] <= sub:
-                command.voltage_v = switches.pop(0)[1]
-                command.last_valid_substep = first_sub + sub
-            last = command.last_valid_substep
-            self.timeout_active = first_sub + sub - (last if last is not None else 0) > timeout_subs
-            request = 0.0 if self.timeout_active else command.voltage_v
-            bridge = faults.bridge_voltage(request) if faults.active else request
-            if stuck_angle is None:
-                theta, omega, applied, impact = substep(t0 + sub * h, theta, omega, bridge, h, model)
-            else:
-                theta, omega, applied, impact = stuck_substep(t0 + sub * h, theta, omega, bridge, h, model, stuck_angle)
-            if applied != bridge:  # the supply clipped it
-                saturated = True
-            if impact.speed_rad_s > 0:
-                self.impacts.add(impact.speed_rad_s)
-                period_impact = max(period_impact, impact.speed_rad_s)
-            if sub == 0:
-                first_request, first_applied = request, applied
+        asked = period_requests(
+            switches, command.voltage_v, command.last_valid_substep, first_substep=self.tick * n, substeps=n,
+            timeout_substeps=round(sc.command_timeout_s / h),
+        )  # fmt: skip
+        command.voltage_v, command.last_valid_substep = asked.voltage_v, asked.last_valid_substep
+        bridge = [faults.bridge_voltage(v) for v in asked.request_v] if faults.active else asked.request_v
+        period = self.integrator(t0, h, theta0, omega0, bridge, faults.model(self.model), faults.stuck_angle_rad)
+        for speed in period.impact_speeds:
+            self.impacts.add(speed)
+        self.timeout_active = asked.timed_out[-1]
+        theta, omega = period.theta_rad, period.omega_rad_s
         if not (math.isfinite(theta) and math.isfinite(omega)):
             # Keep the last finite state (it is what the trace and the bus end with).
             self.abort = Abort.plant_diverged(t0, sc.control_period_s, theta, omega)
             return  # finish() records the row of this tick, with the last finite state
-        if switches:  # arrived after the last sub-step began: in force from the next period
-            command.voltage_v = switches[-1][1]
-            command.last_valid_substep = first_sub + n
+        # The row: the state at t_k and what was in force at the period's last sub-step (emulator.period).
         self.recorder.append(TraceRow.at(
-            t0, theta0, omega0, ref, u_request=first_request, u_applied=first_applied, z1=theta0 - ref.angle_rad,
-            z2=self.diag_z2, eta_hat=self.diag_eta_hat, command_timeout=self.timeout_active,
-            end_stop_contact=on_end_stop(theta0, self.model.realism), impact_speed=period_impact,
-            faults_active=faults.mask, ecu_fail_safe=self.diag_fail_safe,
+            t0, theta0, omega0, ref, u_request=asked.request_v[-1], u_applied=period.applied_last_v,
+            z1=theta0 - ref.angle_rad, z2=self.diag_z2, eta_hat=self.diag_eta_hat, command_timeout=self.timeout_active,
+            end_stop_contact=on_end_stop(theta0, self.model.realism),
+            impact_speed=max(period.impact_speeds, default=0.0), faults_active=faults.mask,
+            ecu_fail_safe=self.diag_fail_safe,
         ))  # fmt: skip
         self.theta, self.omega = theta, omega
-        self.applied_v = applied
-        self.saturated = saturated
+        self.applied_v = period.applied_last_v
+        self.saturated = period.saturated
         self.tick += 1
 
     def finish(self) -> None:

@@ -203,12 +203,14 @@ def request_schedule(
 ) -> tuple[np.ndarray, np.ndarray]:
     """The voltage requested at each of ``periods x substeps`` sub-steps, and where the timeout held.
 
-    The rule of :meth:`emulator.node.EmulatorNode.advance`, period by period: a command takes
-    over at sub-step ceil(offset / h - 1e-9); the later of two in one sub-step wins; one
-    arriving after the last sub-step began is in force from the next period; more than
+    The node's rule (:func:`emulator.period.period_requests`), period by period: a command
+    takes over at sub-step ceil(offset / h - 1e-9); the later of two in one sub-step wins;
+    one arriving after the last sub-step began is in force from the next period; more than
     ``timeout_s`` of plant time since the last valid command means 0 V.
     """
     import numpy as np
+
+    from emulator.period import period_requests
 
     order = np.argsort(command_ticks, kind="stable")  # arrival order within a period
     ticks, offsets, volts = command_ticks[order], command_offsets[order], command_v[order]
@@ -221,17 +223,11 @@ def request_schedule(
         lo, hi = bounds[tick], bounds[tick + 1]
         switches = sorted(((math.ceil(float(offsets[i]) / step_s - 1e-9), float(volts[i])) for i in range(lo, hi)),
                           key=lambda switch: switch[0])  # fmt: skip
-        first_sub = tick * substeps
-        for sub in range(substeps):
-            while switches and switches[0][0] <= sub:
-                voltage = switches.pop(0)[1]
-                last_valid = first_sub + sub
-            held = first_sub + sub - last_valid > timeout_subs
-            timeout[first_sub + sub] = held
-            request[first_sub + sub] = 0.0 if held else voltage
-        if switches:
-            voltage = switches[-1][1]
-            last_valid = first_sub + substeps
+        asked = period_requests(switches, voltage, last_valid, first_substep=tick * substeps, substeps=substeps,
+                                timeout_substeps=timeout_subs)  # fmt: skip
+        request[tick * substeps : (tick + 1) * substeps] = asked.request_v
+        timeout[tick * substeps : (tick + 1) * substeps] = asked.timed_out
+        voltage, last_valid = asked.voltage_v, asked.last_valid_substep
     return request, timeout
 
 
@@ -281,7 +277,6 @@ class OpenLoop:
 
     theta_rad: np.ndarray  # periods + 1 values: the start of every period and the end of the last
     omega_rad_s: np.ndarray
-    applied_first_v: np.ndarray  # applied at each period's first sub-step
     applied_last_v: np.ndarray  # applied at each period's last sub-step (the next status's AppliedVoltage)
     diverged_at_tick: int | None  # the first period whose state became non-finite
 
@@ -300,37 +295,37 @@ def open_loop(
     substeps: int,
     stop: threading.Event | None = None,
 ) -> OpenLoop:
-    """Integrate the plant through the requested voltages, sub-step by sub-step, as the emulator does."""
+    """Integrate the plant through the requested voltages, period by period, as the emulator does.
+
+    The emulator's own integrator (:class:`emulator.period.PeriodIntegrator`), so the state
+    is the emulator's bit for bit.
+    """
     import numpy as np
 
-    from emulator.plant import substep
+    from emulator.period import PeriodIntegrator
 
+    integrate = PeriodIntegrator()
     periods = len(request_v) // substeps
     h = period_s / substeps
     theta_out = np.full(periods + 1, np.nan)
     omega_out = np.full(periods + 1, np.nan)
-    first = np.full(periods, np.nan)
     last = np.full(periods, np.nan)
     theta, omega = float(theta0), float(omega0)  # Python floats: the plant's scalar path
     theta_out[0], omega_out[0] = theta, omega
-    requests = request_v.tolist()  # Python floats: the scalar path of the plant, bit for bit the emulator's
+    requests = request_v.tolist()  # Python floats, as the node's
     diverged = None
     for tick in range(periods):
         if stop is not None and tick % 1000 == 0 and stop.is_set():
             raise _StopRequestedError
-        t0 = tick * period_s
         base = tick * substeps
-        applied = math.nan
-        for sub in range(substeps):
-            theta, omega, applied, _ = substep(t0 + sub * h, theta, omega, requests[base + sub], h, model)
-            if sub == 0:
-                first[tick] = applied
-        last[tick] = applied
+        period = integrate(tick * period_s, h, theta, omega, requests[base : base + substeps], model)
+        theta, omega = period.theta_rad, period.omega_rad_s
+        last[tick] = period.applied_last_v
         if not (math.isfinite(theta) and math.isfinite(omega)):
             diverged = tick
             break
         theta_out[tick + 1], omega_out[tick + 1] = theta, omega
-    return OpenLoop(theta_out, omega_out, first, last, diverged)
+    return OpenLoop(theta_out, omega_out, last, diverged)
 
 
 def angle_residual(sim: OpenLoop, recorded: RecordedRun) -> np.ndarray:
@@ -710,7 +705,7 @@ def run(args: argparse.Namespace) -> int:
         "angle_simulated_rad": sim.theta_rad[recorded.status_ticks],
         "residual_rad": residual,
         "request_v": _period_request(recorded, n),
-        "applied_v": np.append(sim.applied_first_v, np.nan)[recorded.status_ticks],
+        "applied_v": np.insert(sim.applied_last_v, 0, np.nan)[recorded.status_ticks],
         "applied_recorded_v": recorded.applied_v,
     }
     simulated = {"simulated (scenario)": columns["angle_simulated_rad"]}
@@ -762,11 +757,11 @@ def _first_true(mask: np.ndarray, step_s: float) -> float | None:
 
 
 def _period_request(recorded: RecordedRun, substeps: int) -> np.ndarray:
-    """The request at the first sub-step of the period each status opens (NaN after the last)."""
+    """The request at the last sub-step before each status (NaN before the first period), as a trace row's."""
     import numpy as np
 
-    first = np.append(recorded.request_v[::substeps], np.nan)
-    return first[recorded.status_ticks]
+    last = np.insert(recorded.request_v[substeps - 1 :: substeps], 0, np.nan)
+    return last[recorded.status_ticks]
 
 
 def _summary_text(result: dict[str, Any], fit: FitResult | None, lsb: float) -> str:

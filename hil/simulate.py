@@ -26,7 +26,8 @@ import numpy as np
 from controller import laws
 from controller.params import ControllerParams
 from emulator.node import Abort
-from emulator.plant import applied_voltage, on_end_stop, substep
+from emulator.period import integrate_period
+from emulator.plant import applied_voltage, on_end_stop
 from emulator.scenario import Scenario
 from emulator.trace import COLUMNS, Trace, TraceRecorder, TraceRow
 from etcs_common.signals import Measurement
@@ -111,8 +112,10 @@ def simulate_reference(
                 first = (ref, out)
             if final:
                 break
-            theta, omega, _, hit = substep(t, theta, omega, out.voltage_v, h, model)
-            period_impact = max(period_impact, hit.speed_rad_s)
+            # The rig's period integrator, one sub-step long: the law runs at every sub-step here.
+            step = integrate_period(t, h, theta, omega, (out.voltage_v,), model)
+            theta, omega = step.theta_rad, step.omega_rad_s
+            period_impact = max(period_impact, *step.impact_speeds) if step.impact_speeds else period_impact
         assert first is not None
         ref, out = first
         recorder.append(TraceRow.at(
@@ -183,6 +186,7 @@ def _build_kernel(sources_digest: str) -> Any:
     ) -> tuple[float, float, Any, int, bool]:  # fmt: skip
         """Periods tick..end-1, and the row of ``end`` if ``final``: (theta, omega, law state, rows, diverged)."""
         _ = sources_digest  # in the closure, hence in numba's cache key
+        one_request, impact_speeds = np.empty(1), np.empty(1)  # the period integrator's, one sub-step long
         while tick <= end:
             last = tick == end
             if last and not final:
@@ -201,8 +205,13 @@ def _build_kernel(sources_digest: str) -> Any:
                         sub_ref = plant_kernels.reference(phases, t)
                         sub_out, law_state = law_kernels.law_step(law, theta, omega, sub_ref, law_state, h)
                         voltage = sub_out[0]
-                    theta, omega, _, hit, _ = plant_kernels.substep(plant, t, theta, omega, voltage, h)
-                    period_impact = hit if hit > period_impact else period_impact  # max(period_impact, hit)
+                    one_request[0] = voltage
+                    theta, omega, _, _, _, hits = plant_kernels.integrate_period(
+                        plant, t, h, theta, omega, one_request, False, 0.0, impact_speeds
+                    )
+                    if hits:
+                        hit = impact_speeds[0]
+                        period_impact = hit if hit > period_impact else period_impact  # max(period_impact, hit)
             row = rows[tick]
             row[0], row[1], row[2], row[3], row[4] = t_tick, theta0, omega0, ref[0], ref[1]
             row[5], row[6] = out[0], plant_kernels.applied_voltage(plant, out[0])

@@ -84,9 +84,8 @@ def test_killed_controller_gives_limp_home_and_a_new_one_recovers(
     edges = np.flatnonzero(np.diff(timeout.astype(int)))
     assert not timeout[0] and len(edges) == 2, f"expected one stretch of CommandTimeout, but it changes at rows {edges}"
     start, end = edges[0] + 1, edges[1]
-    # A row's flag is its last sub-step's; its u_applied is its first one's, so the
-    # first row of the stretch may still show the last command: 0 V from the next on.
-    outage = slice(start + 1, end + 1)
+    # A row's flag and its u_applied are both its period's last sub-step's (emulator.period).
+    outage = slice(start, end + 1)
     assert np.all(trace["u_applied"][outage] == 0.0), "a voltage was applied during the timeout"
     settled = trace["theta"][end - 4 : end + 1]
     assert np.all(np.abs(settled - limp_home) < LIMP_HOME_TOLERANCE_RAD), settled
