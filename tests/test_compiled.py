@@ -25,6 +25,7 @@ from controller.params import LAWS, ControllerParams, NominalModel, PidGains, lo
 from emulator import compiled as plant_kernels
 from emulator import plant
 from emulator.params import PlantParams, Realism
+from emulator.period import PeriodIntegrator, integrate_period
 from emulator.scenario import Scenario, load_scenario
 from emulator.trace import COLUMNS
 from etcs_common.signals import Measurement, Reference
@@ -303,3 +304,27 @@ def test_reference_equals_the_scenarios(name: str, fraction: float) -> None:
     scenario = _drawn_phase_scenario(name)
     t = fraction * scenario.duration_s
     assert bits(*plant_kernels.reference(plant_kernels.phase_table(scenario), t)) == bits(*scenario.reference(t))
+
+
+@settings(max_examples=300, deadline=None)
+@given(
+    model=plant_models(),
+    t0=st.floats(0, 100),
+    theta=angles,
+    omega=rates,
+    volts=st.lists(finite | st.sampled_from([0.0, -0.0, 1e3, -1e3]), min_size=1, max_size=20),
+    h=st.floats(1e-6, 1e-3),
+    stuck=st.none() | angles,
+)
+def test_the_period_integrator_equals_the_reference(
+    model: plant.PlantModel, t0: float, theta: float, omega: float, volts: list[float], h: float, stuck: float | None
+) -> None:
+    fast = PeriodIntegrator()
+    assert fast.engine == "compiled", fast.engine_note
+    got = fast(t0, h, theta, omega, volts, model, stuck)
+    want = integrate_period(t0, h, theta, omega, volts, model, stuck)
+    assert bits(got.theta_rad, got.omega_rad_s, got.applied_first_v, got.applied_last_v) == bits(
+        want.theta_rad, want.omega_rad_s, want.applied_first_v, want.applied_last_v
+    )
+    assert got.saturated == want.saturated
+    assert bits(*got.impact_speeds) == bits(*want.impact_speeds)
