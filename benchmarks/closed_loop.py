@@ -8,6 +8,10 @@ one run. Prints one JSON object per line:
   {"name": "lockstep_speed", "case": "case1", "bus": "virtual", "realtime_factor": ...}  (and "bus": "etcs_local")
   {"name": "simulate_speed", "case": "case1", "realtime_factor": ...}
   {"name": "lockstep_cost_us", "bus": "virtual", ...per frame and per period...}  (and "bus": "etcs_local")
+  {"name": "emulator_work_us", "case": "case1", "publish": ..., "advance": ..., "total": ...}
+
+The real-time lines run once more beside a second process that keeps a core busy
+("load": "one core busy").
 
 Period error: for our clock, how late each wake-up came after its absolute deadline (what
 the clock itself reports); for send_periodic, which sends the moment it wakes, |interval
@@ -22,11 +26,13 @@ The real-time run is ``etcs-hil run --clock realtime`` (emulator and ECU in this
 from __future__ import annotations
 
 import argparse
+import contextlib
 import json
+import subprocess
 import sys
 import time
 import uuid
-from collections.abc import Callable
+from collections.abc import Callable, Iterator
 from dataclasses import replace
 from pathlib import Path
 from typing import cast
@@ -78,8 +84,29 @@ def drain_stamps(tap: can.BusABC, arbitration_id: int) -> list[float]:
     return stamps
 
 
-def bench_realtime(seconds: float, options: RealTimeOptions) -> dict[str, object]:
-    """``etcs-hil run --clock realtime`` on the virtual bus: emulator and ECU in this process."""
+@contextlib.contextmanager
+def busy_core() -> Iterator[None]:
+    """A second process that keeps one core busy (a spinning interpreter) while the block runs."""
+    hog = subprocess.Popen([sys.executable, "-c", "while True: pass"])
+    try:
+        time.sleep(0.2)  # let it get going
+        yield
+    finally:
+        hog.kill()
+        hog.wait()
+
+
+def bench_realtime(seconds: float, options: RealTimeOptions, *, loaded: bool = False) -> dict[str, object]:
+    """``etcs-hil run --clock realtime`` on the virtual bus: emulator and ECU in this process.
+
+    ``loaded``: beside a second process that keeps one of the cores busy.
+    """
+    with busy_core() if loaded else contextlib.nullcontext():
+        record = _realtime(seconds, options)
+    return record | {"load": "one core busy" if loaded else "none"}
+
+
+def _realtime(seconds: float, options: RealTimeOptions) -> dict[str, object]:
     contract = load_contract()
     path = ROOT / "scenarios" / "case3.yaml"
     scenario = replace(load_scenario(path), duration_s=seconds)
@@ -100,6 +127,7 @@ def bench_realtime(seconds: float, options: RealTimeOptions) -> dict[str, object
         "p99_us": clock["period_error_p99_us"],
         "max_us": clock["period_error_max_us"],
         "overruns": clock["overruns"],
+        "periods": clock["periods"],
         # What a bus observer sees: ETC_Status intervals, which add the period's work
         # (integration, encoding the frames sent before the status) to the clock's error.
         "frame_interval_error_p50_us": round(float(np.percentile(intervals, 50)), 1),
@@ -224,6 +252,45 @@ def empty_recv_us(interface: str) -> float:
         bus.shutdown()
 
 
+def bench_emulator_work(repeats: int = 3) -> list[dict[str, object]]:
+    """The emulator's own work per period, what a real-time period must fit: publish, take one command, advance.
+
+    The node alone (frames handed to a no-op ``send``), a whole scenario, the best of
+    ``repeats`` runs; per period, in microseconds.
+    """
+    from dbc.contract import COMMAND
+    from emulator.node import EmulatorNode
+
+    contract = load_contract()
+    out: list[dict[str, object]] = []
+    for name in CASES:
+        scenario = load_scenario(ROOT / "scenarios" / f"{name}.yaml")
+        command = contract.encoder(COMMAND)
+        frames = [command.encode({"Enable": 1, "VoltageRequest": 0.5}) for _ in range(scenario.ticks)]
+        best: dict[str, float] = {}
+        for _ in range(repeats):
+            node = EmulatorNode(scenario, contract, lambda msg: None)
+            spent = dict.fromkeys(("publish", "handle_command", "advance"), 0.0)
+            for frame in frames:
+                t0 = time.perf_counter()
+                node.publish()
+                t1 = time.perf_counter()
+                node.handle(frame)
+                t2 = time.perf_counter()
+                node.advance()
+                t3 = time.perf_counter()
+                spent["publish"] += t1 - t0
+                spent["handle_command"] += t2 - t1
+                spent["advance"] += t3 - t2
+            per_period = {key: value / scenario.ticks * 1e6 for key, value in spent.items()}
+            if not best or sum(per_period.values()) < sum(best.values()):
+                best = per_period
+        out.append({"name": "emulator_work_us", "case": name, "engine": node.integrator.engine,
+                    **{key: round(value, 1) for key, value in best.items()},
+                    "total": round(sum(best.values()), 1)})  # fmt: skip
+    return out
+
+
 def bench_costs(periods: dict[str, dict[str, float]]) -> list[dict[str, object]]:
     """Where a lock-step period goes, per bus: each piece timed alone (best of 5), in microseconds.
 
@@ -304,8 +371,10 @@ def main(argv: list[str] | None = None) -> int:
             ):
                 print(json.dumps(record), flush=True)
         print(json.dumps(bench_realtime(args.seconds, RealTimeOptions(busy_wait=True))), flush=True)
+        for options in (RealTimeOptions(), RealTimeOptions(busy_wait=True)):
+            print(json.dumps(bench_realtime(args.seconds, options, loaded=True)), flush=True)
     speeds, periods = bench_speeds(max(args.repeats, 1))
-    for record in (*speeds, *bench_costs(periods)):
+    for record in (*speeds, *bench_costs(periods), *bench_emulator_work()):
         print(json.dumps(record), flush=True)
     return 0
 

@@ -252,6 +252,33 @@ def reference(table: PhaseTable, t: float) -> ReferenceTuple:
     )  # fmt: skip
 
 
+def packed_constants(model: PlantModel) -> np.ndarray:
+    """:func:`plant_constants` as one float64 array (flags as 0.0/1.0), in field order.
+
+    numba unboxes an array in a fraction of the time it takes for a 24-field NamedTuple
+    (1.3 against 3.6 us a call here), which counts once per control period.
+    """
+    return np.array([float(value) for value in plant_constants(model)], dtype=np.float64)
+
+
+@compiled
+def unpack_constants(v: np.ndarray) -> PlantConstants:
+    """The inverse of :func:`packed_constants` (fields 15, 18 and 20 are the flags)."""
+    return PlantConstants(
+        v[0], v[1], v[2], v[3], v[4], v[5], v[6], v[7], v[8], v[9], v[10], v[11], v[12], v[13], v[14],
+        v[15] != 0.0, v[16], v[17], v[18] != 0.0, v[19], v[20] != 0.0, v[21], v[22], v[23],
+    )  # fmt: skip
+
+
+@compiled
+def integrate_packed_period(
+    constants: np.ndarray, t0: float, h: float, theta: float, omega: float, bridge_v: np.ndarray, stuck: bool,
+    stuck_angle: float, impacts: np.ndarray,
+) -> tuple[float, float, float, float, bool, int]:  # fmt: skip
+    """:func:`integrate_period` with the constants of :func:`packed_constants` (the node's call, once a period)."""
+    return integrate_period(unpack_constants(constants), t0, h, theta, omega, bridge_v, stuck, stuck_angle, impacts)
+
+
 @compiled
 def integrate_period(
     c: PlantConstants, t0: float, h: float, theta: float, omega: float, bridge_v: np.ndarray, stuck: bool,

@@ -52,6 +52,12 @@ def period_requests(
     the next period. More than ``timeout_substeps`` since the last valid command (none
     yet counts from sub-step 0) means 0 V.
     """
+    since = first_substep - (last_valid_substep if last_valid_substep is not None else 0)
+    if not switches and since + substeps - 1 <= timeout_substeps:  # the common case: nothing changes
+        return PeriodRequests([voltage_v] * substeps, [False] * substeps, voltage_v, last_valid_substep)
+    if len(switches) == 1 and switches[0][0] == 0 and substeps - 1 <= timeout_substeps:  # one, at once (lock-step)
+        volts = switches[0][1]
+        return PeriodRequests([volts] * substeps, [False] * substeps, volts, first_substep)
     requests: list[float] = []
     timed_out: list[bool] = []
     pending = list(switches)
@@ -130,7 +136,7 @@ class PeriodIntegrator:
         except ImportError as error:  # no numba: the reference runs, and says why
             self.engine_note = f"numba is not available ({error})"
             return
-        self.engine, self._kernel, self._np = "compiled", compiled.integrate_period, np
+        self.engine, self._kernel, self._np = "compiled", compiled.integrate_packed_period, np
         self._impacts = np.empty(16)
 
     def __call__(
@@ -147,9 +153,9 @@ class PeriodIntegrator:
             return integrate_period(t0, step_s, theta_rad, omega_rad_s, bridge_v, model, stuck_angle_rad)
         cached = self._constants.get(id(model))
         if cached is None:
-            from emulator.compiled import plant_constants
+            from emulator.compiled import packed_constants
 
-            cached = self._constants[id(model)] = (model, plant_constants(model))
+            cached = self._constants[id(model)] = (model, packed_constants(model))
         if len(bridge_v) > len(self._impacts):
             self._impacts = self._np.empty(len(bridge_v))
         stuck = stuck_angle_rad is not None
@@ -167,4 +173,5 @@ class PeriodIntegrator:
             self._kernel, self.engine = None, "reference"
             self.engine_note = f"the compiled kernel could not be built: {type(error).__name__}: {str(error)[:200]}"
             return integrate_period(t0, step_s, theta_rad, omega_rad_s, bridge_v, model, stuck_angle_rad)
-        return PeriodResult(theta, omega, first, last, saturated, tuple(self._impacts[:count].tolist()))
+        impacts = tuple(self._impacts[:count].tolist()) if count else ()
+        return PeriodResult(theta, omega, first, last, saturated, impacts)

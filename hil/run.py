@@ -99,8 +99,11 @@ class _SameThreadPeer:
         msg = self._emu_bus.recv(0.0)
         if msg is not None:
             return msg
-        while (frame := self._ecu_bus.recv(0.0)) is not None:
-            for reply in self._ecu.on_message(frame):
+        batch = []
+        while (frame := self._ecu_bus.recv(0.0)) is not None:  # what is queued, taken together (as serve() does)
+            batch.append(frame)
+        if batch:
+            for reply in self._ecu.on_batch(batch):
                 self._ecu_bus.send(reply)
         return self._emu_bus.recv(min(timeout_s, 0.01))
 

@@ -10,6 +10,7 @@ import struct
 import subprocess
 import sys
 import threading
+import typing
 from dataclasses import replace
 from pathlib import Path
 
@@ -319,6 +320,10 @@ def test_reference_equals_the_scenarios(name: str, fraction: float) -> None:
 def test_the_period_integrator_equals_the_reference(
     model: plant.PlantModel, t0: float, theta: float, omega: float, volts: list[float], h: float, stuck: float | None
 ) -> None:
+    packed = plant_kernels.unpack_constants(plant_kernels.packed_constants(model))
+    assert packed == plant_kernels.plant_constants(model) and [type(v) for v in packed] == [
+        type(v) for v in plant_kernels.plant_constants(model)
+    ]
     fast = PeriodIntegrator()
     assert fast.engine == "compiled", fast.engine_note
     got = fast(t0, h, theta, omega, volts, model, stuck)
@@ -328,3 +333,9 @@ def test_the_period_integrator_equals_the_reference(
     )
     assert got.saturated == want.saturated
     assert bits(*got.impact_speeds) == bits(*want.impact_speeds)
+
+
+def test_the_packed_constants_flags_are_where_unpack_reads_them() -> None:
+    hints = typing.get_type_hints(plant_kernels.PlantConstants)
+    flags = [i for i, name in enumerate(plant_kernels.PlantConstants._fields) if hints[name] is bool]
+    assert flags == [15, 18, 20] and len(plant_kernels.PlantConstants._fields) == 24
