@@ -52,7 +52,7 @@ def _parser() -> argparse.ArgumentParser:
     )  # fmt: skip
     add_realtime_arguments(parser)
     add_verdict_arguments(parser, OPTIONAL_CHECKS)
-    parser.add_argument("--ready", action="store_true", help="print READY on stdout once the bus is open")
+    parser.add_argument("--ready", action="store_true", help="print READY on stdout when the clock is about to start")
     parser.add_argument("--quiet", action="store_true", help="do not print the metrics table")
     parser.add_argument("--no-plot", action="store_true", help="do not write plot.png (matplotlib is slow to start)")
     add_bus_arguments(parser)
@@ -77,12 +77,11 @@ def _body(args: argparse.Namespace) -> int:
     stop = stop_on_signals()
     bus = open_bus(args)
     try:
-        if args.ready:
-            print("READY", flush=True)
         result = run_emulator(
             bus, scenario, contract, args.clock, log_path=log_path,
             channel_name=channel_of(args), stop=stop, lockstep_wall_timeout_s=args.lockstep_timeout,
             lockstep_commands=args.lockstep_commands, realtime=RealTimeOptions(args.rt_priority, args.busy_wait),
+            on_ready=(lambda: print("READY", flush=True)) if args.ready else None,
         )  # fmt: skip
     finally:
         bus.shutdown()

@@ -115,6 +115,23 @@ def integrate_period(
     return PeriodResult(theta, omega, first, applied, saturated, tuple(impacts))
 
 
+#: What numba costs a process before its first compiled period: about 0.3 s to import and
+#: 0.4 s for its first kernel call (its compiler's start-up, even from the on-disk cache),
+#: against about 25 us saved per period. Lock-step runs shorter than this take the
+#: pure-Python integrator (the same numbers bit for bit), so a short run starts fast.
+COMPILED_PAYS_AFTER_PERIODS = 30_000
+
+
+def integrator_for(clock_kind: str, periods: int) -> PeriodIntegrator:
+    """The integrator a run should use, warmed up before its clock starts.
+
+    Real time always takes the compiled one: what counts there is each period's margin,
+    and the first call's start-up happens here, not inside the first period.
+    """
+    compiled = clock_kind != "lockstep" or periods >= COMPILED_PAYS_AFTER_PERIODS
+    return PeriodIntegrator(reference=not compiled)
+
+
 class PeriodIntegrator:
     """:func:`integrate_period`, through the compiled kernel when numba can run it.
 
@@ -138,6 +155,10 @@ class PeriodIntegrator:
             return
         self.engine, self._kernel, self._np = "compiled", compiled.integrate_packed_period, np
         self._impacts = np.empty(16)
+
+    def warm_up(self, model: PlantModel) -> None:
+        """Make the first call now (numba's start-up, about 0.4 s), not in a period of the run."""
+        self(0.0, 1e-4, 0.0, 0.0, [0.0], model)
 
     def __call__(
         self,

@@ -16,6 +16,7 @@ from dbc.contract import Contract
 from emulator.clocks import ClockStats, LockStepClock, RealTimeClock, RealTimeOptions
 from emulator.faults import FaultLogEntry
 from emulator.node import Abort, EmulatorNode
+from emulator.period import integrator_for
 from emulator.scenario import Scenario
 from emulator.trace import Trace
 
@@ -36,6 +37,7 @@ class EmulatorResult:
     abort: Abort | None = None  # why the run stopped early, if it was not a signal
     faults: tuple[FaultLogEntry, ...] = ()  # every injected fault: window as it happened, counts
     rig_commands: dict[str, Any] = field(default_factory=dict)  # ETC_RigFaultCommand: applied/ignored/refused
+    plant_engine: str = "reference"  # the period integrator's: "compiled" (numba) or "reference" (pure Python)
 
     def summary(self) -> dict[str, Any]:
         """The run's summary (report.json's ``bus``; the fault log goes to its top-level ``faults``)."""
@@ -48,6 +50,7 @@ class EmulatorResult:
             "end_stop_impacts": self.impacts,
             "peak_impact_speed_rad_s": self.peak_impact_speed_rad_s,
             "rig_commands": self.rig_commands,
+            "plant_engine": self.plant_engine,
         }
 
 
@@ -105,8 +108,12 @@ def run_emulator(
     lockstep_commands: str = "answers",
     receive: Callable[[float], can.Message | None] | None = None,
     realtime: RealTimeOptions = RealTimeOptions(),
+    on_ready: Callable[[], None] | None = None,
 ) -> EmulatorResult:
-    """Run the scenario to its end (or until ``stop``); the bus log is flushed in every case."""
+    """Run the scenario to its end (or until ``stop``); the bus log is flushed in every case.
+
+    ``on_ready`` is called once everything is set up, just before the clock starts.
+    """
     writer = open_log_writer(log_path, channel_name) if log_path is not None else None
     listeners = []
     if writer is not None:
@@ -117,9 +124,11 @@ def run_emulator(
             log_frame(msg)
 
         listeners.append(log_with_our_channel_name)
+    integrator = integrator_for(clock_kind, scenario.ticks)
+    integrator.warm_up(scenario.plant_model())
     node = EmulatorNode(
         scenario, contract, bus.send, listeners=listeners,
-        plant_timestamps=clock_kind == "lockstep", wall_time=time.time,
+        plant_timestamps=clock_kind == "lockstep", wall_time=time.time, integrator=integrator,
     )  # fmt: skip
     # Only the frames the node looks at reach it (kernel filters on SocketCAN).
     bus.set_filters(node.receiver.can_filters())
@@ -128,6 +137,8 @@ def run_emulator(
         realtime=realtime,
     )  # fmt: skip
     try:
+        if on_ready is not None:
+            on_ready()
         stats = clock.run(node, receive or bus.recv, stop)
     finally:
         if writer is not None:
@@ -144,4 +155,5 @@ def run_emulator(
         abort=node.abort,
         faults=node.faults.log(),
         rig_commands={**node.faults.rig_commands, "refusals": list(node.faults.refusals)},
+        plant_engine=node.integrator.engine,
     )
