@@ -183,7 +183,7 @@ class PeriodIntegrator:
         try:
             theta, omega, first, last, saturated, count = self._kernel(
                 cached[1], float(t0), float(step_s), float(theta_rad), float(omega_rad_s),
-                self._np.asarray(bridge_v, dtype=float), stuck, float(stuck_angle_rad) if stuck else 0.0,
+                self._np.asarray(bridge_v, dtype=float), stuck, 0.0 if stuck_angle_rad is None else stuck_angle_rad,
                 self._impacts,
             )  # fmt: skip
         except Exception as error:  # numba's own errors (it cannot build the kernel here): the reference runs

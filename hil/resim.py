@@ -35,7 +35,7 @@ import math
 import sys
 from dataclasses import dataclass
 from pathlib import Path
-from typing import TYPE_CHECKING, Any
+from typing import TYPE_CHECKING, Any, cast
 
 from etcs_common.cli import add_log_input_arguments
 
@@ -218,7 +218,7 @@ def request_schedule(
     request = np.zeros(periods * substeps)
     timeout = np.zeros(periods * substeps, dtype=bool)
     timeout_subs = round(timeout_s / step_s)
-    voltage, last_valid = initial_v, 0
+    voltage, last_valid = initial_v, cast(int | None, 0)
     for tick in range(periods):
         lo, hi = bounds[tick], bounds[tick + 1]
         switches = sorted(((math.ceil(float(offsets[i]) / step_s - 1e-9), float(volts[i])) for i in range(lo, hi)),
