@@ -1,8 +1,10 @@
 """Digests of the traces every scenario gives, to tell a refactoring from a change of results.
 
 ``tests/data/trace_digests.json`` was recorded with this module before the period
-integrator became one function (``emulator.period``); ``tests/test_period.py`` checks the
-code of today against it. The angle and the rate must not change; a column whose meaning
+integrator became one function (``emulator.period``), and every digest in it is also what
+the code gave before any of the speed work (the compiled kernels, the generated codec, the
+zero-copy bus: checked at commit 5c87bef); ``tests/test_period.py`` checks the code of
+today against it. The angle and the rate must not change; a column whose meaning
 changes on purpose is recorded here too, and compared where it should still be equal.
 
     python -m tests.trace_digests > tests/data/trace_digests.json   # record (only on purpose)
