@@ -13,8 +13,9 @@ real time: part-way through), the CommandTimeout flag of the same sub-step, and 
 voltage the next status (k + 1) reports as AppliedVoltage, and from which ETC_Sensors
 computes the motor current: the status, the sensors and the trace agree.
 
-:class:`PeriodIntegrator` picks the numba kernel (:func:`emulator.compiled.integrate_period`,
-equal bit for bit) when numba can run, and this module's pure-Python definition otherwise.
+:class:`PeriodIntegrator` runs the numba kernel (:func:`emulator.compiled.integrate_packed_period`,
+equal bit for bit) or this module's pure-Python definition; :func:`integrator_for` says
+which a run should take.
 """
 
 from __future__ import annotations
