@@ -13,6 +13,7 @@ from collections.abc import Sequence
 from pathlib import Path
 
 from etcs_common.cli import add_bus_arguments, open_bus, prepare_out_file, received_signal, run_cli, stop_on_signals
+from etcs_common.heartbeat import add_heartbeat_argument, heartbeat_from
 
 PROG = "etcs-controller"
 
@@ -34,6 +35,7 @@ def _parser() -> argparse.ArgumentParser:
         help="exit after this many seconds without a frame, once frames have come (default 2; 0 = never)",
     )  # fmt: skip
     parser.add_argument("--ready", action="store_true", help="print READY on stdout once the bus is open")
+    add_heartbeat_argument(parser)
     add_bus_arguments(parser)
     return parser
 
@@ -53,7 +55,7 @@ def _body(args: argparse.Namespace) -> int:
     try:
         if args.ready:
             print("READY", flush=True)
-        serve(bus, node, stop, idle_timeout_s=args.idle_timeout or None)
+        serve(bus, node, stop, idle_timeout_s=args.idle_timeout or None, heartbeat=heartbeat_from(args.heartbeat))
     finally:
         bus.shutdown()
         report = node.report()

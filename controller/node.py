@@ -65,6 +65,7 @@ from dbc.messages import (
     reference_from,
 )  # fmt: skip
 from etcs_common.errors import BusConflictError, ContractError, FrameError
+from etcs_common.heartbeat import Heartbeat
 from etcs_common.signals import Measurement, Reference
 
 LAW_CODES = {name: i + 1 for i, name in enumerate(LAWS)}
@@ -328,17 +329,32 @@ def serve(
     stop: threading.Event,
     *,
     idle_timeout_s: float | None = None,
+    heartbeat: Heartbeat | None = None,
 ) -> None:
     """Answer frames on ``bus`` until ``stop`` is set (or ``idle_timeout_s`` of silence once started).
 
     A silence of the node's ``silence_timeout_s`` is reported to it (:meth:`ControllerNode.note_bus_silence`).
+    ``heartbeat`` is touched on every turn of the loop (at least every 50 ms) and removed at the end.
     """
-    last_frame_at: float | None = None
-    silence_timeout_s = node.params.fail_safe.silence_timeout_s
     # Only the frames the node looks at reach it (kernel filters on SocketCAN): a flood of
     # other IDs would otherwise overflow its socket and its statuses would go unanswered.
     bus.set_filters(node.receiver.can_filters())
+    try:
+        _serve(bus, node, stop, idle_timeout_s, heartbeat)
+    finally:
+        if heartbeat is not None:
+            heartbeat.close()
+
+
+def _serve(
+    bus: can.BusABC, node: ControllerNode, stop: threading.Event, idle_timeout_s: float | None,
+    heartbeat: Heartbeat | None,
+) -> None:  # fmt: skip
+    last_frame_at: float | None = None
+    silence_timeout_s = node.params.fail_safe.silence_timeout_s
     while not stop.is_set():
+        if heartbeat is not None:
+            heartbeat.beat()
         msg = bus.recv(timeout=min(0.05, silence_timeout_s))
         now = time.monotonic()
         if msg is None:

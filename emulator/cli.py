@@ -21,6 +21,7 @@ from etcs_common.cli import (
     run_cli,
     stop_on_signals,
 )
+from etcs_common.heartbeat import add_heartbeat_argument, heartbeat_from
 
 PROG = "etcs-emulator"
 
@@ -53,6 +54,7 @@ def _parser() -> argparse.ArgumentParser:
     add_realtime_arguments(parser)
     add_verdict_arguments(parser, OPTIONAL_CHECKS)
     parser.add_argument("--ready", action="store_true", help="print READY on stdout when the clock is about to start")
+    add_heartbeat_argument(parser)
     parser.add_argument("--quiet", action="store_true", help="do not print the metrics table")
     parser.add_argument("--no-plot", action="store_true", help="do not write plot.png (matplotlib is slow to start)")
     add_bus_arguments(parser)
@@ -82,6 +84,7 @@ def _body(args: argparse.Namespace) -> int:
             channel_name=channel_of(args), stop=stop, lockstep_wall_timeout_s=args.lockstep_timeout,
             lockstep_commands=args.lockstep_commands, realtime=RealTimeOptions(args.rt_priority, args.busy_wait),
             on_ready=(lambda: print("READY", flush=True)) if args.ready else None,
+            heartbeat=heartbeat_from(args.heartbeat),
         )  # fmt: skip
     finally:
         bus.shutdown()

@@ -19,7 +19,9 @@ from emulator.node import Abort, EmulatorNode
 from emulator.period import integrator_for
 from emulator.scenario import Scenario
 from emulator.trace import Trace
+from etcs_common.heartbeat import Heartbeat
 
+Receive = Callable[[float], can.Message | None]
 ClockKind = Literal["lockstep", "realtime"]
 CLOCKS: tuple[str, ...] = ("lockstep", "realtime")
 
@@ -106,13 +108,15 @@ def run_emulator(
     stop: threading.Event | None = None,
     lockstep_wall_timeout_s: float = 1.0,
     lockstep_commands: str = "answers",
-    receive: Callable[[float], can.Message | None] | None = None,
+    receive: Receive | None = None,
     realtime: RealTimeOptions = RealTimeOptions(),
     on_ready: Callable[[], None] | None = None,
+    heartbeat: Heartbeat | None = None,
 ) -> EmulatorResult:
     """Run the scenario to its end (or until ``stop``); the bus log is flushed in every case.
 
     ``on_ready`` is called once everything is set up, just before the clock starts.
+    ``heartbeat`` is touched while the clock runs (every receive; it rate-limits itself).
     """
     writer = open_log_writer(log_path, channel_name) if log_path is not None else None
     listeners = []
@@ -136,11 +140,16 @@ def run_emulator(
         clock_kind, scenario, lockstep_wall_timeout_s=lockstep_wall_timeout_s, lockstep_commands=lockstep_commands,
         realtime=realtime,
     )  # fmt: skip
+    receive_frame: Receive = receive or bus.recv
+    if heartbeat is not None:
+        receive_frame = _beating(receive_frame, heartbeat)
     try:
         if on_ready is not None:
             on_ready()
-        stats = clock.run(node, receive or bus.recv, stop)
+        stats = clock.run(node, receive_frame, stop)
     finally:
+        if heartbeat is not None:
+            heartbeat.close()
         if writer is not None:
             writer.stop()
     return EmulatorResult(
@@ -157,3 +166,14 @@ def run_emulator(
         rig_commands={**node.faults.rig_commands, "refusals": list(node.faults.refusals)},
         plant_engine=node.integrator.engine,
     )
+
+
+def _beating(receive: Receive, heartbeat: Heartbeat) -> Receive:
+    """``receive`` that touches the heartbeat first: every period calls it, so the file says the clock runs."""
+    beat = heartbeat.beat
+
+    def receive_and_beat(timeout_s: float) -> can.Message | None:
+        beat()
+        return receive(timeout_s)
+
+    return receive_and_beat

@@ -26,6 +26,7 @@ from etcs_common.cli import (
     run_cli,
     stop_on_signals,
 )
+from etcs_common.heartbeat import add_heartbeat_argument, heartbeat_from
 
 if TYPE_CHECKING:
     from controller.params import ControllerParams
@@ -46,7 +47,9 @@ def _parser() -> argparse.ArgumentParser:
         prog=PROG,
         description="Electronic throttle HIL: close the loop between the emulated throttle body and a controller.",
     )
-    sub = parser.add_subparsers(dest="command", required=True, metavar="{run,simulate,report,replay,resim,diff,doctor}")
+    sub = parser.add_subparsers(
+        dest="command", required=True, metavar="{run,simulate,report,replay,resim,diff,record,doctor}"
+    )
     for name, help_text in (
         ("run", "emulator and controller nodes against each other over a python-can bus"),
         ("simulate", "plant and control law called directly, no bus, law at every RK4 step (the paper's method)"),
@@ -66,6 +69,7 @@ def _parser() -> argparse.ArgumentParser:
             p.add_argument("--clock", choices=CLOCKS, default="lockstep", help="lockstep (default) or realtime")
             add_log_argument(p)
             add_realtime_arguments(p)
+            add_heartbeat_argument(p)
             add_bus_arguments(p)
         add_verdict_arguments(p, OPTIONAL_CHECKS, clock=name == "run")
         p.add_argument("--quiet", action="store_true", help="print only the output folder")
@@ -76,9 +80,11 @@ def _parser() -> argparse.ArgumentParser:
     return parser
 
 
-#: Subcommands over recorded logs, each a module with ``add_parser(subparsers)`` and
+#: Subcommands that write or read logs, each a module with ``add_parser(subparsers)`` and
 #: ``run(args) -> exit code`` (light imports at module level: the parser imports them all).
-_LOG_COMMANDS = {"report": "hil.logreport", "replay": "hil.replay", "resim": "hil.resim", "diff": "hil.diff"}
+_LOG_COMMANDS = {
+    "report": "hil.logreport", "replay": "hil.replay", "resim": "hil.resim", "diff": "hil.diff", "record": "hil.record",
+}  # fmt: skip
 
 
 def _body(args: argparse.Namespace) -> int:
@@ -133,6 +139,7 @@ def _run(args: argparse.Namespace, scenario: Scenario, controller: ControllerPar
         run: RunResult = run_virtual(
             scenario, controller, contract, args.clock, log_path=log_path,
             channel=args.channel, stop=stop, realtime=realtime, interface=args.interface,
+            heartbeat=heartbeat_from(args.heartbeat),
         )  # fmt: skip
     else:
         if args.interface == "udp_multicast" and args.channel is None and "port" not in args.bus_kwargs:
@@ -142,6 +149,7 @@ def _run(args: argparse.Namespace, scenario: Scenario, controller: ControllerPar
             run = run_two_processes(
                 args.scenario, scenario, contract, args.clock, bus, bus_argv(args), law=controller.law,
                 log_path=log_path, channel_name=channel_of(args), stop=stop, realtime=realtime,
+                heartbeat=heartbeat_from(args.heartbeat),
             )  # fmt: skip
         finally:
             bus.shutdown()

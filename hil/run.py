@@ -32,6 +32,7 @@ from emulator.scenario import Scenario
 from etcs_common.cli import DEFAULT_VIRTUAL_CHANNEL
 from etcs_common.config import shorten
 from etcs_common.errors import EXIT_BAD_INPUT, EXIT_FAILED, BusSetupError
+from etcs_common.heartbeat import HEARTBEAT_ENV, Heartbeat
 from hil.localbus import INTERFACE as LOCAL_INTERFACE
 
 #: The interfaces whose buses reach only this process: ``run`` closes the loop here on them.
@@ -55,6 +56,7 @@ def run_virtual(
     stop: threading.Event | None = None,
     realtime: RealTimeOptions = RealTimeOptions(),
     interface: str = "virtual",
+    heartbeat: Heartbeat | None = None,
 ) -> RunResult:
     """Both nodes in this process on an in-process bus, ``virtual`` or ``etcs_local`` (a fresh channel by default).
 
@@ -73,7 +75,7 @@ def run_virtual(
     try:
         result = run_emulator(
             emu_bus, scenario, contract, clock_kind, log_path=log_path, channel_name=log_channel, stop=stop,
-            receive=peer.receive, realtime=realtime,
+            receive=peer.receive, realtime=realtime, heartbeat=heartbeat,
         )  # fmt: skip
     finally:
         emu_bus.shutdown()
@@ -122,6 +124,7 @@ def run_two_processes(
     stop: threading.Event | None = None,
     ready_timeout_s: float = 60.0,
     realtime: RealTimeOptions = RealTimeOptions(),
+    heartbeat: Heartbeat | None = None,
 ) -> RunResult:
     """The emulator here, ``etcs-controller`` as a child process on the same bus."""
     with tempfile.TemporaryDirectory(prefix="etcs-ctrl-") as tmp:
@@ -130,12 +133,13 @@ def run_two_processes(
             sys.executable, "-m", "controller.cli", str(scenario_path), *bus_argv,
             "--law", law, "--report", str(report_path), "--ready", "--idle-timeout", "5",
         ]  # fmt: skip
-        child = subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, env=os.environ.copy())
+        env = {key: value for key, value in os.environ.items() if key != HEARTBEAT_ENV}  # the heartbeat is ours
+        child = subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, env=env)
         try:
             _wait_ready(child, ready_timeout_s)
             result = run_emulator(
                 bus, scenario, contract, clock_kind, log_path=log_path, channel_name=channel_name, stop=stop,
-                realtime=realtime,
+                realtime=realtime, heartbeat=heartbeat,
             )  # fmt: skip
         finally:
             child.terminate()
