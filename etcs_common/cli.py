@@ -314,6 +314,16 @@ def _error_line(exc: EtcsError) -> str:
     return " ".join(text.splitlines())
 
 
+def project_version() -> str:
+    """The installed distribution's version (pyproject's), or ``unknown`` when run from a bare checkout."""
+    from importlib import metadata
+
+    try:
+        return metadata.version("etcs-hil")
+    except metadata.PackageNotFoundError:
+        return "unknown"
+
+
 def run_cli(
     body: Callable[[argparse.Namespace], int],
     make_parser: Callable[[], argparse.ArgumentParser],
@@ -336,6 +346,7 @@ def run_cli(
             saved[sig] = signal.signal(sig, state.handler)
     try:
         parser = make_parser()
+        parser.add_argument("--version", action="version", version=f"%(prog)s {project_version()}")
         code = _parse_and_run(body, parser, argv)
         if code == 0 and state.signum is not None:
             return exit_code_of_signal(state.signum)
