@@ -77,14 +77,17 @@ services:
       controller: {condition: service_healthy}
 
   # --- the verdict on the recorder's log (profile test) ----------------------------------------
+  # Plant time from the status counter (--time-base cycle): the emulator's plant time is tick x
+  # period under either clock, while the recorder's timestamps are its wall clock, and a
+  # lock-step run that happens to go at about one period per millisecond looks like real time.
   verdict:
     <<: *node
     profiles: [test]
     network_mode: none
     healthcheck: {disable: true}
     command: >-
-      etcs-hil report out/rig.log --scenario ${ETCS_SCENARIO:-scenarios/case1.yaml} --out out/report
-      --junit out/report/junit.xml --no-plot
+      etcs-hil report out/rig.log --scenario ${ETCS_SCENARIO:-scenarios/case1.yaml} --time-base cycle
+      --out out/report --junit out/report/junit.xml --no-plot
     depends_on:
       # started, not completed: the emulator exits 1 when the run broke a bound, and that run is judged too
       emulator: {condition: service_started}
