@@ -80,6 +80,8 @@ services:
   # Plant time from the status counter (--time-base cycle): the emulator's plant time is tick x
   # period under either clock, while the recorder's timestamps are its wall clock, and a
   # lock-step run that happens to go at about one period per millisecond looks like real time.
+  # --fail-on coverage: a log that misses part of the scenario (a recorder that joined late)
+  # fails rather than passing on the part it saw.
   verdict:
     <<: *node
     profiles: [test]
@@ -87,7 +89,7 @@ services:
     healthcheck: {disable: true}
     command: >-
       etcs-hil report out/rig.log --scenario ${ETCS_SCENARIO:-scenarios/case1.yaml} --time-base cycle
-      --out out/report --junit out/report/junit.xml --no-plot
+      --fail-on coverage --out out/report --junit out/report/junit.xml --no-plot
     depends_on:
       # started, not completed: the emulator exits 1 when the run broke a bound, and that run is judged too
       emulator: {condition: service_started}

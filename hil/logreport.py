@@ -42,7 +42,7 @@ if TYPE_CHECKING:
     from hil.verdict import Check
 
 #: Checks --fail-on may name for a log (a log has no real-time clock of ours to judge).
-REPORT_CHECKS = ("command_timeouts", "rejected_frames", "cycle_times")
+REPORT_CHECKS = ("command_timeouts", "rejected_frames", "cycle_times", "coverage")
 #: The cycle-time check's tolerances, as shares of the message's GenMsgCycleTime.
 CYCLE_MEAN_SHARE = 0.10
 CYCLE_JITTER_SHARE = 0.5
@@ -77,6 +77,7 @@ def add_parser(subparsers: Any) -> argparse.ArgumentParser:
 def run(args: argparse.Namespace) -> int:
     from dbc.contract import STATUS, load_contract
     from emulator.scenario import load_scenario
+    from etcs_common.errors import ConfigError
     from hil.logdecode import decode_log
     from hil.logtrace import log_trace
     from hil.metrics import DEFAULT_SETTLING_BAND_FRACTION, compute_metrics, metrics_of, whole_window
@@ -86,6 +87,8 @@ def run(args: argparse.Namespace) -> int:
 
     path: Path = args.log
     contract = load_contract(args.dbc)
+    if "coverage" in args.fail_on and args.scenario is None:
+        raise ConfigError(["--fail-on coverage: expected --scenario FILE too (the log is judged against its duration)"])
     scenario = load_scenario(args.scenario) if args.scenario is not None else None
     out_dir = prepare_out_dir(args.out or log_out_dir(path, "report"), files=OUTPUT_FILES)
     if args.junit is not None:
@@ -112,6 +115,8 @@ def run(args: argparse.Namespace) -> int:
         rejected_check(decoded.receive["rejected"]),
         cycle_check(cycles),
     ]  # fmt: skip
+    if scenario is not None and statuses:
+        checks.append(coverage_check(trace["t"], period, scenario.duration_s))
     verdict = judge(trace, period, extra=checks, fail_on=args.fail_on)
     t = trace["t"]
     report: dict[str, Any] = {
@@ -149,6 +154,27 @@ def run(args: argparse.Namespace) -> int:
               f"(channel {decoded.channel}, time base {decoded.time_base})")  # fmt: skip
         print("wrote " + ", ".join([*files.values(), *([str(args.junit)] if args.junit else [])]))
     return 0 if verdict.passed else 1
+
+
+def coverage_check(t: Any, period_s: float, duration_s: float) -> Check:
+    """Whether the log spans the scenario it is judged against: a part of a run proves nothing of the rest.
+
+    A recorder that joined late, or a capture cut short, would otherwise pass on the part it
+    saw. The span is from the first status to the last, plus one period; half a period of slack.
+    Listed in the reasons when it fails, gating with ``--fail-on coverage`` (a run made with
+    ``--duration`` shorter than its scenario's is judged against the scenario all the same).
+    """
+    from hil.verdict import Check
+
+    covered_s = float(t[-1] - t[0]) + period_s if len(t) else 0.0
+    held = covered_s >= duration_s - 0.5 * period_s
+    message = (
+        f"the log spans the scenario's {duration_s:g} s"
+        if held
+        else f"the log spans {covered_s:.3f} s of the scenario's {duration_s:g} s: a partial capture cannot "
+        "show that the bounds held over the whole run"
+    )
+    return Check("coverage", held, message)
 
 
 def _law(decoded: DecodedLog) -> str:

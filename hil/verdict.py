@@ -156,13 +156,14 @@ def judge(
 ) -> Verdict:
     """The verdict on a trace: the bound checks, the timeout check, and ``extra`` checks of the caller.
 
-    ``fail_on`` names optional checks that gate too (``OPTIONAL_CHECKS``); an unknown name
-    raises ValueError (the CLI refuses it first).
+    ``fail_on`` names optional checks that gate too (``OPTIONAL_CHECKS``, or an ``extra``
+    check's name); an unknown name raises ValueError (the CLI refuses it first).
     """
-    fail_on = set(fail_on)
-    unknown = fail_on - set(OPTIONAL_CHECKS)
+    fail_on, extra = set(fail_on), list(extra)
+    known = [*OPTIONAL_CHECKS, *(c.name for c in extra if c.name not in OPTIONAL_CHECKS)]
+    unknown = fail_on - set(known)
     if unknown:
-        raise ValueError(f"unknown checks {sorted(unknown)}: expected some of {', '.join(OPTIONAL_CHECKS)}")
+        raise ValueError(f"unknown checks {sorted(unknown)}: expected some of {', '.join(known)}")
     violations, timeouts = bound_episodes(trace, period_s)
     angle = [e for e in violations if e.kind == "angle_bound"]
     error = [e for e in violations if e.kind == "error_bound"]
@@ -179,7 +180,7 @@ def judge(
         ))  # fmt: skip
     else:
         checks.append(Check("command_timeouts", True, "every period had a command in force"))
-    checks += list(extra)
+    checks += extra
     checks = [Check(c.name, c.passed, c.message, c.gating or c.name in fail_on) for c in checks]
     counts = {"angle_bound": len(angle), "error_bound": len(error), "command_timeout": len(timeouts)}
     return Verdict(tuple(checks), tuple(violations), tuple(timeouts), counts)

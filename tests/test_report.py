@@ -226,3 +226,32 @@ def test_the_default_folder_names_the_runs_folder(
     assert main(["report", str(run_dir / "bus.log"), "--no-plot", "--quiet"]) == 0
     assert (tmp_path / "out" / f"{run_dir.name}-bus-report" / "report.json").is_file()
     assert sorted(p.name for p in run_dir.iterdir()) == before
+
+
+def test_a_log_shorter_than_its_scenario_is_named_and_fails_with_fail_on_coverage(
+    run_dir: Path, tmp_path: Path
+) -> None:
+    # run_dir's run lasted DURATION s of case 1's 1 s (a late recorder or a cut capture looks the same).
+    code, plain = report(run_dir / "bus.log", tmp_path / "plain", "--scenario", str(CASE1))
+    assert code == 0 and plain["verdict"] == "pass"
+    coverage = plain["checks"]["coverage"]
+    assert not coverage["passed"] and not coverage["gating"]
+    assert f"spans {float(DURATION) + 0.001:.3f} s of the scenario's 1 s" in coverage["message"]
+    assert any("partial capture" in reason for reason in plain["reasons"])
+    code, gated = report(run_dir / "bus.log", tmp_path / "gated", "--scenario", str(CASE1), "--fail-on", "coverage")
+    assert code == 1 and gated["verdict"] == "fail"
+    # Against a scenario as long as the run, the same log covers it.
+    short = tmp_path / "short.yaml"
+    short.write_text(f"base: {CASE1}\nduration_s: {DURATION}\n")
+    code, whole = report(run_dir / "bus.log", tmp_path / "whole", "--scenario", str(short), "--fail-on", "coverage")
+    assert code == 0 and whole["checks"]["coverage"]["passed"]
+
+
+def test_fail_on_coverage_without_a_scenario_is_refused_in_one_line(run_dir: Path, tmp_path: Path) -> None:
+    result = subprocess.run(
+        [sys.executable, "-m", "hil.cli", "report", str(run_dir / "bus.log"), "--out", str(tmp_path / "o"),
+         "--fail-on", "coverage", "--no-plot"],
+        capture_output=True, text=True, timeout=120, check=False,
+    )  # fmt: skip
+    assert result.returncode == 2
+    assert result.stderr.strip().count("\n") == 0 and "--scenario" in result.stderr

@@ -12,7 +12,6 @@ import subprocess
 import sys
 import time
 from collections.abc import Iterator
-from importlib import metadata
 from pathlib import Path
 from typing import Any
 
@@ -24,10 +23,6 @@ import engine as docker_engine
 
 IMAGE = "etcs-hil:test"
 _FIGURES = pytest.StashKey[dict[str, Any]]()
-
-
-def project_version() -> str:
-    return metadata.version("etcs-hil")
 
 
 def _revision() -> str:
@@ -72,7 +67,7 @@ def image(engine: docker_engine.Engine, tmp_path_factory: pytest.TempPathFactory
         "build", "--quiet", "-f", str(context / "docker" / "Dockerfile"), "-t", IMAGE,
         "--build-arg", f"BASE_IMAGE={docker_engine.BASE_IMAGE}",
         "--build-arg", "PIP_OPTIONS=--no-index --find-links /src/docker/wheelhouse",
-        "--build-arg", f"VERSION={project_version()}",
+        "--build-arg", f"VERSION={docker_engine.project_version()}",
         "--build-arg", f"REVISION={_revision()}",
         "--build-arg", f"SOURCE=file://{docker_engine.ROOT}",
         str(context), timeout_s=1200,

@@ -55,6 +55,13 @@ def log(message: str) -> None:
     print(f"[docker] {message}", file=sys.stderr, flush=True)
 
 
+def project_version() -> str:
+    """The version of the installed project (pyproject's), which the image must carry."""
+    from importlib import metadata
+
+    return metadata.version("etcs-hil")
+
+
 def cache_dir() -> Path:
     env = os.environ.get("ETCS_DOCKER_CACHE")
     return Path(env) if env else Path.home() / ".cache" / "etcs-hil" / "docker"

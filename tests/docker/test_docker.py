@@ -20,8 +20,7 @@ from pathlib import Path
 from typing import Any
 
 import pytest
-from conftest import project_version
-from engine import ROOT, Engine
+from engine import ROOT, Engine, project_version
 
 pytestmark = pytest.mark.docker
 
