@@ -107,8 +107,12 @@ def run(args: argparse.Namespace) -> int:
     prepare_out_file(args.log, flag="LOG")
     stop = stop_on_signals()
     heartbeat = heartbeat_from(args.heartbeat)
-    bus = open_bus(args)
     writer = open_log_writer(args.log, channel_of(args))
+    try:
+        bus = open_bus(args)
+    except BaseException:
+        writer.stop()
+        raise
     try:
         recording = record(
             bus, _channel_free(writer.on_message_received), stop, idle_timeout_s=args.idle_timeout or None,
@@ -121,7 +125,7 @@ def run(args: argparse.Namespace) -> int:
         bus.shutdown()
     how = {"idle": f"the bus was silent for {args.idle_timeout:g} s", "stop": f"stopped by {received_signal()}"}
     if recording.ended_by == "start_timeout":
-        print(f"{PROG}: no frame came within {args.start_timeout:g} s; wrote an empty {args.log}", file=sys.stderr)
+        print(f"{PROG}: no frame came within {args.start_timeout:g} s; wrote no frame to {args.log}", file=sys.stderr)
         return EXIT_FAILED
     print(
         f"{PROG}: {recording.frames} frames over {recording.seconds:.2f} s to {args.log} "

@@ -322,7 +322,7 @@ def test_the_start_timeout_with_nobody_sending_is_exit_1(tmp_path: Path) -> None
         recorder.close()
     assert code == 1, err
     assert "no frame" in _one_line(err), err
-    assert err == f"{PROG}: no frame came within 1 s; wrote an empty {log}\n"
+    assert err == f"{PROG}: no frame came within 1 s; wrote no frame to {log}\n"
     assert log.read_text() == "" and not recorder.heartbeat.exists()
 
 
