@@ -48,7 +48,7 @@ def _parser() -> argparse.ArgumentParser:
         description="Electronic throttle HIL: close the loop between the emulated throttle body and a controller.",
     )
     sub = parser.add_subparsers(
-        dest="command", required=True, metavar="{run,simulate,report,replay,resim,diff,record,doctor}"
+        dest="command", required=True, metavar="{run,simulate,report,replay,resim,diff,record,mapping,doctor}"
     )
     for name, help_text in (
         ("run", "emulator and controller nodes against each other over a python-can bus"),
@@ -84,6 +84,7 @@ def _parser() -> argparse.ArgumentParser:
 #: ``run(args) -> exit code`` (light imports at module level: the parser imports them all).
 _LOG_COMMANDS = {
     "report": "hil.logreport", "replay": "hil.replay", "resim": "hil.resim", "diff": "hil.diff", "record": "hil.record",
+    "mapping": "hil.mapping_cmd",
 }  # fmt: skip
 
 
