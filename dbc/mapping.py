@@ -41,7 +41,7 @@ import cantools
 from cantools.database.can import Database, Message, Signal
 
 from dbc.protection import Protection, protection_from, validate_fits
-from etcs_common.config import read_yaml, shorten, shorten_path
+from etcs_common.config import describe_given, read_yaml, shorten, shorten_path
 from etcs_common.errors import ConfigError
 
 #: Who sends a quantity: the emulated throttle body, the ECU, or the rig (the rest of the car).
@@ -315,13 +315,15 @@ def load_mapping(path: str | Path) -> BusMapping:
             problems.add(str(key), f"unknown key; allowed here: {', '.join(_TOP_KEYS)}")
     dbc_name = data.get("dbc")
     if not isinstance(dbc_name, str) or not dbc_name or "\0" in dbc_name:
-        problems.add("dbc", f"expected the DBC's file name (relative to the mapping), but got {_what(dbc_name)}")
+        problems.add(
+            "dbc", f"expected the DBC's file name (relative to the mapping), but got {describe_given(dbc_name)}"
+        )
         raise ConfigError(problems.items)
     dbc_path = (path.parent / dbc_name).resolve()
     database = _load_dbc(dbc_path, source)
     messages_data = data.get("messages")
     if not isinstance(messages_data, dict) or not messages_data:
-        problems.add("messages", f"expected a mapping of DBC message names, but got {_what(messages_data)}")
+        problems.add("messages", f"expected a mapping of DBC message names, but got {describe_given(messages_data)}")
         raise ConfigError(problems.items)
     messages = []
     for name, spec in messages_data.items():
@@ -365,7 +367,7 @@ def _message(database: Database, name: str, spec: Any, problems: _Problems) -> M
         problems.add(key, f"no such message in the DBC ({_closest(name, [m.name for m in database.messages])})")
         return None
     if not isinstance(spec, dict):
-        problems.add(key, f"expected a mapping with {', '.join(_MESSAGE_KEYS)}, but got {_what(spec)}")
+        problems.add(key, f"expected a mapping with {', '.join(_MESSAGE_KEYS)}, but got {describe_given(spec)}")
         return None
     for extra in spec:
         if extra not in _MESSAGE_KEYS:
@@ -378,7 +380,7 @@ def _message(database: Database, name: str, spec: Any, problems: _Problems) -> M
             constants[signal_name] = _constant(message, signal_name, value, f"{key}.constants.{signal_name}", problems)
     cycle_ms = spec.get("cycle_ms", message.cycle_time)
     if cycle_ms is not None and not (_is_number(cycle_ms) and 0 < cycle_ms <= 60_000):
-        problems.add(f"{key}.cycle_ms", f"expected a cycle time in (0, 60000] ms, but got {_what(cycle_ms)}")
+        problems.add(f"{key}.cycle_ms", f"expected a cycle time in (0, 60000] ms, but got {describe_given(cycle_ms)}")
     senders = {QUANTITIES[b.quantity].sender for b in bindings}
     if len(senders) > 1:
         problems.add(key, f"expected quantities of one sender, but got those of {' and '.join(sorted(senders))}")
@@ -401,7 +403,7 @@ def _protection(message: Message, spec: Any, key: str, problems: _Problems) -> t
     if spec is None:
         spec = {"kind": "none"}
     if not isinstance(spec, dict):
-        problems.add(key, f"expected a mapping with 'kind', but got {_what(spec)}")
+        problems.add(key, f"expected a mapping with 'kind', but got {describe_given(spec)}")
         return protection_from({"kind": "none"}, where=key), ()
     resolved = dict(spec)
     protected: list[str] = []
@@ -465,7 +467,7 @@ def _signals(message: Message, spec: Any, key: str, protected: tuple[str, ...],
         entry = {"quantity": entry} if isinstance(entry, str) else entry  # noqa: PLW2901 - the short form
         if not isinstance(entry, dict):
             problems.add(where, f"expected a quantity name or a mapping with {', '.join(_BINDING_KEYS)}, "
-                         f"but got {_what(entry)}")  # fmt: skip
+                         f"but got {describe_given(entry)}")  # fmt: skip
             continue
         for extra in entry:
             if extra not in _BINDING_KEYS:
@@ -486,7 +488,7 @@ def _binding(message: Message, signal: Signal, entry: dict[str, Any], where: str
     quantity = entry.get("quantity")
     if not isinstance(quantity, str) or quantity not in QUANTITIES:
         problems.add(f"{where}.quantity", f"expected one of the rig's quantities ({_closest(quantity, QUANTITIES)}), "
-                     f"but got {_what(quantity)}")  # fmt: skip
+                     f"but got {describe_given(quantity)}")  # fmt: skip
         return None
     conversion = _conversion(entry.get("conversion"), f"{where}.conversion", problems)
     if conversion is None:
@@ -496,7 +498,7 @@ def _binding(message: Message, signal: Signal, entry: dict[str, Any], where: str
     if pages:
         if multiplexer is None or multiplexer not in pages:
             problems.add(f"{where}.multiplexer", f"{signal.name} is multiplexed: expected one of its multiplexer "
-                         f"values {sorted(pages)}, but got {_what(multiplexer)}")  # fmt: skip
+                         f"values {sorted(pages)}, but got {describe_given(multiplexer)}")  # fmt: skip
             return None
     elif multiplexer is not None:
         problems.add(f"{where}.multiplexer", f"{signal.name} is not multiplexed: expected no multiplexer value")
@@ -520,7 +522,7 @@ def _conversion(spec: Any, where: str, problems: _Problems) -> Conversion | None
         return Linear()
     if not isinstance(spec, dict) or spec.get("kind") not in CONVERSIONS:
         kind = spec.get("kind") if isinstance(spec, dict) else spec
-        problems.add(f"{where}.kind", f"expected one of {', '.join(CONVERSIONS)}, but got {_what(kind)}")
+        problems.add(f"{where}.kind", f"expected one of {', '.join(CONVERSIONS)}, but got {describe_given(kind)}")
         return None
     cls = CONVERSIONS[spec["kind"]]
     fields = {f.name for f in dataclasses.fields(cls) if f.init}
@@ -531,9 +533,9 @@ def _conversion(spec: Any, where: str, problems: _Problems) -> Conversion | None
     for k, v in args.items():
         if k == "direction_signal":
             if v is not None and not isinstance(v, str):
-                problems.add(f"{where}.{k}", f"expected a signal name, but got {_what(v)}")
+                problems.add(f"{where}.{k}", f"expected a signal name, but got {describe_given(v)}")
         elif k in fields and not (_is_number(v) and math.isfinite(v)):
-            problems.add(f"{where}.{k}", f"expected a finite number, but got {_what(v)}")
+            problems.add(f"{where}.{k}", f"expected a finite number, but got {describe_given(v)}")
     if len(problems.items) and any(p.startswith(f"{problems.source}: key '{where}") for p in problems.items):
         return None
     try:
@@ -568,7 +570,7 @@ def _check_range(signal: Signal, quantity: Quantity, conversion: Conversion, whe
 
 def _constant(message: Message, signal_name: str, value: Any, where: str, problems: _Problems) -> float:
     if not _is_number(value):
-        problems.add(where, f"expected a number, but got {_what(value)}")
+        problems.add(where, f"expected a number, but got {describe_given(value)}")
         return 0.0
     try:
         signal = message.get_signal_by_name(signal_name)
@@ -590,7 +592,7 @@ def _initial(signal: Signal) -> float:
 
 def _signal(message: Message, name: Any, key: str, problems: _Problems) -> Signal | None:
     if not isinstance(name, str):
-        problems.add(key, f"expected a signal name of {message.name}, but got {_what(name)}")
+        problems.add(key, f"expected a signal name of {message.name}, but got {describe_given(name)}")
         return None
     try:
         return message.get_signal_by_name(name)
@@ -609,25 +611,13 @@ def _dict(value: Any, key: str, problems: _Problems) -> dict[str, Any]:
     if value is None:
         return {}
     if not isinstance(value, dict):
-        problems.add(key, f"expected a mapping, but got {_what(value)}")
+        problems.add(key, f"expected a mapping, but got {describe_given(value)}")
         return {}
     return {str(k): v for k, v in value.items()}
 
 
 def _is_number(value: Any) -> bool:
     return isinstance(value, (int, float)) and not isinstance(value, bool)
-
-
-def _what(value: Any) -> str:
-    if value is None:
-        return "nothing"
-    if isinstance(value, bool):
-        return f"a boolean ({value})"
-    if isinstance(value, str):
-        return f"the string '{shorten(value)}'"
-    if _is_number(value):
-        return f"the number {shorten(repr(value))}"
-    return "a list" if isinstance(value, list) else "a mapping" if isinstance(value, dict) else type(value).__name__
 
 
 def _closest(name: Any, names: Any) -> str:

@@ -22,10 +22,10 @@ import difflib
 import functools
 from collections.abc import Callable, Iterable, Mapping
 from dataclasses import dataclass
-from typing import ClassVar, NamedTuple, Protocol
+from typing import ClassVar, NamedTuple, Protocol, cast
 
 from dbc.codec import _CRC_TABLE as _J1850_TABLE  # poly 0x1D: the contract CRC; Crc8J1850 and AutosarP1 share it
-from etcs_common.config import shorten
+from etcs_common.config import describe_given, shorten
 from etcs_common.errors import ConfigError
 
 #: The longest payload a protection may address: a CAN FD frame (64 bytes, 512 bits).
@@ -215,8 +215,50 @@ class AliveCounter:
         return (BitField("counter_start_bit", "counter", self.counter_start_bit, self.counter_bits),)
 
 
+class _CheckByteAndCounter:
+    """What a check value in one byte and a little-endian counter field share (Crc8J1850, Checksum8).
+
+    A subclass has the fields ``crc_byte``, ``counter_start_bit`` and ``counter_bits``, a
+    ``check_value(payload, frame_id)``, and says what its byte is (``_what``) and the reason a
+    wrong one is rejected with (``_reason``).
+    """
+
+    crc_byte: int
+    counter_start_bit: int
+    counter_bits: int
+    _what: ClassVar[str]
+    _reason: ClassVar[str]
+
+    def check_value(self, payload: bytes | bytearray, frame_id: int) -> int:
+        raise NotImplementedError
+
+    def protect(self, payload: bytearray, frame_id: int, counter: int) -> None:
+        _require(payload, cast(Protection, self))
+        _write_bits(payload, self.counter_start_bit, self.counter_bits, counter % (1 << self.counter_bits))
+        payload[self.crc_byte] = self.check_value(payload, frame_id)
+
+    def check(self, payload: bytes | bytearray, frame_id: int) -> str | None:
+        if not _fits(payload, self.layout()):
+            return LENGTH
+        return None if payload[self.crc_byte] == self.check_value(payload, frame_id) else self._reason
+
+    def counter_of(self, payload: bytes | bytearray) -> int | None:
+        _require(payload, cast(Protection, self))
+        return _read_bits(payload, self.counter_start_bit, self.counter_bits)
+
+    @property
+    def counter_modulo(self) -> int | None:
+        return 1 << self.counter_bits
+
+    def layout(self) -> tuple[BitField, ...]:
+        return (
+            BitField("crc_byte", self._what, 8 * self.crc_byte, 8),
+            BitField("counter_start_bit", "counter", self.counter_start_bit, self.counter_bits),
+        )
+
+
 @dataclass(frozen=True)
-class Crc8J1850:
+class Crc8J1850(_CheckByteAndCounter):
     """The contract's own protection, placeable: counter field + CRC-8 SAE J1850 in one byte.
 
     The CRC (poly 0x1D, init 0xFF, final XOR 0xFF) runs over the identifier (2 bytes, low
@@ -231,6 +273,8 @@ class Crc8J1850:
     include_id: bool = True
 
     kind: ClassVar[str] = "crc8_j1850"
+    _what: ClassVar[str] = "CRC"
+    _reason: ClassVar[str] = CRC
 
     def check_value(self, payload: bytes | bytearray, frame_id: int) -> int:
         """The CRC the payload should carry, from its other bytes as they are."""
@@ -238,30 +282,6 @@ class Crc8J1850:
         if self.include_id:
             crc = _crc8(_J1850_TABLE, crc, _id_bytes(frame_id))
         return _crc8(_J1850_TABLE, crc, _except_byte(payload, self.crc_byte)) ^ 0xFF
-
-    def protect(self, payload: bytearray, frame_id: int, counter: int) -> None:
-        _require(payload, self)
-        _write_bits(payload, self.counter_start_bit, self.counter_bits, counter % (1 << self.counter_bits))
-        payload[self.crc_byte] = self.check_value(payload, frame_id)
-
-    def check(self, payload: bytes | bytearray, frame_id: int) -> str | None:
-        if not _fits(payload, self.layout()):
-            return LENGTH
-        return None if payload[self.crc_byte] == self.check_value(payload, frame_id) else CRC
-
-    def counter_of(self, payload: bytes | bytearray) -> int | None:
-        _require(payload, self)
-        return _read_bits(payload, self.counter_start_bit, self.counter_bits)
-
-    @property
-    def counter_modulo(self) -> int | None:
-        return 1 << self.counter_bits
-
-    def layout(self) -> tuple[BitField, ...]:
-        return (
-            BitField("crc_byte", "CRC", 8 * self.crc_byte, 8),
-            BitField("counter_start_bit", "counter", self.counter_start_bit, self.counter_bits),
-        )
 
 
 @dataclass(frozen=True)
@@ -393,7 +413,7 @@ class AutosarP2:
 
 
 @dataclass(frozen=True)
-class Checksum8:
+class Checksum8(_CheckByteAndCounter):
     """An 8-bit checksum (``operation`` "sum": sum modulo 256, "xor": XOR) and a counter field.
 
     Over every payload byte but the checksum's (``include_id``: the identifier's 2 bytes,
@@ -408,6 +428,9 @@ class Checksum8:
     counter_bits: int = 4
     include_id: bool = False
 
+    _what: ClassVar[str] = "checksum"
+    _reason: ClassVar[str] = CHECKSUM
+
     @property
     def kind(self) -> str:
         return f"{self.operation}8"
@@ -420,30 +443,6 @@ class Checksum8:
         if self.operation == "sum":
             return sum(data) & 0xFF
         return functools.reduce(int.__xor__, data, 0)
-
-    def protect(self, payload: bytearray, frame_id: int, counter: int) -> None:
-        _require(payload, self)
-        _write_bits(payload, self.counter_start_bit, self.counter_bits, counter % (1 << self.counter_bits))
-        payload[self.crc_byte] = self.check_value(payload, frame_id)
-
-    def check(self, payload: bytes | bytearray, frame_id: int) -> str | None:
-        if not _fits(payload, self.layout()):
-            return LENGTH
-        return None if payload[self.crc_byte] == self.check_value(payload, frame_id) else CHECKSUM
-
-    def counter_of(self, payload: bytes | bytearray) -> int | None:
-        _require(payload, self)
-        return _read_bits(payload, self.counter_start_bit, self.counter_bits)
-
-    @property
-    def counter_modulo(self) -> int | None:
-        return 1 << self.counter_bits
-
-    def layout(self) -> tuple[BitField, ...]:
-        return (
-            BitField("crc_byte", "checksum", 8 * self.crc_byte, 8),
-            BitField("counter_start_bit", "counter", self.counter_start_bit, self.counter_bits),
-        )
 
 
 # -- fit and overlap ----------------------------------------------------------------------------
@@ -520,22 +519,10 @@ def _is_int(value: object) -> bool:
 
 
 def _got(value: object) -> str:
-    """What the user wrote, for "but got ...", shortened so a message stays one line."""
-    if value is None:
-        return "nothing"
-    if isinstance(value, bool):
-        return f"a boolean ({value})"
-    if isinstance(value, int):
-        return f"the number {shorten(str(value)) if value.bit_length() < 1000 else 'of over 300 digits'}"
-    if isinstance(value, float):
-        return f"the number {shorten(repr(value))}"
-    if isinstance(value, str):
-        return f"the string '{shorten(value)}'"
+    """What the user wrote, for "but got ...", shortened so a message stays one line (a list: how long)."""
     if isinstance(value, (list, tuple)):
         return f"a list of {len(value)} values"
-    if isinstance(value, Mapping):
-        return "a mapping"
-    return shorten(type(value).__name__)
+    return describe_given(value)
 
 
 def _integer(low: int, high: int, *, step: int = 1, shown: Callable[[int], str] = str) -> _Rule:

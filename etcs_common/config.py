@@ -155,16 +155,16 @@ def read_yaml(path: str | Path, *, _seen: tuple[Path, ...] = ()) -> dict[str, An
     where = f"{shown}: key '{BASE_KEY}'"
     if not isinstance(base, str) or not base or "\0" in base:
         wanted = "a file name" if not isinstance(base, str) or base else "a file name, not an empty string"
-        raise ConfigError([f"{where}: expected {wanted} (without NUL bytes), but got {_kind(base)}"])
+        raise ConfigError([f"{where}: expected {wanted} (without NUL bytes), but got {describe_given(base)}"])
     if len(_seen) >= MAX_BASE_DEPTH:
         raise ConfigError([f"{where}: expected at most {MAX_BASE_DEPTH} files chained by '{BASE_KEY}', but got more"])
     try:
         base_path = (path.parent / base).resolve()
         own = path.resolve()
     except (OSError, RuntimeError, ValueError) as exc:  # a symlink loop, a name the OS refuses
-        raise ConfigError([f"{where}: cannot resolve {_kind(base)} ({exc})"]) from exc
+        raise ConfigError([f"{where}: cannot resolve {describe_given(base)} ({exc})"]) from exc
     if base_path in _seen or base_path == own:
-        raise ConfigError([f"{where}: {_kind(base)} includes itself"])
+        raise ConfigError([f"{where}: {describe_given(base)} includes itself"])
     merged = read_yaml(base_path, _seen=(*_seen, own))
     return _merge(merged, data)
 
@@ -216,11 +216,11 @@ def _read_bytes(path: Path, shown: str) -> bytes:
     except OSError as exc:
         raise ConfigError([f"{shown}: cannot read ({exc.strerror})"]) from exc
     if fd < 0:
-        raise ConfigError([f"{shown}: expected a regular file, but got {_file_kind(info.st_mode)}"])
+        raise ConfigError([f"{shown}: expected a regular file, but got {_filedescribe_given(info.st_mode)}"])
     with os.fdopen(fd, "rb") as f:
         info = os.fstat(f.fileno())
         if not stat.S_ISREG(info.st_mode):
-            raise ConfigError([f"{shown}: expected a regular file, but got {_file_kind(info.st_mode)}"])
+            raise ConfigError([f"{shown}: expected a regular file, but got {_filedescribe_given(info.st_mode)}"])
         # /proc files say size 0 and have content: the read itself is capped too
         raw = f.read(MAX_FILE_BYTES + 1) if info.st_size <= MAX_FILE_BYTES else b""
     if info.st_size > MAX_FILE_BYTES or len(raw) > MAX_FILE_BYTES:
@@ -229,7 +229,7 @@ def _read_bytes(path: Path, shown: str) -> bytes:
     return raw
 
 
-def _file_kind(mode: int) -> str:
+def _filedescribe_given(mode: int) -> str:
     kinds = ((stat.S_ISDIR, "a directory"), (stat.S_ISFIFO, "a FIFO"), (stat.S_ISCHR, "a character device"),
              (stat.S_ISBLK, "a block device"), (stat.S_ISSOCK, "a socket"))  # fmt: skip
     return next((name for test, name in kinds if test(mode)), "a special file")
@@ -372,8 +372,8 @@ def check(problems: list[str], ok: bool, source: str, key: str, message: str) ->
         problems.append(f"{source}: key '{key}': {message}")
 
 
-def _kind(value: Any) -> str:
-    """What the user wrote, for "but got ...": the value itself, shortened."""
+def describe_given(value: Any) -> str:
+    """What the user wrote, for "but got ...": the value itself, shortened (every loader words it so)."""
     if isinstance(value, bool) or value is None or not isinstance(value, (int, float, str)):
         return _type_name(value)
     if isinstance(value, str):
@@ -411,7 +411,7 @@ def _key_text(name: Any) -> str:
     """A mapping key the user wrote, for a dotted key in a message."""
     if isinstance(name, str):
         return shorten(name)
-    return _number_text(name) if isinstance(name, (int, float)) and not isinstance(name, bool) else _kind(name)
+    return _number_text(name) if isinstance(name, (int, float)) and not isinstance(name, bool) else describe_given(name)
 
 
 def _suggest(name: Any, fields: Mapping[str, Any]) -> str:
@@ -430,7 +430,7 @@ def _build(cls: type, data: Any, source: str, key: str, problems: list[str]) -> 
     where = f"key '{key}'" if key else "top level"
     start = len(problems)
     if not isinstance(data, Mapping):
-        problems.append(f"{source}: {where}: expected a mapping, but got {_kind(data)}")
+        problems.append(f"{source}: {where}: expected a mapping, but got {describe_given(data)}")
         return None
     hints = typing.get_type_hints(cls)
     fields = {f.name: f for f in dataclasses.fields(cls) if f.init}
@@ -475,7 +475,7 @@ def _convert(tp: Any, value: Any, rule: Rule, source: str, key: str, problems: l
         return _INVALID if obj is None else obj
     if origin is tuple:
         if not isinstance(value, list):
-            problems.append(f"{source}: key '{key}': expected a list, but got {_kind(value)}")
+            problems.append(f"{source}: key '{key}': expected a list, but got {describe_given(value)}")
             return _INVALID
         if len(args) == 2 and args[1] is Ellipsis:
             item_types = [args[0]] * len(value)
@@ -491,7 +491,7 @@ def _convert(tp: Any, value: Any, rule: Rule, source: str, key: str, problems: l
         return _INVALID if any(i is _INVALID for i in items) else tuple(items)
     if tp is bool:
         if not isinstance(value, bool):
-            problems.append(f"{source}: key '{key}': expected true or false, but got {_kind(value)}")
+            problems.append(f"{source}: key '{key}': expected true or false, but got {describe_given(value)}")
             return _INVALID
         return value
     if tp is str or origin is typing.Literal:
@@ -503,7 +503,7 @@ def _convert(tp: Any, value: Any, rule: Rule, source: str, key: str, problems: l
             wanted = "one of " + ", ".join(repr(c) for c in choices) if choices else "a string"
             if rule.pattern:
                 wanted += f" matching {rule.pattern}" + (f" ({rule.pattern_doc})" if rule.pattern_doc else "")
-            problems.append(f"{source}: key '{key}': expected {wanted}, but got {_kind(value)}")
+            problems.append(f"{source}: key '{key}': expected {wanted}, but got {describe_given(value)}")
             return _INVALID
         return value
     if tp in (float, int):
@@ -516,7 +516,7 @@ def _convert(tp: Any, value: Any, rule: Rule, source: str, key: str, problems: l
         if not ok_type or not rule.accepts(_as_float(value)):
             kind = "an integer" if tp is int else "a number"
             wanted = rule.describe().replace("a number", kind, 1) if rule != Rule() else kind
-            problems.append(f"{source}: key '{key}': expected {wanted}, but got {_kind(value)}")
+            problems.append(f"{source}: key '{key}': expected {wanted}, but got {describe_given(value)}")
             return _INVALID
         return tp(value)
     raise TypeError(f"unsupported config field type {tp!r} at {key}")
