@@ -19,6 +19,8 @@ carry nothing, and the message's end-to-end protection (:mod:`dbc.protection`)::
           Duty: {quantity: voltage_request_v,
                  conversion: {kind: duty_cycle, supply_v: 12, direction_signal: Dir, opening: 1, closing: 0}}
           Enable: enable
+      EMS_Sensors:
+        signals:
           Data: {quantity: tps1_v, multiplexer: 3}   # a multiplexed signal names its multiplexer value
 
 :func:`load_mapping` checks everything it can before anything runs (every message and
