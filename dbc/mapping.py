@@ -204,6 +204,8 @@ class BusMapping:
     dbc_path: Path
     database: Database = field(repr=False, compare=False)
     messages: tuple[MappedMessage, ...]
+    #: Why the DBC loaded only leniently (cantools' strict check failed elsewhere in it), else None.
+    dbc_note: str | None = None
 
     def carrying(self, quantity: str) -> tuple[MappedMessage, Binding] | None:
         for message in self.messages:
@@ -306,8 +308,12 @@ class _Problems:
         self.items.append(f"{self.source}: key '{key}': {message}")
 
 
-def load_mapping(path: str | Path) -> BusMapping:
-    """Read and check a mapping file; every problem found is in one ConfigError."""
+def load_mapping(path: str | Path, *, require: tuple[str, ...] = REQUIRED) -> BusMapping:
+    """Read and check a mapping file; every problem found is in one ConfigError.
+
+    ``require``: the quantities the layout must carry (a layout to run on needs the angle
+    out and the voltage request in; one that only publishes the angle onto a car's bus, less).
+    """
     path = Path(path)
     source = shorten_path(path)
     data = read_yaml(path)
@@ -322,7 +328,7 @@ def load_mapping(path: str | Path) -> BusMapping:
         )
         raise ConfigError(problems.items)
     dbc_path = (path.parent / dbc_name).resolve()
-    database = _load_dbc(dbc_path, source)
+    database, dbc_note = _load_dbc(dbc_path, source)
     messages_data = data.get("messages")
     if not isinstance(messages_data, dict) or not messages_data:
         problems.add("messages", f"expected a mapping of DBC message names, but got {describe_given(messages_data)}")
@@ -340,17 +346,30 @@ def load_mapping(path: str | Path) -> BusMapping:
                              f"{binding.quantity} is already carried by {seen[binding.quantity]}")  # fmt: skip
             seen[binding.quantity] = f"{message.name}.{binding.signal}"
     if not problems.items:
-        for quantity in REQUIRED:
+        for quantity in require:
             if quantity not in seen:
                 problems.add("messages", f"expected a signal carrying {quantity}: every layout needs it")
     if problems.items:
         raise ConfigError(problems.items)
-    return BusMapping(path=path, dbc_path=dbc_path, database=database, messages=tuple(messages))
+    return BusMapping(path=path, dbc_path=dbc_path, database=database, messages=tuple(messages), dbc_note=dbc_note)
 
 
-def _load_dbc(path: Path, source: str) -> Database:
+def _load_dbc(path: Path, source: str) -> tuple[Database, str | None]:
+    """The DBC, strictly checked if it can be; real catalogues often overlap signals somewhere.
+
+    cantools' strict load refuses a whole file for two overlapping signals in any message
+    (VW's PQ catalogue has some). Such a file is loaded leniently, the reason kept, and the
+    messages the mapping uses are checked for overlaps among the signals it writes.
+    """
+    note = None
     try:
-        db = cantools.database.load_file(str(path), strict=True)
+        try:
+            db = cantools.database.load_file(str(path), strict=True)
+        except cantools.database.UnsupportedDatabaseFormatError as exc:
+            if "overlapping" not in str(exc):
+                raise
+            note = shorten(" ".join(str(exc).split()), 160)
+            db = cantools.database.load_file(str(path), strict=False)
     except FileNotFoundError:
         raise ConfigError([f"{source}: key 'dbc': no such file {shorten_path(path)}"]) from None
     except (cantools.database.UnsupportedDatabaseFormatError, OSError, UnicodeDecodeError, ValueError) as exc:
@@ -358,7 +377,7 @@ def _load_dbc(path: Path, source: str) -> Database:
         raise ConfigError([f"{source}: key 'dbc': cannot load {shorten_path(path)} as a DBC: {detail}"]) from exc
     if not isinstance(db, Database):
         raise ConfigError([f"{source}: key 'dbc': {shorten_path(path)} is not a CAN database"])
-    return db
+    return db, note
 
 
 def _message(database: Database, name: str, spec: Any, problems: _Problems) -> MappedMessage | None:
@@ -386,6 +405,9 @@ def _message(database: Database, name: str, spec: Any, problems: _Problems) -> M
     senders = {QUANTITIES[b.quantity].sender for b in bindings}
     if len(senders) > 1:
         problems.add(key, f"expected quantities of one sender, but got those of {' and '.join(sorted(senders))}")
+    if len(problems.items) > before:
+        return None
+    _check_overlaps(message, bindings, constants, protected, key, problems)
     if len(problems.items) > before:
         return None
     carried = {b.signal for b in bindings} | {_direction_signal(b) for b in bindings}
@@ -416,7 +438,7 @@ def _protection(message: Message, spec: Any, key: str, problems: _Problems) -> t
         signal = _signal(message, signal_name, f"{key}.{role}", problems)
         if signal is None:
             continue
-        lsb = _lsb_position(message, signal)
+        lsb = _lsb_position(signal)
         protected.append(signal.name)
         if role == "crc":
             if signal.length != 8 or lsb % 8:
@@ -442,16 +464,35 @@ def _keyed(source: str, problem: str) -> str:
     return f"{source}: key '{key}': {message}" if sep else f"{source}: {problem}"
 
 
-def _lsb_position(message: Message, signal: Signal) -> int:
-    """The frame bit of a signal's least significant bit (bit b is bit b % 8 of byte b // 8)."""
+def _bit_walk(signal: Signal) -> list[int]:
+    """The frame bits of a signal from its start bit on: up from the LSB (Intel), down DBC's sawtooth (Motorola)."""
     if signal.byte_order == "little_endian":
-        return int(signal.start)
-    # Motorola: the start bit is the MSB; walk down length-1 bits in DBC's sawtooth order.
-    position = int(signal.start)
-    for _ in range(signal.length - 1):
+        return list(range(int(signal.start), int(signal.start) + signal.length))
+    bits, position = [], int(signal.start)
+    for _ in range(signal.length):
+        bits.append(position)
         position = position - 1 if position % 8 else position + 15
-    del message
-    return position
+    return bits
+
+
+def _check_overlaps(message: Message, bindings: list[Binding], constants: dict[str, float],
+                    protected: tuple[str, ...], key: str, problems: _Problems) -> None:  # fmt: skip
+    """No two signals the mapping writes share a bit (signals of different multiplexer pages may)."""
+    written = [*(b.signal for b in bindings), *(d for b in bindings if (d := _direction_signal(b))), *constants,
+               *protected]  # fmt: skip
+    signals = [message.get_signal_by_name(name) for name in dict.fromkeys(written)]
+    for i, first in enumerate(signals):
+        for second in signals[i + 1 :]:
+            pages_a, pages_b = set(first.multiplexer_ids or ()), set(second.multiplexer_ids or ())
+            if pages_a and pages_b and not pages_a & pages_b:
+                continue
+            if set(_bit_walk(first)) & set(_bit_walk(second)):
+                problems.add(key, f"{first.name} and {second.name} overlap in {message.name}: the mapping writes both")
+
+
+def _lsb_position(signal: Signal) -> int:
+    """The frame bit of a signal's least significant bit (bit b is bit b % 8 of byte b // 8)."""
+    return _bit_walk(signal)[0 if signal.byte_order == "little_endian" else -1]
 
 
 def _signals(message: Message, spec: Any, key: str, protected: tuple[str, ...],

@@ -23,6 +23,11 @@ def add_parser(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> None
     check = actions.add_parser("check", help="validate a mapping file against its DBC; print the layout")
     check.add_argument("file", type=Path, nargs="?", default=None,
                        help="the mapping YAML (default: the built-in contract's, dbc/etcs.yaml)")  # fmt: skip
+    check.add_argument(
+        "--partial", action="store_true",
+        help="a layout that carries only some quantities (e.g. the angle onto a car's bus): do not require "
+        "the angle and the voltage request",
+    )  # fmt: skip
 
 
 def builtin_mapping_path() -> Path:
@@ -32,10 +37,10 @@ def builtin_mapping_path() -> Path:
 
 
 def run(args: argparse.Namespace) -> int:
-    from dbc.mapping import load_mapping
+    from dbc.mapping import REQUIRED, load_mapping
 
     path = args.file if args.file is not None else builtin_mapping_path()
-    mapping = load_mapping(path)
+    mapping = load_mapping(path, require=() if args.partial else REQUIRED)
     print(layout_table(mapping))
     return 0
 
@@ -56,8 +61,11 @@ def layout_table(mapping: BusMapping) -> str:
     widths = [max(len(row[i]) for row in rows) for i in range(len(header))]
     lines = ["  ".join(cell.ljust(width) for cell, width in zip(row, widths, strict=True)).rstrip() for row in rows]
     lines.insert(1, "  ".join("-" * width for width in widths))
-    return "\n".join([f"{mapping.path} -> {mapping.dbc_path.name}: {len(mapping.messages)} messages, "
-                      f"{len(mapping.quantities)} quantities", *lines])  # fmt: skip
+    title = f"{mapping.path} -> {mapping.dbc_path.name}: {len(mapping.messages)} messages, " \
+        f"{len(mapping.quantities)} quantities"  # fmt: skip
+    note = [f"note: the DBC loads only leniently ({mapping.dbc_note}); the mapped messages were checked for "
+            "overlaps among the signals written"] if mapping.dbc_note else []  # fmt: skip
+    return "\n".join([title, *note, *lines])
 
 
 def _message_cells(message: MappedMessage) -> tuple[str, ...]:
