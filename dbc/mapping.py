@@ -407,7 +407,7 @@ def _message(database: Database, name: str, spec: Any, problems: _Problems) -> M
         problems.add(key, f"expected quantities of one sender, but got those of {' and '.join(sorted(senders))}")
     if len(problems.items) > before:
         return None
-    _check_overlaps(message, bindings, constants, protected, key, problems)
+    _check_overlaps(message, bindings, constants, protected, protection, key, problems)
     if len(problems.items) > before:
         return None
     carried = {b.signal for b in bindings} | {_direction_signal(b) for b in bindings}
@@ -430,31 +430,40 @@ def _protection(message: Message, spec: Any, key: str, problems: _Problems) -> t
         problems.add(key, f"expected a mapping with 'kind', but got {describe_given(spec)}")
         return protection_from({"kind": "none"}, where=key), ()
     resolved = dict(spec)
-    protected: list[str] = []
+    named: dict[str, Signal] = {}
     for role in ("crc", "counter"):
         signal_name = resolved.pop(role, None)
-        if signal_name is None:
-            continue
-        signal = _signal(message, signal_name, f"{key}.{role}", problems)
-        if signal is None:
-            continue
-        lsb = _lsb_position(signal)
-        protected.append(signal.name)
-        if role == "crc":
+        if signal_name is not None and (signal := _signal(message, signal_name, f"{key}.{role}", problems)):
+            named[role] = signal
+    fixed = resolved.get("kind") == "autosar_p2"  # Profile 2 places its CRC and counter itself
+    if not fixed:
+        if "crc" in named:
+            signal, lsb = named["crc"], _lsb_position(named["crc"])
             if signal.length != 8 or lsb % 8:
                 problems.add(f"{key}.crc", f"expected an 8-bit byte-aligned signal, but {signal.name} is "
                              f"{signal.length} bits at bit {lsb}")  # fmt: skip
             resolved["crc_byte"] = lsb // 8
-        else:
-            resolved["counter_start_bit"] = lsb
-            if resolved.get("kind") not in ("autosar_p1", "autosar_p2"):
-                resolved["counter_bits"] = signal.length
+        if "counter" in named:
+            resolved["counter_start_bit"] = _lsb_position(named["counter"])
+            if resolved.get("kind") != "autosar_p1":  # Profile 1's counter is a nibble
+                resolved["counter_bits"] = named["counter"].length
     try:
         protection = protection_from(resolved, where=key)
     except ConfigError as exc:
         problems.items.extend(_keyed(problems.source, p) for p in exc.problems)
-        return protection_from({"kind": "none"}, where=key), tuple(protected)
+        return protection_from({"kind": "none"}, where=key), tuple(s.name for s in named.values())
     problems.items.extend(_keyed(problems.source, p) for p in validate_fits(protection, message.length, where=key))
+    fields = {field.what: set(range(field.start_bit, field.end_bit)) for field in protection.layout()}
+    for role, signal in named.items():
+        bits = fields.get("CRC" if role == "crc" else "counter", set())
+        if fixed and bits and not set(_bit_walk(signal)) <= bits:
+            problems.add(f"{key}.{role}", f"{signal.name} is not where {protection.kind} puts its {role}")
+    # The DBC's own names for the protection's fields (Profile 2's, or unnamed ones) are protected too.
+    taken = set().union(*fields.values()) if fields else set()
+    protected = dict.fromkeys(s.name for s in named.values())
+    for signal in message.signals:
+        if not signal.is_multiplexer and set(_bit_walk(signal)) <= taken:
+            protected.setdefault(signal.name)
     return protection, tuple(protected)
 
 
@@ -476,8 +485,15 @@ def _bit_walk(signal: Signal) -> list[int]:
 
 
 def _check_overlaps(message: Message, bindings: list[Binding], constants: dict[str, float],
-                    protected: tuple[str, ...], key: str, problems: _Problems) -> None:  # fmt: skip
-    """No two signals the mapping writes share a bit (signals of different multiplexer pages may)."""
+                    protected: tuple[str, ...], protection: Protection, key: str,
+                    problems: _Problems) -> None:  # fmt: skip
+    """No two signals the mapping writes share a bit (signals of different multiplexer pages may), and none
+    lies on the protection's CRC or counter."""
+    for field_ in protection.layout():
+        bits = set(range(field_.start_bit, field_.end_bit))
+        for name in dict.fromkeys([*(b.signal for b in bindings), *constants]):
+            if name not in protected and set(_bit_walk(message.get_signal_by_name(name))) & bits:
+                problems.add(key, f"{name} lies on {field_.describe()} of {protection.kind}: it cannot carry a value")
     written = [*(b.signal for b in bindings), *(d for b in bindings if (d := _direction_signal(b))), *constants,
                *protected]  # fmt: skip
     signals = [message.get_signal_by_name(name) for name in dict.fromkeys(written)]

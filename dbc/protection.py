@@ -155,8 +155,14 @@ def _except_byte(payload: bytes | bytearray, index: int) -> Iterable[int]:
     yield from payload[index + 1 :]
 
 
-def _id_bytes(frame_id: int) -> tuple[int, int]:
-    """The identifier as the contract feeds it to its CRC: 2 bytes, low byte first (an 11-bit ID in full)."""
+def _id_bytes(frame_id: int) -> tuple[int, ...]:
+    """The identifier as the contract feeds it to its CRC: 2 bytes, low byte first (an 11-bit ID in full).
+
+    A 29-bit extended identifier does not fit in 2 bytes: it goes in as 4, low byte first, so
+    that every bit of it is covered (an 11-bit ID is unchanged, and with it the contract's CRC).
+    """
+    if frame_id > 0xFFFF:
+        return tuple((frame_id >> shift) & 0xFF for shift in (0, 8, 16, 24))
     return frame_id & 0xFF, (frame_id >> 8) & 0xFF
 
 

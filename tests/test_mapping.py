@@ -272,3 +272,80 @@ def test_an_unloadable_dbc_is_one_problem(tmp_path: Path) -> None:
     with pytest.raises(ConfigError, match="cannot load"):
         load_mapping(path)
     assert math.isfinite(QUANTITIES["angle_rad"].high)
+
+
+# --- the shipped layouts (mappings/) ---------------------------------------------------------------------
+
+SHIPPED = sorted((ROOT / "mappings").glob("*.yaml"))
+
+
+def test_the_shipped_layouts_are_there() -> None:
+    assert {p.name for p in SHIPPED} >= {"firmware_a.yaml", "fd_b.yaml"}
+
+
+@pytest.mark.parametrize("path", SHIPPED, ids=lambda p: p.stem)
+@settings(max_examples=60, deadline=None)
+@given(data=st.data())
+def test_a_shipped_layout_encodes_what_its_dbc_decodes(path: Path, data: st.DataObject) -> None:
+    import cantools
+
+    mapping = _SHIPPED_MAPPINGS[path]
+    theirs = cantools.database.load_file(str(mapping.dbc_path))  # the DBC read anew, strictly
+    for message in mapping.messages:
+        their = theirs.get_message_by_frame_id(message.frame_id)
+        assert (their.is_extended_frame, their.is_fd, their.length) == (
+            message.is_extended, message.is_fd, message.length)  # fmt: skip
+        values = {b.quantity: data.draw(st.floats(QUANTITIES[b.quantity].low, QUANTITIES[b.quantity].high))
+                  for b in message.bindings}  # fmt: skip
+        pages = sorted({b.multiplexer for b in message.bindings if b.multiplexer is not None}) or [None]
+        for page in pages:
+            counter = data.draw(st.integers(0, 255))
+            payload = encode(message, values, counter, multiplexer=page)
+            assert len(payload) == message.length
+            assert message.protection.check(payload, message.frame_id) is None
+            if message.protection.counter_modulo is not None:
+                assert message.protection.counter_of(payload) == counter % message.protection.counter_modulo
+            decoded = theirs.decode_message(message.frame_id, payload, decode_choices=False)
+            for binding in message.bindings:
+                if binding.multiplexer not in (None, page):
+                    continue
+                signal = their.get_signal_by_name(binding.signal)
+                expected = binding.conversion.to_signal(values[binding.quantity])
+                if isinstance(binding.conversion, DutyCycle) and binding.conversion.direction_signal:
+                    expected = abs(expected)
+                    want = binding.conversion.direction_of(values[binding.quantity])
+                    assert decoded[binding.conversion.direction_signal] == want
+                assert decoded[binding.signal] == pytest.approx(expected, abs=abs(signal.scale) / 2 + 1e-9)
+
+
+_SHIPPED_MAPPINGS = {path: load_mapping(path) for path in SHIPPED}
+
+
+def test_the_firmware_command_carries_autosar_profile_2_as_the_reference_checks_it() -> None:
+    from e2e import p02
+
+    mapping = _SHIPPED_MAPPINGS[ROOT / "mappings" / "firmware_a.yaml"]
+    command = next(m for m in mapping.messages if m.name == "ECU_ThrottleCmd")
+    data_ids = bytes(command.protection.data_id_list)  # type: ignore[attr-defined]
+    for counter in range(16):
+        payload = bytearray(encode(command, {"voltage_request_v": -4.5, "enable": 1}, counter))
+        assert p02.e2e_p02_check(payload, data_ids)
+        payload[3] ^= 0x01
+        assert not p02.e2e_p02_check(payload, data_ids)
+
+
+def test_the_fd_layout_has_extended_fd_frames_of_its_dbcs_lengths() -> None:
+    mapping = _SHIPPED_MAPPINGS[ROOT / "mappings" / "fd_b.yaml"]
+    assert {(m.name, m.is_extended, m.is_fd, m.length) for m in mapping.messages} == {
+        ("ThrottleStateFD", True, True, 16),
+        ("MotorCommandFD", True, True, 12),
+        ("RigReferenceFD", True, True, 32),
+    }
+
+
+@pytest.mark.parametrize("path", SHIPPED, ids=lambda p: p.stem)
+def test_mapping_check_accepts_every_shipped_layout(path: Path) -> None:
+    result = subprocess.run([sys.executable, "-m", "hil.cli", "mapping", "check", str(path)], capture_output=True,
+                            text=True, timeout=120, check=False, cwd=ROOT)  # fmt: skip
+    assert result.returncode == 0, result.stderr
+    assert f"{len(QUANTITIES)} quantities" in result.stdout

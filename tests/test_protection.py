@@ -560,3 +560,16 @@ def test_validate_fits() -> None:
     assert validate_fits(AutosarP1(0x123, "both", data_id_nibble_start_bit=8), 8, where="w") == [], "no nibble sent"
     assert len(validate_fits(Checksum8("sum", crc_byte=9, counter_start_bit=80), 8, where="w")) == 2
     assert len(validate_fits(Checksum8("sum", crc_byte=9, counter_start_bit=72), 8, where="w")) == 3, "and overlap"
+
+
+def test_an_extended_identifier_is_covered_whole_by_the_crc() -> None:
+    """A 29-bit ID goes into the CRC as 4 bytes: IDs that differ only above bit 15 give different CRCs."""
+    protection = Crc8J1850()
+    payloads = []
+    for frame_id in (0x18FF1000, 0x18FE1000, 0x00FF1000):
+        payload = bytearray(8)
+        protection.protect(payload, frame_id, 3)
+        payloads.append(bytes(payload))
+        assert protection.check(payload, frame_id) is None
+    assert len(set(payloads)) == 3
+    assert protection.check(bytearray(payloads[0]), 0x18FE1000) == "crc"
