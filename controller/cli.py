@@ -12,7 +12,15 @@ import sys
 from collections.abc import Sequence
 from pathlib import Path
 
-from etcs_common.cli import add_bus_arguments, open_bus, prepare_out_file, received_signal, run_cli, stop_on_signals
+from etcs_common.cli import (
+    add_bus_arguments,
+    number,
+    open_bus,
+    prepare_out_file,
+    received_signal,
+    run_cli,
+    stop_on_signals,
+)
 from etcs_common.heartbeat import add_heartbeat_argument, heartbeat_from
 
 PROG = "etcs-controller"
@@ -31,7 +39,7 @@ def _parser() -> argparse.ArgumentParser:
     parser.add_argument("--law", choices=LAWS, default=None, help="control law (default: the file's)")
     parser.add_argument("--report", type=Path, default=None, help="write the node's counters as JSON here on exit")
     parser.add_argument(
-        "--idle-timeout", type=float, default=2.0,
+        "--idle-timeout", type=number(ge=0.0), default=2.0,
         help="exit after this many seconds without a frame, once frames have come (default 2; 0 = never)",
     )  # fmt: skip
     parser.add_argument("--ready", action="store_true", help="print READY on stdout once the bus is open")

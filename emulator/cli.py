@@ -16,6 +16,7 @@ from etcs_common.cli import (
     add_realtime_arguments,
     add_verdict_arguments,
     channel_of,
+    number,
     open_bus,
     prepare_out_dir,
     run_cli,
@@ -42,7 +43,7 @@ def _parser() -> argparse.ArgumentParser:
     add_log_argument(parser)
     parser.add_argument("--duration", type=float, default=None, help="override the scenario's duration [s]")
     parser.add_argument(
-        "--lockstep-timeout", type=float, default=1.0,
+        "--lockstep-timeout", type=number(gt=0.0), default=1.0,
         help="lock-step: wall seconds to wait for a command before advancing without one (default 1)",
     )  # fmt: skip
     parser.add_argument(

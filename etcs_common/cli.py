@@ -66,7 +66,9 @@ def add_bus_arguments(parser: argparse.ArgumentParser) -> None:
         help=f"channel, e.g. vcan0 (default: {DEFAULT_SOCKETCAN_CHANNEL} for socketcan, "
         f"{DEFAULT_VIRTUAL_CHANNEL} for virtual)",
     )  # fmt: skip
-    group.add_argument("-b", "--bitrate", type=int, default=None, help="bitrate in bit/s, where the interface needs it")
+    group.add_argument(
+        "-b", "--bitrate", type=integer(ge=1), default=None, help="bitrate in bit/s, where the interface needs it"
+    )
     group.add_argument(
         "--bus-kwargs", nargs="+", default={}, action=_BusKwargs, metavar="KEY=VALUE",
         help="more keyword arguments for python-can's Bus, e.g. port=43200 for udp_multicast",
@@ -137,6 +139,24 @@ def number(*, gt: float | None = None, ge: float | None = None, le: float | None
 _share = number(ge=0.0, le=1.0)
 
 
+def integer(*, ge: int | None = None, le: int | None = None) -> Callable[[str], int]:
+    """An argparse ``type``: an integer in [ge, le], or one line saying what was expected (never a list of choices)."""
+    rule = " and ".join(part for part in (f">= {ge}" if ge is not None else "", f"<= {le}" if le is not None else "")
+                        if part)  # fmt: skip
+    wanted = f"an integer {rule}".rstrip()
+
+    def parse(text: str) -> int:
+        try:
+            value = int(text, 10)
+        except ValueError:
+            value = None
+        if value is None or (ge is not None and value < ge) or (le is not None and value > le):
+            raise argparse.ArgumentTypeError(f"expected {wanted}, but got {text[:40]!r}")
+        return value
+
+    return parse
+
+
 def add_log_input_arguments(parser: argparse.ArgumentParser, *, channel_help: str) -> None:
     """The flags of every command that reads a log: which of its channels, and what to do with bad lines."""
     parser.add_argument("--channel", "--log-channel", dest="channel", default=None, metavar="CH", help=channel_help)
@@ -149,7 +169,7 @@ def add_log_input_arguments(parser: argparse.ArgumentParser, *, channel_help: st
 def add_realtime_arguments(parser: argparse.ArgumentParser) -> None:
     group = parser.add_argument_group("real-time clock", "how hard --clock realtime may lean on the machine")
     group.add_argument(
-        "--rt-priority", type=int, default=0, metavar="N", choices=range(100),
+        "--rt-priority", type=integer(ge=0, le=99), default=0, metavar="N",
         help="run the clock's thread at SCHED_FIFO priority N (1-99; needs root or CAP_SYS_NICE); "
         "keeps the period when other processes load the machine. Default 0: normal priority",
     )  # fmt: skip
@@ -360,10 +380,25 @@ def run_cli(
         _ACTIVE.remove(state)
 
 
+def _add_debug(parser: argparse.ArgumentParser, *, top: bool = True) -> None:
+    """``--debug`` before or after the subcommand (``etcs-hil --debug run …`` and ``etcs-hil run … --debug``).
+
+    A subcommand's flag defaults to SUPPRESS, so that it does not reset what the top level parsed.
+    """
+    parser.add_argument(
+        "--debug", action="store_true", default=False if top else argparse.SUPPRESS,
+        help="show the full traceback on errors",
+    )  # fmt: skip
+    for action in parser._actions:
+        if isinstance(action, argparse._SubParsersAction):
+            for sub in dict.fromkeys(action.choices.values()):
+                _add_debug(sub, top=False)
+
+
 def _parse_and_run(
     body: Callable[[argparse.Namespace], int], parser: argparse.ArgumentParser, argv: Sequence[str] | None
 ) -> int:
-    parser.add_argument("--debug", action="store_true", help="show the full traceback on errors")
+    _add_debug(parser)
     try:
         args = parser.parse_args(argv)
     except SystemExit as exc:  # argparse already printed its one-line usage error

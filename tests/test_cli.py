@@ -278,3 +278,42 @@ def test_metrics_windows_end_where_the_data_ends() -> None:
     windows = compute_metrics(cut, scenario)["windows"]
     assert [(w["from_s"], w["to_s"]) for w in windows] == [(0.0, 0.3)]  # the 0.6-5 s window has no data
     assert windows[0]["samples"] == len(cut) == 301
+
+
+@pytest.mark.parametrize(
+    ("main", "argv", "expected"),
+    [
+        (emulator_main, [CASE1, "--rt-priority", "200"], "--rt-priority: expected an integer >= 0 and <= 99"),
+        (emulator_main, [CASE1, "--lockstep-timeout", "0"], "--lockstep-timeout: expected a finite number > 0"),
+        (emulator_main, [CASE1, "--lockstep-timeout", "-1"], "--lockstep-timeout: expected a finite number > 0"),
+        (emulator_main, [CASE1, "-b", "0"], "-b/--bitrate: expected an integer >= 1, but got '0'"),
+        (hil_main, ["run", CASE1, "-b", "-500000"], "-b/--bitrate: expected an integer >= 1"),
+        (controller_main, [CASE1, "--idle-timeout", "-1"], "--idle-timeout: expected a finite number >= 0"),
+        (hil_main, ["record", "x.log", "--start-timeout", "nan"], "--start-timeout: expected a finite number >= 0"),
+    ],
+)
+def test_a_bad_number_is_refused_in_one_line(main, argv: list[str], expected: str, capsys) -> None:
+    assert main(argv) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert expected in err[-1] and err[-1].count("error:") == 1
+    assert not any("invalid choice" in line for line in err)  # no list of a hundred values
+
+
+@pytest.mark.parametrize("where", ["before", "after"])
+def test_debug_is_taken_before_or_after_the_subcommand(where: str, capsys) -> None:
+    argv = ["report", "/nonexistent/bus.log"]
+    argv = ["--debug", *argv] if where == "before" else [*argv, "--debug"]
+    assert hil_main(argv) == 2
+    err = capsys.readouterr().err
+    assert "Traceback" in err and err.strip().splitlines()[-1].startswith("etcs-hil: error:")
+    assert hil_main(["report", "/nonexistent/bus.log"]) == 2
+    assert "Traceback" not in capsys.readouterr().err
+
+
+@pytest.mark.parametrize(("main", "prog"), [(hil_main, "etcs-hil"), (emulator_main, "etcs-emulator"),
+                                            (controller_main, "etcs-controller")])  # fmt: skip
+def test_every_command_says_its_version(main, prog: str, capsys) -> None:
+    from importlib import metadata
+
+    assert main(["--version"]) == 0
+    assert capsys.readouterr().out.strip() == f"{prog} {metadata.version('etcs-hil')}"
