@@ -18,6 +18,7 @@ import argparse
 import errno
 import os
 import platform
+import re
 import shutil
 import socket
 import struct
@@ -224,7 +225,7 @@ def _int(text: str | None, base: int = 10) -> int | None:
         return None
 
 
-def check_permissions(system: System, *, needed: bool) -> Finding:
+def check_permissions(system: System, *, needed: bool, channel: str = DEFAULT_CHANNEL) -> Finding:
     """Root or CAP_NET_ADMIN: needed to create or configure vcan0 (and candump -r)."""
     status = system.read("/proc/self/status") or ""
     caps = 0
@@ -251,7 +252,7 @@ def check_permissions(system: System, *, needed: bool) -> Finding:
     return Finding(
         level,
         "permissions",
-        f"{who}{where} without CAP_NET_ADMIN: creating or configuring {DEFAULT_CHANNEL} needs sudo"
+        f"{who}{where} without CAP_NET_ADMIN: creating or configuring {channel} needs sudo"
         + (" (or the container capability)" if container else ""),
         fix,
     )
@@ -307,7 +308,8 @@ def diagnose(channel: str = DEFAULT_CHANNEL, system: System | None = None) -> li
     findings += check_interface(system, channel)
     broken = any(f.level == "fail" for f in findings)
     needs_admin = broken or any(f.level == "warn" for f in findings)
-    findings.append(check_permissions(system, needed=needs_admin))
+    # First: whether the fixes that follow can be run as shown (its line says "the fixes below").
+    findings.insert(0, check_permissions(system, needed=needs_admin, channel=channel))
     if not broken:
         findings.append(check_round_trip(system, channel))
     return findings
@@ -339,10 +341,24 @@ def render(findings: Sequence[Finding], channel: str) -> str:
 # -- command line -----------------------------------------------------------------------
 
 
+#: Linux network interface names: 1 to 15 bytes (IFNAMSIZ - 1), no whitespace, '/' or ':', not '.' or '..'.
+_IFNAME = re.compile(r"[^\s/:]{1,15}")
+
+
+def interface_name(text: str) -> str:
+    """An argparse ``type``: a name Linux accepts for a network interface, or one line saying why not."""
+    if not _IFNAME.fullmatch(text) or text in (".", ".."):
+        raise argparse.ArgumentTypeError(
+            f"expected a network interface name (1 to 15 characters, no spaces, '/' or ':'), but got {text[:40]!r}"
+        )
+    return text
+
+
 def _configure(parser: argparse.ArgumentParser) -> argparse.ArgumentParser:
     parser.add_argument(
-        "-c", "--channel", default=DEFAULT_CHANNEL, help=f"CAN interface to check (default: {DEFAULT_CHANNEL})"
-    )
+        "-c", "--channel", type=interface_name, default=DEFAULT_CHANNEL,
+        help=f"CAN interface to check (default: {DEFAULT_CHANNEL})",
+    )  # fmt: skip
     return parser
 
 

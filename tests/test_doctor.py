@@ -254,3 +254,25 @@ def test_add_parser_wires_doctor_and_its_channel_into_a_cli(
     machine.add_interface("vcan3")
     assert doctor.run(args, system=machine.system()) == 0
     assert "vcan3 is up" in capsys.readouterr().out
+
+
+def test_the_permissions_line_comes_first_and_names_the_checked_channel(machine: Machine) -> None:
+    machine.status(uid=1000, admin=False)
+    machine.load_vcan()
+    rc, out = _diagnose(machine, "vcan5")
+    assert rc == 1
+    lines = out.splitlines()
+    assert lines[1].startswith("  [WARN] permissions"), out  # its text says "the fixes below"
+    assert "creating or configuring vcan5 needs sudo" in lines[1], out
+    assert "sudo ip link add dev vcan5 type vcan" in out
+
+
+@pytest.mark.parametrize("name", ["bad name!", "a/b", "eth0:1", "x" * 16, ".", "", "..", "tab\there"])
+def test_a_name_linux_cannot_give_an_interface_is_refused_in_one_line(
+    name: str, capsys: pytest.CaptureFixture[str]
+) -> None:
+    with pytest.raises(SystemExit) as exit_:
+        doctor.main(["-c", name])
+    assert exit_.value.code == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert "expected a network interface name" in err[-1]
