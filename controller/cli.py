@@ -18,6 +18,7 @@ from etcs_common.cli import (
     open_bus,
     prepare_out_file,
     received_signal,
+    refuse_in_process_bus,
     run_cli,
     stop_on_signals,
 )
@@ -54,6 +55,7 @@ def _body(args: argparse.Namespace) -> int:
     from dbc.contract import load_contract
 
     params = load_controller_params(args.config).with_law(args.law)
+    refuse_in_process_bus(args, PROG)
     if args.report is not None:
         prepare_out_file(args.report, flag="--report")
     contract = load_contract()

@@ -7,6 +7,7 @@ before numpy, cantools and python-can are imported.
 from __future__ import annotations
 
 import argparse
+import sys
 from collections.abc import Sequence
 from pathlib import Path
 
@@ -19,6 +20,7 @@ from etcs_common.cli import (
     number,
     open_bus,
     prepare_out_dir,
+    refuse_in_process_bus,
     run_cli,
     stop_on_signals,
 )
@@ -63,7 +65,7 @@ def _parser() -> argparse.ArgumentParser:
 
 
 def _body(args: argparse.Namespace) -> int:
-    from dbc.contract import load_contract
+    from dbc.contract import COMMAND, load_contract
     from emulator.clocks import RealTimeOptions
     from emulator.runner import run_emulator
     from emulator.scenario import load_scenario
@@ -72,6 +74,7 @@ def _body(args: argparse.Namespace) -> int:
     from hil.verdict import clock_check, rejected_check
 
     scenario = load_scenario(args.scenario, duration_s=args.duration)
+    refuse_in_process_bus(args, PROG)
     out_dir = args.out
     if out_dir is not None:
         prepare_out_dir(out_dir, files=OUTPUT_FILES)
@@ -103,6 +106,9 @@ def _body(args: argparse.Namespace) -> int:
         write_outputs(out_dir, result.trace, report, plot_png=not args.no_plot, bus_log=log_path)
     if not args.quiet:
         print(metrics_table(report))
+    if result.completed and not result.receive["accepted"].get(COMMAND):
+        print(f"{PROG}: warning: no ETC_Command arrived in the whole run: no ECU answered on {args.interface} "
+              f"{channel_of(args)}", file=sys.stderr)  # fmt: skip
     return end_of_run(
         PROG, result.trace, scenario.duration_s, result.abort, written=out_dir is not None,
         foreign_frames=result.receive.get("foreign_own_frames"), verdict_passed=report["verdict"] == "pass",

@@ -287,9 +287,10 @@ class EmulatorNode:
         stale = not_before is not None and _sent_before(msg.timestamp, not_before)
         if self._plant_timestamps:
             msg.timestamp = PLANT_TIME_EPOCH_S + self.t + min(max(offset_s, 0.0), self.scenario.control_period_s)
-        for listener in self._listeners:
-            listener(msg)
         received = self.receiver.receive(msg)
+        if received.reason != "own_echo":  # our own frame come back (udp_multicast loops it): logged when sent
+            for listener in self._listeners:
+                listener(msg)
         if self.abort is None and self.receiver.stats.second_sender:
             self.abort = Abort(self.receiver.stats.second_sender_line("emulator"), EXIT_BAD_INPUT)
         if not received.accepted:

@@ -9,6 +9,7 @@ from __future__ import annotations
 
 import argparse
 import contextlib
+import logging
 import math
 import os
 import signal
@@ -196,6 +197,20 @@ def bus_argv(args: argparse.Namespace) -> list[str]:
     if args.bus_kwargs:
         argv += ["--bus-kwargs", *(f"{key}={value}" for key, value in args.bus_kwargs.items())]
     return argv
+
+
+#: python-can interfaces whose bus lives inside one process: a node alone on one has no one to talk to.
+IN_PROCESS_INTERFACES: tuple[str, ...] = ("virtual", "etcs_local")
+
+
+def refuse_in_process_bus(args: argparse.Namespace, prog: str) -> None:
+    """One node of two in its own process: an in-process bus would leave it alone, waiting or running open loop."""
+    if args.interface in IN_PROCESS_INTERFACES:
+        raise BusSetupError(
+            f"-i {args.interface} is a bus inside one process, and {prog} runs alone in its own: use "
+            "-i socketcan -c vcan0 (SocketCAN), -i udp_multicast [-c GROUP] (between processes on any host), "
+            "or etcs-hil run for both nodes in one process"
+        )
 
 
 def open_bus(args: argparse.Namespace, **extra: Any) -> Any:
@@ -403,6 +418,11 @@ def _parse_and_run(
         args = parser.parse_args(argv)
     except SystemExit as exc:  # argparse already printed its one-line usage error
         return int(exc.code) if isinstance(exc.code, int) else 2
+    if not args.debug:
+        # python-can's warnings about interfaces and libraries not in use ("uptime library not
+        # available", "Kvaser canlib is unavailable", "... was not properly shut down") are not
+        # the user's business unless they are debugging; errors still show.
+        logging.getLogger("can").setLevel(logging.ERROR)
     try:
         return body(args)
     except EtcsError as exc:

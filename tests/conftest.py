@@ -38,3 +38,11 @@ def no_leaked_virtual_buses():
     yield
     leaked = {name: len(queues) for name, queues in virtual.channels.items() if name not in before and queues}
     assert not leaked, f"virtual buses left open: {leaked}"
+
+
+def lonely_bus() -> list[str]:
+    """Bus flags of a private udp_multicast group: a node alone on it, across processes, meeting no other test."""
+    from hil.cli import private_multicast_group
+
+    group, port = private_multicast_group()
+    return ["-i", "udp_multicast", "-c", group, "--bus-kwargs", f"port={port}"]

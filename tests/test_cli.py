@@ -14,7 +14,7 @@ from controller.cli import main as controller_main
 from emulator.cli import main as emulator_main
 from emulator.trace import COLUMNS, Trace
 from hil.cli import main as hil_main
-from tests.conftest import ROOT, SCENARIOS
+from tests.conftest import ROOT, SCENARIOS, lonely_bus
 
 CASE1 = str(SCENARIOS / "case1.yaml")
 
@@ -154,7 +154,7 @@ def test_a_signal_stops_the_emulator_cleanly_and_keeps_what_it_recorded(sig: str
 
     child = subprocess.Popen(
         [console("etcs-emulator"), str(SCENARIOS / "case2.yaml"), "--clock", "realtime", "--ready", "--quiet",
-         "--out", str(tmp_path), "-c", "lonely"],
+         "--out", str(tmp_path), *lonely_bus()],
         stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, cwd=ROOT,
     )  # fmt: skip
     try:
@@ -317,3 +317,51 @@ def test_every_command_says_its_version(main, prog: str, capsys) -> None:
 
     assert main(["--version"]) == 0
     assert capsys.readouterr().out.strip() == f"{prog} {metadata.version('etcs-hil')}"
+
+
+@pytest.mark.parametrize("main", [emulator_main, controller_main])
+@pytest.mark.parametrize("interface", [None, "virtual", "etcs_local"])
+def test_a_node_alone_on_an_in_process_bus_is_refused_with_what_to_use(main, interface: str | None, capsys) -> None:
+    argv = [CASE1, *(["-i", interface] if interface else [])]
+    assert main(argv) == 2
+    err = capsys.readouterr().err
+    assert err.count("\n") == 1 and "is a bus inside one process" in err
+    assert "-i socketcan -c vcan0" in err and "-i udp_multicast" in err
+
+
+def test_an_emulator_that_no_ecu_answered_says_so(tmp_path: Path) -> None:
+    result = subprocess.run(
+        [console("etcs-emulator"), CASE1, "--clock", "lockstep", "--lockstep-timeout", "0.001", "--duration", "0.05",
+         "--quiet", "--no-plot", "--out", str(tmp_path), *lonely_bus()],
+        capture_output=True, text=True, timeout=120, check=False, cwd=ROOT,
+    )  # fmt: skip
+    assert "warning: no ETC_Command arrived in the whole run: no ECU answered on udp_multicast" in result.stderr
+
+
+@pytest.mark.parametrize(("module", "prog"), [("hil", "etcs-hil"), ("emulator", "etcs-emulator"),
+                                              ("controller", "etcs-controller")])  # fmt: skip
+def test_python_dash_m_runs_each_command(module: str, prog: str) -> None:
+    result = subprocess.run([sys.executable, "-m", module, "--version"], capture_output=True, text=True,
+                            timeout=120, check=False, cwd=ROOT)  # fmt: skip
+    assert result.returncode == 0 and result.stdout.startswith(f"{prog} ")
+
+
+def test_python_cans_warnings_reach_the_user_only_with_debug() -> None:
+    """A bus left open warns through python-can's logger ("UdpMulticastBus was not properly shut down")."""
+    script = (
+        "import argparse, sys, can\n"
+        "from etcs_common.cli import run_cli\n"
+        "from hil.cli import private_multicast_group\n"
+        "group, port = private_multicast_group()\n"
+        "buses = []\n"
+        "def body(args):\n"
+        "    buses.append(can.Bus(interface='udp_multicast', channel=group, port=port, ignore_config=True))\n"
+        "    buses.clear()  # dropped without shutdown(): python-can warns\n"
+        "    return 0\n"
+        "sys.exit(run_cli(body, lambda: argparse.ArgumentParser(prog='p'), sys.argv[1:], prog='p'))\n"
+    )
+    runs = {flag: subprocess.run([sys.executable, "-c", script, *flag], capture_output=True, text=True,
+                                 timeout=120, check=False, cwd=ROOT) for flag in ((), ("--debug",))}  # fmt: skip
+    assert all(run.returncode == 0 for run in runs.values())
+    assert "not properly shut down" in runs[("--debug",)].stderr
+    assert runs[()].stderr == ""

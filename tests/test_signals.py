@@ -20,7 +20,7 @@ from pathlib import Path
 import pytest
 
 from emulator.trace import Trace
-from tests.conftest import ROOT, SCENARIOS
+from tests.conftest import ROOT, SCENARIOS, lonely_bus
 
 CASE2 = str(SCENARIOS / "case2.yaml")
 CODES = {"SIGINT": 130, "SIGTERM": 143}
@@ -117,7 +117,7 @@ def test_etcs_hil_simulate_stopped_by_a_signal(sig: str, moment: float, engine: 
 def test_etcs_controller_stopped_by_a_signal_writes_its_report(sig: str, tmp_path: Path) -> None:
     report = tmp_path / "controller.json"
     child = subprocess.Popen(
-        [console("etcs-controller"), CASE2, "--ready", "--report", str(report), "-c", f"lonely-{sig}"],
+        [console("etcs-controller"), CASE2, "--ready", "--report", str(report), *lonely_bus()],
         stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, cwd=ROOT,
     )  # fmt: skip
     try:
@@ -135,7 +135,7 @@ def test_etcs_controller_stopped_by_a_signal_writes_its_report(sig: str, tmp_pat
 
 def test_etcs_controller_signalled_before_its_run(tmp_path: Path) -> None:
     report = tmp_path / "controller.json"
-    code, err = signal_at([console("etcs-controller"), CASE2, "--report", str(report), "-c", "lonely-early"],
+    code, err = signal_at([console("etcs-controller"), CASE2, "--report", str(report), *lonely_bus()],
                           "SIGTERM", None)  # fmt: skip
     assert code == 143, err
     assert err in ("etcs-controller: stopped by SIGTERM before the run started\n",) or err.endswith(

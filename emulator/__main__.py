@@ -1,0 +1,5 @@
+"""``python -m emulator``: the same as the console script."""
+
+from emulator.cli import main
+
+raise SystemExit(main())
