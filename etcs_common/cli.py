@@ -349,6 +349,28 @@ def _error_line(exc: EtcsError) -> str:
     return " ".join(text.splitlines())
 
 
+def _redeliver_interrupts(previous: Callable[[Any], object]) -> Callable[[Any], object]:
+    """An unraisable hook that sends a swallowed Interrupted's signal again instead of printing a traceback.
+
+    A signal can land while Python runs a callback whose exceptions it cannot propagate (a
+    weakref callback of importlib's module locks, during the heavy imports): the handler's
+    Interrupted would only be printed as "Exception ignored in ...", seven lines on stderr.
+    Sent again from another thread (not from here: a signal raised inside the hook is handled
+    inside it, and swallowed again), it is handled at an ordinary bytecode, where it unwinds.
+    """
+
+    def hook(unraisable: Any) -> object:
+        if isinstance(unraisable.exc_value, Interrupted):
+            pid, signum = os.getpid(), unraisable.exc_value.signum
+            resend = threading.Timer(0.02, os.kill, args=(pid, signum))  # after the hook has returned
+            resend.daemon = True
+            resend.start()
+            return None
+        return previous(unraisable)
+
+    return hook
+
+
 def project_version() -> str:
     """The installed distribution's version (pyproject's), or ``unknown`` when run from a bare checkout."""
     from importlib import metadata
@@ -376,9 +398,11 @@ def run_cli(
     state = _Signals()
     _ACTIVE.append(state)
     saved: dict[signal.Signals, Any] = {}
+    saved_hook = sys.unraisablehook
     if threading.current_thread() is threading.main_thread():
         for sig in (signal.SIGINT, signal.SIGTERM):
             saved[sig] = signal.signal(sig, state.handler)
+        sys.unraisablehook = _redeliver_interrupts(saved_hook)
     try:
         parser = make_parser()
         parser.add_argument("--version", action="version", version=f"%(prog)s {project_version()}")
@@ -392,6 +416,7 @@ def run_cli(
     finally:
         for sig, old in saved.items():
             signal.signal(sig, old)
+        sys.unraisablehook = saved_hook
         _ACTIVE.remove(state)
 
 

@@ -141,3 +141,27 @@ def test_etcs_controller_signalled_before_its_run(tmp_path: Path) -> None:
     assert err in ("etcs-controller: stopped by SIGTERM before the run started\n",) or err.endswith(
         "stopped by SIGTERM\n"
     ), err
+
+
+def test_a_signal_inside_a_callback_that_swallows_exceptions_still_stops_the_command_in_one_line() -> None:
+    """A SIGTERM handled inside a weakref callback (importlib's module locks use them) cannot raise there.
+
+    Python would print its Interrupted as "Exception ignored in ..." (seven lines); the signal
+    is sent again and handled outside the callback: one line, 143.
+    """
+    script = (
+        "import argparse, os, signal, sys, time, weakref\n"
+        "from etcs_common.cli import run_cli\n"
+        "class Thing: pass\n"
+        "def body(args):\n"
+        "    thing = Thing()\n"
+        "    ref = weakref.ref(thing, lambda _: (os.kill(os.getpid(), signal.SIGTERM), sum(range(10))))\n"
+        "    del thing  # the callback runs now, and the signal is handled inside it\n"
+        "    time.sleep(30)\n"
+        "    return 0\n"
+        "sys.exit(run_cli(body, lambda: argparse.ArgumentParser(prog='p'), sys.argv[1:], prog='p'))\n"
+    )
+    result = subprocess.run([sys.executable, "-c", script], capture_output=True, text=True, timeout=60,
+                            check=False, cwd=ROOT)  # fmt: skip
+    assert result.returncode == 143
+    assert result.stderr == "p: stopped by SIGTERM before the run started\n"
