@@ -50,12 +50,23 @@ class Heartbeat:
             return
         self._next = now + self.interval_s
         try:
-            # Write, not only utime: the file must exist for the check, and a write is one syscall more.
-            with self.path.open("w", encoding="ascii") as file:
-                file.write(f"{os.getpid()}\n")
+            try:
+                os.utime(self.path)  # the file is there: a touch is the beat (one syscall, atomic)
+            except FileNotFoundError:
+                self._create()
         except OSError:
             return  # a health check that cannot be fed must not stop the node
         self.beats += 1
+
+    def _create(self) -> None:
+        """The file with this process's pid, whole or not at all (a reader never sees it empty)."""
+        partial = self.path.with_name(f".{self.path.name}.{os.getpid()}.tmp")
+        try:
+            partial.write_text(f"{os.getpid()}\n", encoding="ascii")
+            partial.replace(self.path)
+        finally:
+            with contextlib.suppress(OSError):
+                partial.unlink(missing_ok=True)
 
     def close(self) -> None:
         """The loop has ended: remove the file, so the check no longer says the loop is alive."""

@@ -289,13 +289,20 @@ def test_a_serving_controller_is_healthy_until_sigterm(tmp_path: Path) -> None:
 
 @pytest.mark.parametrize("how", ["flag", "env", "flag over env"])
 def test_etcs_hil_run_writes_its_heartbeat_during_the_run_and_removes_it(how: str, tmp_path: Path) -> None:
-    """A hard link to the file proves it was written: it keeps the inode (and the pid) after the unlink."""
+    """A hard link to the file proves it was touched: it keeps the inode (and its mtime) after the unlink.
+
+    The files exist before the run, with an mtime an hour back: a beat on an existing file is a
+    touch, so the witness's mtime moves to the run's time.
+    """
     hb, env_hb = tmp_path / "run.hb", tmp_path / "env.hb"
     witnesses = {}
+    an_hour_ago = time.time() - 3600
     for path in (hb, env_hb):
         path.write_text("")
+        os.utime(path, (an_hour_ago, an_hour_ago))
         witnesses[path] = path.with_suffix(".witness")
         os.link(path, witnesses[path])
+    started = time.time()
     out = tmp_path / "out"
     argv = [console("etcs-hil"), "run", CASE1, "--no-plot", "--quiet", "--out", str(out)]
     env = _env_without_heartbeat()
@@ -315,6 +322,6 @@ def test_etcs_hil_run_writes_its_heartbeat_during_the_run_and_removes_it(how: st
     assert child.returncode == 0, err
     assert stdout == f"{out}\n" and (out / "report.json").exists()
     assert not hb.exists()
-    assert witnesses[hb].read_text() == f"{child.pid}\n"  # written by the run, then unlinked
+    assert witnesses[hb].stat().st_mtime >= started - 1  # touched by the run, then unlinked
     if how == "flag over env":
-        assert env_hb.exists() and witnesses[env_hb].read_text() == ""  # the environment's file untouched
+        assert env_hb.exists() and witnesses[env_hb].stat().st_mtime == pytest.approx(an_hour_ago)  # untouched
