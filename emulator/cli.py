@@ -16,7 +16,7 @@ from etcs_common.cli import (
     add_log_argument,
     add_realtime_arguments,
     add_verdict_arguments,
-    channel_of,
+    log_channel,
     number,
     open_bus,
     prepare_out_dir,
@@ -85,7 +85,7 @@ def _body(args: argparse.Namespace) -> int:
     try:
         result = run_emulator(
             bus, scenario, contract, args.clock, log_path=log_path,
-            channel_name=channel_of(args), stop=stop, lockstep_wall_timeout_s=args.lockstep_timeout,
+            channel_name=log_channel(args), stop=stop, lockstep_wall_timeout_s=args.lockstep_timeout,
             lockstep_commands=args.lockstep_commands, realtime=RealTimeOptions(args.rt_priority, args.busy_wait),
             on_ready=(lambda: print("READY", flush=True)) if args.ready else None,
             heartbeat=heartbeat_from(args.heartbeat),
@@ -100,7 +100,7 @@ def _body(args: argparse.Namespace) -> int:
         result.trace, scenario, mode="emulator", law="external", completed=result.completed,
         aborted=result.abort.reason if result.abort else None, faults=result.faults,
         extra={"interface": args.interface, "clock": clock, "bus": result.summary()},
-        checks=checks, fail_on=args.fail_on,
+        checks=checks, fail_on=args.fail_on, source=args.scenario,
     )  # fmt: skip
     if out_dir is not None:
         write_outputs(out_dir, result.trace, report, plot_png=not args.no_plot, bus_log=log_path)
@@ -108,7 +108,7 @@ def _body(args: argparse.Namespace) -> int:
         print(metrics_table(report))
     if result.completed and not result.receive["accepted"].get(COMMAND):
         print(f"{PROG}: warning: no ETC_Command arrived in the whole run: no ECU answered on {args.interface} "
-              f"{channel_of(args)}", file=sys.stderr)  # fmt: skip
+              f"{log_channel(args)}", file=sys.stderr)  # fmt: skip
     return end_of_run(
         PROG, result.trace, scenario.duration_s, result.abort, written=out_dir is not None,
         foreign_frames=result.receive.get("foreign_own_frames"), verdict_passed=report["verdict"] == "pass",

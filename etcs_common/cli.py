@@ -64,8 +64,9 @@ def add_bus_arguments(parser: argparse.ArgumentParser) -> None:
     )  # fmt: skip
     group.add_argument(
         "-c", "--channel", default=None,
-        help=f"channel, e.g. vcan0 (default: {DEFAULT_SOCKETCAN_CHANNEL} for socketcan, "
-        f"{DEFAULT_VIRTUAL_CHANNEL} for virtual)",
+        help=f"channel, e.g. vcan0 (default: {DEFAULT_SOCKETCAN_CHANNEL} for socketcan, {DEFAULT_VIRTUAL_CHANNEL} "
+        f"for virtual, {DEFAULT_MULTICAST_GROUP} for udp_multicast; other interfaces: python-can's own default, "
+        "where the backend has one)",
     )  # fmt: skip
     group.add_argument(
         "-b", "--bitrate", type=integer(ge=1), default=None, help="bitrate in bit/s, where the interface needs it"
@@ -181,21 +182,38 @@ def add_realtime_arguments(parser: argparse.ArgumentParser) -> None:
     )  # fmt: skip
 
 
-def channel_of(args: argparse.Namespace) -> str:
+#: The channel each interface takes when -c is not given; any other interface gets python-can's
+#: own default, or, where its backend has none (kvaser, slcan, serial, ...), must be given -c.
+DEFAULT_CHANNELS = {
+    "socketcan": DEFAULT_SOCKETCAN_CHANNEL,
+    "virtual": DEFAULT_VIRTUAL_CHANNEL,
+    "etcs_local": DEFAULT_VIRTUAL_CHANNEL,
+    "udp_multicast": DEFAULT_MULTICAST_GROUP,
+}
+
+
+def channel_of(args: argparse.Namespace) -> str | None:
+    """The channel to open: ``-c``, else this interface's default here, else None (python-can's own default)."""
     if args.channel:
         return str(args.channel)
-    if args.interface == "udp_multicast":
-        return DEFAULT_MULTICAST_GROUP
-    return DEFAULT_VIRTUAL_CHANNEL if args.interface == "virtual" else DEFAULT_SOCKETCAN_CHANNEL
+    return DEFAULT_CHANNELS.get(args.interface)
+
+
+def log_channel(args: argparse.Namespace) -> str:
+    """The channel's name in a candump log: the channel, else the interface's name."""
+    return channel_of(args) or str(args.interface)
 
 
 def bus_argv(args: argparse.Namespace) -> list[str]:
     """The bus flags again, for a child process that must open the same bus."""
-    argv = ["-i", args.interface, "-c", channel_of(args)]
+    channel = channel_of(args)
+    argv = ["-i", args.interface, *(["-c", channel] if channel is not None else [])]
     if args.bitrate is not None:
         argv += ["-b", str(args.bitrate)]
     if args.bus_kwargs:
         argv += ["--bus-kwargs", *(f"{key}={value}" for key, value in args.bus_kwargs.items())]
+    if args.python_can_config:
+        argv.append("--python-can-config")
     return argv
 
 
@@ -217,13 +235,21 @@ def open_bus(args: argparse.Namespace, **extra: Any) -> Any:
     """Open the bus the flags describe; any failure becomes one BusSetupError line."""
     import can
 
-    kwargs: dict[str, Any] = {"interface": args.interface, "channel": channel_of(args), **args.bus_kwargs, **extra}
+    channel = channel_of(args)
+    kwargs: dict[str, Any] = {"interface": args.interface, **args.bus_kwargs, **extra}
+    if channel is not None:
+        kwargs["channel"] = channel
     if args.bitrate is not None:
         kwargs["bitrate"] = args.bitrate
+    where = f"on {channel!r}" if channel is not None else "on its default channel"
     try:
         return can.Bus(ignore_config=not args.python_can_config, **kwargs)
+    except TypeError as exc:
+        if channel is None and "channel" in str(exc):  # the backend has no default channel
+            raise BusSetupError(f"-i {args.interface} needs a channel: give it with -c CHANNEL") from exc
+        raise BusSetupError(f"cannot open {args.interface} bus {where}: {exc}") from exc
     except (can.CanError, OSError, ValueError, ImportError, NotImplementedError) as exc:
-        raise BusSetupError(f"cannot open {args.interface} bus on {kwargs['channel']!r}: {exc}") from exc
+        raise BusSetupError(f"cannot open {args.interface} bus {where}: {exc}") from exc
 
 
 #: Problems shown on the error line (each names its file and key); the rest are counted.

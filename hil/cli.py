@@ -21,6 +21,7 @@ from etcs_common.cli import (
     add_verdict_arguments,
     bus_argv,
     channel_of,
+    log_channel,
     open_bus,
     prepare_out_dir,
     run_cli,
@@ -120,7 +121,7 @@ def _simulate(args: argparse.Namespace, scenario: Scenario, controller: Controll
         result.trace, scenario, mode="simulate", law=controller.law, completed=result.completed,
         aborted=result.abort.reason if result.abort else None,
         extra={"barrier_exits": result.barrier_exits, "engine": result.engine, "engine_note": result.engine_note},
-        fail_on=args.fail_on,
+        fail_on=args.fail_on, source=args.scenario,
     )  # fmt: skip
     return _finish(args, scenario, out_dir, result.trace, report, result.abort, None)
 
@@ -149,7 +150,7 @@ def _run(args: argparse.Namespace, scenario: Scenario, controller: ControllerPar
         try:
             run = run_two_processes(
                 args.scenario, scenario, contract, args.clock, bus, bus_argv(args), law=controller.law,
-                log_path=log_path, channel_name=channel_of(args), stop=stop, realtime=realtime,
+                log_path=log_path, channel_name=log_channel(args), stop=stop, realtime=realtime,
                 heartbeat=heartbeat_from(args.heartbeat),
             )  # fmt: skip
         finally:
@@ -170,7 +171,7 @@ def _run(args: argparse.Namespace, scenario: Scenario, controller: ControllerPar
             "bus": run.emulator.summary(),
             "controller_node": run.controller,
         },
-        checks=checks, fail_on=args.fail_on,
+        checks=checks, fail_on=args.fail_on, source=args.scenario,
     )  # fmt: skip
     return _finish(args, scenario, out_dir, run.emulator.trace, report, abort, log_path)
 

@@ -81,7 +81,7 @@ def run(args: argparse.Namespace) -> int:
     from hil.logdecode import decode_log
     from hil.logtrace import log_trace
     from hil.metrics import DEFAULT_SETTLING_BAND_FRACTION, compute_metrics, metrics_of, whole_window
-    from hil.outputs import write_outputs
+    from hil.outputs import provenance, write_outputs
     from hil.report import metrics_table
     from hil.verdict import Check, judge, rejected_check, write_junit
 
@@ -258,27 +258,3 @@ def cycle_check(cycles: dict[str, Any]) -> Check:
         for name, e in list(late.items())[:3]
     )
     return Check("cycle_times", False, f"{len(late)} messages missed their DBC cycle times ({detail})")
-
-
-def provenance(path: Path) -> dict[str, Any]:
-    """What the report was made from and with: versions, the input and its SHA-256, the time (UTC, ISO 8601)."""
-    import datetime
-    from importlib import metadata
-
-    from hil.logdecode import file_sha256
-
-    def version(package: str) -> str | None:
-        try:
-            return metadata.version(package)
-        except metadata.PackageNotFoundError:
-            return None
-
-    return {
-        "etcs_hil": version("etcs-hil"),
-        "python_can": version("python-can"),
-        "cantools": version("cantools"),
-        "input": str(path.resolve()),
-        "input_bytes": path.stat().st_size,
-        "input_sha256": file_sha256(path),
-        "report_time_utc": datetime.datetime.now(datetime.timezone.utc).isoformat(timespec="seconds"),
-    }

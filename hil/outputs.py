@@ -35,8 +35,11 @@ def build_report(
     extra: dict[str, Any] | None = None,
     checks: Sequence[Check] = (),
     fail_on: Sequence[str] = (),
+    source: Path | None = None,
 ) -> dict[str, Any]:
     """The report; ``completed`` False (a signal, an abort) says so at the top, with where the data ends.
+
+    ``source``: the scenario file the run was given, for the report's ``provenance``.
 
     ``faults``: the emulator's fault log; None where no emulator ran (``simulate`` injects no
     faults, so the scenario's are listed as not applied). The verdict (:mod:`hil.verdict`)
@@ -74,6 +77,8 @@ def build_report(
         "metrics": compute_metrics(trace, scenario),
     }
     report.update(extra or {})
+    if source is not None:
+        report["provenance"] = provenance(source)
     report["faults"] = (
         [entry.as_dict() for entry in faults]
         if faults is not None
@@ -145,3 +150,32 @@ def end_of_run(
         print(f"{prog}: stopped by {signal_name} at {end}", file=sys.stderr)
         return 0
     return 0 if verdict_passed else EXIT_FAILED
+
+
+def provenance(path: Path) -> dict[str, Any]:
+    """What a report was made from and with: versions, the input (a scenario, a log) and its SHA-256, the time (UTC).
+
+    For a scenario the input is the file named on the command line (a ``base:`` it extends is
+    part of what it means, but only the named file is hashed).
+    """
+    import datetime
+    from importlib import metadata
+
+    from hil.logdecode import file_sha256
+
+    def version(package: str) -> str | None:
+        try:
+            return metadata.version(package)
+        except metadata.PackageNotFoundError:
+            return None
+
+    return {
+        "etcs_hil": version("etcs-hil"),
+        "python_can": version("python-can"),
+        "cantools": version("cantools"),
+        "numpy": version("numpy"),
+        "input": str(path.resolve()),
+        "input_bytes": path.stat().st_size,
+        "input_sha256": file_sha256(path),
+        "report_time_utc": datetime.datetime.now(datetime.timezone.utc).isoformat(timespec="seconds"),
+    }

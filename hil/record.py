@@ -19,7 +19,7 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import TYPE_CHECKING
 
-from etcs_common.cli import add_bus_arguments, channel_of, number, open_bus, received_signal, stop_on_signals
+from etcs_common.cli import add_bus_arguments, log_channel, number, open_bus, received_signal, stop_on_signals
 from etcs_common.errors import EXIT_FAILED
 from etcs_common.heartbeat import Heartbeat, add_heartbeat_argument, heartbeat_from
 
@@ -107,7 +107,7 @@ def run(args: argparse.Namespace) -> int:
     prepare_out_file(args.log, flag="LOG")
     stop = stop_on_signals()
     heartbeat = heartbeat_from(args.heartbeat)
-    writer = open_log_writer(args.log, channel_of(args))
+    writer = open_log_writer(args.log, log_channel(args))
     try:
         bus = open_bus(args)
     except BaseException:

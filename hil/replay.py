@@ -531,7 +531,7 @@ class _LogPasses:
 
 
 def run(args: argparse.Namespace) -> int:
-    from etcs_common.cli import channel_of, open_bus, prepare_out_file, received_signal, stop_on_signals
+    from etcs_common.cli import channel_of, log_channel, open_bus, prepare_out_file, received_signal, stop_on_signals
     from etcs_common.config import shorten_path
     from etcs_common.errors import EXIT_FAILED, ConfigError
     from hil.logtrace import _LogFrames
@@ -546,7 +546,7 @@ def run(args: argparse.Namespace) -> int:
     pacing = Pacing(None if args.ignore_timestamps else args.speed, 0.0 if args.no_spin else SPIN_S)
     source = _LogPasses(args.log, args.skip_bad)
     bus = open_bus(args)
-    where = f"{args.interface} {channel_of(args)!r}"
+    where = f"{args.interface} {log_channel(args)!r}"
     try:
         stop = stop_on_signals()  # before the start line: a signal after it stops the replay, summary and all
         if not args.quiet:

@@ -89,7 +89,8 @@ def test_bad_scenario_is_one_line_and_exit_code_2(tmp_path: Path, capsys) -> Non
 def test_unknown_interface_is_one_line(capsys) -> None:
     assert hil_main(["run", CASE1, "-i", "nosuchbus", "--duration", "0.01"]) == 2
     err = capsys.readouterr().err
-    assert err.startswith("etcs-hil: error: cannot open nosuchbus bus on 'vcan0':") and err.count("\n") == 1
+    assert err.startswith("etcs-hil: error: cannot open nosuchbus bus on its default channel:")
+    assert err.count("\n") == 1
 
 
 def test_bad_flag_value_exits_2(capsys) -> None:
@@ -365,3 +366,47 @@ def test_python_cans_warnings_reach_the_user_only_with_debug() -> None:
     assert all(run.returncode == 0 for run in runs.values())
     assert "not properly shut down" in runs[("--debug",)].stderr
     assert runs[()].stderr == ""
+
+
+def test_a_runs_report_says_what_it_was_made_from(tmp_path: Path, capsys) -> None:
+    import hashlib
+
+    for argv in (["run", CASE1, "--duration", "0.05"], ["simulate", CASE1, "--duration", "0.05"]):
+        out = tmp_path / argv[0]
+        assert hil_main([*argv, "--out", str(out), "--no-plot", "--quiet"]) == 0
+        provenance = json.loads((out / "report.json").read_text())["provenance"]
+        assert provenance["input"] == str(Path(CASE1).resolve())
+        assert provenance["input_sha256"] == hashlib.sha256(Path(CASE1).read_bytes()).hexdigest()
+        assert {"etcs_hil", "python_can", "cantools", "numpy", "report_time_utc"} <= set(provenance)
+    capsys.readouterr()
+
+
+def test_the_child_controllers_bus_flags_keep_every_flag_given() -> None:
+    import argparse
+
+    from etcs_common.cli import add_bus_arguments, bus_argv
+
+    parser = argparse.ArgumentParser()
+    add_bus_arguments(parser)
+    argv = ["-i", "udp_multicast", "-c", "239.74.1.2", "-b", "500000", "--bus-kwargs", "port=43300",
+            "--python-can-config"]  # fmt: skip
+    args = parser.parse_args(argv)
+    again = parser.parse_args(bus_argv(args))
+    assert vars(again) == vars(args)
+
+
+@pytest.mark.parametrize(
+    ("argv", "expected"),
+    [
+        (["-i", "kvaser"], "etcs-hil: error: -i kvaser needs a channel: give it with -c CHANNEL\n"),
+        (["-i", "slcan"], "etcs-hil: error: -i slcan needs a channel: give it with -c CHANNEL\n"),
+        (["-i", "pcan"], "etcs-hil: error: cannot open pcan bus on its default channel: "),
+        (["-i", "pcan", "-c", "PCAN_USBBUS2"], "etcs-hil: error: cannot open pcan bus on 'PCAN_USBBUS2': "),
+    ],
+)
+def test_a_channel_default_fits_its_interface(argv: list[str], expected: str, capsys) -> None:
+    """socketcan, virtual and udp_multicast have defaults here; others python-can's own, or none: then -c is asked."""
+    assert hil_main(["run", CASE1, "--duration", "0.01", "--no-plot", *argv]) == 2
+    err = capsys.readouterr().err
+    assert err.startswith(expected) and err.count("\n") == 1, err
+    assert "vcan0" not in err
