@@ -72,6 +72,24 @@ def _limits(signal: Signal) -> tuple[float, float]:
     return low, high
 
 
+def bits_range(signal: Signal) -> tuple[float, float]:
+    """The physical values an integer signal's bits can carry, low to high."""
+    raw_low = -(1 << (signal.length - 1)) if signal.is_signed else 0
+    raw_high = (1 << (signal.length - 1)) - 1 if signal.is_signed else (1 << signal.length) - 1
+    low, high = sorted((raw_low * signal.scale + signal.offset, raw_high * signal.scale + signal.offset))
+    return low, high
+
+
+def signal_range(signal: Signal) -> tuple[float, float]:
+    """A signal's physical range: the DBC's [min|max], else what its bits can carry (a float: unbounded)."""
+    if signal.is_float:
+        return _limits(signal)
+    ends = bits_range(signal)
+    low = signal.minimum if signal.minimum is not None else ends[0]
+    high = signal.maximum if signal.maximum is not None else ends[1]
+    return float(low), float(high)
+
+
 def narrow_ranges(message: Message) -> list[tuple[str, float, float]]:
     """The signals a receiver range-checks: those whose DBC range is narrower than their bits carry, with it."""
     out = []
@@ -79,11 +97,8 @@ def narrow_ranges(message: Message) -> list[tuple[str, float, float]]:
         if sig.is_float:
             out.append((sig.name, *_limits(sig)))
             continue
-        raw_low = -(1 << (sig.length - 1)) if sig.is_signed else 0
-        raw_high = (1 << (sig.length - 1)) - 1 if sig.is_signed else (1 << sig.length) - 1
-        ends = sorted((raw_low * sig.scale + sig.offset, raw_high * sig.scale + sig.offset))
-        low = sig.minimum if sig.minimum is not None else ends[0]
-        high = sig.maximum if sig.maximum is not None else ends[1]
+        ends = bits_range(sig)
+        low, high = signal_range(sig)
         tolerance = abs(sig.scale) * 1e-6
         if low > ends[0] + tolerance or high < ends[1] - tolerance:
             out.append((sig.name, low, high))

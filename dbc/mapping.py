@@ -42,8 +42,9 @@ from typing import Any, Protocol, cast
 import cantools
 from cantools.database.can import Database, Message, Signal
 
+from dbc.codec import signal_range
 from dbc.protection import Protection, protection_from, validate_fits
-from etcs_common.config import describe_given, read_yaml, shorten, shorten_path
+from etcs_common.config import describe_given, read_yaml, shorten, shorten_path, suggest
 from etcs_common.errors import ConfigError
 
 #: Who sends a quantity: the emulated throttle body, the ECU, or the rig (the rest of the car).
@@ -207,13 +208,6 @@ class BusMapping:
     #: Why the DBC loaded only leniently (cantools' strict check failed elsewhere in it), else None.
     dbc_note: str | None = None
 
-    def carrying(self, quantity: str) -> tuple[MappedMessage, Binding] | None:
-        for message in self.messages:
-            for binding in message.bindings:
-                if binding.quantity == quantity:
-                    return message, binding
-        return None
-
     @property
     def quantities(self) -> tuple[str, ...]:
         return tuple(b.quantity for m in self.messages for b in m.bindings)
@@ -234,17 +228,16 @@ def encode(
     for signal_name in message.protected_signals:
         signals[signal_name] = 0
     mux_signal = _multiplexer_signal(message.message)
+    page = None
     if mux_signal is not None:
-        signals[mux_signal.name] = multiplexer if multiplexer is not None else _first_page(message)
+        page = multiplexer if multiplexer is not None else _first_page(message)
+        signals[mux_signal.name] = page
     for binding in message.bindings:
-        if binding.multiplexer is not None and binding.multiplexer != signals.get(
-            mux_signal.name if mux_signal else ""
-        ):
-            continue
+        if binding.multiplexer is not None and binding.multiplexer != page:
+            continue  # another page's signal
         value = values[binding.quantity]
-        signals[binding.signal] = _clip(
-            message.message.get_signal_by_name(binding.signal), binding.conversion.to_signal(value)
-        )
+        signal = message.message.get_signal_by_name(binding.signal)
+        signals[binding.signal] = _clip(signal, binding.conversion.to_signal(value))
         conversion = binding.conversion
         if isinstance(conversion, DutyCycle) and conversion.direction_signal is not None:
             signals[conversion.direction_signal] = conversion.direction_of(value)
@@ -280,16 +273,6 @@ def _multiplexer_signal(message: Message) -> Signal | None:
 def _first_page(message: MappedMessage) -> int:
     pages = sorted({b.multiplexer for b in message.bindings if b.multiplexer is not None})
     return pages[0] if pages else 0
-
-
-def signal_range(signal: Signal) -> tuple[float, float]:
-    """A signal's physical range: the DBC's [min|max], else what its bits can hold."""
-    bits = signal.length
-    raw_low, raw_high = (-(1 << (bits - 1)), (1 << (bits - 1)) - 1) if signal.is_signed else (0, (1 << bits) - 1)
-    ends = sorted((raw_low * signal.scale + signal.offset, raw_high * signal.scale + signal.offset))
-    low = signal.minimum if signal.minimum is not None else ends[0]
-    high = signal.maximum if signal.maximum is not None else ends[1]
-    return float(low), float(high)
 
 
 # --- loading and checking ------------------------------------------------------------------------------
@@ -385,7 +368,7 @@ def _message(database: Database, name: str, spec: Any, problems: _Problems) -> M
     try:
         message = database.get_message_by_name(name)
     except KeyError:
-        problems.add(key, f"no such message in the DBC ({_closest(name, [m.name for m in database.messages])})")
+        problems.add(key, f"no such message in the DBC ({suggest(name, [m.name for m in database.messages])})")
         return None
     if not isinstance(spec, dict):
         problems.add(key, f"expected a mapping with {', '.join(_MESSAGE_KEYS)}, but got {describe_given(spec)}")
@@ -397,8 +380,8 @@ def _message(database: Database, name: str, spec: Any, problems: _Problems) -> M
     protection, protected = _protection(message, spec.get("protection"), f"{key}.protection", problems)
     bindings, constants = _signals(message, spec.get("signals"), f"{key}.signals", protected, problems)
     for signal_name, value in _dict(spec.get("constants"), f"{key}.constants", problems).items():
-        if _signal(message, signal_name, f"{key}.constants", problems) is not None:
-            constants[signal_name] = _constant(message, signal_name, value, f"{key}.constants.{signal_name}", problems)
+        if (signal := _signal(message, signal_name, f"{key}.constants", problems)) is not None:
+            constants[signal.name] = _constant(signal, value, f"{key}.constants.{signal.name}", problems)
     cycle_ms = spec.get("cycle_ms", message.cycle_time)
     if cycle_ms is not None and not (_is_number(cycle_ms) and 0 < cycle_ms <= 60_000):
         problems.add(f"{key}.cycle_ms", f"expected a cycle time in (0, 60000] ms, but got {describe_given(cycle_ms)}")
@@ -534,7 +517,7 @@ def _signals(message: Message, spec: Any, key: str, protected: tuple[str, ...],
         if "constant" in entry:
             if "quantity" in entry:
                 problems.add(where, "expected either 'quantity' or 'constant', not both")
-            constants[signal.name] = _constant(message, signal.name, entry["constant"], f"{where}.constant", problems)
+            constants[signal.name] = _constant(signal, entry["constant"], f"{where}.constant", problems)
             continue
         binding = _binding(message, signal, entry, where, problems)
         if binding is not None:
@@ -546,7 +529,7 @@ def _binding(message: Message, signal: Signal, entry: dict[str, Any], where: str
              problems: _Problems) -> Binding | None:  # fmt: skip
     quantity = entry.get("quantity")
     if not isinstance(quantity, str) or quantity not in QUANTITIES:
-        problems.add(f"{where}.quantity", f"expected one of the rig's quantities ({_closest(quantity, QUANTITIES)}), "
+        problems.add(f"{where}.quantity", f"expected one of the rig's quantities ({suggest(quantity, QUANTITIES)}), "
                      f"but got {describe_given(quantity)}")  # fmt: skip
         return None
     conversion = _conversion(entry.get("conversion"), f"{where}.conversion", problems)
@@ -586,6 +569,7 @@ def _conversion(spec: Any, where: str, problems: _Problems) -> Conversion | None
     cls = CONVERSIONS[spec["kind"]]
     fields = {f.name for f in dataclasses.fields(cls) if f.init}
     args = {k: v for k, v in spec.items() if k != "kind"}
+    before = len(problems.items)
     bad = [k for k in args if k not in fields]
     for k in bad:
         problems.add(f"{where}.{shorten(str(k))}", f"unknown key; allowed here: kind, {', '.join(sorted(fields))}")
@@ -595,7 +579,7 @@ def _conversion(spec: Any, where: str, problems: _Problems) -> Conversion | None
                 problems.add(f"{where}.{k}", f"expected a signal name, but got {describe_given(v)}")
         elif k in fields and not (_is_number(v) and math.isfinite(v)):
             problems.add(f"{where}.{k}", f"expected a finite number, but got {describe_given(v)}")
-    if len(problems.items) and any(p.startswith(f"{problems.source}: key '{where}") for p in problems.items):
+    if len(problems.items) > before:
         return None
     try:
         conversion = cls(**args)
@@ -627,14 +611,10 @@ def _check_range(signal: Signal, quantity: Quantity, conversion: Conversion, whe
         problems.add(where, f"{signal.name} holds [{low:g}, {high:g}], but {quantity.name} in {needs}")
 
 
-def _constant(message: Message, signal_name: str, value: Any, where: str, problems: _Problems) -> float:
+def _constant(signal: Signal, value: Any, where: str, problems: _Problems) -> float:
     if not _is_number(value):
         problems.add(where, f"expected a number, but got {describe_given(value)}")
         return 0.0
-    try:
-        signal = message.get_signal_by_name(signal_name)
-    except KeyError:
-        return float(value)
     low, high = signal_range(signal)
     if not low <= value <= high:
         problems.add(where, f"expected a value {signal.name} can hold ([{low:g}, {high:g}]), but got {value:g}")
@@ -657,7 +637,7 @@ def _signal(message: Message, name: Any, key: str, problems: _Problems) -> Signa
         return message.get_signal_by_name(name)
     except KeyError:
         problems.add(f"{key}.{shorten(name)}", f"no such signal in {message.name} "
-                     f"({_closest(name, [s.name for s in message.signals])})")  # fmt: skip
+                     f"({suggest(name, [s.name for s in message.signals])})")  # fmt: skip
         return None
 
 
@@ -677,11 +657,3 @@ def _dict(value: Any, key: str, problems: _Problems) -> dict[str, Any]:
 
 def _is_number(value: Any) -> bool:
     return isinstance(value, (int, float)) and not isinstance(value, bool)
-
-
-def _closest(name: Any, names: Any) -> str:
-    import difflib
-
-    options = list(names)
-    close = difflib.get_close_matches(name, options, n=1) if isinstance(name, str) and len(name) < 100 else []
-    return f"did you mean '{close[0]}'?" if close else "known: " + shorten(", ".join(sorted(options)), 80)

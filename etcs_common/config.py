@@ -22,7 +22,7 @@ import re
 import stat
 import types
 import typing
-from collections.abc import Mapping
+from collections.abc import Iterable, Mapping
 from pathlib import Path
 from typing import Any, TypeVar
 
@@ -414,7 +414,7 @@ def _key_text(name: Any) -> str:
     return _number_text(name) if isinstance(name, (int, float)) and not isinstance(name, bool) else describe_given(name)
 
 
-def _suggest(name: Any, fields: Mapping[str, Any]) -> str:
+def suggest(name: Any, fields: Iterable[str]) -> str:
     """'did you mean ...?' for a typo, else the allowed keys (shortened: some sections have a dozen)."""
     close = difflib.get_close_matches(name, list(fields), n=1) if isinstance(name, str) and len(name) < 100 else []
     if close:
@@ -436,7 +436,7 @@ def _build(cls: type, data: Any, source: str, key: str, problems: list[str]) -> 
     fields = {f.name: f for f in dataclasses.fields(cls) if f.init}
     unknown = [k for k in data if k not in fields]
     for name in unknown:
-        problems.append(f"{source}: key '{_join(key, _key_text(name))}': unknown key ({_suggest(name, fields)})")
+        problems.append(f"{source}: key '{_join(key, _key_text(name))}': unknown key ({suggest(name, fields)})")
     values: dict[str, Any] = {}
     for name, fld in fields.items():
         sub = _join(key, name)

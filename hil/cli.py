@@ -129,8 +129,9 @@ def _simulate(args: argparse.Namespace, scenario: Scenario, controller: Controll
 def _run(args: argparse.Namespace, scenario: Scenario, controller: ControllerParams, out_dir: Path) -> int:
     from dbc.contract import load_contract
     from emulator.clocks import RealTimeOptions
+    from etcs_common.cli import IN_PROCESS_INTERFACES
     from hil.outputs import build_report, log_path_of
-    from hil.run import IN_PROCESS_INTERFACES, RunResult, run_two_processes, run_virtual
+    from hil.run import RunResult, run_two_processes, run_virtual
     from hil.verdict import clock_check, rejected_check
 
     contract = load_contract()

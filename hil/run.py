@@ -33,10 +33,8 @@ from etcs_common.cli import DEFAULT_VIRTUAL_CHANNEL, IN_PROCESS_INTERFACES
 from etcs_common.config import shorten
 from etcs_common.errors import EXIT_BAD_INPUT, EXIT_FAILED, BusSetupError
 from etcs_common.heartbeat import HEARTBEAT_ENV, Heartbeat
-from hil.localbus import INTERFACE as LOCAL_INTERFACE
 
 #: The interfaces whose buses reach only this process: ``run`` closes the loop here on them.
-assert LOCAL_INTERFACE in IN_PROCESS_INTERFACES  # one list of the buses that stay inside a process
 
 
 @dataclass(frozen=True)

@@ -351,3 +351,11 @@ def test_run_virtual_refuses_an_interface_that_leaves_the_process(contract: Cont
     path = SCENARIOS / "case1.yaml"
     with pytest.raises(ValueError, match="in-process"):
         run_virtual(load_scenario(path), load_controller_params(path), contract, "lockstep", interface="socketcan")
+
+
+def test_the_local_bus_is_one_of_the_buses_that_stay_inside_a_process() -> None:
+    """The CLI refuses a lone node on these and runs `run` in one process on them: the list must name it."""
+    from etcs_common.cli import IN_PROCESS_INTERFACES
+    from hil.localbus import INTERFACE
+
+    assert INTERFACE in IN_PROCESS_INTERFACES
