@@ -97,6 +97,16 @@ def open_log_writer(path: Path, channel_name: str) -> MessageWriter:
     return can.Logger(str(path), **options)
 
 
+def channel_free(write: Callable[[can.Message], None]) -> Callable[[can.Message], None]:
+    """``write`` with the frame's channel cleared: the writer names it its own way (-c), stable across runs."""
+
+    def write_frame(msg: can.Message) -> None:
+        msg.channel = None
+        write(msg)
+
+    return write_frame
+
+
 def run_emulator(
     bus: can.BusABC,
     scenario: Scenario,
@@ -119,15 +129,7 @@ def run_emulator(
     ``heartbeat`` is touched while the clock runs (every receive; it rate-limits itself).
     """
     writer = open_log_writer(log_path, channel_name) if log_path is not None else None
-    listeners = []
-    if writer is not None:
-        log_frame = writer.on_message_received
-
-        def log_with_our_channel_name(msg: can.Message) -> None:
-            msg.channel = None  # the writer then names the channel its own way, stable across runs
-            log_frame(msg)
-
-        listeners.append(log_with_our_channel_name)
+    listeners = [channel_free(writer.on_message_received)] if writer is not None else []
     integrator = integrator_for(clock_kind, scenario.ticks)
     integrator.warm_up(scenario.plant_model())
     node = EmulatorNode(

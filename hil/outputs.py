@@ -108,18 +108,21 @@ def write_outputs(
 
 def log_path_of(args: Any, out_dir: Path | None) -> Path | None:
     """The bus log a run writes: ``--log FILE`` (its suffix picks the format), else ``bus.log`` in the output folder."""
+    path: Path | None = args.log if args.log is not None else (out_dir / "bus.log" if out_dir is not None else None)
+    return checked_log_path(path, flag="--log") if path is not None else None
+
+
+def checked_log_path(path: Path, *, flag: str) -> Path:
+    """A log to write: a suffix python-can writes, and a folder that takes it (one ConfigError line, else)."""
     from emulator.runner import log_format_problem
     from etcs_common.cli import prepare_out_file
     from etcs_common.config import shorten_path
     from etcs_common.errors import ConfigError
 
-    path: Path | None = args.log if args.log is not None else (out_dir / "bus.log" if out_dir is not None else None)
-    if path is None:
-        return None
     problem = log_format_problem(path)
     if problem is not None:
-        raise ConfigError([f"--log {shorten_path(path)}: {problem}"])
-    return prepare_out_file(path, flag="--log")
+        raise ConfigError([f"{flag} {shorten_path(path)}: {problem}"])
+    return prepare_out_file(path, flag=flag)
 
 
 def end_of_run(

@@ -96,15 +96,10 @@ def record(
 
 
 def run(args: argparse.Namespace) -> int:
-    from emulator.runner import log_format_problem, open_log_writer
-    from etcs_common.cli import prepare_out_file
-    from etcs_common.config import shorten_path
-    from etcs_common.errors import ConfigError
+    from emulator.runner import channel_free, open_log_writer
+    from hil.outputs import checked_log_path
 
-    problem = log_format_problem(args.log)
-    if problem is not None:
-        raise ConfigError([f"{shorten_path(args.log)}: {problem}"])
-    prepare_out_file(args.log, flag="LOG")
+    checked_log_path(args.log, flag="LOG")
     stop = stop_on_signals()
     heartbeat = heartbeat_from(args.heartbeat)
     writer = open_log_writer(args.log, log_channel(args))
@@ -115,7 +110,7 @@ def run(args: argparse.Namespace) -> int:
         raise
     try:
         recording = record(
-            bus, _channel_free(writer.on_message_received), stop, idle_timeout_s=args.idle_timeout or None,
+            bus, channel_free(writer.on_message_received), stop, idle_timeout_s=args.idle_timeout or None,
             start_timeout_s=args.start_timeout or None, heartbeat=heartbeat,
         )  # fmt: skip
     finally:
@@ -133,13 +128,3 @@ def run(args: argparse.Namespace) -> int:
         file=sys.stderr,
     )
     return 0  # run_cli makes it 130/143 after a signal
-
-
-def _channel_free(write: Callable[[can.Message], None]) -> Callable[[can.Message], None]:
-    """``write`` with the frame's channel cleared, so a candump log names the channel given (-c), as the nodes do."""
-
-    def write_frame(msg: can.Message) -> None:
-        msg.channel = None
-        write(msg)
-
-    return write_frame
