@@ -14,6 +14,7 @@ from pathlib import Path
 
 from etcs_common.cli import (
     add_bus_arguments,
+    add_mapping_argument,
     number,
     open_bus,
     prepare_out_file,
@@ -45,6 +46,7 @@ def _parser() -> argparse.ArgumentParser:
     )  # fmt: skip
     parser.add_argument("--ready", action="store_true", help="print READY on stdout once the bus is open")
     add_heartbeat_argument(parser)
+    add_mapping_argument(parser)
     add_bus_arguments(parser)
     return parser
 
@@ -53,15 +55,17 @@ def _body(args: argparse.Namespace) -> int:
     from controller.node import ControllerNode, serve
     from controller.params import load_controller_params
     from dbc.contract import load_contract
+    from dbc.layout import bus_options, load_layout
 
     params = load_controller_params(args.config).with_law(args.law)
+    layout = load_layout(args.mapping, "ecu")
     refuse_in_process_bus(args, PROG)
     if args.report is not None:
         prepare_out_file(args.report, flag="--report")
     contract = load_contract()
     stop = stop_on_signals()
-    node = ControllerNode(params, contract)
-    bus = open_bus(args)
+    node = ControllerNode(params, contract, layout=layout)
+    bus = open_bus(args, **bus_options(layout))
     try:
         if args.ready:
             print("READY", flush=True)

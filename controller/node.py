@@ -50,7 +50,20 @@ import can
 from controller import laws
 from controller.params import LAWS, ControllerParams
 from controller.plausibility import REASONS, Reason, TpsVoltages, check_status
-from dbc.contract import COMMAND, CONTROLLER_DIAG, LIMITS, REJECTED, SENSORS, STATUS, TARGET, Contract
+from dbc.contract import (
+    COMMAND,
+    CONTROLLER_DIAG,
+    LIMITS,
+    REJECTED,
+    SENSORS,
+    STATUS,
+    TARGET,
+    Contract,
+    FrameReceiver,
+    Received,
+)  # fmt: skip
+from dbc.layout import LayoutReceiver, LayoutSender
+from dbc.mapping import BusMapping
 from dbc.messages import (
     DIAG_FAIL_SAFE,
     Diag,
@@ -97,16 +110,28 @@ class _Status(NamedTuple):
 class ControllerNode:
     """Reference ECU firmware around a pure control law, with a latched fail-safe."""
 
-    def __init__(self, params: ControllerParams, contract: Contract, *, stale_after_periods: int | None = None) -> None:
+    def __init__(
+        self, params: ControllerParams, contract: Contract, *, stale_after_periods: int | None = None,
+        layout: BusMapping | None = None,
+    ) -> None:  # fmt: skip
+        """``layout``: the bus layout to speak (a mapping, :mod:`dbc.layout`); None: the built-in contract's."""
         self.params = params
         fail_safe = params.fail_safe
-        self.receiver = contract.receiver((STATUS, SENSORS, TARGET, LIMITS), own=(COMMAND, CONTROLLER_DIAG))
+        self.receiver: FrameReceiver | LayoutReceiver
+        self._layout: LayoutSender | None = None
+        if layout is None:
+            self.receiver = contract.receiver((STATUS, SENSORS, TARGET, LIMITS), own=(COMMAND, CONTROLLER_DIAG))
+            limits_cycle_s = contract.cycle_time_s(LIMITS)
+        else:
+            self.receiver = LayoutReceiver(layout, "ecu")
+            self._layout = LayoutSender(layout, "ecu", params.period_s)
+            limits_cycle_s = max((m.cycle_ms or 0.0) / 1000.0 for m in layout.messages
+                                 if "bound_low_rad" in {b.quantity for b in m.bindings})  # fmt: skip
         self._command = contract.encoder(COMMAND)
         self._diag = contract.encoder(CONTROLLER_DIAG)
         self._reason_codes = _reason_codes(contract)
-        self._status_id = contract.message(STATUS).frame_id
         self._stale_after = fail_safe.stale_after_periods if stale_after_periods is None else stale_after_periods
-        self._limits_stale_after = max(self._stale_after, 10 * round(contract.cycle_time_s(LIMITS) / params.period_s))
+        self._limits_stale_after = max(self._stale_after, 10 * round(limits_cycle_s / params.period_s))
         self.state = laws.initial_state(params)
         self.counters = ControllerCounters()
         self._target: Target | None = None
@@ -140,41 +165,8 @@ class ControllerNode:
         stats = self.receiver.stats
         for msg in msgs:
             lost_before = stats.lost_frames
-            received = self.receiver.receive(msg)
-            if not received.accepted:
-                # One missed status per period, however many bad frames carry its ID: a flood of
-                # garbage on 0x110 must not count as ten periods without a status.
-                rejected = received.outcome == REJECTED and received.message == STATUS
-                if rejected and not self._status_since_target:
-                    self._status_since_target = True
-                    self._status_missed(frozen=received.reason == "stale_counter")
-                continue
-            name, v = received.message, cast(dict[str, float], received.values)
-            if name == TARGET:
-                if self._status_seen and not self._status_since_target:  # a whole period without a status
-                    self._status_missed(frozen=False)
-                self._status_since_target = False
-                self._target = parse_target(v)
-                self._target_age = 0
-            elif name == LIMITS:
-                self._limits = parse_limits(v)
-                self._limits_age = 0
-            elif name == SENSORS:
-                sensors = parse_sensors(v)
-                self._tps = TpsVoltages(sensors.tps1_v, sensors.tps2_v)
-                self._tps_fresh = True
-            elif name == STATUS:
-                if newest is not None:
-                    self.counters.skipped_statuses += 1
-                self._target_age += 1
-                self._limits_age += 1
-                fault = self._arrival_fault(lost=stats.lost_frames - lost_before)
-                batch_fault = batch_fault or fault
-                newest = _Status(
-                    parse_status(v).measurement, self._fresh_target(), self._fresh_limits(),
-                    self._tps if self._tps_fresh else None, batch_fault,
-                )  # fmt: skip
-                self._tps_fresh = False
+            for received in self.receiver.receive_all(msg):
+                newest, batch_fault = self._take(received, newest, batch_fault, stats.lost_frames - lost_before)
         if self.receiver.stats.second_sender:
             raise BusConflictError(self.receiver.stats.second_sender_line("controller"))
         if newest is None:
@@ -183,6 +175,46 @@ class ControllerNode:
         for reply in replies:
             self.receiver.note_sent(reply)
         return replies
+
+    def _take(
+        self, received: Received, newest: _Status | None, batch_fault: Reason | None, lost: int
+    ) -> tuple[_Status | None, Reason | None]:
+        """Act on one received contract message; the newest status of the batch and its fault so far."""
+        if not received.accepted:
+            # One missed status per period, however many bad frames carry its ID: a flood of
+            # garbage on 0x110 must not count as ten periods without a status.
+            rejected = received.outcome == REJECTED and received.message == STATUS
+            if rejected and not self._status_since_target:
+                self._status_since_target = True
+                self._status_missed(frozen=received.reason == "stale_counter")
+            return newest, batch_fault
+        name, v = received.message, cast(dict[str, float], received.values)
+        if name == TARGET:
+            if self._status_seen and not self._status_since_target:  # a whole period without a status
+                self._status_missed(frozen=False)
+            self._status_since_target = False
+            self._target = parse_target(v)
+            self._target_age = 0
+        elif name == LIMITS:
+            self._limits = parse_limits(v)
+            self._limits_age = 0
+        elif name == SENSORS:
+            sensors = parse_sensors(v)
+            self._tps = TpsVoltages(sensors.tps1_v, sensors.tps2_v)
+            self._tps_fresh = True
+        elif name == STATUS:
+            if newest is not None:
+                self.counters.skipped_statuses += 1
+            self._target_age += 1
+            self._limits_age += 1
+            fault = self._arrival_fault(lost=lost)
+            batch_fault = batch_fault or fault
+            newest = _Status(
+                parse_status(v).measurement, self._fresh_target(), self._fresh_limits(),
+                self._tps if self._tps_fresh else None, batch_fault,
+            )  # fmt: skip
+            self._tps_fresh = False
+        return newest, batch_fault
 
     def note_bus_silence(self) -> None:
         """The bus has been silent for ``silence_timeout_s`` (:func:`serve`): the next status finds the node safe.
@@ -244,11 +276,11 @@ class ControllerNode:
         self, eta_hat: float, z1_rad: float, z2_rad_s: float, *, enable: bool, volts: float
     ) -> list[can.Message]:
         code = self._reason_codes[self.reason] if self.reason is not None else 0
-        diag = Diag(LAW_CODES[self.params.law], code, eta_hat, z1_rad, z2_rad_s)
-        return [
-            self._diag.encode(diag_signals(diag)),
-            self._command.encode(command_signals(enable=enable, voltage_v=volts)),
-        ]
+        diag = diag_signals(Diag(LAW_CODES[self.params.law], code, eta_hat, z1_rad, z2_rad_s))
+        command = command_signals(enable=enable, voltage_v=volts)
+        if self._layout is not None:  # the layout's command frames (it carries no diagnostics of ours)
+            return [*self._layout.frames(CONTROLLER_DIAG, diag), *self._layout.frames(COMMAND, command)]
+        return [self._diag.encode(diag), self._command.encode(command)]
 
     # -- control ----------------------------------------------------------------------------
     def _fresh_target(self) -> Target | None:

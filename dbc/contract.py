@@ -252,6 +252,10 @@ class FrameReceiver:
         if sent is not None:
             sent.append(bytes(msg.data))
 
+    def receive_all(self, msg: can.Message) -> list[Received]:
+        """:meth:`receive` as a list, the interface of a mapped layout's receiver (:mod:`dbc.layout`)."""
+        return [self.receive(msg)]
+
     def receive(self, msg: can.Message) -> Received:
         """Check one frame: accepted (with its decoded signals), not for this node, or rejected (and why)."""
         if msg.is_error_frame:

@@ -36,6 +36,7 @@ import dataclasses
 import math
 from collections.abc import Mapping
 from dataclasses import dataclass, field
+from importlib import resources
 from pathlib import Path
 from typing import Any, Protocol, cast
 
@@ -92,6 +93,11 @@ QUANTITIES: dict[str, Quantity] = {
 }
 #: What every layout must carry: the angle out, the voltage request in.
 REQUIRED = ("angle_rad", "voltage_request_v")
+
+
+def builtin_mapping_path() -> Path:
+    """The built-in contract's mapping (``etcs.dbc`` described like any other layout), package data."""
+    return Path(str(resources.files("dbc").joinpath("etcs.yaml")))
 
 
 # --- conversions --------------------------------------------------------------------------------
@@ -248,7 +254,12 @@ def encode(
 
 def decode(message: MappedMessage, payload: bytes) -> dict[str, float]:
     """The quantities a payload carries (of the multiplexer page it holds), in SI units."""
-    signals = cast(Mapping[str, float], message.message.decode(payload, decode_choices=False, scaling=True))
+    return quantities_of(message, message.message.decode(payload, decode_choices=False, scaling=True))
+
+
+def quantities_of(message: MappedMessage, decoded: Any) -> dict[str, float]:
+    """The quantities in a message's decoded signals (cantools' dict, of the page it holds), in SI units."""
+    signals = cast(Mapping[str, float], decoded)
     out: dict[str, float] = {}
     for binding in message.bindings:
         if binding.signal not in signals:

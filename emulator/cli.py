@@ -14,6 +14,7 @@ from pathlib import Path
 from etcs_common.cli import (
     add_bus_arguments,
     add_log_argument,
+    add_mapping_argument,
     add_realtime_arguments,
     add_verdict_arguments,
     log_channel,
@@ -43,6 +44,7 @@ def _parser() -> argparse.ArgumentParser:
     parser.add_argument("--clock", choices=CLOCKS, default="realtime", help="realtime (default) or lockstep")
     parser.add_argument("--out", type=Path, default=None, help="write trace.csv, bus.log, report.json, plot.png here")
     add_log_argument(parser)
+    add_mapping_argument(parser)
     parser.add_argument("--duration", type=float, default=None, help="override the scenario's duration [s]")
     parser.add_argument(
         "--lockstep-timeout", type=number(gt=0.0), default=1.0,
@@ -66,7 +68,9 @@ def _parser() -> argparse.ArgumentParser:
 
 def _body(args: argparse.Namespace) -> int:
     from dbc.contract import COMMAND, load_contract
+    from dbc.layout import bus_options, layout_summary, load_layout, message_carrying
     from emulator.clocks import RealTimeOptions
+    from emulator.node import check_layout_fits
     from emulator.runner import run_emulator
     from emulator.scenario import load_scenario
     from hil.outputs import OUTPUT_FILES, build_report, end_of_run, log_path_of, write_outputs
@@ -74,6 +78,9 @@ def _body(args: argparse.Namespace) -> int:
     from hil.verdict import clock_check, rejected_check
 
     scenario = load_scenario(args.scenario, duration_s=args.duration)
+    layout = load_layout(args.mapping, "etb")
+    if layout is not None:
+        check_layout_fits(scenario, layout)
     refuse_in_process_bus(args, PROG)
     out_dir = args.out
     if out_dir is not None:
@@ -81,14 +88,14 @@ def _body(args: argparse.Namespace) -> int:
     log_path = log_path_of(args, out_dir)
     contract = load_contract()
     stop = stop_on_signals()
-    bus = open_bus(args)
+    bus = open_bus(args, **bus_options(layout))
     try:
         result = run_emulator(
             bus, scenario, contract, args.clock, log_path=log_path,
             channel_name=log_channel(args), stop=stop, lockstep_wall_timeout_s=args.lockstep_timeout,
             lockstep_commands=args.lockstep_commands, realtime=RealTimeOptions(args.rt_priority, args.busy_wait),
             on_ready=(lambda: print("READY", flush=True)) if args.ready else None,
-            heartbeat=heartbeat_from(args.heartbeat),
+            heartbeat=heartbeat_from(args.heartbeat), layout=layout,
         )  # fmt: skip
     finally:
         bus.shutdown()
@@ -99,15 +106,16 @@ def _body(args: argparse.Namespace) -> int:
     report = build_report(
         result.trace, scenario, mode="emulator", law="external", completed=result.completed,
         aborted=result.abort.reason if result.abort else None, faults=result.faults,
-        extra={"interface": args.interface, "clock": clock, "bus": result.summary()},
+        extra={"interface": args.interface, "layout": layout_summary(layout), "clock": clock, "bus": result.summary()},
         checks=checks, fail_on=args.fail_on, source=args.scenario,
     )  # fmt: skip
     if out_dir is not None:
         write_outputs(out_dir, result.trace, report, plot_png=not args.no_plot, bus_log=log_path)
     if not args.quiet:
         print(metrics_table(report))
-    if result.completed and not result.receive["accepted"].get(COMMAND):
-        print(f"{PROG}: warning: no ETC_Command arrived in the whole run: no ECU answered on {args.interface} "
+    command = message_carrying(layout, "voltage_request_v", COMMAND)
+    if result.completed and not result.receive["accepted"].get(command):
+        print(f"{PROG}: warning: no {command} arrived in the whole run: no ECU answered on {args.interface} "
               f"{log_channel(args)}", file=sys.stderr)  # fmt: skip
     return end_of_run(
         PROG, result.trace, scenario.duration_s, result.abort, written=out_dir is not None,

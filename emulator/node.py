@@ -50,8 +50,12 @@ from dbc.contract import (
     STATUS,
     TARGET,
     Contract,
+    FrameReceiver,
+    Received,
     frame_crc,
 )  # fmt: skip
+from dbc.layout import LayoutReceiver, LayoutSender
+from dbc.mapping import BusMapping
 from dbc.messages import (
     FaultStatus,
     Sensors,
@@ -72,7 +76,7 @@ from emulator.plant import motor_current_a, on_end_stop
 from emulator.scenario import Scenario
 from emulator.sensors import tps_adc, tps_analog
 from emulator.trace import TraceRecorder, TraceRow
-from etcs_common.errors import EXIT_BAD_INPUT, EXIT_FAILED
+from etcs_common.errors import EXIT_BAD_INPUT, EXIT_FAILED, ConfigError
 from etcs_common.signals import Reference
 
 Send = Callable[[can.Message], None]
@@ -138,7 +142,9 @@ class EmulatorNode:
         plant_timestamps: bool = False,
         wall_time: Callable[[], float] | None = None,
         integrator: PeriodIntegrator | None = None,
+        layout: BusMapping | None = None,
     ) -> None:
+        """``layout``: the bus layout to speak (a mapping, :mod:`dbc.layout`); None: the built-in contract's."""
         self.scenario = scenario
         #: Advances the plant one period (compiled when numba runs; ``PeriodIntegrator(reference=True)``: pure Python).
         self.integrator = integrator if integrator is not None else PeriodIntegrator()
@@ -149,7 +155,14 @@ class EmulatorNode:
         self._wall_time = wall_time
         published = (STATUS, SENSORS, TARGET, LIMITS, FAULT_STATUS)
         self._encoders = {name: contract.encoder(name) for name in published}
-        self.receiver = contract.receiver((COMMAND, CONTROLLER_DIAG, RIG_FAULT_COMMAND), own=published)
+        self.receiver: FrameReceiver | LayoutReceiver
+        self._layout: LayoutSender | None = None
+        if layout is None:
+            self.receiver = contract.receiver((COMMAND, CONTROLLER_DIAG, RIG_FAULT_COMMAND), own=published)
+        else:
+            check_layout_fits(scenario, layout)
+            self.receiver = LayoutReceiver(layout, "etb")
+            self._layout = LayoutSender(layout, "etb", scenario.control_period_s)
         self._limits_raw = limits_raw(contract)
         self._rng = np.random.default_rng(scenario.seed)
         # Messages sent every N periods and whenever a value changed: N, and the raw values last sent.
@@ -230,9 +243,15 @@ class EmulatorNode:
             return True
         return False
 
+    def _frames(self, name: str, values: dict[str, float]) -> list[can.Message]:
+        """One contract message's frames: itself, or on a mapped layout the layout's frames due now."""
+        if self._layout is None:
+            return [self._encoders[name].encode(values)]
+        return self._layout.frames(name, values)
+
     def _send_message(self, name: str, values: dict[str, float]) -> None:
         """Encode one message and put it on the bus, through the bus faults in force on it."""
-        frames = [self._encoders[name].encode(values)]
+        frames = self._frames(name, values)
         if self.faults.declared:
             frames = self.faults.frames(name, frames, self.tick)
         for frame in frames:
@@ -242,6 +261,9 @@ class EmulatorNode:
 
     def _note_status(self, frame: can.Message) -> None:
         """Track whether the ECU got a status it can answer (as its receiver will judge it)."""
+        if self._layout is not None:
+            self.awaits_answer = True  # the layout's frames, the angle's last (no bus faults on a mapped layout)
+            return
         if self.faults.declared and frame.data[0] != frame_crc(self._status_id, frame.data):
             return  # a bus fault corrupted it (without faults, the encoder's own CRC is right)
         counter = self._status_counter.read(frame.data)
@@ -258,7 +280,8 @@ class EmulatorNode:
             self.scenario.rig_control.accept_fault_commands, faults.last_rig_command, faults.mask, len(faults.active)
         )
         if self._due(FAULT_STATUS, tuple(map(int, rig))):
-            self._emit(self._encoders[FAULT_STATUS].encode(fault_status_signals(rig)))  # never faulted: the rig's own
+            for frame in self._frames(FAULT_STATUS, fault_status_signals(rig)):  # never faulted: the rig's own
+                self._emit(frame)
         if self._due(LIMITS, self._limits_raw(ref)):
             self._send_message(LIMITS, limits_signals(ref))
         self._send_message(TARGET, target_signals(ref))
@@ -287,12 +310,19 @@ class EmulatorNode:
         stale = not_before is not None and _sent_before(msg.timestamp, not_before)
         if self._plant_timestamps:
             msg.timestamp = PLANT_TIME_EPOCH_S + self.t + min(max(offset_s, 0.0), self.scenario.control_period_s)
-        received = self.receiver.receive(msg)
-        if received.reason != "own_echo":  # our own frame come back (udp_multicast loops it): logged when sent
+        results = self.receiver.receive_all(msg)
+        if results[-1].reason != "own_echo":  # our own frame come back (udp_multicast loops it): logged when sent
             for listener in self._listeners:
                 listener(msg)
         if self.abort is None and self.receiver.stats.second_sender:
             self.abort = Abort(self.receiver.stats.second_sender_line("emulator"), EXIT_BAD_INPUT)
+        valid = False
+        for received in results:
+            valid = self._take(received, offset_s, stale) or valid
+        return valid
+
+    def _take(self, received: Received, offset_s: float, stale: bool) -> bool:
+        """Act on one received contract message; True if it was a valid command, queued for this period."""
         if not received.accepted:
             if received.outcome == REJECTED and received.message == COMMAND:
                 self.command.rejected_since_status = True
@@ -309,6 +339,8 @@ class EmulatorNode:
         if received.message == RIG_FAULT_COMMAND:  # in force from the next period (this one is published already)
             self.faults.command(parse_rig_fault_command(values), (self.tick + 1) * self.scenario.control_period_s)
             return False
+        if received.message != COMMAND:
+            return False  # a frame of a mapped layout that completed no contract message yet
         if stale:
             self.stale_commands += 1
             return False
@@ -376,6 +408,20 @@ class EmulatorNode:
             command_timeout=self.timeout_active, end_stop_contact=on_end_stop(self.theta, self.model.realism),
             impact_speed=0.0, faults_active=faults.mask, ecu_fail_safe=self.diag_fail_safe,
         ))  # fmt: skip
+
+
+def check_layout_fits(scenario: Scenario, layout: BusMapping) -> None:
+    """Refuse what a mapped layout cannot carry: faults on the built-in messages' frames, rig fault commands."""
+    problems = [
+        f"scenario faults[{i}]: {spec.kind} acts on {spec.target}'s frames, a message of the built-in layout; "
+        f"with the layout of {layout.path.name}, only sensor, actuator and plant faults apply"
+        for i, spec in enumerate(scenario.faults) if spec.info.group == "bus"
+    ]  # fmt: skip
+    if scenario.rig_control.accept_fault_commands:
+        problems.append(f"scenario rig_control.accept_fault_commands: ETC_RigFaultCommand is a message of the "
+                        f"built-in layout, not of {layout.path.name}'s: set it to false")  # fmt: skip
+    if problems:
+        raise ConfigError(problems)
 
 
 def _sent_before(timestamp: float, not_before: float) -> bool:

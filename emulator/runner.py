@@ -13,6 +13,7 @@ import can
 from can.io.generic import MessageWriter
 
 from dbc.contract import Contract
+from dbc.mapping import BusMapping
 from emulator.clocks import ClockStats, LockStepClock, RealTimeClock, RealTimeOptions
 from emulator.faults import FaultLogEntry
 from emulator.node import Abort, EmulatorNode
@@ -122,8 +123,11 @@ def run_emulator(
     realtime: RealTimeOptions = RealTimeOptions(),
     on_ready: Callable[[], None] | None = None,
     heartbeat: Heartbeat | None = None,
+    layout: BusMapping | None = None,
 ) -> EmulatorResult:
     """Run the scenario to its end (or until ``stop``); the bus log is flushed in every case.
+
+    ``layout``: the bus layout to speak (a mapping); None: the built-in contract's.
 
     ``on_ready`` is called once everything is set up, just before the clock starts.
     ``heartbeat`` is touched while the clock runs (every receive; it rate-limits itself).
@@ -134,7 +138,7 @@ def run_emulator(
     integrator.warm_up(scenario.plant_model())
     node = EmulatorNode(
         scenario, contract, bus.send, listeners=listeners,
-        plant_timestamps=clock_kind == "lockstep", wall_time=time.time, integrator=integrator,
+        plant_timestamps=clock_kind == "lockstep", wall_time=time.time, integrator=integrator, layout=layout,
     )  # fmt: skip
     # Only the frames the node looks at reach it (kernel filters on SocketCAN).
     bus.set_filters(node.receiver.can_filters())

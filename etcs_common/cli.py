@@ -89,6 +89,14 @@ def add_log_argument(parser: argparse.ArgumentParser) -> None:
     )  # fmt: skip
 
 
+def add_mapping_argument(parser: argparse.ArgumentParser) -> None:
+    parser.add_argument(
+        "--mapping", type=Path, default=None, metavar="FILE",
+        help="speak the bus layout this mapping YAML declares onto your firmware's DBC (check it with "
+        "etcs-hil mapping check FILE; default: the built-in etcs.dbc)",
+    )  # fmt: skip
+
+
 def add_verdict_arguments(parser: argparse.ArgumentParser, checks: Sequence[str], *, clock: bool = True) -> None:
     """``--fail-on`` (optional checks that gate the exit code too) and, for real-time runs, ``--max-overrun-share``."""
 

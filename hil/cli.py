@@ -17,6 +17,7 @@ from typing import TYPE_CHECKING, Any
 from etcs_common.cli import (
     add_bus_arguments,
     add_log_argument,
+    add_mapping_argument,
     add_realtime_arguments,
     add_verdict_arguments,
     bus_argv,
@@ -31,6 +32,7 @@ from etcs_common.heartbeat import add_heartbeat_argument, heartbeat_from
 
 if TYPE_CHECKING:
     from controller.params import ControllerParams
+    from dbc.mapping import BusMapping
     from emulator.node import Abort
     from emulator.scenario import Scenario
     from emulator.trace import Trace
@@ -69,6 +71,7 @@ def _parser() -> argparse.ArgumentParser:
         if name == "run":
             p.add_argument("--clock", choices=CLOCKS, default="lockstep", help="lockstep (default) or realtime")
             add_log_argument(p)
+            add_mapping_argument(p)
             add_realtime_arguments(p)
             add_heartbeat_argument(p)
             add_bus_arguments(p)
@@ -102,12 +105,26 @@ def _body(args: argparse.Namespace) -> int:
 
     scenario = load_scenario(args.scenario, duration_s=args.duration)
     controller = load_controller_params(args.scenario).with_law(args.controller)
+    mapping = getattr(args, "mapping", None)
+    layout = _layout(mapping, scenario)
+    layout_name = f"-{mapping.stem}" if mapping is not None else ""
     out_dir = prepare_out_dir(
-        args.out or Path("out") / f"{scenario.name}-{args.command}-{controller.law}", files=OUTPUT_FILES
+        args.out or Path("out") / f"{scenario.name}-{args.command}-{controller.law}{layout_name}", files=OUTPUT_FILES
     )
     if args.command == "simulate":
         return _simulate(args, scenario, controller, out_dir)
-    return _run(args, scenario, controller, out_dir)
+    return _run(args, scenario, controller, out_dir, layout)
+
+
+def _layout(path: Path | None, scenario: Scenario) -> BusMapping | None:
+    """``--mapping``'s layout, checked for a closed loop and against the scenario (before any output)."""
+    from dbc.layout import load_layout
+    from emulator.node import check_layout_fits
+
+    layout = load_layout(path, "run")
+    if layout is not None:
+        check_layout_fits(scenario, layout)
+    return layout
 
 
 def _simulate(args: argparse.Namespace, scenario: Scenario, controller: ControllerParams, out_dir: Path) -> int:
@@ -126,8 +143,12 @@ def _simulate(args: argparse.Namespace, scenario: Scenario, controller: Controll
     return _finish(args, scenario, out_dir, result.trace, report, result.abort, None)
 
 
-def _run(args: argparse.Namespace, scenario: Scenario, controller: ControllerParams, out_dir: Path) -> int:
+def _run(
+    args: argparse.Namespace, scenario: Scenario, controller: ControllerParams, out_dir: Path,
+    layout: BusMapping | None,
+) -> int:  # fmt: skip
     from dbc.contract import load_contract
+    from dbc.layout import bus_options, layout_summary
     from emulator.clocks import RealTimeOptions
     from etcs_common.cli import IN_PROCESS_INTERFACES
     from hil.outputs import build_report, log_path_of
@@ -142,17 +163,17 @@ def _run(args: argparse.Namespace, scenario: Scenario, controller: ControllerPar
         run: RunResult = run_virtual(
             scenario, controller, contract, args.clock, log_path=log_path,
             channel=args.channel, stop=stop, realtime=realtime, interface=args.interface,
-            heartbeat=heartbeat_from(args.heartbeat),
+            heartbeat=heartbeat_from(args.heartbeat), layout=layout,
         )  # fmt: skip
     else:
         if args.interface == "udp_multicast" and args.channel is None and "port" not in args.bus_kwargs:
             args.channel, args.bus_kwargs["port"] = private_multicast_group()
-        bus = open_bus(args)
+        bus = open_bus(args, **bus_options(layout))
         try:
             run = run_two_processes(
                 args.scenario, scenario, contract, args.clock, bus, bus_argv(args), law=controller.law,
                 log_path=log_path, channel_name=log_channel(args), stop=stop, realtime=realtime,
-                heartbeat=heartbeat_from(args.heartbeat),
+                heartbeat=heartbeat_from(args.heartbeat), layout=layout,
             )  # fmt: skip
         finally:
             bus.shutdown()
@@ -168,6 +189,7 @@ def _run(args: argparse.Namespace, scenario: Scenario, controller: ControllerPar
             "interface": args.interface,
             "channel": channel_of(args) if args.interface not in IN_PROCESS_INTERFACES else args.channel,
             "bus_kwargs": args.bus_kwargs,
+            "layout": layout_summary(layout),
             "clock": clock,
             "bus": run.emulator.summary(),
             "controller_node": run.controller,

@@ -30,14 +30,8 @@ def add_parser(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> None
     )  # fmt: skip
 
 
-def builtin_mapping_path() -> Path:
-    from importlib import resources
-
-    return Path(str(resources.files("dbc").joinpath("etcs.yaml")))
-
-
 def run(args: argparse.Namespace) -> int:
-    from dbc.mapping import REQUIRED, load_mapping
+    from dbc.mapping import REQUIRED, builtin_mapping_path, load_mapping
 
     path = args.file if args.file is not None else builtin_mapping_path()
     mapping = load_mapping(path, require=() if args.partial else REQUIRED)

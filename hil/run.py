@@ -25,6 +25,7 @@ import can
 from controller.node import ControllerNode
 from controller.params import ControllerParams
 from dbc.contract import Contract
+from dbc.mapping import BusMapping
 from emulator.clocks import RealTimeOptions
 from emulator.node import Abort
 from emulator.runner import EmulatorResult, run_emulator
@@ -55,6 +56,7 @@ def run_virtual(
     realtime: RealTimeOptions = RealTimeOptions(),
     interface: str = "virtual",
     heartbeat: Heartbeat | None = None,
+    layout: BusMapping | None = None,
 ) -> RunResult:
     """Both nodes in this process on an in-process bus, ``virtual`` or ``etcs_local`` (a fresh channel by default).
 
@@ -68,12 +70,12 @@ def run_virtual(
     channel = channel or f"etcs-{uuid.uuid4().hex[:8]}"  # a private bus unless the user named one
     emu_bus = can.Bus(interface=interface, channel=channel, ignore_config=True)
     ecu_bus = can.Bus(interface=interface, channel=channel, ignore_config=True)
-    ecu = ControllerNode(controller_params, contract)
+    ecu = ControllerNode(controller_params, contract, layout=layout)
     peer = _SameThreadPeer(emu_bus, ecu_bus, ecu)
     try:
         result = run_emulator(
             emu_bus, scenario, contract, clock_kind, log_path=log_path, channel_name=log_channel, stop=stop,
-            receive=peer.receive, realtime=realtime, heartbeat=heartbeat,
+            receive=peer.receive, realtime=realtime, heartbeat=heartbeat, layout=layout,
         )  # fmt: skip
     finally:
         emu_bus.shutdown()
@@ -123,13 +125,15 @@ def run_two_processes(
     ready_timeout_s: float = 60.0,
     realtime: RealTimeOptions = RealTimeOptions(),
     heartbeat: Heartbeat | None = None,
+    layout: BusMapping | None = None,
 ) -> RunResult:
-    """The emulator here, ``etcs-controller`` as a child process on the same bus."""
+    """The emulator here, ``etcs-controller`` as a child process on the same bus (and layout)."""
     with tempfile.TemporaryDirectory(prefix="etcs-ctrl-") as tmp:
         report_path = Path(tmp) / "controller.json"
         cmd = [
             sys.executable, "-m", "controller.cli", str(scenario_path), *bus_argv,
             "--law", law, "--report", str(report_path), "--ready", "--idle-timeout", "5",
+            *(["--mapping", str(layout.path)] if layout is not None else []),
         ]  # fmt: skip
         env = {key: value for key, value in os.environ.items() if key != HEARTBEAT_ENV}  # the heartbeat is ours
         child = subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, env=env)
@@ -137,7 +141,7 @@ def run_two_processes(
             _wait_ready(child, ready_timeout_s)
             result = run_emulator(
                 bus, scenario, contract, clock_kind, log_path=log_path, channel_name=channel_name, stop=stop,
-                realtime=realtime, heartbeat=heartbeat,
+                realtime=realtime, heartbeat=heartbeat, layout=layout,
             )  # fmt: skip
         finally:
             child.terminate()
