@@ -23,11 +23,13 @@ bad input (one line on stderr).
 from __future__ import annotations
 
 import argparse
+import tempfile
 from pathlib import Path
 from typing import TYPE_CHECKING, Any
 
 from etcs_common.cli import (
     add_log_input_arguments,
+    add_mapping_argument,
     add_verdict_arguments,
     log_out_dir,
     log_stem,
@@ -54,6 +56,7 @@ def add_parser(subparsers: Any) -> argparse.ArgumentParser:
     p: argparse.ArgumentParser = subparsers.add_parser("report", help=help_text, description=help_text)
     p.add_argument("log", type=Path, help="the CAN log, e.g. out/case1-run-ablf/bus.log or a candump -L capture")
     p.add_argument("--dbc", type=Path, default=None, help="another copy of the contract (default: the packaged one)")
+    add_mapping_argument(p)
     p.add_argument(
         "--scenario", type=Path, default=None,
         help="the scenario the log ran: its windows, settling band and period (default: one window over the log)",
@@ -76,10 +79,12 @@ def add_parser(subparsers: Any) -> argparse.ArgumentParser:
 
 def run(args: argparse.Namespace) -> int:
     from dbc.contract import STATUS, load_contract
+    from dbc.layout import layout_summary, load_layout
     from emulator.scenario import load_scenario
     from etcs_common.errors import ConfigError
     from hil.logdecode import decode_log
     from hil.logtrace import log_trace
+    from hil.maplog import translate_log
     from hil.metrics import DEFAULT_SETTLING_BAND_FRACTION, compute_metrics, metrics_of, whole_window
     from hil.outputs import provenance, write_outputs
     from hil.report import metrics_table
@@ -87,6 +92,7 @@ def run(args: argparse.Namespace) -> int:
 
     path: Path = args.log
     contract = load_contract(args.dbc)
+    layout = load_layout(args.mapping, "monitor")
     if "coverage" in args.fail_on and args.scenario is None:
         raise ConfigError(["--fail-on coverage: expected --scenario FILE too (the log is judged against its duration)"])
     scenario = load_scenario(args.scenario) if args.scenario is not None else None
@@ -94,10 +100,20 @@ def run(args: argparse.Namespace) -> int:
     if args.junit is not None:
         prepare_out_file(args.junit, flag="--junit")
     stop = stop_on_signals()
-    decoded = decode_log(
-        path, contract, channel=args.channel, time_base=args.time_base, skip_bad=args.skip_bad,
-        cycle_s=scenario.control_period_s if scenario is not None else None, stop=stop.is_set,
-    )  # fmt: skip
+    with tempfile.TemporaryDirectory(prefix="etcs-report-") as tmp:
+        translated = None
+        if layout is not None:  # the layout's frames, read as the contract's (hil.maplog)
+            translated = translate_log(path, layout, contract, Path(tmp) / "contract.log", skip_bad=args.skip_bad)
+        decoded = decode_log(
+            translated.path if translated is not None else path, contract, channel=args.channel,
+            time_base=args.time_base, skip_bad=args.skip_bad,
+            cycle_s=scenario.control_period_s if scenario is not None else None, stop=stop.is_set,
+        )  # fmt: skip
+    receive, foreign = decoded.receive, decoded.foreign
+    frames, malformed, unreadable = decoded.frames, decoded.malformed_lines, decoded.unreadable
+    if translated is not None:
+        receive, foreign = translated.receive, {"outside_layout": translated.unknown_frames}
+        frames, malformed, unreadable = translated.frames, translated.malformed_lines, translated.unreadable
     logged = log_trace(decoded)
     trace = logged.trace
     period = decoded.cycle_s if decoded.cycle_s > 0 else 1e-3
@@ -112,7 +128,7 @@ def run(args: argparse.Namespace) -> int:
     checks = [
         Check("statuses", statuses > 0, f"{statuses} ETC_Status frames accepted" if statuses else
               "no ETC_Status accepted in the log: nothing to judge the bounds by", gating=True),
-        rejected_check(decoded.receive["rejected"]),
+        rejected_check(receive["rejected"]),
         cycle_check(cycles),
     ]  # fmt: skip
     if scenario is not None and statuses:
@@ -124,7 +140,7 @@ def run(args: argparse.Namespace) -> int:
         "scenario": scenario.name if scenario is not None else log_stem(path),
         "mode": "report",
         "controller": _law(decoded),
-        "completed": decoded.unreadable is None,
+        "completed": unreadable is None,
         "data_end_s": float(t[-1]) if len(t) else None,
         "rows": len(trace),
         "plant_profile": scenario.plant.profile if scenario is not None else "recorded",
@@ -132,12 +148,13 @@ def run(args: argparse.Namespace) -> int:
         "metrics": metrics,
         "time_base": decoded.time_base,
         "channel": decoded.channel,
-        "frames": decoded.frames,
-        "receive": decoded.receive,
-        "foreign": decoded.foreign,
+        "frames": frames,
+        "layout": layout_summary(layout),
+        "receive": receive,
+        "foreign": foreign,
         "channels": decoded.channels,
-        "unreadable": decoded.unreadable,
-        "malformed_lines": decoded.malformed_lines,
+        "unreadable": unreadable,
+        "malformed_lines": malformed,
         "cycle_times": cycles,
         "provenance": provenance(path),
     }
@@ -148,9 +165,9 @@ def run(args: argparse.Namespace) -> int:
         print(out_dir)
     else:
         print(metrics_table(report))
-        foreign = sum(decoded.foreign.values())
-        print(f"frames: {decoded.frames} read, {sum(decoded.receive['accepted'].values())} accepted, "
-              f"{sum(decoded.receive['rejected'].values())} rejected, {foreign} outside the contract "
+        outside = sum(foreign.values())
+        print(f"frames: {frames} read, {sum(receive['accepted'].values())} accepted, "
+              f"{sum(receive['rejected'].values())} rejected, {outside} outside the layout "
               f"(channel {decoded.channel}, time base {decoded.time_base})")  # fmt: skip
         print("wrote " + ", ".join([*files.values(), *([str(args.junit)] if args.junit else [])]))
     return 0 if verdict.passed else 1
