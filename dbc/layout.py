@@ -32,7 +32,7 @@ from collections.abc import Iterable, Mapping
 from dataclasses import dataclass
 from functools import cache
 from pathlib import Path
-from typing import Any
+from typing import Any, cast
 
 import can
 from can.typechecking import CanFilter
@@ -208,7 +208,7 @@ class LayoutReceiver:
         if failed is not None:
             return self._reject(inbound, failed)
         try:
-            signals = mapped.message.decode(data, decode_choices=False, scaling=True)
+            signals = cast(dict[str, float], mapped.message.decode(data, decode_choices=False, scaling=True))
         except Exception:  # cantools raises several types on malformed payloads
             return self._reject(inbound, "decode")
         for name, low, high in inbound.ranges:

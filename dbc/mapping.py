@@ -34,7 +34,7 @@ from __future__ import annotations
 
 import dataclasses
 import math
-from collections.abc import Mapping
+from collections.abc import Callable, Mapping
 from dataclasses import dataclass, field
 from importlib import resources
 from pathlib import Path
@@ -597,14 +597,16 @@ def _conversion(spec: Any, where: str, problems: _Problems) -> Conversion | None
     except TypeError as exc:
         problems.add(where, f"expected {', '.join(sorted(fields))}: {shorten(str(exc), 80)}")
         return None
-    invertible = {
+    checks: dict[type, Callable[[Any], bool]] = {
         Linear: lambda c: c.scale != 0,
         PercentOpen: lambda c: c.open_rad != c.closed_rad,
         DutyCycle: lambda c: c.supply_v > 0 and c.full_scale > 0 and c.opening != c.closing,
-    }[cls](conversion)
+    }
+    invertible = checks[cls](conversion)
     if not invertible:
-        rule = {Linear: "a scale other than 0", PercentOpen: "open_rad other than closed_rad",
-                DutyCycle: "supply_v > 0, full_scale > 0 and opening other than closing"}[cls]  # fmt: skip
+        rules: dict[type, str] = {Linear: "a scale other than 0", PercentOpen: "open_rad other than closed_rad",
+                DutyCycle: "supply_v > 0, full_scale > 0 and opening other than closing"}  # fmt: skip
+        rule = rules[cls]
         problems.add(where, f"not invertible: expected {rule}")
         return None
     return conversion

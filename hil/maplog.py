@@ -20,6 +20,7 @@ from pathlib import Path
 from typing import Any
 
 import can
+from can.io.generic import MessageWriter
 
 from dbc.contract import COMMAND, COUNTER_MODULO, LIMITS, SENSORS, STATUS, TARGET, Contract, FrameEncoder
 from dbc.layout import LayoutReceiver
@@ -50,7 +51,7 @@ def translate_log(
     receiver = LayoutReceiver(layout, "monitor")
     encoders = {name: FrameEncoder(contract.message(name)) for name in _CARRIED}
     log = _LogFrames(source)
-    writer = can.Logger(str(target))
+    writer: MessageWriter = can.Logger(str(target))
     try:
         for msg in log:
             _translate(msg, receiver, encoders, writer)
@@ -67,7 +68,7 @@ def translate_log(
 
 
 def _translate(
-    msg: can.Message, receiver: LayoutReceiver, encoders: dict[str, FrameEncoder], writer: can.Logger
+    msg: can.Message, receiver: LayoutReceiver, encoders: dict[str, FrameEncoder], writer: MessageWriter
 ) -> None:
     lost_before = receiver.stats.lost_frames
     results = receiver.receive_all(msg)
