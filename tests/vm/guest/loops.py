@@ -50,6 +50,8 @@ class LoopSpec:
     #: The controller is started this long before the emulator (longer than its
     #: idle timeout: that timeout must only count once frames have arrived).
     controller_head_start_s: float = 0.0
+    #: Flags both nodes get on top (``--mapping FILE``: a layout of the firmware's).
+    node_args: tuple[str, ...] = ()
 
     def load(self) -> Scenario:
         return dataclasses.replace(load_scenario(self.scenario), duration_s=self.duration_s)
@@ -114,7 +116,7 @@ def run_loop(spec: LoopSpec, out: Path, *, during: Any = None) -> LoopRun:
         controller = start_node(
             "controller",
             [str(spec.scenario), *BUS_ARGS, "--report", str(out / "controller.json"),
-             "--idle-timeout", str(CONTROLLER_IDLE_TIMEOUT_S)],
+             "--idle-timeout", str(CONTROLLER_IDLE_TIMEOUT_S), *spec.node_args],
             out / "controller.out",
         )  # fmt: skip
         procs.append(controller)
@@ -128,7 +130,7 @@ def run_loop(spec: LoopSpec, out: Path, *, during: Any = None) -> LoopRun:
         emulator = start_node(
             "emulator",
             [str(spec.scenario), *BUS_ARGS, "--clock", spec.clock, "--duration", str(spec.duration_s),
-             "--out", str(emu_dir), "--quiet", "--lockstep-timeout", str(LOCKSTEP_TIMEOUT_S)],
+             "--out", str(emu_dir), "--quiet", "--lockstep-timeout", str(LOCKSTEP_TIMEOUT_S), *spec.node_args],
             out / "emulator.out",
         )  # fmt: skip
         procs.append(emulator)

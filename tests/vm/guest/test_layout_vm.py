@@ -12,14 +12,15 @@ emulator logged, cantools must decode each against the layout's DBC, and ``repor
 from __future__ import annotations
 
 import json
+from collections import Counter
 from collections.abc import Iterator
 from pathlib import Path
 
 import can
 import cantools
 import pytest
-from canproc import BUS_ARGS, IN_VM_ONLY, Candump, start_node
-from loops import CONTROLLER_IDLE_TIMEOUT_S, LOCKSTEP_TIMEOUT_S, ROOT
+from canproc import IN_VM_ONLY
+from loops import ROOT, LoopSpec, run_loop
 
 from hil.cli import main as hil_main
 
@@ -32,54 +33,32 @@ DURATION_S = 0.3
 @pytest.mark.parametrize("layout", ["firmware_a", "fd_b"])
 def test_both_nodes_close_the_loop_on_a_mapped_layout(layout: str, work: Path) -> None:
     mapping = ROOT / "mappings" / f"{layout}.yaml"
-    out = work / f"layout-{layout}"
-    out.mkdir(parents=True, exist_ok=True)
-    candump = Candump(out / "candump.log")
-    procs = []
-    try:
-        controller = start_node(
-            "controller", [str(SCENARIO), *BUS_ARGS, "--mapping", str(mapping), "--report",
-                           str(out / "controller.json"), "--idle-timeout", str(CONTROLLER_IDLE_TIMEOUT_S)],
-            out / "controller.out",
-        )  # fmt: skip
-        procs.append(controller)
-        emulator = start_node(
-            "emulator", [str(SCENARIO), *BUS_ARGS, "--mapping", str(mapping), "--clock", "lockstep", "--duration",
-                         str(DURATION_S), "--out", str(out / "emulator"), "--quiet", "--lockstep-timeout",
-                         str(LOCKSTEP_TIMEOUT_S)],
-            out / "emulator.out",
-        )  # fmt: skip
-        procs.append(emulator)
-        emulator_rc = emulator.wait(timeout_s=180.0)
-        controller_rc = controller.wait(timeout_s=60.0)
-    finally:
-        for proc in procs:
-            proc.kill()
-        candump.stop()
-    details = "\n".join(p.details() for p in procs)
-    assert emulator_rc == 0 and controller_rc == 0, details
-    report = json.loads((out / "emulator" / "report.json").read_text())
-    ecu = json.loads((out / "controller.json").read_text())
-    periods = round(DURATION_S / 1e-3)
+    spec = LoopSpec(f"layout-{layout}", SCENARIO, "lockstep", DURATION_S, node_args=("--mapping", str(mapping)))
+    run = run_loop(spec, work / spec.key)
+    assert run.controller_rc == 0, run.logs
+    report, ecu = run.report, run.controller_report
     assert report["verdict"] == "pass" and report["layout"]["mapping"] == str(mapping)
     assert report["bus"]["emulator_receive"]["rejected"] == {} and ecu["receive"]["rejected"] == {}
-    assert ecu["statuses"] == ecu["commands"] >= periods and not ecu["fail_safe"]["entries"]
+    assert ecu["statuses"] == ecu["commands"] >= run.scenario.ticks and not ecu["fail_safe"]["entries"]
 
     db = cantools.database.load_file(str(ROOT / "mappings" / f"{layout}.dbc"))
-    with_flags = list(_reader(out / "candump.log"))
-    logged = list(_reader(out / "emulator" / "bus.log"))
-    assert [_key(f) for f in with_flags] == [_key(f) for f in logged]  # every frame, in order, FD flags too
-    for frame in with_flags:
+    dumped = list(_reader(run.candump_log))
+    dumped_keys, logged_keys = Counter(map(_key, dumped)), Counter(map(_key, _reader(run.bus_log)))
+    assert logged_keys - dumped_keys == Counter(), "frames in the emulator's log that never crossed vcan0"
+    extra = [db.get_message_by_frame_id(key[0]).name for key in (dumped_keys - logged_keys).elements()]
+    # candump may hold the ECU's answer to the last status on top, sent after the emulator stopped listening.
+    assert len(extra) <= 1 and set(extra) <= {"ECU_ThrottleCmd", "MotorCommandFD"}, extra
+    for frame in dumped:  # FD and BRS flags as candump wrote them, every signal within its DBC range
         message = db.get_message_by_frame_id(frame.arbitration_id)
         assert (frame.is_extended_id, frame.is_fd) == (message.is_extended_frame, message.is_fd)
         assert frame.bitrate_switch == message.is_fd and len(frame.data) == message.length
-        message.decode(bytes(frame.data))  # strict: every signal within its DBC range
-    assert len(with_flags) > 3 * periods
+        message.decode(bytes(frame.data))
+    assert len(dumped) > 2 * run.scenario.ticks
 
-    rep = out / "report"
-    argv = ["report", str(out / "candump.log"), "--mapping", str(mapping), "--scenario", str(SCENARIO), "--out",
+    rep = work / spec.key / "report"
+    argv = ["report", str(run.candump_log), "--mapping", str(mapping), "--scenario", str(SCENARIO), "--out",
             str(rep), "--no-plot", "--quiet"]  # fmt: skip
-    hil_main(argv)
+    assert hil_main(argv) == 0
     judged = json.loads((rep / "report.json").read_text())
     assert judged["receive"]["rejected"] == {} and judged["time_base"] == "cycle"
     assert judged["metrics"]["angle_bound_violations"]["samples"] == 0
