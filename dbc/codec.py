@@ -293,8 +293,12 @@ def _raw_read(src: _Source, field: _Field) -> str:
     return bits
 
 
-def _generate(message: Message) -> tuple[str, dict[str, Any]]:
-    """The source of ``encode``, ``decode`` and ``decode_raw`` for ``message``, and their constants."""
+def _generate(message: Message, *, contract_crc: bool = True) -> tuple[str, dict[str, Any]]:
+    """The source of ``encode``, ``decode`` and ``decode_raw`` for ``message``, and their constants.
+
+    ``contract_crc`` False: a message of another layout, whose protection is not this
+    contract's: ``encode`` writes no CRC and no counter, ``check`` checks the ranges only.
+    """
     signals = list(message.signals)
     fields = [_Field.of(s, message.length) for s in signals]
     conversions = [_effective_conversion(s) for s in signals]
@@ -323,7 +327,7 @@ def _generate(message: Message) -> tuple[str, dict[str, Any]]:
         add(f"                    v{k} = {low_text} if v{k} < {low_text} else {high_text}")
         add("                else:")
         add("                    raise _RefusedError")
-        if signal.name == COUNTER_SIGNAL:
+        if signal.name == COUNTER_SIGNAL and contract_crc:
             add(f"        v{k} = counter")
     add("        if found != len(values):")
     add("            raise _RefusedError")
@@ -368,10 +372,11 @@ def _generate(message: Message) -> tuple[str, dict[str, Any]]:
     add(f"    payload = bytearray(word.to_bytes({length}, 'little'))")
     frame_id = message.frame_id
     seed = _CRC_TABLE[_CRC_TABLE[0xFF ^ (frame_id & 0xFF)] ^ ((frame_id >> 8) & 0xFF)]
-    add(f"    crc = {seed}")
-    for index in range(1, length):
-        add(f"    crc = _crc[crc ^ payload[{index}]]")
-    add("    payload[0] = crc ^ 255")
+    if contract_crc:
+        add(f"    crc = {seed}")
+        for index in range(1, length):
+            add(f"    crc = _crc[crc ^ payload[{index}]]")
+        add("    payload[0] = crc ^ 255")
     add("    return payload")
 
     for function, scaled in (("decode", True), ("decode_raw", False)):
@@ -389,11 +394,12 @@ def _generate(message: Message) -> tuple[str, dict[str, Any]]:
     # check: what a receiver checks after the length, in its order: CRC, then the narrow ranges.
     add("")
     add("def check(payload):")
-    add(f"    crc = {seed}")
-    for index in range(1, length):
-        add(f"    crc = _crc[crc ^ payload[{index}]]")
-    add("    if payload[0] != crc ^ 255:")
-    add("        return 'crc'")
+    if contract_crc:
+        add(f"    crc = {seed}")
+        for index in range(1, length):
+            add(f"    crc = _crc[crc ^ payload[{index}]]")
+        add("    if payload[0] != crc ^ 255:")
+        add("        return 'crc'")
     add("    word = _from_bytes(payload, 'little')")
     if any(f.big_endian for f in fields):
         add("    big = _from_bytes(payload, 'big')")
@@ -455,12 +461,29 @@ def reference_codec(message: Message) -> MessageCodec:
     )
 
 
+def generated(message: Message) -> bool:
+    """Whether the generator takes ``message`` (not a multiplexed or container one, no odd float widths)."""
+    odd_float = any(s.is_float and s.length not in (32, 64) for s in message.signals)
+    return not (message.is_multiplexed() or message.is_container or message.length == 0 or odd_float)
+
+
+def payload_codec(message: Message) -> MessageCodec:
+    """The generated codec of a message of another layout (no contract CRC or counter), for :mod:`dbc.mapping`.
+
+    Only for a message :func:`generated` takes; its ``check`` checks the narrow ranges only.
+    """
+    return _compiled_codec(message, contract_crc=False)
+
+
 def message_codec(message: Message) -> MessageCodec:
     """The generated codec of ``message`` (the cantools path for a multiplexed or container message)."""
-    odd_float = any(s.is_float and s.length not in (32, 64) for s in message.signals)
-    if message.is_multiplexed() or message.is_container or message.length == 0 or odd_float:
+    if not generated(message):
         return reference_codec(message)
-    source, namespace = _generate(message)
+    return _compiled_codec(message, contract_crc=True)
+
+
+def _compiled_codec(message: Message, *, contract_crc: bool) -> MessageCodec:
+    source, namespace = _generate(message, contract_crc=contract_crc)
     exec(compile(source, f"<codec {message.name}>", "exec"), namespace)  # source built above from the signals only
     return MessageCodec(
         message.name,

@@ -32,7 +32,7 @@ from collections.abc import Iterable, Mapping
 from dataclasses import dataclass
 from functools import cache
 from pathlib import Path
-from typing import Any, cast
+from typing import Any
 
 import can
 from can.typechecking import CanFilter
@@ -58,6 +58,7 @@ from dbc.mapping import (
     BusMapping,
     MappedMessage,
     builtin_mapping_path,
+    decode_signals,
     encode,
     load_mapping,
     quantities_of,
@@ -208,7 +209,7 @@ class LayoutReceiver:
         if failed is not None:
             return self._reject(inbound, failed)
         try:
-            signals = cast(dict[str, float], mapped.message.decode(data, decode_choices=False, scaling=True))
+            signals = decode_signals(mapped.message, data)
         except Exception:  # cantools raises several types on malformed payloads
             return self._reject(inbound, "decode")
         for name, low, high in inbound.ranges:

@@ -36,6 +36,7 @@ import dataclasses
 import math
 from collections.abc import Callable, Mapping
 from dataclasses import dataclass, field
+from functools import cache
 from importlib import resources
 from pathlib import Path
 from typing import Any, Protocol, cast
@@ -43,7 +44,7 @@ from typing import Any, Protocol, cast
 import cantools
 from cantools.database.can import Database, Message, Signal
 
-from dbc.codec import signal_range
+from dbc.codec import MessageCodec, generated, payload_codec, signal_range
 from dbc.protection import Protection, protection_from, validate_fits
 from etcs_common.config import describe_given, read_yaml, shorten, shorten_path, suggest
 from etcs_common.errors import ConfigError
@@ -242,19 +243,36 @@ def encode(
         if binding.multiplexer is not None and binding.multiplexer != page:
             continue  # another page's signal
         value = values[binding.quantity]
-        signal = message.message.get_signal_by_name(binding.signal)
-        signals[binding.signal] = _clip(signal, binding.conversion.to_signal(value))
+        signals[binding.signal] = _clip(message.message, binding.signal, binding.conversion.to_signal(value))
         conversion = binding.conversion
         if isinstance(conversion, DutyCycle) and conversion.direction_signal is not None:
             signals[conversion.direction_signal] = conversion.direction_of(value)
-    payload = bytearray(message.message.encode(signals, scaling=True, padding=False, strict=False))
+    codec = payload_codec_of(message.message)
+    if codec is not None:
+        payload = codec.encode(signals, 0)
+    else:  # a multiplexed message: cantools
+        payload = bytearray(message.message.encode(signals, scaling=True, padding=False, strict=False))
     message.protection.protect(payload, message.frame_id, counter)
     return bytes(payload)
 
 
 def decode(message: MappedMessage, payload: bytes) -> dict[str, float]:
     """The quantities a payload carries (of the multiplexer page it holds), in SI units."""
-    return quantities_of(message, message.message.decode(payload, decode_choices=False, scaling=True))
+    return quantities_of(message, decode_signals(message.message, payload))
+
+
+def decode_signals(message: Message, payload: bytes) -> dict[str, float]:
+    """A payload's physical signal values (no value tables): the generated decoder, else cantools'."""
+    codec = payload_codec_of(message)
+    if codec is not None:
+        return codec.decode(payload)
+    return cast(dict[str, float], message.decode(payload, decode_choices=False, scaling=True))
+
+
+@cache
+def payload_codec_of(message: Message) -> MessageCodec | None:
+    """The generated codec of a layout's message (built once), None where cantools encodes it (multiplexed)."""
+    return payload_codec(message) if generated(message) else None
 
 
 def quantities_of(message: MappedMessage, decoded: Any) -> dict[str, float]:
@@ -272,9 +290,15 @@ def quantities_of(message: MappedMessage, decoded: Any) -> dict[str, float]:
     return out
 
 
-def _clip(signal: Signal, value: float) -> float:
-    low, high = signal_range(signal)
+def _clip(message: Message, signal_name: str, value: float) -> float:
+    low, high = _signal_ranges(message)[signal_name]
     return min(max(value, low), high)
+
+
+@cache
+def _signal_ranges(message: Message) -> dict[str, tuple[float, float]]:
+    """Each signal's physical range (:func:`dbc.codec.signal_range`), worked out once per message."""
+    return {signal.name: signal_range(signal) for signal in message.signals}
 
 
 def _multiplexer_signal(message: Message) -> Signal | None:

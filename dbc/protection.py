@@ -22,6 +22,7 @@ import difflib
 import functools
 from collections.abc import Callable, Iterable, Mapping
 from dataclasses import dataclass
+from functools import cache
 from typing import ClassVar, NamedTuple, Protocol, cast
 
 from dbc.codec import _CRC_TABLE as _J1850_TABLE  # poly 0x1D: the contract CRC; Crc8J1850 and AutosarP1 share it
@@ -97,6 +98,10 @@ class Protection(Protocol):
     @property
     def kind(self) -> str: ...
 
+    def __hash__(self) -> int:
+        """Every kind is a frozen dataclass: hashable, so what is derived from its layout is worked out once."""
+        ...
+
     def protect(self, payload: bytearray, frame_id: int, counter: int) -> None:
         """Write ``counter`` (taken modulo :attr:`counter_modulo`) and the check value into ``payload``, in place."""
         ...
@@ -123,13 +128,15 @@ def _needed_bytes(fields: Iterable[BitField]) -> int:
     return max((-(-f.end_bit // 8) for f in fields), default=0)
 
 
-def _fits(payload: bytes | bytearray, fields: tuple[BitField, ...]) -> bool:
-    return len(payload) >= _needed_bytes(fields)
+@cache
+def _needed_by(protection: Protection) -> int:
+    """The bytes a protection's fields need (its layout, worked out once per protection: every frame asks)."""
+    return _needed_bytes(protection.layout())
 
 
 def _require(payload: bytes | bytearray, protection: Protection) -> None:
     """Refuse to write past a payload's end: bytearray slice assignment would silently grow it."""
-    needed = _needed_bytes(protection.layout())
+    needed = _needed_by(protection)
     if len(payload) < needed:
         raise ValueError(f"{protection.kind} protection needs a payload of at least {needed} bytes, got {len(payload)}")
 
@@ -207,7 +214,7 @@ class AliveCounter:
 
     def check(self, payload: bytes | bytearray, frame_id: int) -> str | None:
         """Only the length can be wrong: there is no check value."""
-        return None if _fits(payload, self.layout()) else LENGTH
+        return None if len(payload) >= _needed_by(self) else LENGTH
 
     def counter_of(self, payload: bytes | bytearray) -> int | None:
         _require(payload, self)
@@ -244,7 +251,7 @@ class _CheckByteAndCounter:
         payload[self.crc_byte] = self.check_value(payload, frame_id)
 
     def check(self, payload: bytes | bytearray, frame_id: int) -> str | None:
-        if not _fits(payload, self.layout()):
+        if len(payload) < _needed_by(self):
             return LENGTH
         return None if payload[self.crc_byte] == self.check_value(payload, frame_id) else self._reason
 
@@ -342,7 +349,7 @@ class AutosarP1:
 
     def check(self, payload: bytes | bytearray, frame_id: int) -> str | None:
         """``"length"``, ``"counter"`` (15), or ``"crc"`` (also a wrong data ID nibble, as PRS counts it)."""
-        if not _fits(payload, self.layout()):
+        if len(payload) < _needed_by(self):
             return LENGTH
         if _read_bits(payload, self.counter_start_bit, 4) >= P01_COUNTER_MODULO:
             return COUNTER

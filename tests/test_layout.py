@@ -303,3 +303,29 @@ def test_every_quantity_of_a_contract_message_has_a_signal_in_the_builtin_mappin
     builtin = load_mapping(MAPPINGS / "etcs.yaml")
     carried = {b.quantity for m in builtin.messages for b in m.bindings}
     assert carried == set(QUANTITIES)
+
+
+@settings(max_examples=80, deadline=None)
+@given(data=st.data())
+def test_the_generated_payload_codec_is_cantools_on_every_shipped_message(data: st.DataObject) -> None:
+    """Layout messages go through generated code (not multiplexed ones): bit for bit what cantools encodes."""
+    from dbc.codec import signal_range
+    from dbc.mapping import payload_codec_of
+
+    for name in ("firmware_a", "fd_b", "etcs"):
+        for mapped in load_mapping(MAPPINGS / f"{name}.yaml").messages:
+            codec = payload_codec_of(mapped.message)
+            if codec is None:
+                assert mapped.message.is_multiplexed()
+                continue
+            signals = {}
+            for signal in mapped.message.signals:
+                low, high = signal_range(signal)
+                raw = data.draw(st.integers(0, (1 << signal.length) - 1) if not signal.is_signed else
+                                st.integers(-(1 << (signal.length - 1)), (1 << (signal.length - 1)) - 1))  # fmt: skip
+                value = raw * signal.scale + signal.offset
+                signals[signal.name] = min(max(value, low), high)
+            expected = mapped.message.encode(signals, scaling=True, padding=False, strict=False)
+            payload = codec.encode(signals, 0)
+            assert bytes(payload) == expected, mapped.name
+            assert codec.decode(payload) == mapped.message.decode(expected, decode_choices=False)
