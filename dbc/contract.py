@@ -9,7 +9,7 @@ encodes and decodes); this module adds the end-to-end protection the DBC comment
 from __future__ import annotations
 
 from collections import deque
-from collections.abc import Callable, Iterable, Mapping
+from collections.abc import Callable, Hashable, Iterable, Mapping
 from dataclasses import dataclass, field
 from functools import cache
 from importlib import resources
@@ -176,6 +176,41 @@ class ReceiveStats:
         return f"{evidence}: two rigs on one channel? Give each its own channel"
 
 
+class SecondSenderWatch:
+    """The alive-counter runs that tell a second sender, into ``stats`` (any receiver, any counter width).
+
+    ``foreign``: valid frames of an ID this node sends itself that are not its echo; a run of
+    them whose counters follow each other is a second node in this node's role. ``consumed``:
+    two senders of one consumed message interleave, A, B, A, B: each frame continues the one
+    *before* the last, and not the last (one sender that loses frames does that only when two
+    gaps in a row add up to a whole counter cycle), so a run of those is a second sender.
+    """
+
+    def __init__(self, stats: ReceiveStats) -> None:
+        self.stats = stats
+        self._foreign_counter: dict[Hashable, int] = {}
+        self._foreign_run: dict[Hashable, int] = {}
+        self._before_last: dict[Hashable, int] = {}
+        self._interleave_run: dict[Hashable, int] = {}
+
+    def foreign(self, key: Hashable, counter: int, modulo: int) -> None:
+        last = self._foreign_counter.get(key)
+        follows = last is not None and (counter - last) % modulo == 1
+        run = self._foreign_run.get(key, 0) + 1 if follows else 0
+        self._foreign_counter[key], self._foreign_run[key] = counter, run
+        self.stats.foreign_sequence = max(self.stats.foreign_sequence, run)
+
+    def consumed(self, key: Hashable, name: str, counter: int, last: int, delta: int, modulo: int) -> None:
+        before_last = self._before_last.get(key)
+        interleaved = before_last is not None and delta != 1 and (counter - before_last) % modulo == 1
+        run = self._interleave_run.get(key, 0) + 1 if interleaved else 0
+        self._interleave_run[key] = run
+        self._before_last[key] = last
+        if run > self.stats.interleaved_sequence:
+            self.stats.interleaved_sequence = run
+            self.stats.interleaved_message = name
+
+
 class FrameReceiver:
     """Checks incoming frames (length, CRC, counter, ranges) and decodes the good ones.
 
@@ -200,12 +235,9 @@ class FrameReceiver:
         self._own = {m.frame_id: codec(m) for m in map(contract.message, own)}
         # The last frames sent per own ID (counter and CRC make each payload distinct for 16 frames).
         self._sent: dict[int, deque[bytes]] = {frame_id: deque(maxlen=_ECHO_WINDOW) for frame_id in self._own}
-        self._foreign_counter: dict[int, int] = {}
-        self._foreign_run: dict[int, int] = {}
-        self._counter_before_last: dict[int, int] = {}
-        self._interleave_run: dict[int, int] = {}
         self._last_counter: dict[int, int] = {}
         self.stats = ReceiveStats()
+        self._watch = SecondSenderWatch(self.stats)
 
     def can_filters(self) -> list[CanFilter]:
         """python-can acceptance filters for the frames this receiver looks at (consumed and own IDs).
@@ -218,33 +250,12 @@ class FrameReceiver:
         ids = sorted({*self._by_id, *self._own})
         return [CanFilter(can_id=frame_id, can_mask=0x7FF, extended=False) for frame_id in ids]
 
-    def _note_interleave(self, frame_id: int, counter: int, last: int, delta: int) -> None:
-        """Two senders of one consumed message: each frame continues the one *before* the last.
-
-        Interleaved A, B, A, B: A's next counter is the one-before-last + 1 and not the
-        last + 1. One sender that loses frames does that only when two gaps in a row add up
-        to 15 frames, so a run of them is a second sender.
-        """
-        before_last = self._counter_before_last.get(frame_id)
-        interleaved = before_last is not None and delta != 1 and (counter - before_last) % COUNTER_MODULO == 1
-        run = self._interleave_run.get(frame_id, 0) + 1 if interleaved else 0
-        self._interleave_run[frame_id] = run
-        self._counter_before_last[frame_id] = last
-        if run > self.stats.interleaved_sequence:
-            self.stats.interleaved_sequence = run
-            self.stats.interleaved_message = self._by_id[frame_id].name
-
     def _note_foreign(self, message: MessageCodec, payload: bytes) -> None:
         try:
             counter = int(message.decode_raw(payload)[COUNTER_SIGNAL])
         except Exception:  # cantools raises several types on malformed payloads
             return
-        frame_id = message.frame_id
-        last = self._foreign_counter.get(frame_id)
-        follows = last is not None and (counter - last) % COUNTER_MODULO == 1
-        run = self._foreign_run.get(frame_id, 0) + 1 if follows else 0
-        self._foreign_counter[frame_id], self._foreign_run[frame_id] = counter, run
-        self.stats.foreign_sequence = max(self.stats.foreign_sequence, run)
+        self._watch.foreign(message.frame_id, counter, COUNTER_MODULO)
 
     def note_sent(self, msg: can.Message) -> None:
         """Remember a frame this node sent, so its echo is not taken for a second sender's."""
@@ -285,7 +296,7 @@ class FrameReceiver:
             if delta == 0:
                 return self._reject(name, "stale_counter")
             self.stats.lost_frames += delta - 1
-            self._note_interleave(msg.arbitration_id, counter, last, delta)
+            self._watch.consumed(msg.arbitration_id, name, counter, last, delta, COUNTER_MODULO)
         self._last_counter[msg.arbitration_id] = counter
         self.stats.accepted[name] = self.stats.accepted.get(name, 0) + 1
         return Received(ACCEPTED, name, values=values)

@@ -49,6 +49,7 @@ from dbc.contract import (
     TARGET,
     Received,
     ReceiveStats,
+    SecondSenderWatch,
 )
 from dbc.mapping import (
     ECU,
@@ -174,6 +175,7 @@ class LayoutReceiver:
         #: The latest value of every quantity received, in SI units.
         self.latest: dict[str, float] = {}
         self.stats = ReceiveStats()
+        self._watch = SecondSenderWatch(self.stats)
 
     def can_filters(self) -> list[CanFilter]:
         keys = sorted({*self._consumed, *self._own})
@@ -219,11 +221,13 @@ class LayoutReceiver:
         counter = mapped.protection.counter_of(data)
         if counter is not None:
             last = self._last_counter.get(key)
+            modulo = mapped.protection.counter_modulo or 1
             if last is not None:
-                delta = (counter - last) % (mapped.protection.counter_modulo or 1)
+                delta = (counter - last) % modulo
                 if delta == 0:
                     return self._reject(inbound, "stale_counter")
                 self.stats.lost_frames += delta - 1
+                self._watch.consumed(key, mapped.name, counter, last, delta, modulo)
             self._last_counter[key] = counter
         self.stats.accepted[mapped.name] = self.stats.accepted.get(mapped.name, 0) + 1
         quantities = quantities_of(mapped, signals)
@@ -271,6 +275,9 @@ class LayoutReceiver:
             sent.remove(payload)
             return Received(NOT_FOR_ME, known, "own_echo")
         self.stats.foreign_own_frames[known] = self.stats.foreign_own_frames.get(known, 0) + 1
+        counter = mine.protection.counter_of(payload)
+        if counter is not None:
+            self._watch.foreign(key, counter, mine.protection.counter_modulo or 1)
         return Received(NOT_FOR_ME, known, "own_foreign")
 
 

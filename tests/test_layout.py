@@ -329,3 +329,29 @@ def test_the_generated_payload_codec_is_cantools_on_every_shipped_message(data: 
             payload = codec.encode(signals, 0)
             assert bytes(payload) == expected, mapped.name
             assert codec.decode(payload) == mapped.message.decode(expected, decode_choices=False)
+
+
+@pytest.mark.parametrize("name", SHIPPED)
+def test_a_second_rig_or_ecu_on_a_mapped_bus_is_told_by_its_counters(name: str) -> None:
+    """As on the built-in bus: a run of another node's frames with following counters is a second sender."""
+    layout = _layout(name)
+    status = status_signals(Status(0.3, 0.0, 0.0, False, False, False, False))
+    other_rig = LayoutSender(layout, "etb", 1e-3)
+    ours = LayoutReceiver(layout, "etb")  # our emulator's receiver, seeing the other rig's frames
+    for _ in range(4):
+        for frame in other_rig.frames(STATUS, status):
+            ours.receive_all(frame)
+    assert ours.stats.second_sender and "another node sends" in ours.stats.second_sender_line("emulator")
+    rig_a, rig_b = LayoutSender(layout, "etb", 1e-3), LayoutSender(layout, "etb", 1e-3)
+    for _ in range(3):  # b starts 3 frames later: its counters interleave with a's
+        rig_b.frames(STATUS, status)
+    ecu = LayoutReceiver(layout, "ecu")
+    for _ in range(6):
+        for frame in (*rig_a.frames(STATUS, status), *rig_b.frames(STATUS, status)):
+            ecu.receive_all(frame)
+    assert ecu.stats.second_sender and "two nodes send" in ecu.stats.second_sender_line("controller")
+    single = LayoutReceiver(layout, "ecu")
+    for _ in range(40):
+        for frame in rig_a.frames(STATUS, status):
+            single.receive_all(frame)
+    assert not single.stats.second_sender
