@@ -14,6 +14,8 @@ from __future__ import annotations
 import math
 from typing import NamedTuple
 
+import numpy as np
+
 from controller.laws import LawState, nominal_g
 from controller.params import LAWS, ControllerParams
 from etcs_common.jit import compiled
@@ -171,3 +173,34 @@ def law_step(
     if c.law == _PID:
         return _pid(c, x1, x2, ref, state, dt)
     return _backstepping(c, x1, x2, ref, state, dt)
+
+
+# ---- packed forms, for a kernel that runs many laws at once (hil.batch) --------------------------
+
+
+def packed_law_constants(params: ControllerParams) -> np.ndarray:
+    """:func:`law_constants` as one float64 array in field order (the law's index as 0.0/1.0/2.0, exact).
+
+    A batch passes one row per trajectory: numba takes a 2-D array, not a list of NamedTuples.
+    """
+    return np.array([float(value) for value in law_constants(params)], dtype=np.float64)
+
+
+@compiled
+def unpack_law_constants(v: np.ndarray) -> LawConstants:
+    """The inverse of :func:`packed_law_constants` (field 0, the law, back to an int)."""
+    return LawConstants(
+        int(v[0]), v[1], v[2], v[3], v[4], v[5], v[6], v[7], v[8], v[9], v[10], v[11], v[12], v[13], v[14], v[15],
+        v[16], v[17], v[18],
+    )  # fmt: skip
+
+
+def packed_law_state(state: LawState) -> np.ndarray:
+    """:func:`state_tuple` as a float64 array (the barrier exits exact: they stay far below 2**53)."""
+    return np.array([float(state.eta_hat), float(state.integral_rad_s), float(state.barrier_exits)], dtype=np.float64)
+
+
+@compiled
+def unpack_law_state(v: np.ndarray) -> LawStateTuple:
+    """The inverse of :func:`packed_law_state`."""
+    return v[0], v[1], int(v[2])

@@ -51,7 +51,7 @@ def _parser() -> argparse.ArgumentParser:
         description="Electronic throttle HIL: close the loop between the emulated throttle body and a controller.",
     )
     sub = parser.add_subparsers(
-        dest="command", required=True, metavar="{run,simulate,report,replay,resim,diff,record,mapping,doctor}"
+        dest="command", required=True, metavar="{run,simulate,report,replay,resim,diff,record,mapping,sweep,doctor}"
     )
     for name, help_text in (
         ("run", "emulator and controller nodes against each other over a python-can bus"),
@@ -78,17 +78,17 @@ def _parser() -> argparse.ArgumentParser:
         add_verdict_arguments(p, OPTIONAL_CHECKS, clock=name == "run")
         p.add_argument("--quiet", action="store_true", help="print only the output folder")
         p.add_argument("--no-plot", action="store_true", help="do not write plot.png (matplotlib is slow to start)")
-    for module in _LOG_COMMANDS.values():
+    for module in _COMMAND_MODULES.values():
         importlib.import_module(module).add_parser(sub)
     doctor.add_parser(sub)
     return parser
 
 
-#: Subcommands that write or read logs, each a module with ``add_parser(subparsers)`` and
+#: Subcommands in modules of their own, each with ``add_parser(subparsers)`` and
 #: ``run(args) -> exit code`` (light imports at module level: the parser imports them all).
-_LOG_COMMANDS = {
+_COMMAND_MODULES = {
     "report": "hil.logreport", "replay": "hil.replay", "resim": "hil.resim", "diff": "hil.diff", "record": "hil.record",
-    "mapping": "hil.mapping_cmd",
+    "mapping": "hil.mapping_cmd", "sweep": "hil.sweep",
 }  # fmt: skip
 
 
@@ -97,8 +97,8 @@ def _body(args: argparse.Namespace) -> int:
         from hil import doctor
 
         return doctor.run(args)
-    if args.command in _LOG_COMMANDS:
-        return int(importlib.import_module(_LOG_COMMANDS[args.command]).run(args))
+    if args.command in _COMMAND_MODULES:
+        return int(importlib.import_module(_COMMAND_MODULES[args.command]).run(args))
     from controller.params import load_controller_params
     from emulator.scenario import load_scenario
     from hil.outputs import OUTPUT_FILES

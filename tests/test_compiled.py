@@ -113,14 +113,18 @@ def test_a_stopped_run_ends_with_the_final_row_of_the_tick_it_stopped_at(looks: 
 def test_without_numba_the_reference_path_runs_and_says_so(monkeypatch: pytest.MonkeyPatch) -> None:
     scenario, params = case("case1")
     scenario = replace(scenario, duration_s=0.05)
-    monkeypatch.setattr(hil.simulate, "NUMBA_MISSING", "numba is not available (No module named 'numba')")
-    hil.simulate._compiled_kernel.cache_clear()
-    try:
-        result = simulate(scenario, params)
-    finally:
+    compiled = simulate(scenario, params)
+    assert compiled.engine == "compiled"
+    with monkeypatch.context() as patch:
+        patch.setattr(hil.simulate, "NUMBA_MISSING", "numba is not available (No module named 'numba')")
         hil.simulate._compiled_kernel.cache_clear()
+        try:
+            result = simulate(scenario, params)
+        finally:
+            hil.simulate._compiled_kernel.cache_clear()  # no later test may find "numba missing" cached
     assert result.engine == "reference" and result.engine_note.startswith("numba is not available")
-    assert same_trace_bits(result.trace.data, simulate(scenario, params).trace.data)
+    assert same_trace_bits(result.trace.data, compiled.trace.data)
+    assert simulate(scenario, params).engine == "compiled"
 
 
 def test_the_compiled_kernels_are_cached_on_disk(tmp_path: Path) -> None:

@@ -1,0 +1,466 @@
+"""``etcs-hil sweep MATRIX.yaml``: test matrices and Monte-Carlo sweeps, on one machine or a Dask cluster.
+
+A matrix file (:mod:`hil.matrix`) names base scenarios, laws, a grid of parameter values
+and seeded random variations of the true plant and of the controller's nominal model. Every
+trial is one (scenario, law, grid point, draw); its values depend only on the matrix, the
+seed and its index, so the results table is the same on 1 worker, N local ones or a
+cluster. Trials run in batches: by ``simulate`` on the batched kernel (:mod:`hil.batch`,
+bit for bit the scalar ``simulate``), or with ``--mode run`` each over a private in-process
+bus (``run``'s closed loop, lock-step). ``--workers N`` starts a Dask ``LocalCluster`` of N
+processes; ``--scheduler tcp://host:8786`` uses a running cluster (its workers need this
+project installed, at the same version); neither: the batches run here, one after another.
+
+Outputs, in ``--out`` (default ``out/sweep-<name>``): ``trials.csv`` and ``trials.parquet``
+(one row per trial: ``trial``, ``scenario``, ``law``, ``seed``, one column per varied
+parameter, the metrics under report.json's names, nested ones dotted, ``verdict`` and
+``reasons``), ``summary.json`` (counts, pass rates per scenario and law, the worst trial per
+metric, the trials that left a bound with the command that reruns one alone) and two
+plots: ``histograms.png`` and ``parameters.png`` (each metric against each varied
+parameter). A signal stops the sweep after the batches running; what finished is written.
+
+Exit code: 0 when every trial passed (or ``--min-pass-rate`` was met), 1 when not, 2 for
+bad input, 130/143 when stopped by a signal.
+"""
+
+from __future__ import annotations
+
+import argparse
+import csv
+import json
+import math
+import shlex
+import sys
+import time
+from collections.abc import Callable, Iterator, Sequence
+from dataclasses import dataclass
+from pathlib import Path
+from typing import TYPE_CHECKING, Any
+
+from etcs_common.cli import integer, number, prepare_out_dir, stop_on_signals
+
+if TYPE_CHECKING:
+    from controller.params import ControllerParams
+    from emulator.scenario import Scenario
+    from hil.matrix import Matrix, TrialSpec
+
+MODES = ("simulate", "run")
+OUTPUT_FILES = ("trials.csv", "trials.parquet", "summary.json", "histograms.png", "parameters.png", "trace.csv",
+                "report.json", "plot.png")  # fmt: skip
+#: The metrics summarised (worst trial, plots), report.json's names; worst is the largest but for the margin.
+SUMMARY_METRICS = (
+    "settling_time_s", "overshoot_pct", "max_abs_error_rad", "final_abs_error_rad", "min_margin_to_bounds_rad",
+    "angle_bound_violations.time_s", "error_bound_violations.time_s", "end_stop_impacts.count", "voltage.peak_abs_v",
+    "voltage.rms_v",
+)  # fmt: skip
+_SMALLEST_IS_WORST = {"min_margin_to_bounds_rad"}
+#: Trajectories per batch: enough to keep the batched kernel's threads busy, few enough that a
+#: batch's rows (trajectories x periods x 19 float64) stay small and the progress bar moves.
+DEFAULT_BATCH = {"simulate": 64, "run": 4}
+
+
+def add_parser(subparsers: Any) -> argparse.ArgumentParser:
+    help_text = "run a test matrix / Monte-Carlo sweep of scenarios x laws x plant variations, optionally on Dask"
+    p: argparse.ArgumentParser = subparsers.add_parser("sweep", help=help_text, description=help_text)
+    p.add_argument("matrix", type=Path, help="the matrix YAML, e.g. sweeps/robustness.yaml")
+    where = p.add_mutually_exclusive_group()
+    where.add_argument("--workers", type=integer(ge=1, le=1024), default=None, metavar="N",
+                       help="start a Dask LocalCluster of N worker processes")  # fmt: skip
+    where.add_argument("--scheduler", default=None, metavar="ADDRESS",
+                       help="use a running Dask cluster, e.g. tcp://10.0.0.5:8786")  # fmt: skip
+    p.add_argument("--out", type=Path, default=None, help="output folder (default: out/sweep-<matrix name>)")
+    p.add_argument("--trials", type=integer(ge=1, le=10**7), default=None,
+                   help="random draws per scenario, law and grid point (default: the matrix's)")  # fmt: skip
+    p.add_argument("--seed", type=integer(ge=0, le=2**63 - 1), default=None,
+                   help="the sweep's seed (default: the matrix's)")  # fmt: skip
+    p.add_argument("--mode", choices=MODES, default="simulate",
+                   help="simulate (default: the batched kernel, no bus) or run (each trial over a private bus)",
+                   )  # fmt: skip
+    p.add_argument("--trial", type=integer(ge=0), default=None, metavar="INDEX",
+                   help="run this one trial alone (as summary.json's rerun commands do)")  # fmt: skip
+    p.add_argument("--batch-size", type=integer(ge=1, le=100_000), default=None, metavar="N",
+                   help="trials per batch (default: 64 in simulate mode, 4 in run mode)")  # fmt: skip
+    p.add_argument("--min-pass-rate", type=number(ge=0.0, le=1.0), default=1.0, metavar="X",
+                   help="exit 0 when at least this share of the trials passed (default 1: all of them)")  # fmt: skip
+    p.add_argument("--no-plot", action="store_true", help="do not write the plots")
+    p.add_argument("--quiet", action="store_true", help="print only the output folder")
+    return p
+
+
+# -- one batch, where it runs (here or on a worker) ------------------------------------------
+
+
+def run_batch(cases: Sequence[tuple[Scenario, ControllerParams]], specs: Sequence[TrialSpec], mode: str,
+              varied: Sequence[str]) -> list[dict[str, Any]]:  # fmt: skip
+    """The rows of one batch: each trial's values, metrics and verdict (a pure function of its inputs)."""
+    return [row for row, _, _ in _trials(cases, specs, mode, varied)]
+
+
+def _trials(cases: Sequence[tuple[Scenario, ControllerParams]], specs: Sequence[TrialSpec], mode: str,
+            varied: Sequence[str]) -> list[tuple[dict[str, Any], Any, dict[str, Any]]]:  # fmt: skip
+    """Each trial's row, trace and report."""
+    from hil.outputs import build_report
+
+    traces = _simulate(cases) if mode == "simulate" else _run(cases)
+    out = []
+    for (scenario, controller), spec, (trace, completed, aborted) in zip(cases, specs, traces, strict=True):
+        report = build_report(trace, scenario, mode=mode, law=controller.law, completed=completed, aborted=aborted)
+        row: dict[str, Any] = {"trial": spec.index, "scenario": scenario.name, "law": controller.law,
+                               "seed": spec.seed}  # fmt: skip
+        row.update({key: float(spec.values[key]) for key in varied})
+        row.update(_flat(report["metrics"]))
+        row["verdict"] = report["verdict"]
+        row["reasons"] = "; ".join(report["reasons"])
+        out.append((row, trace, report))
+    return out
+
+
+def _simulate(cases: Sequence[tuple[Scenario, ControllerParams]]) -> list[tuple[Any, bool, str | None]]:
+    from hil.batch import simulate_batch
+
+    return [(r.trace, r.completed, r.abort.reason if r.abort else None) for r in simulate_batch(cases)]
+
+
+def _run(cases: Sequence[tuple[Scenario, ControllerParams]]) -> list[tuple[Any, bool, str | None]]:
+    """Each trial closed over a bus of its own (a fresh virtual channel): trials never see each other's frames."""
+    from dbc.contract import load_contract
+    from hil.run import run_virtual
+
+    contract = load_contract()
+    out = []
+    for scenario, controller in cases:
+        emulator = run_virtual(scenario, controller, contract, "lockstep").emulator
+        out.append((emulator.trace, emulator.completed, emulator.abort.reason if emulator.abort else None))
+    return out
+
+
+def _flat(metrics: dict[str, Any], prefix: str = "") -> dict[str, Any]:
+    """report.json's metrics as columns: nested ones dotted; the per-window list left out (one row per trial)."""
+    out: dict[str, Any] = {}
+    for key, value in metrics.items():
+        if isinstance(value, dict):
+            out.update(_flat(value, f"{prefix}{key}."))
+        elif not isinstance(value, list):
+            out[f"{prefix}{key}"] = value
+    return out
+
+
+# -- where the batches run ---------------------------------------------------------------------
+
+
+@dataclass(frozen=True)
+class _Batch:
+    specs: tuple[TrialSpec, ...]
+    cases: tuple[tuple[Scenario, ControllerParams], ...]
+
+
+def _batches(matrix: Matrix, specs: Sequence[TrialSpec], size: int) -> Iterator[_Batch]:
+    from hil.matrix import trial_case
+
+    for start in range(0, len(specs), size):
+        chunk = tuple(specs[start : start + size])
+        yield _Batch(chunk, tuple(trial_case(spec, matrix) for spec in chunk))
+
+
+class _Serial:
+    """The batches here, one after another (no cluster)."""
+
+    workers = 1
+
+    def results(self, batches: Iterator[_Batch], mode: str, varied: Sequence[str],
+                stop: Callable[[], bool]) -> Iterator[list[dict[str, Any]]]:  # fmt: skip
+        for batch in batches:
+            if stop():
+                return
+            yield run_batch(batch.cases, batch.specs, mode, varied)
+
+    def close(self) -> None:
+        pass
+
+
+def _on_worker(cases: Sequence[tuple[Scenario, ControllerParams]], specs: Sequence[TrialSpec], mode: str,
+               varied: Sequence[str]) -> list[dict[str, Any]]:  # fmt: skip
+    """:func:`run_batch` on a Dask worker, the batched kernel on as many threads as the worker has.
+
+    The kernel would otherwise take every core of the machine in each worker process: two
+    workers on two cores then fight over them (measured: 1.17x from 1 to 2 workers).
+    """
+    import numba
+    from dask.distributed import get_worker
+
+    worker = get_worker()
+    threads = getattr(worker, "nthreads", None) or getattr(getattr(worker, "state", None), "nthreads", 1)
+    numba.set_num_threads(max(1, min(int(threads), int(getattr(numba.config, "NUMBA_NUM_THREADS", 1)))))
+    return run_batch(cases, specs, mode, varied)
+
+
+class _Dask:
+    """Batches on a Dask cluster, a few per worker in flight, results as they complete."""
+
+    def __init__(self, workers: int | None, scheduler: str | None) -> None:
+        from etcs_common.errors import BusSetupError
+
+        try:
+            from dask.distributed import Client, LocalCluster
+        except ImportError as exc:
+            raise BusSetupError(f"--workers/--scheduler need Dask: pip install 'etcs-hil[sweep]' ({exc})") from exc
+        self._cluster = None
+        try:
+            if scheduler is not None:
+                self.client = Client(scheduler, timeout=30)
+            else:
+                self._cluster = LocalCluster(n_workers=workers, threads_per_worker=1, processes=True,
+                                             dashboard_address=None)  # fmt: skip
+                self.client = Client(self._cluster)
+        except (OSError, TimeoutError, ValueError) as exc:
+            self.close()
+            raise BusSetupError(f"cannot reach the Dask scheduler {scheduler or '(local)'}: {exc}") from exc
+        self.workers = max(1, len(self.client.scheduler_info().get("workers", {})))
+
+    def results(self, batches: Iterator[_Batch], mode: str, varied: Sequence[str],
+                stop: Callable[[], bool]) -> Iterator[list[dict[str, Any]]]:  # fmt: skip
+        from dask.distributed import as_completed
+
+        in_flight = 2 * self.workers
+        pending = as_completed()
+        try:
+            for batch in batches:
+                pending.add(self.client.submit(_on_worker, batch.cases, batch.specs, mode, varied, pure=False))
+                if pending.count() >= in_flight:
+                    yield next(pending).result()
+                if stop():
+                    return
+            for future in pending:
+                yield future.result()
+                if stop():
+                    return
+        except Exception:
+            if not stop():
+                raise
+            # Ctrl-C reaches the local workers too (one process group): what finished is kept.
+        finally:
+            for future in list(pending.futures):
+                future.cancel()
+
+    def close(self) -> None:
+        client = getattr(self, "client", None)
+        if client is not None:
+            client.close()
+        if self._cluster is not None:
+            self._cluster.close()
+
+
+# -- the command -----------------------------------------------------------------------------
+
+
+def run(args: argparse.Namespace) -> int:
+    from etcs_common.errors import ConfigError
+    from hil.matrix import load_matrix, trial_specs
+
+    matrix = load_matrix(args.matrix, trials=args.trials, seed=args.seed)
+    specs = trial_specs(matrix)
+    if args.trial is not None:
+        if args.trial >= len(specs):
+            raise ConfigError([f"--trial: expected a trial index in [0, {len(specs) - 1}], but got {args.trial}"])
+        specs = [specs[args.trial]]
+    suffix = f"-trial{args.trial}" if args.trial is not None else ""
+    out_dir = prepare_out_dir(args.out or Path("out") / f"sweep-{matrix.name}{suffix}", files=OUTPUT_FILES)
+    stop = stop_on_signals()
+    size = args.batch_size or DEFAULT_BATCH[args.mode]
+    executor: _Serial | _Dask = _Dask(args.workers, args.scheduler) if args.workers or args.scheduler else _Serial()
+    rows: list[dict[str, Any]] = []
+    started = time.monotonic()
+    progress = _progress(len(specs), quiet=args.quiet)
+    partial = out_dir / "trials.partial.csv"
+    try:
+        with _PartialCsv(partial) as keep:
+            for batch_rows in executor.results(_batches(matrix, specs, size), args.mode, matrix.varied, stop.is_set):
+                rows.extend(batch_rows)
+                keep.write(batch_rows)
+                progress(len(batch_rows))
+    finally:
+        progress(None)
+        executor.close()
+    rows.sort(key=lambda row: row["trial"])
+    elapsed = time.monotonic() - started
+    summary = _summary(matrix, args, rows, planned=len(specs), elapsed_s=elapsed, workers=executor.workers)
+    _write_table(out_dir, rows)
+    partial.unlink(missing_ok=True)
+    (out_dir / "summary.json").write_text(json.dumps(_finite(summary), indent=2) + "\n", encoding="utf-8")
+    if args.trial is not None and rows:  # one trial alone: its own files too, as simulate or run writes them
+        _write_trial(out_dir, matrix, specs[0], args, plot=not args.no_plot)
+    elif not args.no_plot and rows:
+        _plots(out_dir, rows, matrix.varied)
+    if args.quiet:
+        print(out_dir)
+    else:
+        print(_summary_text(summary, out_dir))
+    if not summary["completed"]:
+        return 0  # run_cli turns a signal into 130/143; what finished is written
+    return 0 if rows and summary["pass_rate"] >= args.min_pass_rate else 1
+
+
+def _write_trial(out_dir: Path, matrix: Matrix, spec: TrialSpec, args: argparse.Namespace, *, plot: bool) -> None:
+    from hil.matrix import trial_case
+    from hil.outputs import write_outputs
+
+    case = trial_case(spec, matrix)
+    [(row, trace, report)] = _trials([case], [spec], args.mode, matrix.varied)
+    report["trial"] = {key: row[key] for key in ("trial", "seed", *matrix.varied)}
+    write_outputs(out_dir, trace, report, plot_png=plot)
+
+
+def _progress(total: int, *, quiet: bool) -> Callable[[int | None], None]:
+    """A progress bar on a terminal (tqdm), nothing otherwise; call with None to close it."""
+    if quiet or not sys.stderr.isatty():
+        return lambda n: None
+    from tqdm import tqdm
+
+    bar = tqdm(total=total, unit="trial", file=sys.stderr, dynamic_ncols=True)
+
+    def update(n: int | None) -> None:
+        if n is None:
+            bar.close()
+        else:
+            bar.update(n)
+
+    return update
+
+
+class _PartialCsv:
+    """Rows as they finish, in completion order: what an interrupted or crashed sweep leaves behind."""
+
+    def __init__(self, path: Path) -> None:
+        self.path = path
+        self._file: Any = None
+        self._writer: csv.DictWriter[str] | None = None
+
+    def __enter__(self) -> _PartialCsv:
+        self._file = self.path.open("w", newline="", encoding="utf-8")
+        return self
+
+    def write(self, rows: list[dict[str, Any]]) -> None:
+        if not rows:
+            return
+        if self._writer is None:
+            self._writer = csv.DictWriter(self._file, fieldnames=list(rows[0]))
+            self._writer.writeheader()
+        self._writer.writerows(rows)
+        self._file.flush()
+
+    def __exit__(self, *exc: object) -> None:
+        self._file.close()
+
+
+def _write_table(out_dir: Path, rows: list[dict[str, Any]]) -> None:
+    columns = list(rows[0]) if rows else ["trial", "scenario", "law", "seed", "verdict", "reasons"]
+    with (out_dir / "trials.csv").open("w", newline="", encoding="utf-8") as f:
+        writer = csv.DictWriter(f, fieldnames=columns)
+        writer.writeheader()
+        writer.writerows({k: _csv_value(v) for k, v in row.items()} for row in rows)
+    try:
+        import pyarrow as pa
+        import pyarrow.parquet as pq
+    except ImportError:  # the CSV holds the same; say why there is no parquet
+        (out_dir / "trials.parquet").unlink(missing_ok=True)
+        print("etcs-hil: note: pyarrow is not installed: no trials.parquet (pip install 'etcs-hil[sweep]')",
+              file=sys.stderr)  # fmt: skip
+        return
+    table = pa.Table.from_pylist(rows) if rows else pa.table({c: [] for c in columns})
+    pq.write_table(table, out_dir / "trials.parquet")
+
+
+def _csv_value(value: Any) -> Any:
+    return repr(value) if isinstance(value, float) else value  # repr: the float back exactly
+
+
+def _summary(matrix: Matrix, args: argparse.Namespace, rows: list[dict[str, Any]], *, planned: int,
+             elapsed_s: float, workers: int) -> dict[str, Any]:  # fmt: skip
+    passed = sum(row["verdict"] == "pass" for row in rows)
+    groups: dict[str, dict[str, int]] = {}
+    for row in rows:
+        group = groups.setdefault(f"{row['scenario']}/{row['law']}", {"trials": 0, "passed": 0})
+        group["trials"] += 1
+        group["passed"] += row["verdict"] == "pass"
+    worst = {}
+    for metric in SUMMARY_METRICS:
+        values = [(row[metric], row) for row in rows if isinstance(row.get(metric), (int, float))
+                  and math.isfinite(row[metric])]  # fmt: skip
+        if values:
+            value, row = (min if metric in _SMALLEST_IS_WORST else max)(values, key=lambda pair: pair[0])
+            worst[metric] = {"trial": row["trial"], "value": value, "scenario": row["scenario"], "law": row["law"]}
+    rerun = ["etcs-hil", "sweep", str(matrix.path), "--seed", str(matrix.seed), "--trials", str(matrix.trials)]
+    violated = [
+        {"trial": row["trial"], "scenario": row["scenario"], "law": row["law"],
+         "angle_bound_violation_s": row.get("angle_bound_violations.time_s"),
+         "error_bound_violation_s": row.get("error_bound_violations.time_s"),
+         "rerun": shlex.join([*rerun, "--mode", args.mode, "--trial", str(row["trial"])])}
+        for row in rows
+        if (row.get("angle_bound_violations.samples") or 0) > 0 or (row.get("error_bound_violations.samples") or 0) > 0
+    ]  # fmt: skip
+    return {
+        "matrix": str(matrix.path), "name": matrix.name, "seed": matrix.seed, "mode": args.mode,
+        "completed": len(rows) == planned, "planned": planned, "trials": len(rows), "passed": passed,
+        "failed": len(rows) - passed, "pass_rate": passed / len(rows) if rows else 0.0,
+        "by_scenario_and_law": {k: {**v, "pass_rate": v["passed"] / v["trials"]} for k, v in sorted(groups.items())},
+        "worst": worst, "bound_violations": violated, "varied": list(matrix.varied),
+        "workers": workers, "wall_time_s": elapsed_s, "trials_per_s": len(rows) / elapsed_s if elapsed_s > 0 else None,
+    }  # fmt: skip
+
+
+def _finite(value: Any) -> Any:
+    from hil.report import finite_json
+
+    return finite_json(value)
+
+
+def _summary_text(summary: dict[str, Any], out_dir: Path) -> str:
+    lines = [f"{summary['name']}: {summary['trials']} of {summary['planned']} trials, {summary['passed']} passed "
+             f"({100 * summary['pass_rate']:.1f} %), {len(summary['bound_violations'])} left a bound"]  # fmt: skip
+    for group, counts in summary["by_scenario_and_law"].items():
+        lines.append(f"  {group:32s} {counts['passed']:6d} / {counts['trials']:<6d} {100 * counts['pass_rate']:6.1f} %")
+    lines.append(f"wrote {out_dir}/trials.csv, trials.parquet, summary.json")
+    return "\n".join(lines)
+
+
+def _plots(out_dir: Path, rows: list[dict[str, Any]], varied: Sequence[str]) -> None:
+    """Histograms of the metrics, and each metric against each varied parameter, coloured by law."""
+    import numpy as np
+
+    from hil.report import new_figure
+
+    metrics = [m for m in SUMMARY_METRICS if any(isinstance(r.get(m), (int, float)) for r in rows)]
+    laws = sorted({row["law"] for row in rows})
+    cols = 4
+    fig = new_figure(figsize=(4 * cols, 3 * math.ceil(len(metrics) / cols)))
+    for k, metric in enumerate(metrics):
+        ax = fig.add_subplot(math.ceil(len(metrics) / cols), cols, k + 1)
+        for law in laws:
+            values = np.array([r[metric] for r in rows if r["law"] == law], dtype=float)
+            values = values[np.isfinite(values)]
+            if len(values):
+                ax.hist(values, bins=40, alpha=0.55, label=law)
+        ax.set_title(metric, fontsize=9)
+        ax.tick_params(labelsize=7)
+    fig.axes[0].legend(fontsize=7)
+    fig.tight_layout()
+    fig.savefig(out_dir / "histograms.png", dpi=90)
+    if not varied:
+        return
+    shown = metrics[:5]
+    fig = new_figure(figsize=(3.2 * len(varied), 2.6 * len(shown)))
+    for i, metric in enumerate(shown):
+        for j, key in enumerate(varied):
+            ax = fig.add_subplot(len(shown), len(varied), i * len(varied) + j + 1)
+            for law in laws:
+                x = np.array([r[key] for r in rows if r["law"] == law], dtype=float)
+                y = np.array([r[metric] for r in rows if r["law"] == law], dtype=float)
+                ax.scatter(x, y, s=3, alpha=0.5, label=law)
+            ax.locator_params(axis="x", nbins=4)
+            if i == len(shown) - 1:
+                ax.set_xlabel(key.split(".")[-1], fontsize=7)
+            if j == 0:
+                ax.set_ylabel(metric, fontsize=7)
+            ax.tick_params(labelsize=6)
+    fig.axes[0].legend(fontsize=6, markerscale=3)
+    fig.tight_layout()
+    fig.savefig(out_dir / "parameters.png", dpi=90)
