@@ -124,10 +124,12 @@ def run_emulator(
     on_ready: Callable[[], None] | None = None,
     heartbeat: Heartbeat | None = None,
     layout: BusMapping | None = None,
+    progress: Callable[[int], None] | None = None,
 ) -> EmulatorResult:
     """Run the scenario to its end (or until ``stop``); the bus log is flushed in every case.
 
     ``layout``: the bus layout to speak (a mapping); None: the built-in contract's.
+    ``progress`` is told the periods done, on every receive (it rate-limits itself).
 
     ``on_ready`` is called once everything is set up, just before the clock starts.
     ``heartbeat`` is touched while the clock runs (every receive; it rate-limits itself).
@@ -149,6 +151,8 @@ def run_emulator(
     receive_frame: Receive = receive or bus.recv
     if heartbeat is not None:
         receive_frame = _beating(receive_frame, heartbeat)
+    if progress is not None:
+        receive_frame = _reporting(receive_frame, node, progress)
     try:
         if on_ready is not None:
             on_ready()
@@ -172,6 +176,16 @@ def run_emulator(
         rig_commands={**node.faults.rig_commands, "refusals": list(node.faults.refusals)},
         plant_engine=node.integrator.engine,
     )
+
+
+def _reporting(receive: Receive, node: EmulatorNode, progress: Callable[[int], None]) -> Receive:
+    """``receive`` that tells ``progress`` the periods done first (every period calls it)."""
+
+    def receive_and_report(timeout_s: float) -> can.Message | None:
+        progress(node.tick)
+        return receive(timeout_s)
+
+    return receive_and_report
 
 
 def _beating(receive: Receive, heartbeat: Heartbeat) -> Receive:

@@ -1105,14 +1105,26 @@ def status_periods(counter: np.ndarray) -> np.ndarray:
     return np.concatenate(([0], np.cumsum(steps)))
 
 
+def _time_scale(log_span_s: float, plant_span_s: float) -> float:
+    """Plant seconds per log second over the statuses; 1 where the log's span is no measurable time.
+
+    A span of zero, or so small (a few denormal ulps) that the ratio overflows, says nothing of
+    the log's clock: its frames then keep their offsets unscaled instead of becoming inf or NaN.
+    """
+    if log_span_s > 0:
+        scale = plant_span_s / log_span_s
+        if math.isfinite(scale):
+            return scale
+    return 1.0
+
+
 def plant_times(
     index: np.ndarray, timestamp: np.ndarray, status_index: np.ndarray, status_ts: np.ndarray, status_t: np.ndarray
 ) -> np.ndarray:
     """Plant time of frames (file position, timestamp) from the statuses' (see the module's docstring)."""
     if not len(status_index):
         return timestamp.astype(float)
-    span = float(status_ts[-1] - status_ts[0])
-    scale = float(status_t[-1] - status_t[0]) / span if span > 0 else 1.0
+    scale = _time_scale(float(status_ts[-1] - status_ts[0]), float(status_t[-1] - status_t[0]))
     k = np.searchsorted(status_index, index, side="right") - 1  # the status before each frame
     last_status = len(status_index) - 1
     # Every frame as if between two statuses (most are); the frames before the first and after the last after.

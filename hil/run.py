@@ -16,6 +16,7 @@ import sys
 import tempfile
 import threading
 import uuid
+from collections.abc import Callable
 from dataclasses import dataclass, replace
 from pathlib import Path
 from typing import Any
@@ -57,6 +58,7 @@ def run_virtual(
     interface: str = "virtual",
     heartbeat: Heartbeat | None = None,
     layout: BusMapping | None = None,
+    progress: Callable[[int], None] | None = None,
 ) -> RunResult:
     """Both nodes in this process on an in-process bus, ``virtual`` or ``etcs_local`` (a fresh channel by default).
 
@@ -75,7 +77,7 @@ def run_virtual(
     try:
         result = run_emulator(
             emu_bus, scenario, contract, clock_kind, log_path=log_path, channel_name=log_channel, stop=stop,
-            receive=peer.receive, realtime=realtime, heartbeat=heartbeat, layout=layout,
+            receive=peer.receive, realtime=realtime, heartbeat=heartbeat, layout=layout, progress=progress,
         )  # fmt: skip
     finally:
         emu_bus.shutdown()
@@ -126,6 +128,7 @@ def run_two_processes(
     realtime: RealTimeOptions = RealTimeOptions(),
     heartbeat: Heartbeat | None = None,
     layout: BusMapping | None = None,
+    progress: Callable[[int], None] | None = None,
 ) -> RunResult:
     """The emulator here, ``etcs-controller`` as a child process on the same bus (and layout)."""
     with tempfile.TemporaryDirectory(prefix="etcs-ctrl-") as tmp:
@@ -141,7 +144,7 @@ def run_two_processes(
             _wait_ready(child, ready_timeout_s)
             result = run_emulator(
                 bus, scenario, contract, clock_kind, log_path=log_path, channel_name=channel_name, stop=stop,
-                realtime=realtime, heartbeat=heartbeat, layout=layout,
+                realtime=realtime, heartbeat=heartbeat, layout=layout, progress=progress,
             )  # fmt: skip
         finally:
             child.terminate()

@@ -17,6 +17,7 @@ import functools
 import hashlib
 import math
 import threading
+from collections.abc import Callable
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any, Literal
@@ -63,31 +64,34 @@ class SimulationResult:
 
 
 def simulate(
-    scenario: Scenario, controller: ControllerParams, stop: threading.Event | None = None, *, reference: bool = False
-) -> SimulationResult:
+    scenario: Scenario, controller: ControllerParams, stop: threading.Event | None = None, *, reference: bool = False,
+    progress: Callable[[int], None] | None = None,
+) -> SimulationResult:  # fmt: skip
     """Simulate the scenario to its end, or until ``stop`` is set or the plant state stops being finite.
 
     ``reference=True`` runs the pure-Python functions instead of their compiled kernels (same result, slower).
+    ``progress`` is told the periods done, every CHUNK_TICKS of them.
     """
     if reference:
-        return simulate_reference(scenario, controller, stop)
+        return simulate_reference(scenario, controller, stop, progress=progress)
     kernel, note = _compiled_kernel()
     if kernel is not None:
         try:
-            return _simulate_compiled(kernel, scenario, controller, stop)
+            return _simulate_compiled(kernel, scenario, controller, stop, progress)
         except Exception as error:  # numba's own errors (a compiler that cannot build the kernel here)
             if not _is_numba_error(error):
                 raise
             note = f"the compiled kernel could not be built: {type(error).__name__}: {str(error)[:200]}"
-    result = simulate_reference(scenario, controller, stop)
+    result = simulate_reference(scenario, controller, stop, progress=progress)
     return SimulationResult(
         result.trace, result.barrier_exits, result.completed, result.abort, engine="reference", engine_note=note
     )
 
 
 def simulate_reference(
-    scenario: Scenario, controller: ControllerParams, stop: threading.Event | None = None
-) -> SimulationResult:
+    scenario: Scenario, controller: ControllerParams, stop: threading.Event | None = None, *,
+    progress: Callable[[int], None] | None = None,
+) -> SimulationResult:  # fmt: skip
     """The pure-Python path: :mod:`emulator.plant` and :mod:`controller.laws`, the readable definition."""
     model = scenario.plant_model()
     realism = model.realism
@@ -98,6 +102,8 @@ def simulate_reference(
     n = scenario.substeps
     abort: Abort | None = None
     for tick in range(scenario.ticks + 1):
+        if progress is not None and tick % CHUNK_TICKS == 0:
+            progress(tick)
         # The last row is the state at the end, with no integration after it (also when stopped early).
         final = tick == scenario.ticks or (stop is not None and stop.is_set())
         t_tick = tick * scenario.control_period_s
@@ -133,8 +139,9 @@ def simulate_reference(
 
 
 def _simulate_compiled(
-    kernel: Any, scenario: Scenario, controller: ControllerParams, stop: threading.Event | None
-) -> SimulationResult:
+    kernel: Any, scenario: Scenario, controller: ControllerParams, stop: threading.Event | None,
+    progress: Callable[[int], None] | None = None,
+) -> SimulationResult:  # fmt: skip
     """The same loop as :func:`simulate_reference`, CHUNK_TICKS periods per kernel call."""
     plant = plant_kernels.plant_constants(scenario.plant_model())
     law, phases = law_kernels.law_constants(controller), plant_kernels.phase_table(scenario)
@@ -153,6 +160,8 @@ def _simulate_compiled(
         if diverged or final:
             break
         tick = end
+        if progress is not None:
+            progress(tick)
     abort = Abort.plant_diverged((written - 1) * period, period, theta, omega) if diverged else None
     completed = not diverged and written == scenario.ticks + 1
     return SimulationResult(Trace(rows[:written]), law_state[2], completed, abort, engine="compiled")

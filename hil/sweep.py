@@ -255,6 +255,7 @@ class _Dask:
 def run(args: argparse.Namespace) -> int:
     from etcs_common.errors import ConfigError
     from hil.matrix import load_matrix, trial_specs
+    from hil.progress import Progress
 
     matrix = load_matrix(args.matrix, trials=args.trials, seed=args.seed)
     specs = trial_specs(matrix)
@@ -269,16 +270,16 @@ def run(args: argparse.Namespace) -> int:
     executor: _Serial | _Dask = _Dask(args.workers, args.scheduler) if args.workers or args.scheduler else _Serial()
     rows: list[dict[str, Any]] = []
     started = time.monotonic()
-    progress = _progress(len(specs), quiet=args.quiet)
+    progress = Progress(len(specs), unit="trial", desc=matrix.name, enabled=not args.quiet)
     partial = out_dir / "trials.partial.csv"
     try:
         with _PartialCsv(partial) as keep:
             for batch_rows in executor.results(_batches(matrix, specs, size), args.mode, matrix.varied, stop.is_set):
                 rows.extend(batch_rows)
                 keep.write(batch_rows)
-                progress(len(batch_rows))
+                progress.add(len(batch_rows))
     finally:
-        progress(None)
+        progress.close()
         executor.close()
     rows.sort(key=lambda row: row["trial"])
     elapsed = time.monotonic() - started
@@ -307,23 +308,6 @@ def _write_trial(out_dir: Path, matrix: Matrix, spec: TrialSpec, args: argparse.
     [(row, trace, report)] = _trials([case], [spec], args.mode, matrix.varied)
     report["trial"] = {key: row[key] for key in ("trial", "seed", *matrix.varied)}
     write_outputs(out_dir, trace, report, plot_png=plot)
-
-
-def _progress(total: int, *, quiet: bool) -> Callable[[int | None], None]:
-    """A progress bar on a terminal (tqdm), nothing otherwise; call with None to close it."""
-    if quiet or not sys.stderr.isatty():
-        return lambda n: None
-    from tqdm import tqdm
-
-    bar = tqdm(total=total, unit="trial", file=sys.stderr, dynamic_ncols=True)
-
-    def update(n: int | None) -> None:
-        if n is None:
-            bar.close()
-        else:
-            bar.update(n)
-
-    return update
 
 
 class _PartialCsv:

@@ -11,9 +11,9 @@ from pathlib import Path
 import pytest
 
 from controller.cli import main as controller_main
-from emulator.cli import main as emulator_main
 from emulator.trace import COLUMNS, Trace
 from hil.cli import main as hil_main
+from hil.emulator_cmd import main as emulator_main
 from tests.conftest import ROOT, SCENARIOS, lonely_bus
 
 CASE1 = str(SCENARIOS / "case1.yaml")

@@ -258,7 +258,7 @@ def test_a_burst_from_a_separate_process_is_dropped(contract: Contract, tmp_path
     ecu_bus = can.Bus(interface="udp_multicast", channel=group, port=port, ignore_config=True)
     node = ControllerNode(params, contract)
     emulator = subprocess.Popen(
-        _etcs("emulator.cli", str(SCENARIOS / "case1.yaml"), "-i", "udp_multicast", "-c", group, "--bus-kwargs",
+        _etcs("hil.emulator_cmd", str(SCENARIOS / "case1.yaml"), "-i", "udp_multicast", "-c", group, "--bus-kwargs",
               f"port={port}", "--clock", "lockstep", "--duration", "0.3", "--out", str(tmp_path), "--quiet",
               "--no-plot", "--lockstep-timeout", "5"),
         cwd=ROOT, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, env=os.environ.copy(),

@@ -402,6 +402,7 @@ def plant_time_of_one(
     """plant_times for one frame, case by case as the module's docstring says."""
     span = status_ts[-1] - status_ts[0]
     scale = (status_t[-1] - status_t[0]) / span if span > 0 else 1.0
+    scale = scale if math.isfinite(scale) else 1.0  # a span of a few denormal ulps measures no time
     k = sum(1 for i in status_index if i <= position) - 1
     if k < 0:
         return status_t[0] + (ts - status_ts[0]) * scale
@@ -434,3 +435,11 @@ def test_plant_times_place_each_frame_in_its_period(
     ours = plant_times(index, stamps, np.array(status_index), np.array(status_ts), np.array(status_t))
     expected = [plant_time_of_one(p, x, status_index, status_ts, status_t) for p, x in frames]
     assert ours.tolist() == expected
+    assert np.isfinite(ours).all()
+
+
+def test_a_log_whose_statuses_span_no_measurable_time_keeps_finite_plant_times() -> None:
+    """Found by hypothesis in CI: statuses 5e-324 s apart made the scale inf, and a frame's plant time NaN."""
+    ours = plant_times(np.array([0]), np.array([0.0]), np.array([1, 3]), np.array([0.0, 5e-324]),
+                       np.array([1e-3, 2e-3]))  # fmt: skip
+    assert ours.tolist() == [1e-3]

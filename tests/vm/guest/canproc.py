@@ -312,7 +312,7 @@ def _skip_plot() -> None:
 
 def _node_main(tool: Tool) -> Callable[[list[str]], int]:
     if tool == "emulator":
-        from emulator.cli import main as emulator_main
+        from hil.emulator_cmd import main as emulator_main
 
         return emulator_main
     from controller.cli import main as controller_main

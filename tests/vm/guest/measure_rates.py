@@ -30,7 +30,7 @@ from canproc import BUS_ARGS, start_node
 from loops import FRAME_LINE, VM_SCENARIOS
 
 import controller.cli  # noqa: F401  (imported before forking: see canproc.ForkedNode)
-import emulator.cli  # noqa: F401
+import hil.emulator_cmd
 import hil.outputs  # noqa: F401
 from dbc.contract import COMMAND, STATUS, load_contract
 

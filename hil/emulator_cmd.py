@@ -74,6 +74,7 @@ def _body(args: argparse.Namespace) -> int:
     from emulator.runner import run_emulator
     from emulator.scenario import load_scenario
     from hil.outputs import OUTPUT_FILES, build_report, end_of_run, log_path_of, write_outputs
+    from hil.progress import Progress
     from hil.report import metrics_table
     from hil.verdict import clock_check, rejected_check
 
@@ -89,15 +90,17 @@ def _body(args: argparse.Namespace) -> int:
     contract = load_contract()
     stop = stop_on_signals()
     bus = open_bus(args, **bus_options(layout))
+    bar = Progress(scenario.ticks, unit="period", desc=scenario.name, enabled=not args.quiet)
     try:
         result = run_emulator(
             bus, scenario, contract, args.clock, log_path=log_path,
             channel_name=log_channel(args), stop=stop, lockstep_wall_timeout_s=args.lockstep_timeout,
             lockstep_commands=args.lockstep_commands, realtime=RealTimeOptions(args.rt_priority, args.busy_wait),
             on_ready=(lambda: print("READY", flush=True)) if args.ready else None,
-            heartbeat=heartbeat_from(args.heartbeat), layout=layout,
+            heartbeat=heartbeat_from(args.heartbeat), layout=layout, progress=bar.to if bar.shown else None,
         )  # fmt: skip
     finally:
+        bar.close()
         bus.shutdown()
     clock = result.clock.summary()
     checks = [rejected_check(result.receive["rejected"])]

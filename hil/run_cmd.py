@@ -1,0 +1,125 @@
+"""``etcs-hil run SCENARIO``: the emulator and the controller nodes against each other over a python-can bus."""
+
+from __future__ import annotations
+
+import argparse
+from typing import TYPE_CHECKING, Any
+
+from etcs_common.cli import (
+    IN_PROCESS_INTERFACES,
+    add_bus_arguments,
+    add_log_argument,
+    add_mapping_argument,
+    add_realtime_arguments,
+    bus_argv,
+    channel_of,
+    log_channel,
+    open_bus,
+    stop_on_signals,
+)
+from etcs_common.heartbeat import add_heartbeat_argument, heartbeat_from
+from hil.case_cmd import add_case_outputs, add_case_parser, finish, load_case
+
+if TYPE_CHECKING:
+    from dbc.mapping import BusMapping
+    from emulator.scenario import Scenario
+
+
+def add_parser(subparsers: Any) -> argparse.ArgumentParser:
+    from emulator.runner import CLOCKS
+
+    p = add_case_parser(subparsers, "run", "emulator and controller nodes against each other over a python-can bus")
+    p.add_argument("--clock", choices=CLOCKS, default="lockstep", help="lockstep (default) or realtime")
+    add_log_argument(p)
+    add_mapping_argument(p)
+    add_realtime_arguments(p)
+    add_heartbeat_argument(p)
+    add_bus_arguments(p)
+    add_case_outputs(p, clock=True)
+    return p
+
+
+def run(args: argparse.Namespace) -> int:
+    from dbc.contract import load_contract
+    from dbc.layout import bus_options, layout_summary
+    from emulator.clocks import RealTimeOptions
+    from hil.outputs import build_report, log_path_of
+    from hil.progress import Progress
+    from hil.run import RunResult, run_two_processes, run_virtual
+    from hil.verdict import clock_check, rejected_check
+
+    layouts: list[BusMapping | None] = []
+    case = load_case(args, "run", check=lambda scenario: layouts.append(_layout(args.mapping, scenario)),
+                     suffix=f"-{args.mapping.stem}" if args.mapping is not None else "")  # fmt: skip
+    scenario, controller, layout = case.scenario, case.controller, layouts[0]
+    contract = load_contract()
+    stop = stop_on_signals()
+    log_path = log_path_of(args, case.out_dir)
+    realtime = RealTimeOptions(args.rt_priority, args.busy_wait)
+    bar = Progress(scenario.ticks, unit="period", desc=scenario.name, enabled=not args.quiet)
+    progress = bar.to if bar.shown else None
+    try:
+        if args.interface in IN_PROCESS_INTERFACES:
+            run: RunResult = run_virtual(
+                scenario, controller, contract, args.clock, log_path=log_path,
+                channel=args.channel, stop=stop, realtime=realtime, interface=args.interface,
+                heartbeat=heartbeat_from(args.heartbeat), layout=layout, progress=progress,
+            )  # fmt: skip
+        else:
+            if args.interface == "udp_multicast" and args.channel is None and "port" not in args.bus_kwargs:
+                args.channel, args.bus_kwargs["port"] = private_multicast_group()
+            bus = open_bus(args, **bus_options(layout))
+            try:
+                run = run_two_processes(
+                    args.scenario, scenario, contract, args.clock, bus, bus_argv(args), law=controller.law,
+                    log_path=log_path, channel_name=log_channel(args), stop=stop, realtime=realtime,
+                    heartbeat=heartbeat_from(args.heartbeat), layout=layout, progress=progress,
+                )  # fmt: skip
+            finally:
+                bus.shutdown()
+    finally:
+        bar.close()
+    abort = run.emulator.abort
+    clock = run.emulator.clock.summary()
+    checks = [rejected_check(run.emulator.receive["rejected"])]
+    if args.clock == "realtime":
+        checks.append(clock_check(clock, args.max_overrun_share))
+    report = build_report(
+        run.emulator.trace, scenario, mode="run", law=controller.law, completed=run.emulator.completed,
+        aborted=abort.reason if abort else None, faults=run.emulator.faults,
+        extra={
+            "interface": args.interface,
+            "channel": channel_of(args) if args.interface not in IN_PROCESS_INTERFACES else args.channel,
+            "bus_kwargs": args.bus_kwargs,
+            "layout": layout_summary(layout),
+            "clock": clock,
+            "bus": run.emulator.summary(),
+            "controller_node": run.controller,
+        },
+        checks=checks, fail_on=args.fail_on, source=args.scenario,
+    )  # fmt: skip
+    return finish(args, case, run.emulator.trace, report, abort, log_path)
+
+
+def _layout(path: Any, scenario: Scenario) -> BusMapping | None:
+    """``--mapping``'s layout, checked for a closed loop and against the scenario (before any output)."""
+    from dbc.layout import load_layout
+    from emulator.node import check_layout_fits
+
+    layout = load_layout(path, "run")
+    if layout is not None:
+        check_layout_fits(scenario, layout)
+    return layout
+
+
+def private_multicast_group() -> tuple[str, int]:
+    """A multicast group and UDP port for one run's two processes, so concurrent runs never meet.
+
+    Both are needed: on Linux a socket bound to a port receives the datagrams of every group
+    joined on that port (IP_MULTICAST_ALL), so two groups on python-can's one default port
+    cross-talk (measured: a frame sent to 239.74.1.1 arrived at a bus on 239.74.1.2).
+    """
+    import secrets
+
+    group = f"239.74.{secrets.randbelow(254) + 1}.{secrets.randbelow(254) + 1}"
+    return group, 43200 + secrets.randbelow(20000)
