@@ -402,7 +402,8 @@ def _summary_text(summary: dict[str, Any], out_dir: Path) -> str:
              f"({100 * summary['pass_rate']:.1f} %), {len(summary['bound_violations'])} left a bound"]  # fmt: skip
     for group, counts in summary["by_scenario_and_law"].items():
         lines.append(f"  {group:32s} {counts['passed']:6d} / {counts['trials']:<6d} {100 * counts['pass_rate']:6.1f} %")
-    lines.append(f"wrote {out_dir}/trials.csv, trials.parquet, summary.json")
+    written = [name for name in OUTPUT_FILES if (out_dir / name).exists()]
+    lines.append(f"wrote {out_dir}/" + ", ".join(written))
     return "\n".join(lines)
 
 
