@@ -207,3 +207,15 @@ def test_an_interrupted_sweep_keeps_the_trials_it_finished(tmp_path: Path) -> No
     assert 8 <= len(rows) < 3200 and summary["trials"] == len(rows) and not summary["completed"]
     assert [int(r["trial"]) for r in rows] == sorted(int(r["trial"]) for r in rows)
     assert not partial.exists()
+
+
+def test_the_printed_summary_names_the_pass_rates_and_the_files(
+    serial: tuple[Path, Path], tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    matrix, _ = serial
+    out = tmp_path / "loud"
+    assert hil_main(["sweep", str(matrix), "--out", str(out), "--no-plot"]) == 0
+    printed = capsys.readouterr().out.splitlines()
+    assert printed[0].startswith("small: 24 of 24 trials, 24 passed (100.0 %)")
+    assert any(line.split()[0] == "case1/ablf" and line.split()[-2:] == ["100.0", "%"] for line in printed[1:])
+    assert printed[-1] == f"wrote {out}/trials.csv, trials.parquet, summary.json"
