@@ -125,8 +125,9 @@ class ControllerNode:
         else:
             self.receiver = LayoutReceiver(layout, "ecu")
             self._layout = LayoutSender(layout, "ecu", params.period_s)
-            limits_cycle_s = max((m.cycle_ms or 0.0) / 1000.0 for m in layout.messages
-                                 if "bound_low_rad" in {b.quantity for b in m.bindings})  # fmt: skip
+            cycles = [(m.cycle_ms or 0.0) / 1000.0 for m in layout.messages
+                      if "bound_low_rad" in {b.quantity for b in m.bindings}]  # fmt: skip
+            limits_cycle_s = max(cycles, default=0.0)
         self._command = contract.encoder(COMMAND)
         self._diag = contract.encoder(CONTROLLER_DIAG)
         self._reason_codes = _reason_codes(contract)

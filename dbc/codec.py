@@ -372,10 +372,15 @@ def _generate(message: Message, *, contract_crc: bool = True) -> tuple[str, dict
     add(f"    payload = bytearray(word.to_bytes({length}, 'little'))")
     frame_id = message.frame_id
     seed = _CRC_TABLE[_CRC_TABLE[0xFF ^ (frame_id & 0xFF)] ^ ((frame_id >> 8) & 0xFF)]
-    if contract_crc:
+
+    def add_crc() -> None:
+        """``crc`` := the contract's CRC over the identifier (``seed``) and bytes 1.. of ``payload``, unrolled."""
         add(f"    crc = {seed}")
         for index in range(1, length):
             add(f"    crc = _crc[crc ^ payload[{index}]]")
+
+    if contract_crc:
+        add_crc()
         add("    payload[0] = crc ^ 255")
     add("    return payload")
 
@@ -395,9 +400,7 @@ def _generate(message: Message, *, contract_crc: bool = True) -> tuple[str, dict
     add("")
     add("def check(payload):")
     if contract_crc:
-        add(f"    crc = {seed}")
-        for index in range(1, length):
-            add(f"    crc = _crc[crc ^ payload[{index}]]")
+        add_crc()
         add("    if payload[0] != crc ^ 255:")
         add("        return 'crc'")
     add("    word = _from_bytes(payload, 'little')")

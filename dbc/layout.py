@@ -28,7 +28,7 @@ from __future__ import annotations
 
 import math
 from collections import deque
-from collections.abc import Iterable, Mapping
+from collections.abc import KeysView, Mapping
 from dataclasses import dataclass
 from functools import cache
 from pathlib import Path
@@ -79,15 +79,21 @@ _LIMITS_QUANTITIES = ("envelope_low_rad", "envelope_high_rad", "bound_low_rad", 
 #: Per contract message, in the order they are handed on from one frame: the quantities that
 #: must be known before it is (the others default to 0, ``enable`` to 1), and those whose
 #: arrival hands it on. ETC_Sensors goes with ETC_Status, when a sensor value came since the last.
-HANDED_ON: dict[str, tuple[tuple[str, ...], tuple[str, ...]]] = {
-    LIMITS: (_LIMITS_QUANTITIES, _LIMITS_QUANTITIES),
-    TARGET: (("target_angle_rad",), ("target_angle_rad",)),
-    SENSORS: (("tps1_v", "tps2_v"), ()),
-    STATUS: (("angle_rad",), ("angle_rad",)),
-    COMMAND: (("voltage_request_v",), ("voltage_request_v",)),
+HANDED_ON: dict[str, tuple[tuple[str, ...], frozenset[str]]] = {
+    LIMITS: (_LIMITS_QUANTITIES, frozenset(_LIMITS_QUANTITIES)),
+    TARGET: (("target_angle_rad",), frozenset(("target_angle_rad",))),
+    SENSORS: (("tps1_v", "tps2_v"), frozenset()),
+    STATUS: (("angle_rad",), frozenset(("angle_rad",))),
+    COMMAND: (("voltage_request_v",), frozenset(("voltage_request_v",))),
 }
 _SENSOR_QUANTITIES = frozenset(("tps1_v", "tps2_v", "motor_current_a"))
 _DEFAULTS = {"enable": 1.0}
+
+
+def _value_of(latest: Mapping[str, float], quantity: str) -> float:
+    """A quantity's latest value, else its default (0, ``enable`` 1): a layout may not carry it."""
+    return latest.get(quantity, _DEFAULTS.get(quantity, 0.0))
+
 
 #: What the reference ECU needs from a layout it runs on (etcs-controller, etcs-hil run).
 ECU_REQUIRES = ("angle_rad", "rate_rad_s", "voltage_request_v", "target_angle_rad", *_LIMITS_QUANTITIES)
@@ -148,9 +154,11 @@ class _Inbound:
         quantities = frozenset(b.quantity for b in mapped.bindings)
         hands_on = tuple(
             name for name, (_, triggers) in HANDED_ON.items()
-            if quantities & set(triggers) or (name == SENSORS and quantities & _SENSOR_QUANTITIES)
+            if quantities & triggers or (name == SENSORS and quantities & _SENSOR_QUANTITIES)
         )  # fmt: skip
-        rejects = tuple(name for name, (_, triggers) in HANDED_ON.items() if quantities & set(triggers[:1]))
+        # A rejected frame stands for the contract messages whose first quantity it carries (not ETC_Sensors,
+        # which is handed on with a status only).
+        rejects = tuple(name for name, (needs, triggers) in HANDED_ON.items() if triggers and needs[0] in quantities)
         return cls(mapped, tuple(narrow_ranges(mapped.message)), quantities, hands_on, rejects)
 
 
@@ -186,10 +194,6 @@ class LayoutReceiver:
         sent = self._sent.get(_key(msg.arbitration_id, msg.is_extended_id))
         if sent is not None:
             sent.append(bytes(msg.data))
-
-    def receive(self, msg: can.Message) -> Received:
-        """The last of :meth:`receive_all`'s results (a frame may complete two contract messages)."""
-        return self.receive_all(msg)[-1]
 
     def receive_all(self, msg: can.Message) -> list[Received]:
         """Check one frame; the contract messages it completes (accepted), or why it is not for the node."""
@@ -234,14 +238,13 @@ class LayoutReceiver:
         self.latest.update(quantities)
         return self._hand_on(inbound, quantities.keys())
 
-    def _hand_on(self, inbound: _Inbound, carried: Iterable[str]) -> list[Received]:
+    def _hand_on(self, inbound: _Inbound, carried: KeysView[str]) -> list[Received]:
         out = []
-        carried = set(carried)
         for name in inbound.hands_on:
             if name == SENSORS:
                 self._sensors_fresh = self._sensors_fresh or bool(carried & _SENSOR_QUANTITIES)
                 continue
-            if not carried & set(HANDED_ON[name][1]):
+            if not carried & HANDED_ON[name][1]:
                 continue  # another multiplexer page
             if name == STATUS and self._sensors_fresh and self._complete(SENSORS):
                 out.append(Received(ACCEPTED, SENSORS, values=self._values(SENSORS)))
@@ -254,8 +257,7 @@ class LayoutReceiver:
         return all(q in self.latest for q in HANDED_ON[name][0])
 
     def _values(self, name: str) -> dict[str, float]:
-        latest = self.latest
-        return {signal: latest.get(q, _DEFAULTS.get(q, 0.0)) for q, signal in self._signals[name]}
+        return {signal: _value_of(self.latest, q) for q, signal in self._signals[name]}
 
     def _reject(self, inbound: _Inbound, reason: str) -> list[Received]:
         self.stats.reject(f"{inbound.mapped.name}:{reason}")
@@ -348,7 +350,7 @@ class LayoutSender:
         self._sent_count[mapped.name] = count + 1
         pages = self._pages[mapped.name]
         page = pages[count % len(pages)] if pages else None
-        values = {b.quantity: self.latest.get(b.quantity, _DEFAULTS.get(b.quantity, 0.0)) for b in mapped.bindings}
+        values = {b.quantity: _value_of(self.latest, b.quantity) for b in mapped.bindings}
         self._last_values[mapped.name] = tuple(self.latest.get(b.quantity, math.nan) for b in mapped.bindings)
         modulo = mapped.protection.counter_modulo or 1
         payload = encode(mapped, values, count % modulo, multiplexer=page)

@@ -14,6 +14,7 @@ from etcs_common.cli import add_verdict_arguments, prepare_out_dir
 
 if TYPE_CHECKING:
     from controller.params import ControllerParams
+    from dbc.mapping import BusMapping
     from emulator.node import Abort
     from emulator.scenario import Scenario
     from emulator.trace import Trace
@@ -46,22 +47,32 @@ class Case:
     scenario: Scenario
     controller: ControllerParams
     out_dir: Path
+    layout: BusMapping | None = None  # the bus layout a run speaks (None: the built-in contract's)
 
 
-def load_case(args: argparse.Namespace, mode: str, *, check: Any = None, suffix: str = "") -> Case:
-    """The scenario and controller of ``args``, ``check(scenario)`` (bad input before any output), the folder."""
+def load_case(args: argparse.Namespace, mode: str, *, mapping: Path | None = None) -> Case:
+    """The scenario, controller and ``mapping``'s layout of ``args``, all checked before the output folder is made.
+
+    A layout must carry what a closed loop needs and fit the scenario (no faults on the built-in messages).
+    """
     from controller.params import load_controller_params
     from emulator.scenario import load_scenario
     from hil.outputs import OUTPUT_FILES
 
     scenario = load_scenario(args.scenario, duration_s=args.duration)
     controller = load_controller_params(args.scenario).with_law(args.controller)
-    if check is not None:
-        check(scenario)
+    layout, suffix = None, ""
+    if mapping is not None:  # cantools and the layout code load only for a layout
+        from dbc.layout import load_layout
+        from emulator.node import check_layout_fits
+
+        layout, suffix = load_layout(mapping, "run"), f"-{mapping.stem}"
+        assert layout is not None
+        check_layout_fits(scenario, layout)
     out_dir = prepare_out_dir(
         args.out or Path("out") / f"{scenario.name}-{mode}-{controller.law}{suffix}", files=OUTPUT_FILES
     )
-    return Case(scenario, controller, out_dir)
+    return Case(scenario, controller, out_dir, layout)
 
 
 def finish(

@@ -22,7 +22,18 @@ from typing import Any
 import can
 from can.io.generic import MessageWriter
 
-from dbc.contract import COMMAND, COUNTER_MODULO, LIMITS, SENSORS, STATUS, TARGET, Contract, FrameEncoder
+from dbc.contract import (
+    ACCEPTED,
+    COMMAND,
+    COUNTER_MODULO,
+    LIMITS,
+    REJECTED,
+    SENSORS,
+    STATUS,
+    TARGET,
+    Contract,
+    FrameEncoder,
+)
 from dbc.layout import LayoutReceiver
 from dbc.mapping import BusMapping
 from hil.logtrace import _LogFrames
@@ -75,7 +86,7 @@ def _translate(
     lost = receiver.stats.lost_frames - lost_before
     for received in results:
         name = received.message
-        if name not in encoders or received.outcome not in ("accepted", "rejected"):
+        if name not in encoders or received.outcome not in (ACCEPTED, REJECTED):
             continue
         encoder = encoders[name]
         if lost:  # the layout's counter jumped: the contract's jumps as far

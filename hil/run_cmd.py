@@ -3,7 +3,7 @@
 from __future__ import annotations
 
 import argparse
-from typing import TYPE_CHECKING, Any
+from typing import Any
 
 from etcs_common.cli import (
     IN_PROCESS_INTERFACES,
@@ -19,10 +19,6 @@ from etcs_common.cli import (
 )
 from etcs_common.heartbeat import add_heartbeat_argument, heartbeat_from
 from hil.case_cmd import add_case_outputs, add_case_parser, finish, load_case
-
-if TYPE_CHECKING:
-    from dbc.mapping import BusMapping
-    from emulator.scenario import Scenario
 
 
 def add_parser(subparsers: Any) -> argparse.ArgumentParser:
@@ -48,10 +44,8 @@ def run(args: argparse.Namespace) -> int:
     from hil.run import RunResult, run_two_processes, run_virtual
     from hil.verdict import clock_check, rejected_check
 
-    layouts: list[BusMapping | None] = []
-    case = load_case(args, "run", check=lambda scenario: layouts.append(_layout(args.mapping, scenario)),
-                     suffix=f"-{args.mapping.stem}" if args.mapping is not None else "")  # fmt: skip
-    scenario, controller, layout = case.scenario, case.controller, layouts[0]
+    case = load_case(args, "run", mapping=args.mapping)
+    scenario, controller, layout = case.scenario, case.controller, case.layout
     contract = load_contract()
     stop = stop_on_signals()
     log_path = log_path_of(args, case.out_dir)
@@ -99,17 +93,6 @@ def run(args: argparse.Namespace) -> int:
         checks=checks, fail_on=args.fail_on, source=args.scenario,
     )  # fmt: skip
     return finish(args, case, run.emulator.trace, report, abort, log_path)
-
-
-def _layout(path: Any, scenario: Scenario) -> BusMapping | None:
-    """``--mapping``'s layout, checked for a closed loop and against the scenario (before any output)."""
-    from dbc.layout import load_layout
-    from emulator.node import check_layout_fits
-
-    layout = load_layout(path, "run")
-    if layout is not None:
-        check_layout_fits(scenario, layout)
-    return layout
 
 
 def private_multicast_group() -> tuple[str, int]:

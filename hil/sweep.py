@@ -26,7 +26,6 @@ from __future__ import annotations
 
 import argparse
 import csv
-import json
 import math
 import shlex
 import sys
@@ -256,6 +255,7 @@ def run(args: argparse.Namespace) -> int:
     from etcs_common.errors import ConfigError
     from hil.matrix import load_matrix, trial_specs
     from hil.progress import Progress
+    from hil.report import write_json
 
     matrix = load_matrix(args.matrix, trials=args.trials, seed=args.seed)
     specs = trial_specs(matrix)
@@ -286,7 +286,7 @@ def run(args: argparse.Namespace) -> int:
     summary = _summary(matrix, args, rows, planned=len(specs), elapsed_s=elapsed, workers=executor.workers)
     _write_table(out_dir, rows)
     partial.unlink(missing_ok=True)
-    (out_dir / "summary.json").write_text(json.dumps(_finite(summary), indent=2) + "\n", encoding="utf-8")
+    write_json(out_dir / "summary.json", summary)
     if args.trial is not None and rows:  # one trial alone: its own files too, as simulate or run writes them
         _write_trial(out_dir, matrix, specs[0], args, plot=not args.no_plot)
     elif not args.no_plot and rows:
@@ -389,12 +389,6 @@ def _summary(matrix: Matrix, args: argparse.Namespace, rows: list[dict[str, Any]
         "worst": worst, "bound_violations": violated, "varied": list(matrix.varied),
         "workers": workers, "wall_time_s": elapsed_s, "trials_per_s": len(rows) / elapsed_s if elapsed_s > 0 else None,
     }  # fmt: skip
-
-
-def _finite(value: Any) -> Any:
-    from hil.report import finite_json
-
-    return finite_json(value)
 
 
 def _summary_text(summary: dict[str, Any], out_dir: Path) -> str:
