@@ -9,9 +9,11 @@ from __future__ import annotations
 
 import argparse
 import contextlib
+import difflib
 import logging
 import math
 import os
+import re
 import signal
 import sys
 import threading
@@ -56,11 +58,18 @@ def _bus_value(text: str) -> Any:
 
 
 def add_bus_arguments(parser: argparse.ArgumentParser) -> None:
-    """python-can's own flags, with the same meaning as in ``python -m can.logger``."""
+    """python-can's own flags (``can.cli.add_bus_arguments``), with the same meaning as in ``python -m can.logger``.
+
+    Ours rather than python-can's: -i has a default and a channel default per interface, a bad
+    value is one short line (python-can lists 24 interfaces, and prints --timing on stdout), and
+    --python-can-config opts in to python-can's configuration files. Unknown ``--name=value``
+    arguments become bus keyword arguments too, as python-can's tools took them before 4.6 (4.6
+    hands them to the log writer instead; ``--bus-kwargs`` works in both; see :func:`run_cli`).
+    """
     group = parser.add_argument_group("bus", "which CAN bus to use (python-can's flags)")
     group.add_argument(
-        "-i", "--interface", default=DEFAULT_INTERFACE,
-        help=f"python-can interface, e.g. virtual, socketcan, pcan, kvaser (default: {DEFAULT_INTERFACE})",
+        "-i", "--interface", type=interface_name, default=DEFAULT_INTERFACE,
+        help=f"python-can interface, e.g. virtual, socketcan, pcan, kvaser, vector (default: {DEFAULT_INTERFACE})",
     )  # fmt: skip
     group.add_argument(
         "-c", "--channel", default=None,
@@ -71,14 +80,96 @@ def add_bus_arguments(parser: argparse.ArgumentParser) -> None:
     group.add_argument(
         "-b", "--bitrate", type=integer(ge=1), default=None, help="bitrate in bit/s, where the interface needs it"
     )
+    group.add_argument("--fd", action="store_true", help="open the bus for CAN FD")
+    group.add_argument(
+        "--data-bitrate", type=integer(ge=1), default=None, metavar="DATA_BITRATE",
+        help="CAN FD: bitrate of the data phase in bit/s",
+    )  # fmt: skip
+    group.add_argument(
+        "--timing", nargs="+", default=None, action=_Timing, metavar="KEY=VALUE",
+        help="bit timing instead of -b, where the interface takes it: classical CAN f_clock=8000000 brp=1 tseg1=5 "
+        "tseg2=2 sjw=1 nof_samples=1, or CAN FD f_clock nom_brp nom_tseg1 nom_tseg2 nom_sjw data_brp data_tseg1 "
+        "data_tseg2 data_sjw (python-can's can.BitTiming, can.BitTimingFd)",
+    )  # fmt: skip
     group.add_argument(
         "--bus-kwargs", nargs="+", default={}, action=_BusKwargs, metavar="KEY=VALUE",
-        help="more keyword arguments for python-can's Bus, e.g. port=43200 for udp_multicast",
+        help="more keyword arguments for python-can's Bus, e.g. port=43200 for udp_multicast; --name=value does "
+        "the same (--app-name=CANoe is app_name='CANoe'), as python-can's tools took it before 4.6",
     )  # fmt: skip
     group.add_argument(
         "--python-can-config", action="store_true",
         help="also read python-can's configuration files and CAN_* environment variables",
     )  # fmt: skip
+
+
+def interface_name(text: str) -> str:
+    """An argparse ``type``: a python-can interface (built in or an entry point), or one line with close matches."""
+    from importlib.metadata import entry_points
+
+    import can
+
+    known = sorted(set(can.VALID_INTERFACES) | {ep.name for ep in entry_points(group="can.interface")})
+    if text in known:
+        return text
+    lower = text.lower()
+    close = [lower] if lower in known else difflib.get_close_matches(lower, known, n=3, cutoff=0.6)
+    hint = f"did you mean {' or '.join(close)}?" if close else "e.g. socketcan, virtual, udp_multicast, pcan, vector"
+    raise argparse.ArgumentTypeError(f"expected a python-can interface, but got {text[:40]!r} ({hint})")
+
+
+class _Timing(argparse.Action):
+    """``--timing KEY=VALUE ...``: a ``can.BitTiming`` or ``can.BitTimingFd``, or one line naming what is wrong.
+
+    Not python-can's own action: it prints the timing on stdout, and says only "Incomplete parameters".
+    """
+
+    def __call__(self, parser: argparse.ArgumentParser, namespace: argparse.Namespace, values: Any,
+                 option_string: str | None = None) -> None:  # fmt: skip
+        try:
+            setattr(namespace, self.dest, parse_timing(values))
+        except (ValueError, argparse.ArgumentTypeError) as exc:
+            raise argparse.ArgumentError(self, str(exc)) from None
+
+
+def parse_timing(items: Sequence[str]) -> Any:
+    """``KEY=VALUE`` tokens as a ``can.BitTimingFd`` when they hold CAN FD keys, else a ``can.BitTiming``.
+
+    The keys each needs are those of ``can.typechecking.BitTimingDict``/``BitTimingFdDict``, as
+    python-can's tools read them; ``strict=False`` as there (the range checks of the classes).
+    """
+    import can
+    from can.typechecking import BitTimingDict, BitTimingFdDict
+
+    classic, flexible = list(BitTimingDict.__annotations__), list(BitTimingFdDict.__annotations__)
+    positive = integer(ge=1)  # 8_000_000 too, as python-can's int()
+    values: dict[str, int] = {}
+    for item in items:
+        key, sep, text = item.partition("=")
+        if not sep:
+            raise ValueError(f"expected KEY=VALUE, but got {item[:40]!r}")
+        if key not in classic and key not in flexible:
+            close = difflib.get_close_matches(key, classic + flexible, n=1, cutoff=0.6)
+            takes = f"classical CAN takes {' '.join(classic)}; CAN FD nom_*, data_*"
+            hint = f"did you mean {close[0]}?" if close else takes
+            raise ValueError(f"unknown key {key[:40]!r} ({hint})")
+        try:
+            values[key] = positive(text)
+        except argparse.ArgumentTypeError as exc:
+            raise ValueError(f"{key}: {exc}") from None
+    is_fd = any(key not in classic for key in values)
+    wanted, kind = (flexible, "CAN FD") if is_fd else (classic, "classical CAN")
+    stray = [key for key in values if key not in wanted]
+    if stray:
+        raise ValueError(f"{' '.join(stray)} is classical CAN's, but the other keys are CAN FD's")
+    missing = [key for key in wanted if key not in values]
+    if missing:
+        raise ValueError(f"{kind} timing lacks {' '.join(missing)} (it takes {' '.join(wanted)})")
+    try:
+        if is_fd:
+            return can.BitTimingFd(**values, strict=False)
+        return can.BitTiming(**values, strict=False)
+    except ValueError as exc:
+        raise ValueError(f"{kind} timing: {' '.join(str(exc).split())}") from None
 
 
 def add_log_argument(parser: argparse.ArgumentParser) -> None:
@@ -213,16 +304,37 @@ def log_channel(args: argparse.Namespace) -> str:
 
 
 def bus_argv(args: argparse.Namespace) -> list[str]:
-    """The bus flags again, for a child process that must open the same bus."""
+    """The bus flags again, every one of them, for a child process that must open the same bus."""
     channel = channel_of(args)
     argv = ["-i", args.interface, *(["-c", channel] if channel is not None else [])]
     if args.bitrate is not None:
         argv += ["-b", str(args.bitrate)]
-    if args.bus_kwargs:
+    if args.fd:
+        argv.append("--fd")
+    if args.data_bitrate is not None:
+        argv += ["--data-bitrate", str(args.data_bitrate)]
+    if args.timing is not None:
+        argv += ["--timing", *(f"{key}={value}" for key, value in args.timing.items())]
+    if args.bus_kwargs:  # --name=value extras among them: the child gets them all through --bus-kwargs
         argv += ["--bus-kwargs", *(f"{key}={value}" for key, value in args.bus_kwargs.items())]
     if args.python_can_config:
         argv.append("--python-can-config")
     return argv
+
+
+def bus_report(args: argparse.Namespace, **extra: Any) -> dict[str, Any]:
+    """For report.json, beside interface, channel and bus_kwargs: fd, data_bitrate and timing, where set.
+
+    ``extra`` as for :func:`open_bus` (a layout with CAN FD messages opens the bus with fd=True).
+    """
+    report: dict[str, Any] = {}
+    if args.fd or extra.get("fd"):
+        report["fd"] = True
+    if args.data_bitrate is not None:
+        report["data_bitrate"] = args.data_bitrate
+    if args.timing is not None:
+        report["timing"] = dict(args.timing)  # BitTimingFd's keys (nom_*, data_*) tell it from BitTiming's
+    return report
 
 
 #: python-can interfaces whose bus lives inside one process: a node alone on one has no one to talk to.
@@ -240,24 +352,32 @@ def refuse_in_process_bus(args: argparse.Namespace, prog: str) -> None:
 
 
 def open_bus(args: argparse.Namespace, **extra: Any) -> Any:
-    """Open the bus the flags describe; any failure becomes one BusSetupError line."""
-    import can
+    """Open the bus the flags describe, as python-can's tools do; any failure becomes one BusSetupError line.
+
+    Through ``can.cli.create_bus_from_namespace``, on a namespace of only the flags given (and
+    the channel default of this interface): what it passes to can.Bus is what ``python -m
+    can.logger`` would. ``fd`` is on when --fd is given or ``extra`` asks for it (a layout's CAN FD).
+    """
+    import can.cli
 
     channel = channel_of(args)
-    kwargs: dict[str, Any] = {"interface": args.interface, **args.bus_kwargs, **extra}
-    if channel is not None:
-        kwargs["channel"] = channel
-    if args.bitrate is not None:
-        kwargs["bitrate"] = args.bitrate
+    bus_kwargs = dict(args.bus_kwargs)
+    fd = bool(args.fd or extra.pop("fd", False) or bus_kwargs.pop("fd", False))
+    namespace = argparse.Namespace(interface=args.interface, bus_kwargs=bus_kwargs)
+    given = {"channel": channel, "bitrate": args.bitrate, "fd": fd or None, "data_bitrate": args.data_bitrate,
+             "timing": args.timing}  # fmt: skip
+    for key, value in given.items():
+        if value is not None:
+            setattr(namespace, key, value)
     where = f"on {channel!r}" if channel is not None else "on its default channel"
     try:
-        return can.Bus(ignore_config=not args.python_can_config, **kwargs)
-    except TypeError as exc:
-        if channel is None and "channel" in str(exc):  # the backend has no default channel
-            raise BusSetupError(f"-i {args.interface} needs a channel: give it with -c CHANNEL") from exc
-        raise BusSetupError(f"cannot open {args.interface} bus {where}: {exc}") from exc
-    except (can.CanError, OSError, ValueError, ImportError, NotImplementedError) as exc:
-        raise BusSetupError(f"cannot open {args.interface} bus {where}: {exc}") from exc
+        return can.cli.create_bus_from_namespace(namespace, ignore_config=not args.python_can_config, **extra)
+    except argparse.ArgumentError as exc:  # its message holds the whole namespace: the cause says what went wrong
+        cause = exc.__cause__ if exc.__cause__ is not None else exc
+        if isinstance(cause, TypeError) and channel is None and "channel" in str(cause):  # no default channel
+            raise BusSetupError(f"-i {args.interface} needs a channel: give it with -c CHANNEL") from cause
+        reason = str(cause) or type(cause).__name__
+        raise BusSetupError(f"cannot open {args.interface} bus {where}: {reason}") from cause
 
 
 #: Problems shown on the error line (each names its file and key); the rest are counted.
@@ -469,19 +589,83 @@ def _add_debug(parser: argparse.ArgumentParser, *, top: bool = True) -> None:
                 _add_debug(sub, top=False)
 
 
+#: An unknown argument python-can's tools take as a bus keyword argument (can.cli._parse_additional_config's).
+_EXTRA_BUS_KWARG = re.compile(r"--(?P<name>[a-zA-Z][a-zA-Z0-9\-]*)=(?P<value>\S*)")
+#: How alike an unknown --name must be to one of the command's own options to be taken for its misspelling.
+_MISSPELT_CUTOFF = 0.75
+
+
+def _take_bus_kwargs(parser: argparse.ArgumentParser, args: argparse.Namespace, unknown: list[str]) -> None:
+    """Unknown ``--name=value`` arguments as bus keyword arguments, as ``python -m can.logger`` took them before 4.6.
+
+    Only for a command that opens a bus; anything else is refused as argparse refuses it. A name
+    close to one of the command's own options (``--duraton=5``) is refused too, with the option
+    it resembles: a misspelt flag must not quietly become a keyword argument the bus ignores.
+    Names the interface's bus class takes by name (``--port`` beside ``--report``) are not misspelt.
+    """
+    refused = [token for token in unknown if "bus_kwargs" not in args or not _EXTRA_BUS_KWARG.fullmatch(token)]
+    if refused:
+        parser.error(f"unrecognized arguments: {' '.join(refused)}")
+    own = _long_options(parser, args)
+    extra: dict[str, Any] = {}
+    for token in unknown:
+        match = _EXTRA_BUS_KWARG.fullmatch(token)
+        assert match is not None
+        name = match["name"].replace("-", "_")
+        close = difflib.get_close_matches(f"--{match['name']}", own, n=1, cutoff=_MISSPELT_CUTOFF)
+        if close and name not in _bus_parameters(args.interface):
+            parser.error(
+                f"unrecognized argument {token[:60]}: did you mean {close[0]}? (for a bus keyword argument, give "
+                f"--bus-kwargs {name}={match['value'][:40]})"
+            )
+        extra[name] = _bus_value(match["value"])
+    args.bus_kwargs = {**args.bus_kwargs, **extra}
+
+
+def _long_options(parser: argparse.ArgumentParser, args: argparse.Namespace) -> list[str]:
+    """The ``--`` options of ``parser`` and of the subcommands ``args`` chose."""
+    options: list[str] = []
+    for action in parser._actions:
+        options += [option for option in action.option_strings if option.startswith("--")]
+        if isinstance(action, argparse._SubParsersAction):
+            chosen = action.choices.get(getattr(args, action.dest, None) or "")
+            if chosen is not None:
+                options += _long_options(chosen, args)
+    return options
+
+
+def _bus_parameters(interface: str) -> set[str]:
+    """The keyword arguments the interface's bus class names in its signature (none when it cannot be loaded)."""
+    import importlib
+    import inspect
+
+    import can
+    import can.interfaces
+
+    try:
+        module, name = can.interfaces.BACKENDS[interface]
+        cls = getattr(importlib.import_module(module), name)
+        names = set(inspect.signature(cls.__init__).parameters) | set(inspect.signature(can.BusABC.__init__).parameters)
+    except Exception:  # a backend that does not even import: no name is known to be its
+        return set()
+    return names - {"self", "args", "kwargs"}
+
+
 def _parse_and_run(
     body: Callable[[argparse.Namespace], int], parser: argparse.ArgumentParser, argv: Sequence[str] | None
 ) -> int:
     _add_debug(parser)
     try:
-        args = parser.parse_args(argv)
+        args, unknown = parser.parse_known_args(argv)
+        if not args.debug:
+            # python-can's warnings about interfaces and libraries not in use ("uptime library not
+            # available", "Kvaser canlib is unavailable", "... was not properly shut down") are not
+            # the user's business unless they are debugging; errors still show.
+            logging.getLogger("can").setLevel(logging.ERROR)
+        if unknown:
+            _take_bus_kwargs(parser, args, unknown)
     except SystemExit as exc:  # argparse already printed its one-line usage error
         return int(exc.code) if isinstance(exc.code, int) else 2
-    if not args.debug:
-        # python-can's warnings about interfaces and libraries not in use ("uptime library not
-        # available", "Kvaser canlib is unavailable", "... was not properly shut down") are not
-        # the user's business unless they are debugging; errors still show.
-        logging.getLogger("can").setLevel(logging.ERROR)
     try:
         return body(args)
     except EtcsError as exc:

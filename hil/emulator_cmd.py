@@ -17,6 +17,8 @@ from etcs_common.cli import (
     add_mapping_argument,
     add_realtime_arguments,
     add_verdict_arguments,
+    bus_report,
+    channel_of,
     log_channel,
     number,
     open_bus,
@@ -109,7 +111,11 @@ def _body(args: argparse.Namespace) -> int:
     report = build_report(
         result.trace, scenario, mode="emulator", law="external", completed=result.completed,
         aborted=result.abort.reason if result.abort else None, faults=result.faults,
-        extra={"interface": args.interface, "layout": layout_summary(layout), "clock": clock, "bus": result.summary()},
+        extra={
+            "interface": args.interface, "channel": channel_of(args), "bus_kwargs": args.bus_kwargs,
+            **bus_report(args, **bus_options(layout)), "layout": layout_summary(layout), "clock": clock,
+            "bus": result.summary(),
+        },
         checks=checks, fail_on=args.fail_on, source=args.scenario,
     )  # fmt: skip
     if out_dir is not None:

@@ -9,6 +9,8 @@ import sys
 from pathlib import Path
 
 import pytest
+from hypothesis import given, settings
+from hypothesis import strategies as st
 
 from controller.cli import main as controller_main
 from emulator.trace import COLUMNS, Trace
@@ -88,9 +90,11 @@ def test_bad_scenario_is_one_line_and_exit_code_2(tmp_path: Path, capsys) -> Non
 
 def test_unknown_interface_is_one_line(capsys) -> None:
     assert hil_main(["run", CASE1, "-i", "nosuchbus", "--duration", "0.01"]) == 2
-    err = capsys.readouterr().err
-    assert err.startswith("etcs-hil: error: cannot open nosuchbus bus on its default channel:")
-    assert err.count("\n") == 1
+    captured = capsys.readouterr()
+    last = captured.err.strip().splitlines()[-1]
+    assert last.startswith("etcs-hil run: error: argument -i/--interface: expected a python-can interface, but got "
+                           "'nosuchbus'"), last  # fmt: skip
+    assert "invalid choice" not in captured.err and captured.out == ""
 
 
 def test_bad_flag_value_exits_2(capsys) -> None:
@@ -195,10 +199,10 @@ def test_an_unwritable_out_is_one_line_before_the_run(where: str, tmp_path: Path
     for argv in (["run", CASE1], ["simulate", CASE1]):
         assert hil_main([*argv, "--out", str(out)]) == 2
         assert expected in _one_error_line(capsys.readouterr().err, "etcs-hil")
-    # Before the bus is opened: the output error comes first, not the bad interface's.
-    assert emulator_main([CASE1, "--out", str(out), "-i", "nosuchbus"]) == 2
+    # Before the bus is opened: the output error comes first, not that of a bus that cannot open (no channel).
+    assert emulator_main([CASE1, "--out", str(out), "-i", "kvaser"]) == 2
     assert expected in _one_error_line(capsys.readouterr().err, "etcs-emulator")
-    assert controller_main([CASE1, "--report", str(out / "r.json"), "-i", "nosuchbus"]) == 2
+    assert controller_main([CASE1, "--report", str(out / "r.json"), "-i", "kvaser"]) == 2
     assert "--report r.json: folder" in _one_error_line(capsys.readouterr().err, "etcs-controller")
 
 
@@ -381,18 +385,54 @@ def test_a_runs_report_says_what_it_was_made_from(tmp_path: Path, capsys) -> Non
     capsys.readouterr()
 
 
-def test_the_child_controllers_bus_flags_keep_every_flag_given() -> None:
-    import argparse
+_TIMINGS = (
+    ["f_clock=8000000", "brp=1", "tseg1=5", "tseg2=2", "sjw=1", "nof_samples=1"],
+    ["f_clock=80_000_000", "nom_brp=1", "nom_tseg1=119", "nom_tseg2=40", "nom_sjw=40", "data_brp=1", "data_tseg1=29",
+     "data_tseg2=10", "data_sjw=10"],
+)  # fmt: skip
+_KWARG_VALUES = st.one_of(
+    st.integers(-(10**6), 10**6), st.booleans(), st.sampled_from(["CANoe", "a.b", "", "0x10", "1.5", "-2"])
+)
 
-    from etcs_common.cli import add_bus_arguments, bus_argv
 
-    parser = argparse.ArgumentParser()
-    add_bus_arguments(parser)
-    argv = ["-i", "udp_multicast", "-c", "239.74.1.2", "-b", "500000", "--bus-kwargs", "port=43300",
-            "--python-can-config"]  # fmt: skip
-    args = parser.parse_args(argv)
-    again = parser.parse_args(bus_argv(args))
+@settings(max_examples=150, deadline=None)
+@given(
+    interface=st.sampled_from(["udp_multicast", "socketcan", "virtual", "etcs_local", "pcan", "vector"]),
+    channel=st.one_of(st.none(), st.sampled_from(["239.74.1.2", "vcan1", "0", "PCAN_USBBUS1"])),
+    bitrate=st.one_of(st.none(), st.integers(1, 8_000_000)),
+    fd=st.booleans(),
+    data_bitrate=st.one_of(st.none(), st.integers(1, 8_000_000)),
+    timing=st.one_of(st.none(), st.sampled_from(_TIMINGS)),
+    bus_kwargs=st.dictionaries(st.from_regex(r"[a-z][a-z0-9_]{0,8}", fullmatch=True), _KWARG_VALUES, max_size=3),
+    extras=st.dictionaries(
+        st.sampled_from(["app-name", "serial", "receive-own-messages", "hop-limit", "poll-interval"]),
+        _KWARG_VALUES,
+        max_size=2,
+    ),
+    python_can_config=st.booleans(),
+)
+def test_the_child_controllers_bus_flags_keep_every_flag_given(
+    interface: str, channel: str | None, bitrate: int | None, fd: bool, data_bitrate: int | None,
+    timing: list[str] | None, bus_kwargs: dict[str, object], extras: dict[str, object], python_can_config: bool,
+) -> None:  # fmt: skip
+    """What ``etcs-hil run`` gives its ``etcs-controller`` child parses to the same flags, --name=value ones too."""
+    from etcs_common.cli import _bus_value, bus_argv
+    from tests.test_bus_flags import parse_bus_flags
+
+    argv = ["-i", interface, *(["-c", channel] if channel else []), *(["-b", str(bitrate)] if bitrate else []),
+            *(["--fd"] if fd else []), *(["--data-bitrate", str(data_bitrate)] if data_bitrate else []),
+            *(["--timing", *timing] if timing else []),
+            *(["--bus-kwargs", *(f"{key}={value}" for key, value in bus_kwargs.items())] if bus_kwargs else []),
+            *(f"--{key}={value}" for key, value in extras.items()),
+            *(["--python-can-config"] if python_can_config else [])]  # fmt: skip
+    args = parse_bus_flags(argv)
+    given = {**bus_kwargs, **{key.replace("-", "_"): value for key, value in extras.items()}}
+    assert args.bus_kwargs == {key: _bus_value(str(value)) for key, value in given.items()}
+    again = parse_bus_flags(bus_argv(args))
+    if channel is None:  # the child is told the channel default this interface took
+        args.channel = again.channel
     assert vars(again) == vars(args)
+    assert bus_argv(again) == bus_argv(args)
 
 
 @pytest.mark.parametrize(
