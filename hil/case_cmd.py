@@ -6,11 +6,13 @@ Imports at the top stay light (see :mod:`hil.cli`): the parser imports every com
 from __future__ import annotations
 
 import argparse
+import copy
+from collections.abc import Callable
 from dataclasses import dataclass
 from pathlib import Path
 from typing import TYPE_CHECKING, Any
 
-from etcs_common.cli import add_verdict_arguments, prepare_out_dir
+from etcs_common.cli import add_verdict_arguments, prepare_out_dir, received_signal
 
 if TYPE_CHECKING:
     from controller.params import ControllerParams
@@ -28,8 +30,16 @@ def add_case_parser(subparsers: Any, name: str, help_text: str) -> argparse.Argu
 
     p: argparse.ArgumentParser = subparsers.add_parser(name, help=help_text, description=help_text)
     p.add_argument("scenario", type=Path, help="scenario YAML, e.g. scenarios/case1.yaml")
-    p.add_argument("--controller", choices=LAWS, default=None, help="control law (default: the scenario's)")
-    p.add_argument("--out", type=Path, default=None, help="output folder (default: out/<scenario>-<mode>-<law>)")
+    p.add_argument(
+        "--controller", type=law_list(LAWS), default=None, metavar="LAW[,LAW...]",
+        help=f"control law, or several to compare in one figure, e.g. ablf,qlf,pid ({', '.join(LAWS)}; default: "
+        "the scenario's)",
+    )  # fmt: skip
+    p.add_argument(
+        "--out", type=Path, default=None,
+        help="output folder (default: out/<scenario>-<mode>-<law>; several laws: out/<scenario>-<mode>-<law>-<law>..., "
+        "a folder per law inside)",
+    )  # fmt: skip
     p.add_argument("--duration", type=float, default=None, help="override the scenario's duration [s]")
     return p
 
@@ -40,6 +50,21 @@ def add_case_outputs(p: argparse.ArgumentParser, *, clock: bool) -> None:
     add_verdict_arguments(p, OPTIONAL_CHECKS, clock=clock)
     p.add_argument("--quiet", action="store_true", help="print only the output folder")
     p.add_argument("--no-plot", action="store_true", help="do not write plot.png (matplotlib is slow to start)")
+
+
+def law_list(laws: tuple[str, ...]) -> Callable[[str], list[str]]:
+    """An argparse ``type``: one law or several, comma-separated, each once (one line naming what is allowed)."""
+
+    def parse(text: str) -> list[str]:
+        names = [name.strip().lower() for name in text.split(",")]
+        if not all(name in laws for name in names) or len(set(names)) != len(names):
+            raise argparse.ArgumentTypeError(
+                f"expected one of {', '.join(laws)} or several comma-separated, each once (e.g. "
+                f"{','.join(laws)}), but got {text[:40]!r}"
+            )
+        return names
+
+    return parse
 
 
 @dataclass(frozen=True)
@@ -75,22 +100,108 @@ def load_case(args: argparse.Namespace, mode: str, *, mapping: Path | None = Non
     return Case(scenario, controller, out_dir, layout)
 
 
+@dataclass(frozen=True)
+class Outcome:
+    """One law's run, written: its exit code, the case, and what it measured."""
+
+    code: int
+    case: Case
+    trace: Trace
+    report: dict[str, Any]
+
+
+#: What a comparison of several laws writes into its folder (beside a folder per law).
+COMPARISON_FILES = ("plot.png", "comparison.json")
+
+
+def run_laws(args: argparse.Namespace, mode: str, body: Callable[[argparse.Namespace], Outcome]) -> int:
+    """``body`` once per law of ``--controller``; with several, a folder each, then one figure and table of all.
+
+    The exit code is the worst of the runs' (1 if any law failed its verdict); a signal stops
+    the laws not yet run, and what ran is compared all the same.
+    """
+    laws: list[str] | None = args.controller
+    if laws is None or len(laws) == 1:
+        single = copy.copy(args)
+        single.controller = laws[0] if laws else None
+        return body(single).code
+    from emulator.scenario import load_scenario
+    from etcs_common.errors import ConfigError
+
+    if getattr(args, "log", None) is not None:
+        raise ConfigError(["--log: names one file, but several laws run: each writes bus.log in its own folder"])
+    scenario = load_scenario(args.scenario, duration_s=args.duration)  # a bad scenario: one line, no folder made
+    mapping = getattr(args, "mapping", None)
+    suffix = f"-{mapping.stem}" if mapping is not None else ""
+    parent = prepare_out_dir(
+        args.out or Path("out") / f"{scenario.name}-{mode}-{'-'.join(laws)}{suffix}", files=COMPARISON_FILES
+    )
+    outcomes = []
+    for law in laws:
+        one = copy.deepcopy(args)  # each run may fill in bus flags of its own (a private multicast group)
+        one.controller, one.out, one.comparison_part = law, parent / law, True
+        outcomes.append(body(one))
+        if received_signal() is not None:
+            break
+    return compare(args, parent, outcomes)
+
+
+def compare(args: argparse.Namespace, parent: Path, outcomes: list[Outcome]) -> int:
+    """The figure and ``comparison.json`` of several laws' runs, the side-by-side table, and the worst exit code."""
+    from hil.report import comparison_table, write_json
+
+    reports = [outcome.report for outcome in outcomes]
+    summary = {
+        "scenario": reports[0]["scenario"],
+        "mode": reports[0]["mode"],
+        "laws": [report["controller"] for report in reports],
+        "runs": {
+            outcome.report["controller"]: {
+                "folder": str(outcome.case.out_dir), "exit_code": outcome.code, "verdict": outcome.report["verdict"],
+                "reasons": outcome.report.get("reasons", []), "metrics": outcome.report["metrics"],
+            }
+            for outcome in outcomes
+        },
+    }  # fmt: skip
+    files = [parent / "comparison.json"]
+    write_json(files[0], summary)
+    if not args.no_plot:
+        from hil.figure import PlottedRun, plot_runs, title_of
+
+        runs = [PlottedRun(str(o.report["controller"]).upper(), o.trace, o.report) for o in outcomes]
+        plot_runs(runs, parent / "plot.png", title_of(reports))
+        files.append(parent / "plot.png")
+    if args.quiet:
+        print(parent)
+    else:
+        print(comparison_table(reports))
+        print("wrote " + ", ".join(str(f) for f in files) + " and a folder per law: "
+              + ", ".join(str(o.case.out_dir) for o in outcomes))  # fmt: skip
+    return max(outcome.code for outcome in outcomes)
+
+
 def finish(
     args: argparse.Namespace, case: Case, trace: Trace, report: dict[str, Any], abort: Abort | None,
     log_path: Path | None,
-) -> int:  # fmt: skip
-    """Write the files (whatever happened), print the table, and say why the run ended early, if it did."""
+) -> Outcome:  # fmt: skip
+    """Write the files (whatever happened), print the table, and say why the run ended early, if it did.
+
+    A run that is part of a comparison (:func:`run_laws`) prints nothing: the comparison's table follows.
+    """
     from hil.outputs import end_of_run, write_outputs
     from hil.report import metrics_table
 
     files = write_outputs(case.out_dir, trace, report, plot_png=not args.no_plot, bus_log=log_path)
-    if args.quiet:
+    if getattr(args, "comparison_part", False):
+        pass
+    elif args.quiet:
         print(case.out_dir)
     else:
         print(metrics_table(report))
         print("wrote " + ", ".join(files.values()))
     foreign = report.get("bus", {}).get("emulator_receive", {}).get("foreign_own_frames")
-    return end_of_run(
+    code = end_of_run(
         PROG, trace, case.scenario.duration_s, abort, written=True, foreign_frames=foreign,
         verdict_passed=report["verdict"] == "pass",
     )  # fmt: skip
+    return Outcome(code, case, trace, report)

@@ -61,6 +61,20 @@ def _none_if_nan(x: float) -> float | None:
     return None if not math.isfinite(x) else float(x)
 
 
+def settling_time(t: np.ndarray, z1: np.ndarray, band: float, measure_from_s: float) -> float | None:
+    """From ``measure_from_s`` until |z1| stays within ``band`` to the last row (None: it is outside at the end).
+
+    The last row outside counts for its whole period: the error is back inside from the next row on.
+    """
+    outside = np.nonzero(np.abs(z1) > band)[0]
+    if len(outside) == 0:
+        return 0.0
+    if outside[-1] == len(t) - 1:
+        return None
+    dt = float(t[1] - t[0]) if len(t) > 1 else 0.0
+    return float(t[outside[-1]] + dt - measure_from_s)
+
+
 def window_metrics(trace: Trace, window: Window, settling_band_fraction: float) -> dict[str, Any]:
     t = trace["t"]
     inside = (t >= window.measure_from_s - 1e-12) & (t <= window.end_s + 1e-12)
@@ -74,14 +88,7 @@ def window_metrics(trace: Trace, window: Window, settling_band_fraction: float) 
     travel = -math.copysign(1.0, e0) if e0 != 0 else 1.0
     overshoot = max(0.0, float(np.max(travel * z1))) / step * 100.0 if step > 0 else 0.0
     band = settling_band_fraction * abs(level)
-    outside = np.nonzero(np.abs(z1) > band)[0]
-    dt = float(tw[1] - tw[0]) if len(tw) > 1 else 0.0
-    if len(outside) == 0:
-        settling: float | None = 0.0
-    elif outside[-1] == len(tw) - 1:
-        settling = None
-    else:
-        settling = float(tw[outside[-1]] + dt - window.measure_from_s)
+    settling = settling_time(tw, z1, band, window.measure_from_s)
     return {
         "from_s": round(window.measure_from_s, 9),
         "to_s": round(window.end_s, 9),
@@ -114,16 +121,25 @@ def whole_window(trace: Trace) -> list[Window]:
     return [Window(0, float(t[0]), float(t[0]), float(t[-1]))] if len(t) else []
 
 
+def barrier_of(trace: Trace) -> tuple[np.ndarray, np.ndarray]:
+    """The barrier (k_a1, k_b1) on z1 at every row: the room the envelope leaves inside the bounds."""
+    return trace["envelope_low"] - trace["bound_low"], trace["bound_high"] - trace["envelope_high"]
+
+
+def bound_masks(trace: Trace) -> tuple[np.ndarray, np.ndarray]:
+    """(rows with the angle on or past a bound k_c, rows with z1 on or past the barrier (-k_a1, k_b1))."""
+    theta, z1 = trace["theta"], trace["z1"]
+    k_a1, k_b1 = barrier_of(trace)
+    return (theta <= trace["bound_low"]) | (theta >= trace["bound_high"]), (z1 <= -k_a1) | (z1 >= k_b1)
+
+
 def metrics_of(
     trace: Trace, *, period_s: float, windows: list[Window], settling_band_fraction: float
 ) -> dict[str, Any]:
     """The metrics over ``windows``, samples counted as ``period_s`` each (see the module's docstring)."""
     t, theta, z1 = trace["t"], trace["theta"], trace["z1"]
     dt = period_s
-    k_a1 = trace["envelope_low"] - trace["bound_low"]
-    k_b1 = trace["bound_high"] - trace["envelope_high"]
-    angle_out = (theta <= trace["bound_low"]) | (theta >= trace["bound_high"])
-    error_out = (z1 <= -k_a1) | (z1 >= k_b1)
+    angle_out, error_out = bound_masks(trace)
     u = trace["u_applied"]
     u_valid = u[np.isfinite(u)]
     impacts = trace["impact_speed"]

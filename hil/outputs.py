@@ -12,7 +12,7 @@ from emulator.trace import Trace
 from etcs_common.cli import received_signal
 from etcs_common.errors import EXIT_FAILED
 from hil.metrics import compute_metrics
-from hil.report import plot, write_json
+from hil.report import write_json
 from hil.verdict import Check, judge
 
 if TYPE_CHECKING:
@@ -69,6 +69,7 @@ def build_report(
         "plant_profile": scenario.plant.profile,
         "realism": {
             "supply_saturation": scenario.plant.realism.supply_saturation,
+            "supply_voltage_v": scenario.plant.realism.supply_voltage_v,
             "end_stops": scenario.plant.realism.end_stops,
             "stiction": scenario.plant.realism.stiction,
         },
@@ -100,9 +101,10 @@ def write_outputs(
     if bus_log is not None and bus_log.exists():
         report["files"]["bus_log"] = str(bus_log)
     write_json(files["report"], report)
-    title = f"{report['scenario']}: {report['controller'].upper()} ({report['mode']}, {report['plant_profile']} plant)"
     if plot_png:
-        plot(trace, files["plot"], title)
+        from hil.figure import PlottedRun, plot_runs, title_of
+
+        plot_runs([PlottedRun(report["controller"].upper(), trace, report)], files["plot"], title_of([report]))
     return report["files"]
 
 

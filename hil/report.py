@@ -5,12 +5,11 @@ from __future__ import annotations
 import json
 import math
 import warnings
+from collections.abc import Sequence
 from pathlib import Path
 from typing import Any
 
 import numpy as np
-
-from emulator.trace import Trace
 
 
 def write_json(path: Path, report: dict[str, Any]) -> None:
@@ -40,6 +39,37 @@ def _fmt(value: Any, spec: str, unit: str = "") -> str:
 
 def metrics_table(report: dict[str, Any]) -> str:
     """The console table: one row per metric, as Table 3 plus the constraint report."""
+    return _aligned(metric_rows(report))
+
+
+def comparison_table(reports: Sequence[dict[str, Any]]) -> str:
+    """Several laws' runs of one scenario side by side, a column each (the paper's Table 3), and why any failed."""
+    columns = [dict(metric_rows(report, reasons=False, split_windows=True)[1:]) for report in reports]
+    names = list(dict.fromkeys(name for column in columns for name in column))
+    rows = [("scenario", f"{reports[0]['scenario']} ({reports[0]['mode']}, plant {reports[0]['plant_profile']})"),
+            ("", [str(report["controller"]).upper() for report in reports])]  # fmt: skip
+    rows += [(name, [column.get(name, "-") for column in columns]) for name in names]
+    name_width = max(len(name) for name, _ in rows)
+    widths = [max(len(str(values[i])) for _, values in rows[1:]) for i in range(len(reports))]
+    lines = [f"{rows[0][0]:<{name_width}}  {rows[0][1]}"]
+    for name, values in rows[1:]:
+        cells = "  ".join(f"{value:<{width}}" for value, width in zip(values, widths, strict=True))
+        lines.append(f"{name:<{name_width}}  {cells}".rstrip())
+    for report in reports:
+        lines += [f"{str(report['controller']).upper()}: {reason}" for reason in report.get("reasons", [])]
+    return "\n".join(lines)
+
+
+def _aligned(rows: list[tuple[str, str]]) -> str:
+    width = max(len(r[0]) for r in rows)
+    return "\n".join(f"{name:<{width}}  {value}" for name, value in rows)
+
+
+def metric_rows(report: dict[str, Any], *, reasons: bool = True, split_windows: bool = False) -> list[tuple[str, str]]:
+    """(name, value) of every metric the console shows, the scenario first; ``reasons`` of a failed verdict last.
+
+    ``split_windows``: a later window's settling, overshoot and max |z1| on rows of their own.
+    """
     m = report["metrics"]
     band = f" (±{m['windows'][0]['settling_band_rad']:.4f} rad)" if m["windows"] else ""
     angle, error = m["angle_bound_violations"], m["error_bound_violations"]
@@ -60,11 +90,16 @@ def metrics_table(report: dict[str, Any]) -> str:
         ("voltage peak / RMS", f"{_fmt(volts['peak_abs_v'], '.2f', ' V')} / {_fmt(volts['rms_v'], '.2f', ' V')}"),
     ]
     for w in m["windows"][1:]:
-        rows.append((
-            f"  window {w['from_s']:g}-{w['to_s']:g} s",
-            f"settling {_fmt(w['settling_time_s'], '.3f', ' s')}, overshoot {_fmt(w['overshoot_pct'], '.1f', ' %')},"
-            f" max |z1| {_fmt(w['max_abs_error_rad'], '.4f', ' rad')}",
-        ))  # fmt: skip
+        window = f"  window {w['from_s']:g}-{w['to_s']:g} s"
+        cells = (
+            ("settling", _fmt(w["settling_time_s"], ".3f", " s")),
+            ("overshoot", _fmt(w["overshoot_pct"], ".1f", " %")),
+            ("max |z1|", _fmt(w["max_abs_error_rad"], ".4f", " rad")),
+        )
+        if split_windows:  # a narrow column each
+            rows += [(f"{window}: {name}", value) for name, value in cells]
+        else:
+            rows.append((window, ", ".join(f"{name} {value}" for name, value in cells)))
     clock = report.get("clock")
     if clock:
         if "period_error_p50_us" in clock:
@@ -82,9 +117,9 @@ def metrics_table(report: dict[str, Any]) -> str:
         rows.insert(1, ("data ends at", f"{report['data_end_s']:.3f} s (the run stopped early: windows end there)"))
     if "verdict" in report:
         rows.append(("verdict", "pass" if report["verdict"] == "pass" else "FAIL"))
-        rows += [("", reason) for reason in report.get("reasons", [])]
-    width = max(len(r[0]) for r in rows)
-    return "\n".join(f"{name:<{width}}  {value}" for name, value in rows)
+        if reasons:
+            rows += [("", reason) for reason in report.get("reasons", [])]
+    return rows
 
 
 #: Points drawn per line: a figure 990 px wide shows no more, and matplotlib's time and memory
@@ -127,35 +162,3 @@ def new_figure(**kwargs: Any) -> Any:
     figure = Figure(**kwargs)
     FigureCanvasAgg(figure)
     return figure
-
-
-def plot(trace: Trace, path: Path, title: str) -> None:
-    k_a1 = trace["envelope_low"] - trace["bound_low"]
-    k_b1 = trace["bound_high"] - trace["envelope_high"]
-    t, theta, theta_ref, high, low, z1, k_b1, minus_k_a1, u_request, u_applied = envelope(
-        trace["t"], trace["theta"], trace["theta_ref"], trace["bound_high"], trace["bound_low"], trace["z1"],
-        k_b1, -k_a1, trace["u_request"], trace["u_applied"],
-    )  # fmt: skip
-    fig = new_figure(figsize=(9, 9))
-    ax1, ax2, ax3 = fig.subplots(3, 1, sharex=True)
-    ax1.plot(t, theta, label="θ (throttle)", lw=1.6)
-    ax1.plot(t, theta_ref, "--", label="θ* (target)", lw=1.2)
-    ax1.plot(t, high, "r:", label="k_c high / low", lw=1.2)
-    ax1.plot(t, low, "r:", lw=1.2)
-    ax1.set_ylabel("angle [rad]")
-    ax1.legend(loc="best", fontsize=8)
-    ax1.set_title(title)
-    ax2.plot(t, z1, label="z1 = θ - θ*", lw=1.4)
-    ax2.plot(t, k_b1, "r:", label="k_b1 / -k_a1", lw=1.2)
-    ax2.plot(t, minus_k_a1, "r:", lw=1.2)
-    ax2.set_ylabel("tracking error [rad]")
-    ax2.legend(loc="best", fontsize=8)
-    ax3.plot(t, u_request, label="requested", lw=1.0)
-    ax3.plot(t, u_applied, "--", label="applied", lw=1.0)
-    ax3.set_ylabel("voltage [V]")
-    ax3.set_xlabel("time [s]")
-    ax3.legend(loc="best", fontsize=8)
-    for ax in (ax1, ax2, ax3):
-        ax.grid(alpha=0.3)
-    fig.tight_layout()
-    fig.savefig(path, dpi=110)

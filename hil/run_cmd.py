@@ -12,13 +12,14 @@ from etcs_common.cli import (
     add_mapping_argument,
     add_realtime_arguments,
     bus_argv,
+    bus_report,
     channel_of,
     log_channel,
     open_bus,
     stop_on_signals,
 )
 from etcs_common.heartbeat import add_heartbeat_argument, heartbeat_from
-from hil.case_cmd import add_case_outputs, add_case_parser, finish, load_case
+from hil.case_cmd import Outcome, add_case_outputs, add_case_parser, finish, load_case, run_laws
 
 
 def add_parser(subparsers: Any) -> argparse.ArgumentParser:
@@ -36,6 +37,11 @@ def add_parser(subparsers: Any) -> argparse.ArgumentParser:
 
 
 def run(args: argparse.Namespace) -> int:
+    return run_laws(args, "run", run_one)
+
+
+def run_one(args: argparse.Namespace) -> Outcome:
+    """One law's run (``args.controller`` names one law, or None for the scenario's)."""
     from dbc.contract import load_contract
     from dbc.layout import bus_options, layout_summary
     from emulator.clocks import RealTimeOptions
@@ -85,6 +91,7 @@ def run(args: argparse.Namespace) -> int:
             "interface": args.interface,
             "channel": channel_of(args) if args.interface not in IN_PROCESS_INTERFACES else args.channel,
             "bus_kwargs": args.bus_kwargs,
+            **bus_report(args, **bus_options(layout)),
             "layout": layout_summary(layout),
             "clock": clock,
             "bus": run.emulator.summary(),

@@ -7,7 +7,7 @@ import sys
 from typing import Any
 
 from etcs_common.cli import stop_on_signals
-from hil.case_cmd import PROG, add_case_outputs, add_case_parser, finish, load_case
+from hil.case_cmd import PROG, Outcome, add_case_outputs, add_case_parser, finish, load_case, run_laws
 
 
 def add_parser(subparsers: Any) -> argparse.ArgumentParser:
@@ -23,6 +23,11 @@ def add_parser(subparsers: Any) -> argparse.ArgumentParser:
 
 
 def run(args: argparse.Namespace) -> int:
+    return run_laws(args, "simulate", run_one)
+
+
+def run_one(args: argparse.Namespace) -> Outcome:
+    """One law's run (``args.controller`` names one law, or None for the scenario's)."""
     from hil.outputs import build_report
     from hil.progress import Progress
     from hil.simulate import simulate

@@ -28,6 +28,7 @@ from xml.etree import ElementTree
 import numpy as np
 
 from emulator.trace import Trace
+from hil.metrics import barrier_of
 
 #: Checks that always gate, and the ones ``--fail-on`` may add.
 ALWAYS_GATING = ("angle_bound", "error_bound")
@@ -94,7 +95,7 @@ class Verdict:
         }
 
 
-def _runs(mask: np.ndarray) -> list[tuple[int, int]]:
+def true_runs(mask: np.ndarray) -> list[tuple[int, int]]:
     """(first, last+1) of each maximal run of True in ``mask``."""
     if not len(mask):
         return []
@@ -109,7 +110,7 @@ def _episodes(kind: str, t: np.ndarray, depth: np.ndarray, period_s: float) -> l
         outside = depth >= 0
     return [
         Episode(kind, round(float(t[a]), 9), round((b - a) * period_s, 9), float(np.max(depth[a:b])))
-        for a, b in _runs(outside)
+        for a, b in true_runs(outside)
     ]
 
 
@@ -117,14 +118,13 @@ def bound_episodes(trace: Trace, period_s: float) -> tuple[list[Episode], list[E
     """(violations of both bounds in time order, command-timeout episodes)."""
     t, theta, z1 = trace["t"], trace["theta"], trace["z1"]
     angle_depth = np.maximum(trace["bound_low"] - theta, theta - trace["bound_high"])
-    k_a1 = trace["envelope_low"] - trace["bound_low"]
-    k_b1 = trace["bound_high"] - trace["envelope_high"]
+    k_a1, k_b1 = barrier_of(trace)
     error_depth = np.maximum(-k_a1 - z1, z1 - k_b1)
     violations = _episodes("angle_bound", t, angle_depth, period_s) + _episodes("error_bound", t, error_depth, period_s)
     violations.sort(key=lambda e: (e.start_s, e.kind))
     timeouts = [
         Episode("command_timeout", round(float(t[a]), 9), round((b - a) * period_s, 9))
-        for a, b in _runs(np.nan_to_num(trace["command_timeout"]) > 0)
+        for a, b in true_runs(np.nan_to_num(trace["command_timeout"]) > 0)
     ]
     return violations, timeouts
 
