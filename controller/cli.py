@@ -56,6 +56,7 @@ def _body(args: argparse.Namespace) -> int:
     from controller.params import load_controller_params
     from dbc.contract import load_contract
     from dbc.layout import bus_options, load_layout
+    from etcs_common.sending import PatientSender
 
     params = load_controller_params(args.config).with_law(args.law)
     layout = load_layout(args.mapping, "ecu")
@@ -66,13 +67,16 @@ def _body(args: argparse.Namespace) -> int:
     stop = stop_on_signals()
     node = ControllerNode(params, contract, layout=layout)
     bus = open_bus(args, **bus_options(layout))
+    sender = PatientSender(bus)
     try:
         if args.ready:
             print("READY", flush=True)
-        serve(bus, node, stop, idle_timeout_s=args.idle_timeout or None, heartbeat=heartbeat_from(args.heartbeat))
+        serve(bus, node, stop, idle_timeout_s=args.idle_timeout or None, heartbeat=heartbeat_from(args.heartbeat),
+              sender=sender)  # fmt: skip
     finally:
         bus.shutdown()
         report = node.report()
+        report["send"] = sender.as_dict()
         report["stopped_by"] = received_signal()
         if args.report is not None:
             args.report.write_text(json.dumps(report, indent=2) + "\n", encoding="utf-8")

@@ -79,6 +79,7 @@ from dbc.messages import (
 )  # fmt: skip
 from etcs_common.errors import BusConflictError, ContractError, FrameError
 from etcs_common.heartbeat import Heartbeat
+from etcs_common.sending import PatientSender
 from etcs_common.signals import Measurement, Reference
 
 LAW_CODES = {name: i + 1 for i, name in enumerate(LAWS)}
@@ -363,17 +364,20 @@ def serve(
     *,
     idle_timeout_s: float | None = None,
     heartbeat: Heartbeat | None = None,
+    sender: PatientSender | None = None,
 ) -> None:
     """Answer frames on ``bus`` until ``stop`` is set (or ``idle_timeout_s`` of silence once started).
 
     A silence of the node's ``silence_timeout_s`` is reported to it (:meth:`ControllerNode.note_bus_silence`).
     ``heartbeat`` is touched on every turn of the loop (at least every 50 ms) and removed at the end.
+    Replies go through ``sender`` (default: a :class:`PatientSender` of ``bus``): a full transmit
+    queue drops a reply and counts it, a bus that refuses everything raises BusSendError.
     """
     # Only the frames the node looks at reach it (kernel filters on SocketCAN): a flood of
     # other IDs would otherwise overflow its socket and its statuses would go unanswered.
     bus.set_filters(node.receiver.can_filters())
     try:
-        _serve(bus, node, stop, idle_timeout_s, heartbeat)
+        _serve(bus, node, stop, idle_timeout_s, heartbeat, sender or PatientSender(bus))
     finally:
         if heartbeat is not None:
             heartbeat.close()
@@ -381,7 +385,7 @@ def serve(
 
 def _serve(
     bus: can.BusABC, node: ControllerNode, stop: threading.Event, idle_timeout_s: float | None,
-    heartbeat: Heartbeat | None,
+    heartbeat: Heartbeat | None, send: PatientSender,
 ) -> None:  # fmt: skip
     last_frame_at: float | None = None
     silence_timeout_s = node.params.fail_safe.silence_timeout_s
@@ -401,4 +405,4 @@ def _serve(
         while len(batch) < 64 and (more := bus.recv(timeout=0.0)) is not None:  # what else is already queued
             batch.append(more)
         for reply in node.on_batch(batch):
-            bus.send(reply)
+            send(reply)

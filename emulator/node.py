@@ -77,9 +77,11 @@ from emulator.scenario import Scenario
 from emulator.sensors import tps_adc, tps_analog
 from emulator.trace import TraceRecorder, TraceRow
 from etcs_common.errors import EXIT_BAD_INPUT, EXIT_FAILED, ConfigError
+from etcs_common.sending import BusSendError
 from etcs_common.signals import Reference
 
-Send = Callable[[can.Message], None]
+#: Sends one frame: False when it was dropped (:class:`etcs_common.sending.PatientSender`), else None or True.
+Send = Callable[[can.Message], bool | None]
 
 #: Lock-step frames are stamped with plant time from this epoch (2000-01-01 00:00:00 UTC):
 #: the same in every run (logs stay byte-identical), and never the zero seconds that
@@ -200,6 +202,7 @@ class EmulatorNode:
         self._reference_tick = -1
         self._reference = scenario.reference(0.0)
         self.frames_sent = 0
+        self.frames_dropped = 0  # the sender gave up on them (see etcs_common.sending)
 
     # -- time ---------------------------------------------------------------------------
     @property
@@ -230,7 +233,14 @@ class EmulatorNode:
         msg.timestamp = (
             PLANT_TIME_EPOCH_S + self.t if self._plant_timestamps or self._wall_time is None else self._wall_time()
         )
-        self._send(msg)
+        try:
+            went_out = self._send(msg)
+        except BusSendError as exc:  # the bus refuses everything: stop here, with what was recorded
+            self.abort = Abort(str(exc), EXIT_BAD_INPUT)
+            went_out = False
+        if went_out is False:  # a patient sender dropped it (a full transmit queue): it was never on the bus
+            self.frames_dropped += 1
+            return
         self.receiver.note_sent(msg)
         self.frames_sent += 1
         for listener in self._listeners:

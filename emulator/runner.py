@@ -21,6 +21,7 @@ from emulator.period import integrator_for
 from emulator.scenario import Scenario
 from emulator.trace import Trace
 from etcs_common.heartbeat import Heartbeat
+from etcs_common.sending import PatientSender
 
 Receive = Callable[[float], can.Message | None]
 ClockKind = Literal["lockstep", "realtime"]
@@ -41,6 +42,7 @@ class EmulatorResult:
     faults: tuple[FaultLogEntry, ...] = ()  # every injected fault: window as it happened, counts
     rig_commands: dict[str, Any] = field(default_factory=dict)  # ETC_RigFaultCommand: applied/ignored/refused
     plant_engine: str = "reference"  # the period integrator's: "compiled" (numba) or "reference" (pure Python)
+    send: dict[str, Any] = field(default_factory=dict)  # the patient sender's counts: sent, retried, dropped
 
     def summary(self) -> dict[str, Any]:
         """The run's summary (report.json's ``bus``; the fault log goes to its top-level ``faults``)."""
@@ -48,6 +50,7 @@ class EmulatorResult:
             "completed": self.completed,
             "aborted": self.abort.reason if self.abort is not None else None,
             "frames_sent": self.frames_sent,
+            "send": self.send,
             "stale_commands": self.stale_commands,
             "emulator_receive": self.receive,
             "end_stop_impacts": self.impacts,
@@ -138,8 +141,9 @@ def run_emulator(
     listeners = [channel_free(writer.on_message_received)] if writer is not None else []
     integrator = integrator_for(clock_kind, scenario.ticks)
     integrator.warm_up(scenario.plant_model())
+    send = PatientSender(bus)
     node = EmulatorNode(
-        scenario, contract, bus.send, listeners=listeners,
+        scenario, contract, send, listeners=listeners,
         plant_timestamps=clock_kind == "lockstep", wall_time=time.time, integrator=integrator, layout=layout,
     )  # fmt: skip
     # Only the frames the node looks at reach it (kernel filters on SocketCAN).
@@ -175,6 +179,7 @@ def run_emulator(
         faults=node.faults.log(),
         rig_commands={**node.faults.rig_commands, "refusals": list(node.faults.refusals)},
         plant_engine=node.integrator.engine,
+        send=send.as_dict(),
     )
 
 
