@@ -25,6 +25,7 @@ from canproc import BUS_ARGS, Candump, Proc, start_node, wait_until
 from dbc.contract import Contract
 from emulator.scenario import Scenario, load_scenario
 from emulator.trace import COLUMNS, Trace
+from hil.metrics import settling_time
 
 ROOT = Path(__file__).resolve().parents[3]
 VM_SCENARIOS = ROOT / "tests" / "vm" / "scenarios"
@@ -52,6 +53,8 @@ class LoopSpec:
     controller_head_start_s: float = 0.0
     #: Flags both nodes get on top (``--mapping FILE``: a layout of the firmware's).
     node_args: tuple[str, ...] = ()
+    #: The controller's ``--idle-timeout``: it leaves this long after the last status.
+    controller_idle_timeout_s: float = CONTROLLER_IDLE_TIMEOUT_S
 
     def load(self) -> Scenario:
         return dataclasses.replace(load_scenario(self.scenario), duration_s=self.duration_s)
@@ -116,7 +119,7 @@ def run_loop(spec: LoopSpec, out: Path, *, during: Any = None) -> LoopRun:
         controller = start_node(
             "controller",
             [str(spec.scenario), *BUS_ARGS, "--report", str(out / "controller.json"),
-             "--idle-timeout", str(CONTROLLER_IDLE_TIMEOUT_S), *spec.node_args],
+             "--idle-timeout", str(spec.controller_idle_timeout_s), *spec.node_args],
             out / "controller.out",
         )  # fmt: skip
         procs.append(controller)
@@ -338,12 +341,11 @@ def compare_metrics(
 ) -> list[str]:  # fmt: skip
     """Each metric of the log against the report, with the tolerance its inputs' LSBs allow.
 
-    Angles: half an LSB of theta plus half of theta* (or of a bound). Times derived
-    from a threshold crossing: one period (a rounded z1 may cross one sample earlier or
-    later). Counts: exact. Voltages: one LSB for the peak; the RMS over N rows may also
-    differ by one row's share, because a status reports the voltage of the period
-    before it. The final error and the duration come from the last row the bus carries
-    (see :func:`compare_traces`).
+    Angles: half an LSB of theta plus half of theta* (or of a bound). Settling times: within
+    the bracket of :func:`settling_bracket`, one period either side. Counts: exact.
+    Voltages: one LSB for the peak; the RMS over N rows may also differ by one row's share,
+    because a status reports the voltage of the period before it. The final error and the
+    duration come from the last row the bus carries (see :func:`compare_traces`).
     """
     z1 = emulator["z1"]
     last = log_rows - 1
@@ -356,6 +358,16 @@ def compare_metrics(
         problems.append(f"expected the metrics {sorted(expected)}, but got {sorted(got)}")
     for name in sorted(set(expected) & set(got)):
         want, have = expected[name], got[name]
+        if name.rsplit(".", 1)[-1] == "settling_time_s":
+            low, high = settling_bracket(expected, name, emulator, log_rows, period_s, res)
+            inside = (have is None and high is None) or (
+                have is not None
+                and low - period_s - _EPS <= have <= (math.inf if high is None else high + period_s + _EPS)
+            )
+            if not inside:
+                problems.append(f"{name}: expected within [{low:g}, {high}] +- one period (reported {want!r}), "
+                                f"but the log gives {have!r}")  # fmt: skip
+            continue
         if want is None or have is None:
             if want is not have:
                 problems.append(f"{name}: expected {want!r}, but the log gives {have!r}")
@@ -366,6 +378,28 @@ def compare_metrics(
     return problems
 
 
+def settling_bracket(
+    expected: Mapping[str, Any], name: str, emulator: Trace, rows: int, period_s: float, res: Resolution
+) -> tuple[float, float | None]:
+    """The settling times a log may give: the emulator's z1 against the band widened and narrowed by rounding.
+
+    The log's z1 is theta and theta* each rounded to half an LSB, and its band is 2 % of a
+    rounded target: when the plate lingers near the band's edge, that moves the last exit
+    from the band by many periods, not one (seen: 1.44 s where 1.36 s was reported). So the
+    bracket is the settling time with the band plus that error (the earliest) and minus it
+    (the latest; None when the narrower band is never held).
+    """
+    window = name.rsplit(".", 1)[0] if name.startswith("windows[") else "windows[0]"
+    start, end = float(expected[f"{window}.from_s"]), float(expected[f"{window}.to_s"])
+    band, target = float(expected[f"{window}.settling_band_rad"]), abs(float(expected[f"{window}.target_rad"]))
+    error = res.z1 + (band / target * res.target / 2 if target > 0 else 0.0)
+    t, z1 = emulator["t"][:rows], emulator["z1"][:rows]
+    inside = (t >= start - 1e-12) & (t <= end + 1e-12)
+    earliest = settling_time(t[inside], z1[inside], band + error, start)
+    latest = settling_time(t[inside], z1[inside], max(band - error, 0.0), start)
+    return (0.0 if earliest is None else earliest), latest
+
+
 _EXACT = ("samples", "count", "from_s", "to_s", "time_s", "command_timeout_time_s", "duration_s")
 
 
@@ -374,8 +408,6 @@ def _tolerance(name: str, expected: Mapping[str, Any], rows: int, period_s: floa
     leaf = leaf.split("]")[-1] or leaf
     if leaf in _EXACT:
         return 0.0
-    if leaf == "settling_time_s":
-        return period_s
     if leaf == "overshoot_pct":
         window = name.rsplit(".", 1)[0] if name.startswith("windows[") else "windows[0]"
         step = float(expected.get(f"{window}.step_rad") or 0.0)

@@ -47,6 +47,8 @@ EXTENDED_FRAMES = 20000
 COMMAND_FRAMES = 600
 RANDOM_ID_FRAMES = 600
 GAP_S = 0.001
+#: The controller's idle timeout during the flood (see the test).
+FLOOD_CONTROLLER_IDLE_TIMEOUT_S = 10.0
 
 _VERBOSE_FRAME = re.compile(r"^\s*\S+\s+([0-9A-F]{3}|[0-9A-F]{8})#([0-9A-F.]*)\s*$")
 
@@ -116,7 +118,14 @@ def test_the_loop_holds_under_a_cangen_flood_and_no_bad_command_is_applied(
         for proc in flooders:
             assert proc.wait(timeout_s=60.0) == 0, proc.details()
 
-    spec = dataclasses.replace(SPECS["case1-lockstep"], key="case1-lockstep-flood", controller_head_start_s=0.0)
+    # The flood's processes can starve the emulator for longer than the controller's usual
+    # 1 s of idling: the controller then leaves, and every later period waits out the 10 s
+    # lock-step timeout (the likely cause of a CI run whose emulator never finished).
+    # Silence is not under test here, so the controller waits longer.
+    spec = dataclasses.replace(
+        SPECS["case1-lockstep"], key="case1-lockstep-flood", controller_head_start_s=0.0,
+        controller_idle_timeout_s=FLOOD_CONTROLLER_IDLE_TIMEOUT_S,
+    )  # fmt: skip
     run = run_loop(spec, out / "loop", during=flood)
     handled_all = read_frames(run.bus_log)
     # What the flood cost, recorded before any check can stop the test.

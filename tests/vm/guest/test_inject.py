@@ -10,6 +10,7 @@ another voltage and a good CRC (stale), then a fresh counter with a broken CRC.
 from __future__ import annotations
 
 import json
+import time
 from pathlib import Path
 from typing import Any
 
@@ -26,6 +27,15 @@ pytestmark = IN_VM_ONLY
 SCENARIO = VM_SCENARIOS / "case1_rt25.yaml"
 PERIOD_S = 0.04
 GOOD_V, STALE_V, BAD_CRC_V = 0.5, -1.234, 2.345
+#: Statuses to wait for an injected frame's effect: 4 s at 25 Hz.
+WITHIN = 100
+
+
+def inject(frame: str) -> float:
+    """``cansend`` the frame; the bus time (socketcan stamps with the wall clock) before it went out."""
+    sent_at = time.time()
+    cansend(frame)
+    return sent_at
 
 
 def test_bad_crc_and_stale_counter_are_rejected_counted_and_the_period_kept(
@@ -38,15 +48,18 @@ def test_bad_crc_and_stale_counter_are_rejected_counted_and_the_period_kept(
         emulator = start_long_realtime_emulator(SCENARIO, out)
         try:
             watcher.wait_for(lambda s: True, within=100, what="a first ETC_Status")
-            watcher.drain()
-            cansend(command_frame(contract, 5, GOOD_V))
-            watcher.wait_for(lambda s: s["AppliedVoltage"] == GOOD_V, within=10, what="the good command applied")
-            watcher.drain()
-            cansend(command_frame(contract, 5, STALE_V))
-            stale_seen = watcher.wait_for(lambda s: s["CommandRejected"] == 1, within=10, what="the stale one flagged")
-            watcher.drain()
-            cansend(command_frame(contract, 6, BAD_CRC_V, crc_ok=False))
-            crc_seen = watcher.wait_for(lambda s: s["CommandRejected"] == 1, within=10, what="the bad CRC flagged")
+            # Each effect is looked for in the statuses stamped after its frame went out, with
+            # a budget in statuses far above the one period it takes: starting cansend alone
+            # can take several periods on a loaded VM, and the statuses of that time count too.
+            sent_at = inject(command_frame(contract, 5, GOOD_V))
+            watcher.wait_for(lambda s: s.timestamp >= sent_at and s["AppliedVoltage"] == GOOD_V, within=WITHIN,
+                             what="the good command applied")  # fmt: skip
+            sent_at = inject(command_frame(contract, 5, STALE_V))
+            stale_seen = watcher.wait_for(lambda s: s.timestamp >= sent_at and s["CommandRejected"] == 1,
+                                          within=WITHIN, what="the stale one flagged")  # fmt: skip
+            sent_at = inject(command_frame(contract, 6, BAD_CRC_V, crc_ok=False))
+            crc_seen = watcher.wait_for(lambda s: s.timestamp >= sent_at and s["CommandRejected"] == 1,
+                                        within=WITHIN, what="the bad CRC flagged")  # fmt: skip
             for _ in range(25):  # the period after the intrusions
                 watcher.next()
             assert emulator.stop() == 143, emulator.details()  # SIGTERM: files written, exit 143
