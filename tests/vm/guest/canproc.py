@@ -295,19 +295,19 @@ def _max_fd() -> int:
 def _skip_plot() -> None:
     """Let a forked emulator write trace.csv and report.json but not plot.png.
 
-    Why: the plot is the only user of matplotlib, whose import takes ~30 s in the
-    VM, more than the whole closed-loop run; nothing here looks at the picture.
-    (``etcs-emulator`` has no flag for it yet: see ``tests/vm/README.md``.)
+    Why: the figure is the only user of matplotlib, whose import takes ~30 s in the VM,
+    more than the whole closed-loop run; nothing here looks at the picture. (Patched here
+    rather than passing ``--no-plot``, so that no test can forget it.)
     """
-    import hil.outputs
+    import hil.figure
 
-    if not hasattr(hil.outputs, "plot"):
-        raise RuntimeError("hil.outputs.plot is gone: update tests/vm/guest/canproc.py:_skip_plot")
+    if not hasattr(hil.figure, "plot_runs"):
+        raise RuntimeError("hil.figure.plot_runs is gone: update tests/vm/guest/canproc.py:_skip_plot")
 
     def no_plot(*_args: object, **_kwargs: object) -> None:
         return None
 
-    hil.outputs.plot = no_plot
+    hil.figure.plot_runs = no_plot  # type: ignore[assignment]
 
 
 def _node_main(tool: Tool) -> Callable[[list[str]], int]:
