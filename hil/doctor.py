@@ -93,7 +93,7 @@ class System:
 # -- the checks, in the order a fix has to happen ---------------------------------------
 
 
-def check_kernel_can(system: System) -> Finding:
+def check_kernel_can(system: System, channel: str = DEFAULT_CHANNEL) -> Finding:
     """Does ``socket(AF_CAN, SOCK_RAW, CAN_RAW)`` work (kernel CAN + the can-raw protocol)?"""
     container = _container_kind(system)
     on_host = "on the host (a container shares its kernel): " if container else ""
@@ -115,7 +115,7 @@ def check_kernel_can(system: System) -> Finding:
             "or run inside the project's VM, which brings its own kernel: python tests/vm/vmrun.py -- COMMAND",
         )
         if container:
-            fix += ("then start the container with --network host to see the host's vcan0",)
+            fix += (f"then start the container with --network host to see the host's {channel}",)
         return Finding(
             "fail", "kernel CAN",
             f"no CAN in this kernel ({system.kernel_release}): socket(AF_CAN) failed: {exc}{why}", fix,
@@ -245,7 +245,7 @@ def check_permissions(system: System, *, needed: bool, channel: str = DEFAULT_CH
     if container:
         fix = (
             "start the container with --cap-add NET_ADMIN (to configure CAN interfaces) "
-            "and --network host (to see the host's vcan0), e.g. docker run --cap-add NET_ADMIN --network host ...",
+            f"and --network host (to see the host's {channel}), e.g. docker run --cap-add NET_ADMIN --network host ...",
             "load the modules on the host, not in the container: sudo modprobe vcan",
         )
     level: Level = "warn" if needed else "info"
@@ -304,7 +304,7 @@ def check_round_trip(system: System, channel: str) -> Finding:
 def diagnose(channel: str = DEFAULT_CHANNEL, system: System | None = None) -> list[Finding]:
     """Every check, in the order the fixes have to be applied."""
     system = system or System()
-    findings = [check_kernel_can(system), check_vcan_module(system)]
+    findings = [check_kernel_can(system, channel), check_vcan_module(system)]
     findings += check_interface(system, channel)
     broken = any(f.level == "fail" for f in findings)
     needs_admin = broken or any(f.level == "warn" for f in findings)

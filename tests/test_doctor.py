@@ -241,6 +241,15 @@ def test_a_container_on_a_kernel_without_can_is_told_to_fix_the_host(machine: Ma
     assert "--network host" in out
 
 
+def test_a_container_checking_another_channel_is_told_of_that_channel_only(machine: Machine) -> None:
+    machine.environ["container"] = "docker"
+    machine.status(uid=1000, admin=False)
+    machine.can = False
+    rc, out = _diagnose(machine, "can7")
+    assert rc == 1
+    assert "to see the host's can7" in out and "vcan0" not in out, out
+
+
 def test_add_parser_wires_doctor_and_its_channel_into_a_cli(
     machine: Machine, capsys: pytest.CaptureFixture[str]
 ) -> None:
