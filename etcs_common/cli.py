@@ -604,8 +604,9 @@ def _take_bus_kwargs(parser: argparse.ArgumentParser, args: argparse.Namespace, 
     Names the interface's bus class takes by name (``--port`` beside ``--report``) are not misspelt.
     """
     refused = [token for token in unknown if "bus_kwargs" not in args or not _EXTRA_BUS_KWARG.fullmatch(token)]
+    command = _chosen_parser(parser, args)  # its usage and name on the error line: "etcs-hil run: error: ..."
     if refused:
-        parser.error(f"unrecognized arguments: {' '.join(refused)}")
+        command.error(f"unrecognized arguments: {' '.join(token[:60] for token in refused)[:200]}")
     own = _long_options(parser, args)
     extra: dict[str, Any] = {}
     for token in unknown:
@@ -614,12 +615,22 @@ def _take_bus_kwargs(parser: argparse.ArgumentParser, args: argparse.Namespace, 
         name = match["name"].replace("-", "_")
         close = difflib.get_close_matches(f"--{match['name']}", own, n=1, cutoff=_MISSPELT_CUTOFF)
         if close and name not in _bus_parameters(args.interface):
-            parser.error(
+            command.error(
                 f"unrecognized argument {token[:60]}: did you mean {close[0]}? (for a bus keyword argument, give "
                 f"--bus-kwargs {name}={match['value'][:40]})"
             )
         extra[name] = _bus_value(match["value"])
     args.bus_kwargs = {**args.bus_kwargs, **extra}
+
+
+def _chosen_parser(parser: argparse.ArgumentParser, args: argparse.Namespace) -> argparse.ArgumentParser:
+    """The subcommand's parser ``args`` chose (``parser`` itself for a command without subcommands)."""
+    for action in parser._actions:
+        if isinstance(action, argparse._SubParsersAction):
+            chosen = action.choices.get(getattr(args, action.dest, None) or "")
+            if chosen is not None:
+                return _chosen_parser(chosen, args)
+    return parser
 
 
 def _long_options(parser: argparse.ArgumentParser, args: argparse.Namespace) -> list[str]:

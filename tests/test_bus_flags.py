@@ -247,6 +247,8 @@ def test_a_misspelt_flag_is_not_taken_for_a_bus_kwarg(main, argv: list[str], exp
     last = _refused(main, argv, capsys)
     assert f"error: unrecognized argument {expected}" in last, last
     assert "(for a bus keyword argument, give --bus-kwargs" in last
+    # the subcommand's own name, as argparse gives it for its other errors
+    assert last.split(": error:")[0] in ("etcs-emulator", "etcs-hil run", "etcs-hil record", "etcs-controller"), last
 
 
 def test_a_name_the_bus_class_takes_is_no_misspelling(bus_opens, capsys) -> None:
@@ -267,7 +269,7 @@ def test_a_name_the_bus_class_takes_is_no_misspelling(bus_opens, capsys) -> None
         (controller_main, [CASE1, "-x=1"], "unrecognized arguments: -x=1"),
         # commands that open no bus refuse every unknown argument, as before
         (hil_main, ["simulate", CASE1, "--app-name=CANoe"], "error: unrecognized arguments: --app-name=CANoe"),
-        (hil_main, ["report", "x.log", "--bitrate=5"], "etcs-hil: error: unrecognized arguments: --bitrate=5"),
+        (hil_main, ["report", "x.log", "--bitrate=5"], "etcs-hil report: error: unrecognized arguments: --bitrate=5"),
     ],
 )  # fmt: skip
 def test_anything_else_unknown_is_refused_as_argparse_refuses_it(main, argv: list[str], expected: str,
