@@ -604,10 +604,12 @@ def _take_bus_kwargs(parser: argparse.ArgumentParser, args: argparse.Namespace, 
     Names the interface's bus class takes by name (``--port`` beside ``--report``) are not misspelt.
     """
     refused = [token for token in unknown if "bus_kwargs" not in args or not _EXTRA_BUS_KWARG.fullmatch(token)]
-    command = _chosen_parser(parser, args)  # its usage and name on the error line: "etcs-hil run: error: ..."
+    chain = _parser_chain(parser, args)
+    command = chain[-1]  # its usage and name on the error line: "etcs-hil run: error: ..."
     if refused:
         command.error(f"unrecognized arguments: {' '.join(token[:60] for token in refused)[:200]}")
-    own = _long_options(parser, args)
+    own = [option for each in chain for action in each._actions for option in action.option_strings
+           if option.startswith("--")]  # fmt: skip
     extra: dict[str, Any] = {}
     for token in unknown:
         match = _EXTRA_BUS_KWARG.fullmatch(token)
@@ -623,26 +625,14 @@ def _take_bus_kwargs(parser: argparse.ArgumentParser, args: argparse.Namespace, 
     args.bus_kwargs = {**args.bus_kwargs, **extra}
 
 
-def _chosen_parser(parser: argparse.ArgumentParser, args: argparse.Namespace) -> argparse.ArgumentParser:
-    """The subcommand's parser ``args`` chose (``parser`` itself for a command without subcommands)."""
+def _parser_chain(parser: argparse.ArgumentParser, args: argparse.Namespace) -> list[argparse.ArgumentParser]:
+    """``parser``, then each subcommand's parser ``args`` chose, down to the command that runs."""
     for action in parser._actions:
         if isinstance(action, argparse._SubParsersAction):
             chosen = action.choices.get(getattr(args, action.dest, None) or "")
             if chosen is not None:
-                return _chosen_parser(chosen, args)
-    return parser
-
-
-def _long_options(parser: argparse.ArgumentParser, args: argparse.Namespace) -> list[str]:
-    """The ``--`` options of ``parser`` and of the subcommands ``args`` chose."""
-    options: list[str] = []
-    for action in parser._actions:
-        options += [option for option in action.option_strings if option.startswith("--")]
-        if isinstance(action, argparse._SubParsersAction):
-            chosen = action.choices.get(getattr(args, action.dest, None) or "")
-            if chosen is not None:
-                options += _long_options(chosen, args)
-    return options
+                return [parser, *_parser_chain(chosen, args)]
+    return [parser]
 
 
 def _bus_parameters(interface: str) -> set[str]:

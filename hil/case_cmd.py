@@ -192,13 +192,8 @@ def finish(
     from hil.report import metrics_table
 
     files = write_outputs(case.out_dir, trace, report, plot_png=not args.no_plot, bus_log=log_path)
-    if getattr(args, "comparison_part", False):
-        pass
-    elif args.quiet:
-        print(case.out_dir)
-    else:
-        print(metrics_table(report))
-        print("wrote " + ", ".join(files.values()))
+    if not getattr(args, "comparison_part", False):
+        print(case.out_dir if args.quiet else f"{metrics_table(report)}\nwrote {', '.join(files.values())}")
     foreign = report.get("bus", {}).get("emulator_receive", {}).get("foreign_own_frames")
     code = end_of_run(
         PROG, trace, case.scenario.duration_s, abort, written=True, foreign_frames=foreign,

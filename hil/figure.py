@@ -43,8 +43,9 @@ LOG_FLOOR_RAD = 1e-12
 
 def log_floor(traces: Sequence[Trace]) -> float:
     """Where the log panel's zeros go: half the smallest |z1| above 0 of any run, so no residual is clipped."""
-    smallest = [float(np.min(np.abs(z1[np.abs(z1) > 0]))) for z1 in (t["z1"] for t in traces) if (np.abs(z1) > 0).any()]
-    return max(LOG_FLOOR_RAD, 0.5 * min(smallest)) if smallest else LOG_FLOOR_RAD
+    magnitudes = np.abs(np.concatenate([trace["z1"] for trace in traces]))
+    positive = magnitudes[magnitudes > 0]  # NaN compares False: gone too
+    return max(LOG_FLOOR_RAD, 0.5 * float(positive.min())) if len(positive) else LOG_FLOOR_RAD
 
 
 @dataclass(frozen=True)
@@ -87,14 +88,13 @@ def spans(
     return list(zip(begin.tolist(), end.tolist(), strict=True))
 
 
-def settling_instants(report: dict[str, Any]) -> list[tuple[float, float]]:
-    """Each window's settling instant and band: (time it settled, band half-width), for windows that settled."""
-    marks = []
-    for window in report.get("metrics", {}).get("windows", []):
-        settling = window.get("settling_time_s")
-        if settling is not None:
-            marks.append((float(window["from_s"]) + float(settling), float(window["settling_band_rad"])))
-    return marks
+def settling_instants(report: dict[str, Any]) -> list[float]:
+    """When each window settled (its start plus its settling time), for the windows that did."""
+    return [
+        float(window["from_s"]) + float(window["settling_time_s"])
+        for window in report.get("metrics", {}).get("windows", [])
+        if window.get("settling_time_s") is not None
+    ]
 
 
 def _band(trace: Trace, report: dict[str, Any]) -> np.ndarray:
@@ -194,7 +194,7 @@ def draw_runs(runs: Sequence[PlottedRun], title: str) -> Any:
             for span, (start, stop) in enumerate(spans(full_t, mask, run.report.get("control_period_s"))):
                 ax.axvspan(start, stop, color=colour, alpha=0.18, lw=0,
                            label=f"{run.label} outside the {what}" if span == 0 else None)  # fmt: skip
-        for number, (instant, _band_half) in enumerate(settling_instants(run.report)):
+        for number, instant in enumerate(settling_instants(run.report)):
             row = min(int(np.searchsorted(full_t, instant)), len(full_t) - 1)
             first_mark = number == 0 and index == 0
             angle_ax.plot([instant], [full_theta[row]], marker="o", ms=6, mfc="white", mec=colour, mew=1.6,

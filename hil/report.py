@@ -46,13 +46,13 @@ def comparison_table(reports: Sequence[dict[str, Any]]) -> str:
     """Several laws' runs of one scenario side by side, a column each (the paper's Table 3), and why any failed."""
     columns = [dict(metric_rows(report, reasons=False, split_windows=True)[1:]) for report in reports]
     names = list(dict.fromkeys(name for column in columns for name in column))
-    rows = [("scenario", f"{reports[0]['scenario']} ({reports[0]['mode']}, plant {reports[0]['plant_profile']})"),
-            ("", [str(report["controller"]).upper() for report in reports])]  # fmt: skip
+    rows = [("", [str(report["controller"]).upper() for report in reports])]
     rows += [(name, [column.get(name, "-") for column in columns]) for name in names]
-    name_width = max(len(name) for name, _ in rows)
-    widths = [max(len(str(values[i])) for _, values in rows[1:]) for i in range(len(reports))]
-    lines = [f"{rows[0][0]:<{name_width}}  {rows[0][1]}"]
-    for name, values in rows[1:]:
+    name_width = max(len("scenario"), *(len(name) for name, _ in rows))
+    widths = [max(len(values[i]) for _, values in rows) for i in range(len(reports))]
+    first = reports[0]
+    lines = [f"{'scenario':<{name_width}}  {first['scenario']} ({first['mode']}, plant {first['plant_profile']})"]
+    for name, values in rows:
         cells = "  ".join(f"{value:<{width}}" for value, width in zip(values, widths, strict=True))
         lines.append(f"{name:<{name_width}}  {cells}".rstrip())
     for report in reports:

@@ -118,7 +118,7 @@ def test_the_figure_shades_violations_marks_settling_and_keeps_legends_off_the_c
     assert any(label.startswith("PID (") and label.endswith("FAIL)") for label in labels)
     # each settled window is marked where the report says it settled
     marks = [line for line in angle_ax.get_lines() if line.get_marker() == "o"]
-    instants = [instant for run in runs for instant, _ in settling_instants(run.report)]
+    instants = [instant for run in runs for instant in settling_instants(run.report)]
     assert sorted(float(m.get_xdata()[0]) for m in marks) == pytest.approx(sorted(instants))
     # the supply limit of the realistic plant, at +-12 V
     limits = [line.get_ydata()[0] for line in voltage_ax.get_lines() if line.get_color() == "tab:red"]
