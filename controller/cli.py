@@ -44,6 +44,12 @@ def _parser() -> argparse.ArgumentParser:
         "--idle-timeout", type=number(ge=0.0), default=2.0,
         help="exit after this many seconds without a frame, once frames have come (default 2; 0 = never)",
     )  # fmt: skip
+    parser.add_argument(
+        "--silence-timeout", type=number(gt=0.0, le=60.0), default=None, metavar="S",
+        help="enter the safe state after S seconds of wall time without a frame (default: the file's "
+        "fail_safe.silence_timeout_s, 0.5). A lock-step emulator is silent while it computes, for as long "
+        "as a loaded machine makes it: give it room there",
+    )  # fmt: skip
     parser.add_argument("--ready", action="store_true", help="print READY on stdout once the bus is open")
     add_heartbeat_argument(parser)
     add_mapping_argument(parser)
@@ -58,7 +64,7 @@ def _body(args: argparse.Namespace) -> int:
     from dbc.layout import bus_options, load_layout
     from etcs_common.sending import PatientSender
 
-    params = load_controller_params(args.config).with_law(args.law)
+    params = load_controller_params(args.config).with_law(args.law).with_silence_timeout(args.silence_timeout)
     layout = load_layout(args.mapping, "ecu")
     refuse_in_process_bus(args, PROG)
     if args.report is not None:

@@ -145,6 +145,11 @@ class ControllerParams:
     def with_law(self, law: str | None) -> ControllerParams:
         return self if law is None else replace(self, law=law)  # type: ignore[arg-type]
 
+    def with_silence_timeout(self, silence_timeout_s: float | None) -> ControllerParams:
+        if silence_timeout_s is None:
+            return self
+        return replace(self, fail_safe=replace(self.fail_safe, silence_timeout_s=silence_timeout_s))
+
 
 def controller_params_from_mapping(data: Any, *, source: str, key: str = "controller") -> ControllerParams:
     return build(ControllerParams, {} if data is None else data, source=source, key=key)

@@ -294,6 +294,7 @@ def test_metrics_windows_end_where_the_data_ends() -> None:
         (emulator_main, [CASE1, "-b", "0"], "-b/--bitrate: expected an integer >= 1, but got '0'"),
         (hil_main, ["run", CASE1, "-b", "-500000"], "-b/--bitrate: expected an integer >= 1"),
         (controller_main, [CASE1, "--idle-timeout", "-1"], "--idle-timeout: expected a finite number >= 0"),
+        (controller_main, [CASE1, "--silence-timeout", "0"], "--silence-timeout: expected a finite number > 0"),
         (hil_main, ["record", "x.log", "--start-timeout", "nan"], "--start-timeout: expected a finite number >= 0"),
     ],
 )

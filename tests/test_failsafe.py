@@ -217,8 +217,11 @@ def test_a_silent_bus_is_found_on_the_next_status(contract: Contract) -> None:
     assert_safe(rig, rig.period(), "status_missing")
 
 
-def test_serve_notes_a_silent_bus(contract: Contract) -> None:
-    params = replace(ControllerParams(), fail_safe=replace(FAIL_SAFE, silence_timeout_s=0.02))
+@pytest.mark.parametrize("silence_timeout_s", [0.02, 5.0])
+def test_serve_notes_a_silent_bus(contract: Contract, silence_timeout_s: float) -> None:
+    """A silence of 0.2 s trips a 20 ms watchdog; one given 5 s (``--silence-timeout``) lets it pass."""
+    params = ControllerParams(fail_safe=FAIL_SAFE).with_silence_timeout(silence_timeout_s)
+    assert params.fail_safe == replace(FAIL_SAFE, silence_timeout_s=silence_timeout_s)
     rig = Rig(contract, params)
     channel = f"failsafe-{id(rig)}"
     ecu_bus = can.Bus(interface="virtual", channel=channel, ignore_config=True)
@@ -237,9 +240,12 @@ def test_serve_notes_a_silent_bus(contract: Contract) -> None:
             return rig.answer(replies)  # type: ignore[arg-type]
 
         assert period_over_the_bus()[:2] == ("normal", True)
-        # Ten silence timeouts: the server's recv times out at least once in them.
-        stop.wait(10 * params.fail_safe.silence_timeout_s)
-        assert period_over_the_bus() == ("status_missing", False, 0.0)
+        # Ten of the short timeouts: the server's recv times out at least once in them.
+        stop.wait(0.2)
+        if silence_timeout_s < 0.2:
+            assert period_over_the_bus() == ("status_missing", False, 0.0)
+        else:
+            assert period_over_the_bus()[:2] == ("normal", True)
     finally:
         stop.set()
         server.join()

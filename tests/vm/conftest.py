@@ -168,7 +168,15 @@ def pytest_terminal_summary(terminalreporter: Any, exitstatus: int, config: pyte
         clock = summary.get("realtime", {}).get(key)
         if clock:
             p50, p99 = clock["period_error_p50_us"] / 1000, clock["period_error_p99_us"] / 1000
-            terminalreporter.line(
+            line = (
                 f"{key}: {1 / clock['period_s']:.0f} Hz, {clock['overruns']} of {clock['periods']} periods overran, "
                 f"wake-up lateness p50 {p50:.2f} ms, p99 {p99:.2f} ms"
             )
+            if "longest_command_gap_ms" in clock:
+                line += (
+                    f"; controller silent {clock['longest_command_gap_ms']:.0f} ms at most, "
+                    f"{clock['skipped_statuses']} statuses skipped"
+                )
+                if not clock["tracking_judged"]:
+                    line += " (long enough for a command timeout: tracking not judged)"
+            terminalreporter.line(line)

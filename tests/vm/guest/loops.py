@@ -22,7 +22,7 @@ from typing import Any
 import numpy as np
 from canproc import BUS_ARGS, Candump, Proc, start_node, wait_until
 
-from dbc.contract import Contract
+from dbc.contract import COMMAND, Contract, load_contract
 from emulator.scenario import Scenario, load_scenario
 from emulator.trace import COLUMNS, Trace
 from hil.metrics import settling_time
@@ -36,7 +36,11 @@ VM_SCENARIOS = ROOT / "tests" / "vm" / "scenarios"
 CONTROLLER_IDLE_TIMEOUT_S = 1.0
 
 #: Lock-step: wall time the emulator waits for a command before advancing without
-#: one. Far above any answer time, so a timed-out wait means a lost command.
+#: one. Far above any answer time, so a timed-out wait means a lost command. The
+#: controller's bus-silence watchdog gets as long: a lock-step emulator is silent while
+#: it computes, and the emulated VM beside a busy host once took 1.6 s for a period as a
+#: flood began (past the default 0.5 s: the controller went to its safe state, and the
+#: flooded run was not the calm one).
 LOCKSTEP_TIMEOUT_S = 10.0
 
 
@@ -99,10 +103,19 @@ class LoopRun:
     candump_log: Path
     bus_log: Path
     logs: str  # the processes' output, for failure messages
+    #: The longest silence of the controller candump saw (:func:`command_silences_s`).
+    longest_command_gap_s: float
 
     @property
     def period_s(self) -> float:
         return self.scenario.control_period_s
+
+    @property
+    def held(self) -> bool:
+        """Whether the VM held the loop's timing: lock-step always, real time unless the controller
+        was silent long enough for a command timeout (:func:`long_enough_for_a_timeout`)."""
+        starved = long_enough_for_a_timeout(self.longest_command_gap_s, self.scenario)
+        return self.spec.clock == "lockstep" or not starved
 
 
 def run_loop(spec: LoopSpec, out: Path, *, during: Any = None) -> LoopRun:
@@ -119,7 +132,8 @@ def run_loop(spec: LoopSpec, out: Path, *, during: Any = None) -> LoopRun:
         controller = start_node(
             "controller",
             [str(spec.scenario), *BUS_ARGS, "--report", str(out / "controller.json"),
-             "--idle-timeout", str(spec.controller_idle_timeout_s), *spec.node_args],
+             "--idle-timeout", str(spec.controller_idle_timeout_s), *spec.node_args,
+             *(["--silence-timeout", str(LOCKSTEP_TIMEOUT_S)] if spec.clock == "lockstep" else [])],
             out / "controller.out",
         )  # fmt: skip
         procs.append(controller)
@@ -148,7 +162,10 @@ def run_loop(spec: LoopSpec, out: Path, *, during: Any = None) -> LoopRun:
             proc.kill()
         candump.stop()
     logs = "\n".join(p.details() for p in procs)
-    assert emulator_rc == 0, f"etcs-emulator exited {emulator_rc}\n{logs}"
+    # A real-time run the VM starved may complete with its checks failed (exit 1): the
+    # tests judge it by LoopRun.held. Anything else is a failed run.
+    allowed = (0, 1) if spec.clock == "realtime" else (0,)
+    assert emulator_rc in allowed, f"etcs-emulator exited {emulator_rc}\n{logs}"
     return LoopRun(
         spec=spec,
         scenario=spec.load(),
@@ -165,6 +182,7 @@ def run_loop(spec: LoopSpec, out: Path, *, during: Any = None) -> LoopRun:
         candump_log=out / "candump.log",
         bus_log=emu_dir / "bus.log",
         logs=logs,
+        longest_command_gap_s=max(command_silences_s(out / "candump.log", load_contract()), default=0.0),
     )
 
 
@@ -184,6 +202,37 @@ def assert_clock_guarantees(clock: Mapping[str, Any], duration_s: float) -> None
     assert 0 <= clock["resyncs"] <= clock["overruns"] <= periods, clock
     assert clock["wall_s"] >= duration_s - clock["period_s"], clock  # never ahead of real time
     assert 0.0 <= clock["period_error_p50_us"] <= clock["period_error_p99_us"] <= clock["period_error_max_us"], clock
+
+
+def command_silences_s(log: Path, contract: Contract) -> list[float]:
+    """The wall time between each two ETC_Command frames of a log, in order: how long the controller was silent.
+
+    candump is a third process and the emulator's log stamps received frames with the
+    kernel's time, so this says how long the VM kept the controller from answering,
+    whoever was to blame.
+    """
+    command_id = contract.message(COMMAND).frame_id
+    stamps = [f.timestamp for f in read_frames(log) if f.arbitration_id == command_id]
+    return [float(gap) for gap in np.diff(stamps)]
+
+
+def long_enough_for_a_timeout(gap_s: float, scenario: Scenario) -> bool:
+    """Whether a silence of the controller on the bus is long enough for a command timeout.
+
+    The ETB times out after ``command_timeout_s`` of plant time without a valid command.
+    Plant time never runs ahead of wall time, and it falls behind only while the emulator
+    itself stalls, when no status goes out and so no command can come either; a command
+    lands at most a period later than it was on the bus. So a timeout needs a silence of
+    at least ``command_timeout_s`` minus a period, and a shorter one cannot cause it.
+
+    Why it matters beyond the timeout: up to that long, the plate runs on one held
+    voltage, and on this plant (nearly no spring against a large preload) a transient's
+    voltage held for three periods sends it through its bounds. A VM emulated without KVM
+    on a shared host stalls its processes for 10-70 ms now and then, longer once in a
+    while (with a CPU hog beside it, for 100 ms); what the loop did then says how much CPU
+    it got, not how well the emulator and the controller work.
+    """
+    return gap_s >= scenario.command_timeout_s - scenario.control_period_s
 
 
 class LoopRuns:
@@ -271,11 +320,21 @@ class Resolution:
     voltage: float
     target: float
     bound: float
+    #: The DBC range of the state's signals: the codec clips to it, as a sensor saturates.
+    angle_range: tuple[float, float]
+    rate_range: tuple[float, float]
 
     @classmethod
     def of(cls, contract: Contract) -> Resolution:
-        def scale(message: str, signal: str) -> float:
-            return float(contract.message(message).get_signal_by_name(signal).scale)
+        def signal(message: str, name: str) -> Any:
+            return contract.message(message).get_signal_by_name(name)
+
+        def scale(message: str, name: str) -> float:
+            return float(signal(message, name).scale)
+
+        def span(message: str, name: str) -> tuple[float, float]:
+            found = signal(message, name)
+            return float(found.minimum), float(found.maximum)
 
         return cls(
             angle=scale("ETC_Status", "ThrottleAngle"),
@@ -283,6 +342,15 @@ class Resolution:
             voltage=scale("ETC_Status", "AppliedVoltage"),
             target=scale("ETC_Target", "TargetAngle"),
             bound=scale("ETC_Limits", "BoundLow"),
+            angle_range=span("ETC_Status", "ThrottleAngle"),
+            rate_range=span("ETC_Status", "AngularRate"),
+        )
+
+    def carries(self, trace: Trace) -> bool:
+        """Whether the state's signals can carry every row of ``trace`` (none is clipped)."""
+        return all(
+            bool(np.all((low <= trace[column]) & (trace[column] <= high)))
+            for column, (low, high) in (("theta", self.angle_range), ("omega", self.rate_range))
         )
 
     @property
@@ -295,7 +363,7 @@ _EPS = 1e-9
 
 
 def compare_traces(emulator: Trace, from_log: Trace, res: Resolution) -> list[str]:
-    """Row by row: the log's values are the emulator's rounded to the DBC's LSB.
+    """Row by row: the log's values are the emulator's clipped to the DBC's range and rounded to its LSB.
 
     Every row of the emulator's trace is on the bus, the final state included.
     """
@@ -303,6 +371,7 @@ def compare_traces(emulator: Trace, from_log: Trace, res: Resolution) -> list[st
     rows = len(from_log)
     if rows != len(emulator):
         return [f"expected {len(emulator)} ETC_Status rows in the log, but got {rows}"]
+    ranges = {"theta": res.angle_range, "omega": res.rate_range}
     limits = {
         "theta": res.angle / 2,
         "omega": res.rate / 2,
@@ -314,7 +383,8 @@ def compare_traces(emulator: Trace, from_log: Trace, res: Resolution) -> list[st
         "command_timeout": 0.0,
     }
     for column, limit in limits.items():
-        error = np.abs(emulator[column][:rows] - from_log[column])
+        expected = np.clip(emulator[column][:rows], *ranges.get(column, (-math.inf, math.inf)))
+        error = np.abs(expected - from_log[column])
         worst = int(np.argmax(error))
         if not error[worst] <= limit + _EPS:
             problems.append(

@@ -44,11 +44,21 @@ KEYS = list(SPECS)
 
 @pytest.mark.parametrize("key", KEYS)
 def test_two_processes_close_the_loop(loop_runs: LoopRuns, key: str, figures: dict[str, Any]) -> None:
-    """Every period is commanded by the other process, nothing is rejected, the throttle tracks."""
+    """Every period is commanded by the other process, nothing is rejected, the throttle tracks.
+
+    In real time the tracking is judged when the VM held the loop's timing
+    (:attr:`loops.LoopRun.held`); when it did not, the run's exit code must still be its
+    verdict's, and the ETB's command timeout may have fired only then. The controller's
+    longest silence is in the VM figures either way.
+    """
     run = loop_runs.get(key)
     report, ticks = run.report, run.scenario.ticks
     clock, bus = report["clock"], report["bus"]
-    figures.setdefault(run.spec.clock, {})[key] = clock
+    controller = run.controller_report
+    figures.setdefault(run.spec.clock, {})[key] = {
+        **clock, "longest_command_gap_ms": 1e3 * run.longest_command_gap_s,
+        "skipped_statuses": controller["skipped_statuses"], "tracking_judged": run.held,
+    }  # fmt: skip
     assert bus["completed"], run.logs
     assert clock["periods"] == ticks, clock
     received = bus["emulator_receive"]
@@ -57,17 +67,26 @@ def test_two_processes_close_the_loop(loop_runs: LoopRuns, key: str, figures: di
     # Every status was answered, or (real time, after a stall) counted as skipped by the
     # controller, which answers only the newest of a backlog; every command it sent arrived
     # (it may also have answered the final state's status after the emulator stopped).
-    controller = run.controller_report
     assert controller["statuses"] + controller["skipped_statuses"] in (ticks, ticks + 1), controller
     accepted = received["accepted"].get("ETC_Command")
-    assert controller["commands"] in (accepted, accepted + 1), (controller, received)
+    assert controller["commands"] + sum(controller["safe_commands"].values()) in (accepted, accepted + 1), (
+        controller, received,
+    )  # fmt: skip
+    metrics = report["metrics"]
+    assert run.emulator_rc == {"pass": 0, "fail": 1}[report["verdict"]], report["reasons"]
     if run.spec.clock == "lockstep":
         assert accepted == ticks, received
         assert clock["command_waits_timed_out"] == 0, clock
         assert bus["stale_commands"] == 0, bus
     else:
         assert_clock_guarantees(clock, run.scenario.duration_s)
-    metrics = report["metrics"]
+        if metrics["command_timeout_time_s"] > 0.0:
+            assert not run.held, (
+                f"a command timeout, but the controller was silent {run.longest_command_gap_s:.3f} s at most"
+            )
+    if not run.held:
+        return  # the VM kept the loop from the CPU: its tracking says nothing of ours
+    assert run.emulator_rc == 0, report["reasons"]
     assert metrics["angle_bound_violations"]["samples"] == 0, metrics
     assert metrics["error_bound_violations"]["samples"] == 0, metrics
     assert metrics["command_timeout_time_s"] == 0.0, metrics
@@ -97,6 +116,11 @@ def test_the_bus_record_gives_the_reports_metrics(
     assert len(decoded.trace) == run.scenario.ticks + 1  # one status per period, and the final state
     rebuilt = on_plant_time(decoded.trace, run.period_s)
     assert compare_traces(run.trace, rebuilt, resolution) == []
+    if not resolution.carries(run.trace):
+        # Only a plate the VM's stalls sent flying leaves the DBC's range; the bus then carries
+        # the range's edge, and metrics from it are not the trace's.
+        assert not run.held, "the plate left the DBC's range in a run the VM held the timing of"
+        return
     metrics = compute_metrics(rebuilt, run.scenario)
     problems = compare_metrics(run.report["metrics"], metrics, run.trace, len(rebuilt), run.period_s, resolution)
     assert problems == []
@@ -176,18 +200,26 @@ def test_a_controller_started_first_answers_every_status_then_leaves_on_its_own(
     """The usual order (controller up before the emulator) works, and the controller's idle timeout:
 
     in case1-lockstep it idled longer than its idle timeout before the first frame and
-    must still have been there; in every run it answered each status and, once the
-    emulator was gone, left by itself with exit code 0 (not killed).
+    must still have been there; in every run it handled each status (answered it, or in
+    real time skipped it for a newer one) and, once the emulator was gone, left by itself
+    with exit code 0 (not killed).
     """
     run = loop_runs.get(key)
     assert run.controller_alive_at_emulator_start
     assert run.emulator_started_at - run.controller_ready_at >= run.spec.controller_head_start_s
     if key == "case1-lockstep":
         assert run.spec.controller_head_start_s > CONTROLLER_IDLE_TIMEOUT_S
-    # Every status, the final state's included (its answer is not waited for).
-    ticks = run.scenario.ticks
-    assert run.controller_report["statuses"] == ticks + 1, run.controller_report
-    assert run.controller_report["commands"] == ticks + 1, run.controller_report
-    assert run.controller_report["safe_commands"] == {}, run.controller_report
-    assert run.controller_report["receive"]["rejected"] == {}, run.controller_report
+    # Every status, the final state's included (its answer is not waited for). In real
+    # time a stall of the VM can hand the controller two statuses at once: it answers the
+    # newest and counts the older one as skipped (a stale answer would only be discarded
+    # by the emulator); a lock-step emulator never sends a status before its answer.
+    ticks, controller = run.scenario.ticks, run.controller_report
+    skipped = controller["skipped_statuses"]
+    if run.spec.clock == "lockstep":
+        assert skipped == 0, controller
+    assert controller["statuses"] + skipped == ticks + 1, controller
+    assert controller["commands"] + sum(controller["safe_commands"].values()) == controller["statuses"], controller
+    if run.held:  # a plate the VM's stalls sent through its bounds takes the ECU to its safe state, rightly
+        assert controller["safe_commands"] == {}, controller
+    assert controller["receive"]["rejected"] == {}, controller
     assert run.controller_rc == 0, run.logs

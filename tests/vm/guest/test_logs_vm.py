@@ -66,14 +66,20 @@ def test_report_of_a_lockstep_candump_capture_counts_plant_time(
 
 
 def test_report_of_a_realtime_capture_uses_the_log_time(loop_runs: LoopRuns, work: Path) -> None:
-    """A real-time capture keeps its timestamps; its scenario (25 Hz here) gives the period to expect."""
+    """A real-time capture keeps its timestamps; its scenario (25 Hz here) gives the period to expect.
+
+    Its verdict is a pass when the VM held the loop's timing (:attr:`loops.LoopRun.held`).
+    """
     run = loop_runs.get("case1-realtime")
     out = work / "report-realtime"
     argv = ["report", str(run.candump_log), "--scenario", str(run.spec.scenario), "--out", str(out), "--no-plot",
             "--quiet"]  # fmt: skip
-    assert hil_main(argv) == 0
+    exit_code = hil_main(argv)
     report = json.loads((out / "report.json").read_text())
-    assert report["time_base"] == "log" and report["verdict"] == "pass", report["reasons"]
+    assert report["time_base"] == "log", report
+    if run.held:
+        assert exit_code == 0 and report["verdict"] == "pass", report["reasons"]
+    assert exit_code == {"pass": 0, "fail": 1}[report["verdict"]], report["reasons"]
     status = report["cycle_times"]["ETC_Status"]
     assert abs(status["mean_period_ms"] / 1e3 - run.period_s) < 0.1 * run.period_s, status
     # The DBC's cycle is 1 ms: a 25 Hz scenario does not keep it, which is said, and does not gate.

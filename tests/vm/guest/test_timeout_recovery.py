@@ -16,12 +16,13 @@ from typing import Any
 
 import numpy as np
 from canproc import BUS_ARGS, IN_VM_ONLY, Proc, start_long_realtime_emulator, start_node
-from loops import VM_SCENARIOS
+from loops import VM_SCENARIOS, command_silences_s, long_enough_for_a_timeout
 from rig import StatusWatcher
 
 from dbc.contract import Contract
 from emulator.scenario import load_scenario
 from emulator.trace import Trace
+from hil.verdict import true_runs
 
 pytestmark = IN_VM_ONLY
 
@@ -81,9 +82,16 @@ def test_killed_controller_gives_limp_home_and_a_new_one_recovers(
     assert killed_rc == -signal.SIGKILL
     trace = Trace.read_csv(out / "emulator" / "trace.csv")
     timeout = trace["command_timeout"] > 0
-    edges = np.flatnonzero(np.diff(timeout.astype(int)))
-    assert not timeout[0] and len(edges) == 2, f"expected one stretch of CommandTimeout, but it changes at rows {edges}"
-    start, end = edges[0] + 1, edges[1]
+    stretches = true_runs(timeout)
+    assert stretches and stretches[0][0] > 0, f"expected CommandTimeout after the start, got rows {stretches}"
+    # The kill's stretch is the long one. Any other needs a silence of a living controller
+    # long enough to explain it (the VM stalls its processes now and then: see
+    # loops.long_enough_for_a_timeout); the longest silence on the bus is the kill's.
+    silences = sorted(command_silences_s(out / "emulator" / "bus.log", contract))[:-1]
+    starving = [gap for gap in silences if long_enough_for_a_timeout(gap, scenario)]
+    assert len(stretches) - 1 <= len(starving), f"CommandTimeout at rows {stretches}, controller silences {starving} s"
+    start, end = max(stretches, key=lambda ab: ab[1] - ab[0])
+    end -= 1  # the stretch's last row
     # A row's flag and its u_applied are both its period's last sub-step's (emulator.period).
     outage = slice(start, end + 1)
     assert np.all(trace["u_applied"][outage] == 0.0), "a voltage was applied during the timeout"
@@ -101,6 +109,7 @@ def test_killed_controller_gives_limp_home_and_a_new_one_recovers(
         "statuses_from_kill_to_timeout_flag": timeout_after,
         "statuses_from_restart_to_tracking": recovered_after,
         "timeout_rows": int(timeout.sum()),
+        "timeout_stretches": len(stretches),
         "rejected": received["rejected"],
         "lost_frames": received["lost_frames"],
     }
