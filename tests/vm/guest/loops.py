@@ -103,7 +103,7 @@ class LoopRun:
     candump_log: Path
     bus_log: Path
     logs: str  # the processes' output, for failure messages
-    #: The longest silence of the controller candump saw (:func:`command_silences_s`).
+    #: Real time: the longest silence of the controller candump saw (:func:`command_silences_s`).
     longest_command_gap_s: float
 
     @property
@@ -182,7 +182,11 @@ def run_loop(spec: LoopSpec, out: Path, *, during: Any = None) -> LoopRun:
         candump_log=out / "candump.log",
         bus_log=emu_dir / "bus.log",
         logs=logs,
-        longest_command_gap_s=max(command_silences_s(out / "candump.log", load_contract()), default=0.0),
+        longest_command_gap_s=(
+            max(command_silences_s(out / "candump.log", load_contract()), default=0.0)
+            if spec.clock == "realtime"
+            else 0.0  # a lock-step period lasts as long as the nodes need: nothing to judge by it
+        ),
     )
 
 
