@@ -39,6 +39,15 @@ from etcs_common.heartbeat import HEARTBEAT_ENV, Heartbeat
 #: The interfaces whose buses reach only this process: ``run`` closes the loop here on them.
 
 
+#: The child ``etcs-controller`` leaves this long after the last frame (the run is over).
+CHILD_IDLE_TIMEOUT_S = 5.0
+#: Its bus-silence watchdog in lock-step, where the bus is silent while the emulator
+#: computes, for as long as a loaded machine makes it: a stall must not put the reference
+#: ECU in its safe state and make the run differ from the same run on an idle machine.
+#: Below the idle timeout, so a rig that really stopped is still seen before the child leaves.
+LOCKSTEP_SILENCE_TIMEOUT_S = 4.0
+
+
 @dataclass(frozen=True)
 class RunResult:
     emulator: EmulatorResult
@@ -135,7 +144,8 @@ def run_two_processes(
         report_path = Path(tmp) / "controller.json"
         cmd = [
             sys.executable, "-m", "controller.cli", str(scenario_path), *bus_argv,
-            "--law", law, "--report", str(report_path), "--ready", "--idle-timeout", "5",
+            "--law", law, "--report", str(report_path), "--ready", "--idle-timeout", str(CHILD_IDLE_TIMEOUT_S),
+            *(["--silence-timeout", str(LOCKSTEP_SILENCE_TIMEOUT_S)] if clock_kind == "lockstep" else []),
             *(["--mapping", str(layout.path)] if layout is not None else []),
         ]  # fmt: skip
         env = {key: value for key, value in os.environ.items() if key != HEARTBEAT_ENV}  # the heartbeat is ours

@@ -18,6 +18,7 @@ import sys
 import time
 from dataclasses import replace
 from pathlib import Path
+from typing import Any
 
 import can
 import numpy as np
@@ -363,3 +364,37 @@ def test_a_plant_state_that_becomes_non_finite_aborts_the_run_and_keeps_the_rows
     trace = node.recorder.trace()
     assert len(trace) == node.tick + 1  # every period up to the last finite state, and that state
     assert np.all(np.isfinite(trace["theta"])) and np.all(np.isfinite(trace["omega"]))
+
+
+def test_a_stalled_lockstep_rig_is_the_same_run_as_an_idle_one(tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
+    """``run --clock lockstep`` with its ECU in a child: a 1 s stall of the emulator changes nothing.
+
+    The bus is silent while a lock-step emulator computes, for as long as the machine makes
+    it; the child's bus-silence watchdog (0.5 s by default) must not take it to its safe
+    state then (it did in the VM beside a busy host), or the run differs from the same run
+    on an idle machine.
+    """
+    from hil.cli import main as hil_main
+
+    def run(out: Path) -> tuple[dict[str, Any], np.ndarray]:
+        group, port = _group()
+        argv = ["run", str(SCENARIOS / "case1.yaml"), "-i", "udp_multicast", "-c", group, "--bus-kwargs",
+                f"port={port}", "--clock", "lockstep", "--duration", "0.1", "--out", str(out), "--no-plot",
+                "--quiet"]  # fmt: skip
+        assert hil_main(argv) == 0
+        return json.loads((out / "report.json").read_text()), np.loadtxt(out / "trace.csv", delimiter=",", skiprows=1)
+
+    calm_report, calm = run(tmp_path / "calm")
+    advance = EmulatorNode.advance
+
+    def stalling_advance(node: EmulatorNode) -> None:
+        if node.tick == 50:
+            time.sleep(1.0)
+        advance(node)
+
+    monkeypatch.setattr(EmulatorNode, "advance", stalling_advance)
+    stalled_report, stalled = run(tmp_path / "stalled")
+    assert stalled_report["clock"]["wall_s"] > 1.0  # the stall happened
+    assert stalled_report["controller_node"]["safe_commands"] == {}, stalled_report["controller_node"]
+    assert np.array_equal(stalled, calm, equal_nan=True)
+    assert calm_report["controller_node"]["safe_commands"] == {}
