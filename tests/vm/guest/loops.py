@@ -22,7 +22,7 @@ from typing import Any
 import numpy as np
 from canproc import BUS_ARGS, Candump, Proc, start_node, wait_until
 
-from dbc.contract import COMMAND, Contract, load_contract
+from dbc.contract import COMMAND, CONTROLLER_DIAG, Contract, load_contract
 from emulator.scenario import Scenario, load_scenario
 from emulator.trace import COLUMNS, Trace
 from hil.metrics import settling_time
@@ -504,6 +504,33 @@ def _tolerance(name: str, expected: Mapping[str, Any], rows: int, period_s: floa
 
 def frame_multiset(frames: Sequence[Frame]) -> Counter[tuple[int, bool, bytes]]:
     return Counter(f.key for f in frames)
+
+
+#: The controller's frames on the contract (what it sends each period).
+CONTROLLER_MESSAGES = (COMMAND, CONTROLLER_DIAG)
+
+
+def answers_after_the_run(run: LoopRun, contract: Contract) -> Counter[str]:
+    """The controller's frames candump saw and the emulator never read, by message name.
+
+    The emulator reads until its last period ends. What the controller sends after that
+    (its answer to the final state, which is not waited for, and in real time an answer to
+    the last period's status that came after that period's deadline) crossed vcan0 but
+    not into the emulator's log. Those must be the controller's *last* frames: one missing
+    from the middle of the run would be a frame lost, which this asserts never happens.
+    """
+    ids = {contract.message(name).frame_id for name in CONTROLLER_MESSAGES}
+    sent = [f for f in read_frames(run.candump_log) if f.arbitration_id in ids and not f.extended]
+    read = [f for f in read_frames(run.bus_log) if f.arbitration_id in ids and not f.extended]
+    unread = frame_multiset(sent) - frame_multiset(read)
+    assert frame_multiset(read) - frame_multiset(sent) == Counter(), "the emulator read frames candump never saw"
+    tail = sent[len(sent) - unread.total() :]
+    assert frame_multiset(tail) == unread, (
+        f"the emulator missed frames before the controller's last {unread.total()}: "
+        f"{sorted((hex(i), d.hex()) for (i, _, d) in unread)}"
+    )
+    names = contract_ids(contract)
+    return Counter(names[f.arbitration_id] for f in tail)
 
 
 def wait_for_file(path: Path, timeout_s: float = 30.0) -> None:

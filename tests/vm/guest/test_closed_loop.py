@@ -24,6 +24,7 @@ from loops import (
     LoopRun,
     LoopRuns,
     Resolution,
+    answers_after_the_run,
     assert_clock_guarantees,
     compare_metrics,
     compare_traces,
@@ -33,7 +34,7 @@ from loops import (
     read_frames,
 )
 
-from dbc.contract import Contract, dbc_path
+from dbc.contract import COMMAND, CONTROLLER_DIAG, Contract, dbc_path
 from hil.logtrace import trace_from_log
 from hil.metrics import compute_metrics
 
@@ -43,7 +44,9 @@ KEYS = list(SPECS)
 
 
 @pytest.mark.parametrize("key", KEYS)
-def test_two_processes_close_the_loop(loop_runs: LoopRuns, key: str, figures: dict[str, Any]) -> None:
+def test_two_processes_close_the_loop(
+    loop_runs: LoopRuns, key: str, figures: dict[str, Any], contract: Contract
+) -> None:
     """Every period is commanded by the other process, nothing is rejected, the throttle tracks.
 
     In real time the tracking is judged when the VM held the loop's timing
@@ -65,12 +68,15 @@ def test_two_processes_close_the_loop(loop_runs: LoopRuns, key: str, figures: di
     assert received["rejected"] == {}, received
     assert received["lost_frames"] == 0, received
     # Every status was answered, or (real time, after a stall) counted as skipped by the
-    # controller, which answers only the newest of a backlog; every command it sent arrived
-    # (it may also have answered the final state's status after the emulator stopped).
+    # controller, which answers only the newest of a backlog; every command it sent arrived,
+    # but for the last ones, sent after the emulator's last period (answers_after_the_run):
+    # the answer to the final state, and in real time perhaps a late answer to the last tick.
     assert controller["statuses"] + controller["skipped_statuses"] in (ticks, ticks + 1), controller
     accepted = received["accepted"].get("ETC_Command")
-    assert controller["commands"] + sum(controller["safe_commands"].values()) in (accepted, accepted + 1), (
-        controller, received,
+    after = answers_after_the_run(run, contract)
+    assert after[COMMAND] <= (1 if run.spec.clock == "lockstep" else 2), after
+    assert controller["commands"] + sum(controller["safe_commands"].values()) == accepted + after[COMMAND], (
+        controller, received, after,
     )  # fmt: skip
     metrics = report["metrics"]
     assert run.emulator_rc == {"pass": 0, "fail": 1}[report["verdict"]], report["reasons"]
@@ -130,16 +136,22 @@ def test_the_bus_record_gives_the_reports_metrics(
 def test_candump_saw_every_frame_the_emulator_logged(loop_runs: LoopRuns, key: str, contract: Contract) -> None:
     """The emulator's log and candump's hold the same frames: both really crossed vcan0.
 
-    candump may hold at most the controller's answer to the last status (diagnostics
-    and command) on top, if it came after the emulator stopped listening.
+    On top, candump holds the controller's last answers, sent after the emulator's last
+    period (:func:`loops.answers_after_the_run`): its answer to the final state, and in
+    real time perhaps a late answer to the last tick's status; nothing else.
     """
     run = loop_runs.get(key)
     dumped = frame_multiset(read_frames(run.candump_log))
     logged = frame_multiset(read_frames(run.bus_log))
     assert logged - dumped == Counter(), "frames in the emulator's log that never crossed vcan0"
     names = contract_ids(contract)
-    extra = Counter({names.get(key[0], hex(key[0])): n for key, n in (dumped - logged).items()})
-    assert extra <= Counter({"ETC_ControllerDiag": 1, "ETC_Command": 1}), extra
+    extra: Counter[str] = Counter()
+    for frame_key, n in (dumped - logged).items():
+        extra[names.get(frame_key[0], hex(frame_key[0]))] += n
+    after = answers_after_the_run(run, contract)
+    assert extra == after, (extra, after)
+    answers = 1 if run.spec.clock == "lockstep" else 2
+    assert extra <= Counter({CONTROLLER_DIAG: answers, COMMAND: answers}), extra
 
 
 def test_cantools_decodes_every_contract_frame(loop_runs: LoopRuns, contract: Contract, work: Path) -> None:
