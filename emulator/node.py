@@ -322,6 +322,9 @@ class EmulatorNode:
             msg.timestamp = PLANT_TIME_EPOCH_S + self.t + min(max(offset_s, 0.0), self.scenario.control_period_s)
         results = self.receiver.receive_all(msg)
         if results[-1].reason != "own_echo":  # our own frame come back (udp_multicast loops it): logged when sent
+            # Received, whoever sent it: SocketCAN flags every frame made on this host (the
+            # ECU on vcan0 too) as not received (MSG_DONTROUTE), and python-can passes that on.
+            msg.is_rx = True
             for listener in self._listeners:
                 listener(msg)
         if self.abort is None and self.receiver.stats.second_sender:

@@ -28,6 +28,7 @@ from dbc.messages import parse_sensors, parse_status
 from emulator.node import EmulatorNode
 from emulator.period import PeriodIntegrator, period_requests
 from emulator.plant import motor_current_a
+from emulator.runner import channel_free, open_log_writer
 from emulator.scenario import load_scenario
 from hil.run import run_virtual
 from tests.conftest import ROOT, SCENARIOS, case
@@ -78,6 +79,28 @@ def test_the_node_uses_the_compiled_integrator_by_default(contract: Contract) ->
     scenario, _ = case("case1")
     node = EmulatorNode(scenario, contract, lambda m: None)
     assert node.integrator.engine == "compiled", node.integrator.engine_note
+
+
+def test_the_bus_log_marks_received_frames_r_and_sent_ones_t(tmp_path: Path, contract: Contract) -> None:
+    """A command from the ECU is logged `` R`` even when the bus says it was not received, as
+    SocketCAN does for every frame made on the local host (an ECU on vcan0)."""
+    scenario = load_scenario(SCENARIOS / "case1.yaml", duration_s=0.003)
+    writer = open_log_writer(tmp_path / "bus.log", "vcan0")
+    node = EmulatorNode(scenario, contract, lambda m: None, listeners=[channel_free(writer.on_message_received)])
+    command = contract.encoder(COMMAND)
+    while not node.finished:
+        node.publish()
+        frame = command.encode({"Enable": 1, "VoltageRequest": 1.0})
+        frame.is_rx = False  # python-can's socketcan: MSG_DONTROUTE, "created on the local host"
+        assert node.handle(frame, 0.0)
+        node.advance()
+    node.finish()
+    writer.stop()
+    lines = (tmp_path / "bus.log").read_text().splitlines()
+    command_id = f" {contract.message(COMMAND).frame_id:03X}#"
+    assert {line[-2:] for line in lines if command_id in line} == {" R"}
+    assert {line[-2:] for line in lines if command_id not in line} == {" T"}
+    assert sum(command_id in line for line in lines) == scenario.ticks
 
 
 # -- the command rule ------------------------------------------------------------------------

@@ -277,6 +277,8 @@ class Frame:
     arbitration_id: int
     data: bytes
     extended: bool
+    #: python-can's `` R``/`` T`` (received, transmitted), None in candump's own lines.
+    direction: str | None = None
 
     @property
     def key(self) -> tuple[int, bool, bytes]:
@@ -291,7 +293,11 @@ def read_frames(path: Path) -> list[Frame]:
         assert match is not None, f"{path.name}:{number}: expected a candump -L frame line, but got {line!r}"
         frames.append(
             Frame(
-                float(match["ts"]), int(match["id"], 16), bytes.fromhex(match["data"]), extended=len(match["id"]) == 8
+                float(match["ts"]),
+                int(match["id"], 16),
+                bytes.fromhex(match["data"]),
+                extended=len(match["id"]) == 8,
+                direction=match["dir"],
             )
         )
     return frames

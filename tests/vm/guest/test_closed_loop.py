@@ -20,6 +20,7 @@ import pytest
 from canproc import IN_VM_ONLY, cantools_cli
 from loops import (
     CONTROLLER_IDLE_TIMEOUT_S,
+    CONTROLLER_MESSAGES,
     SPECS,
     LoopRun,
     LoopRuns,
@@ -152,6 +153,11 @@ def test_candump_saw_every_frame_the_emulator_logged(loop_runs: LoopRuns, key: s
     assert extra == after, (extra, after)
     answers = 1 if run.spec.clock == "lockstep" else 2
     assert extra <= Counter({CONTROLLER_DIAG: answers, COMMAND: answers}), extra
+    # The emulator's log marks what it received R and what it sent T (on vcan0 SocketCAN
+    # flags both as the local host's own).
+    controllers = {contract.message(name).frame_id for name in CONTROLLER_MESSAGES}
+    directions = Counter((f.arbitration_id in controllers, f.direction) for f in read_frames(run.bus_log))
+    assert set(directions) == {(True, "R"), (False, "T")}, directions  # (from the controller, R/T)
 
 
 def test_cantools_decodes_every_contract_frame(loop_runs: LoopRuns, contract: Contract, work: Path) -> None:
