@@ -516,16 +516,21 @@ def frame_multiset(frames: Sequence[Frame]) -> Counter[tuple[int, bool, bytes]]:
 CONTROLLER_MESSAGES = (COMMAND, CONTROLLER_DIAG)
 
 
+def controller_ids(contract: Contract) -> set[int]:
+    return {contract.message(name).frame_id for name in CONTROLLER_MESSAGES}
+
+
 def answers_after_the_run(run: LoopRun, contract: Contract) -> Counter[str]:
     """The controller's frames candump saw and the emulator never read, by message name.
 
     The emulator reads until its last period ends. What the controller sends after that
     (its answer to the final state, which is not waited for, and in real time an answer to
     the last period's status that came after that period's deadline) crossed vcan0 but
-    not into the emulator's log. Those must be the controller's *last* frames: one missing
-    from the middle of the run would be a frame lost, which this asserts never happens.
+    not into the emulator's log: at most one answer in lock-step, two in real time. Those
+    must be the controller's *last* frames: one missing from the middle of the run would
+    be a frame lost, which this asserts never happens.
     """
-    ids = {contract.message(name).frame_id for name in CONTROLLER_MESSAGES}
+    ids = controller_ids(contract)
     sent = [f for f in read_frames(run.candump_log) if f.arbitration_id in ids and not f.extended]
     read = [f for f in read_frames(run.bus_log) if f.arbitration_id in ids and not f.extended]
     unread = frame_multiset(sent) - frame_multiset(read)
@@ -536,7 +541,10 @@ def answers_after_the_run(run: LoopRun, contract: Contract) -> Counter[str]:
         f"{sorted((hex(i), d.hex()) for (i, _, d) in unread)}"
     )
     names = contract_ids(contract)
-    return Counter(names[f.arbitration_id] for f in tail)
+    after = Counter(names[f.arbitration_id] for f in tail)
+    answers = 1 if run.spec.clock == "lockstep" else 2
+    assert after <= Counter(dict.fromkeys(CONTROLLER_MESSAGES, answers)), after
+    return after
 
 
 def wait_for_file(path: Path, timeout_s: float = 30.0) -> None:

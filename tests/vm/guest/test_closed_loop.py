@@ -20,7 +20,6 @@ import pytest
 from canproc import IN_VM_ONLY, cantools_cli
 from loops import (
     CONTROLLER_IDLE_TIMEOUT_S,
-    CONTROLLER_MESSAGES,
     SPECS,
     LoopRun,
     LoopRuns,
@@ -30,12 +29,13 @@ from loops import (
     compare_metrics,
     compare_traces,
     contract_ids,
+    controller_ids,
     frame_multiset,
     on_plant_time,
     read_frames,
 )
 
-from dbc.contract import COMMAND, CONTROLLER_DIAG, Contract, dbc_path
+from dbc.contract import COMMAND, Contract, dbc_path
 from hil.logtrace import trace_from_log
 from hil.metrics import compute_metrics
 
@@ -75,7 +75,6 @@ def test_two_processes_close_the_loop(
     assert controller["statuses"] + controller["skipped_statuses"] in (ticks, ticks + 1), controller
     accepted = received["accepted"].get("ETC_Command")
     after = answers_after_the_run(run, contract)
-    assert after[COMMAND] <= (1 if run.spec.clock == "lockstep" else 2), after
     assert controller["commands"] + sum(controller["safe_commands"].values()) == accepted + after[COMMAND], (
         controller, received, after,
     )  # fmt: skip
@@ -146,16 +145,12 @@ def test_candump_saw_every_frame_the_emulator_logged(loop_runs: LoopRuns, key: s
     logged = frame_multiset(read_frames(run.bus_log))
     assert logged - dumped == Counter(), "frames in the emulator's log that never crossed vcan0"
     names = contract_ids(contract)
-    extra: Counter[str] = Counter()
-    for frame_key, n in (dumped - logged).items():
-        extra[names.get(frame_key[0], hex(frame_key[0]))] += n
-    after = answers_after_the_run(run, contract)
+    extra = Counter(names.get(frame_id, hex(frame_id)) for (frame_id, _, _) in (dumped - logged).elements())
+    after = answers_after_the_run(run, contract)  # the controller's last answers, and no more of them than allowed
     assert extra == after, (extra, after)
-    answers = 1 if run.spec.clock == "lockstep" else 2
-    assert extra <= Counter({CONTROLLER_DIAG: answers, COMMAND: answers}), extra
     # The emulator's log marks what it received R and what it sent T (on vcan0 SocketCAN
     # flags both as the local host's own).
-    controllers = {contract.message(name).frame_id for name in CONTROLLER_MESSAGES}
+    controllers = controller_ids(contract)
     directions = Counter((f.arbitration_id in controllers, f.direction) for f in read_frames(run.bus_log))
     assert set(directions) == {(True, "R"), (False, "T")}, directions  # (from the controller, R/T)
 
