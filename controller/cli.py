@@ -23,6 +23,7 @@ from etcs_common.cli import (
     run_cli,
     stop_on_signals,
 )
+from etcs_common.files import write_text
 from etcs_common.heartbeat import add_heartbeat_argument, heartbeat_from
 
 PROG = "etcs-controller"
@@ -85,7 +86,7 @@ def _body(args: argparse.Namespace) -> int:
         report["send"] = sender.as_dict()
         report["stopped_by"] = received_signal()
         if args.report is not None:
-            args.report.write_text(json.dumps(report, indent=2) + "\n", encoding="utf-8")
+            write_text(args.report, json.dumps(report, indent=2) + "\n")
     stopped = f", stopped by {report['stopped_by']}" if report["stopped_by"] else ""
     print(
         f"{PROG}: {report['law']}: {report['statuses']} statuses, {report['commands']} commands, "

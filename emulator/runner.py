@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import gzip
+import io
 import threading
 import time
 from collections.abc import Callable
@@ -10,7 +12,7 @@ from pathlib import Path
 from typing import Any, Literal
 
 import can
-from can.io.generic import MessageWriter
+from can.io.generic import MessageWriter, TextIOMessageWriter
 
 from dbc.contract import Contract
 from dbc.mapping import BusMapping
@@ -90,15 +92,53 @@ def log_format_problem(path: Path) -> str | None:
     return f"expected a log file name ending in {known} (or .gz of one but .blf), but got {path.name!r}"
 
 
-def open_log_writer(path: Path, channel_name: str) -> MessageWriter:
-    """python-can's writer for ``path``'s suffix (``can.Logger``); candump logs name ``channel_name``.
+#: python-can's writer of each format (what ``can.Logger`` picks by suffix).
+_WRITERS: dict[str, type[Any]] = {
+    ".log": can.CanutilsLogWriter, ".asc": can.ASCWriter, ".blf": can.BLFWriter, ".trc": can.TRCWriter,
+    ".csv": can.CSVWriter,
+}  # fmt: skip
+
+
+class LogWriter(can.Listener):
+    """python-can's writer for a log's format, on a file this process created fresh at the log's name.
+
+    Not ``can.Logger(name)``: that opens the name as it finds it, through a link planted there
+    (see :func:`etcs_common.files.open_fresh`). ``stop()`` flushes and closes everything.
+    """
+
+    def __init__(self, path: Path, channel_name: str) -> None:
+        from etcs_common.files import open_fresh
+
+        problem = log_format_problem(path)
+        if problem is not None:
+            raise ValueError(problem)
+        suffixes = [s.lower() for s in path.suffixes]
+        compressed = suffixes[-1] == ".gz"
+        writer_class = _WRITERS[suffixes[-2] if compressed else suffixes[-1]]
+        options = {"channel": channel_name} if writer_class is can.CanutilsLogWriter else {}
+        self._raw = open_fresh(path)
+        file: Any = gzip.GzipFile(fileobj=self._raw, mode="wb") if compressed else self._raw
+        if issubclass(writer_class, TextIOMessageWriter):
+            file = io.TextIOWrapper(file, encoding="utf-8")
+        self.writer: MessageWriter = writer_class(file=file, **options)
+
+    def on_message_received(self, msg: can.Message) -> None:
+        self.writer.on_message_received(msg)
+
+    def stop(self) -> None:
+        try:
+            self.writer.stop()
+        finally:
+            self._raw.close()  # a GzipFile leaves the file it was given open
+
+
+def open_log_writer(path: Path, channel_name: str) -> LogWriter:
+    """python-can's writer for ``path``'s suffix; candump logs name ``channel_name``.
 
     Only a candump log names its channel by text; ASC/BLF/TRC number channels, and a frame
     without a channel gets the writer's default.
     """
-    candump = [s.lower() for s in path.suffixes if s.lower() != ".gz"][-1:] == [".log"]
-    options = {"channel": channel_name} if candump else {}
-    return can.Logger(str(path), **options)
+    return LogWriter(path, channel_name)
 
 
 def channel_free(write: Callable[[can.Message], None]) -> Callable[[can.Message], None]:

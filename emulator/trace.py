@@ -15,6 +15,7 @@ from typing import NamedTuple, cast
 
 import numpy as np
 
+from etcs_common.files import open_replacing
 from etcs_common.signals import Reference
 
 
@@ -83,7 +84,7 @@ class Trace:
         A block of rows at a time, column by column: a value is formatted once per distinct
         value of its block's column (traces repeat values: quantised signals, flags).
         """
-        with Path(path).open("w", newline="", encoding="utf-8") as f:
+        with open_replacing(Path(path), "w", newline="", encoding="utf-8") as f:
             f.write(",".join(COLUMNS) + _LINE_END)
             for start in range(0, len(self), _CSV_BLOCK_ROWS):
                 f.write(_block_text(self.data[start : start + _CSV_BLOCK_ROWS]))

@@ -16,10 +16,15 @@ from __future__ import annotations
 import argparse
 import contextlib
 import os
+import re
+import stat
 import sys
 import time
 from collections.abc import Callable, Sequence
 from pathlib import Path
+
+from etcs_common.files import replacing
+from etcs_common.text import shorten_path
 
 #: The environment variable naming the heartbeat file, read by every node and by the check
 #: (the container image sets it once, so the node and its health check agree).
@@ -30,8 +35,20 @@ BEAT_INTERVAL_S = 0.5
 DEFAULT_MAX_AGE_S = 5.0
 
 
+#: What a heartbeat file holds: the pid of the process that made it (a stale one, left by a
+#: killed process, is taken over; a file holding anything else is someone else's).
+_HEARTBEAT_TEXT = re.compile(rb"[0-9]{1,10}\n")
+
+
 class Heartbeat:
     """Touches ``path`` every :data:`BEAT_INTERVAL_S` while :meth:`beat` keeps being called.
+
+    The file is this process's own: made new under an unpredictable name and renamed onto
+    ``path`` (never written through a link planted there), touched only while it is still the
+    file this process made, and removed at the end only if it is. An existing file at ``path``
+    is taken over only if it is a heartbeat (a pid line, left by a killed node); anything else
+    (a link, a folder, a file with other content) is left alone, with one warning, and the
+    health check then says the loop is not alive.
 
     ``clock`` is ``time.monotonic`` unless a test gives its own.
     """
@@ -43,35 +60,71 @@ class Heartbeat:
         self._clock = clock
         self._next = -float("inf")
         self.beats = 0
+        # The file this process made, held open: its inode cannot be freed and reused by another
+        # file at the name while we compare (st_dev, st_ino).
+        self._made: int | None = None
+        self.refused: str | None = None  # why the file at ``path`` is not ours to touch
 
     def beat(self) -> None:
         now = self._clock()
         if now < self._next:
             return
         self._next = now + self.interval_s
+        if self.refused is not None:
+            return
         try:
-            try:
-                os.utime(self.path)  # the file is there: a touch is the beat (one syscall, atomic)
-            except FileNotFoundError:
+            if self._is_ours():
+                os.utime(self.path, follow_symlinks=False)  # still ours: a touch is the beat
+            elif self._may_replace():
                 self._create()
+            else:
+                return
         except OSError:
             return  # a health check that cannot be fed must not stop the node
         self.beats += 1
 
+    def _is_ours(self) -> bool:
+        if self._made is None:
+            return False
+        try:
+            at_path, made = self.path.lstat(), os.fstat(self._made)
+        except OSError:
+            return False
+        return (at_path.st_dev, at_path.st_ino) == (made.st_dev, made.st_ino)
+
+    def _may_replace(self) -> bool:
+        """Whether ``path`` is free, or holds a heartbeat (a pid line); else refuse it once, with a warning."""
+        try:
+            info = self.path.lstat()
+        except FileNotFoundError:
+            return True
+        if stat.S_ISREG(info.st_mode) and info.st_size <= 11:
+            with contextlib.suppress(OSError), self.path.open("rb") as file:  # a link swapped in: not opened
+                if _HEARTBEAT_TEXT.fullmatch(file.read(16)) and self.path.lstat().st_ino == info.st_ino:
+                    return True
+        self.refused = "it exists and is not a heartbeat file (only a pid line is taken over)"
+        print(f"{Path(sys.argv[0]).name}: warning: not touching the heartbeat {shorten_path(self.path)}: "
+              f"{self.refused}", file=sys.stderr)  # fmt: skip
+        return False
+
     def _create(self) -> None:
         """The file with this process's pid, whole or not at all (a reader never sees it empty)."""
-        partial = self.path.with_name(f".{self.path.name}.{os.getpid()}.tmp")
-        try:
-            partial.write_text(f"{os.getpid()}\n", encoding="ascii")
-            partial.replace(self.path)
-        finally:
-            with contextlib.suppress(OSError):
-                partial.unlink(missing_ok=True)
+        self._forget()
+        with replacing(self.path) as new:
+            new.write_text(f"{os.getpid()}\n", encoding="ascii")
+            self._made = os.open(new, os.O_RDONLY | getattr(os, "O_CLOEXEC", 0))
+
+    def _forget(self) -> None:
+        if self._made is not None:
+            os.close(self._made)
+            self._made = None
 
     def close(self) -> None:
-        """The loop has ended: remove the file, so the check no longer says the loop is alive."""
-        with contextlib.suppress(OSError):
-            self.path.unlink()
+        """The loop has ended: remove the file if it is still the one this process made, so the check says so."""
+        if self._is_ours():
+            with contextlib.suppress(OSError):
+                self.path.unlink()
+        self._forget()
 
 
 def heartbeat_from(path: Path | None) -> Heartbeat | None:

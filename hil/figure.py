@@ -25,6 +25,7 @@ from typing import Any
 import numpy as np
 
 from emulator.trace import Trace
+from etcs_common.files import replacing
 from hil.metrics import barrier_of, bound_masks
 from hil.report import envelope, new_figure
 from hil.verdict import true_runs
@@ -140,7 +141,9 @@ def title_of(reports: Sequence[dict[str, Any]]) -> str:
 
 def plot_runs(runs: Sequence[PlottedRun], path: Path, title: str) -> None:
     """Draw ``runs`` (one law or several, on the same scenario) into ``path`` (PNG)."""
-    draw_runs(runs, title).savefig(path, dpi=100)
+    figure = draw_runs(runs, title)
+    with replacing(path) as new:
+        figure.savefig(new, dpi=100, format="png")
 
 
 def draw_runs(runs: Sequence[PlottedRun], title: str) -> Any:

@@ -15,7 +15,9 @@ import numpy as np
 def write_json(path: Path, report: dict[str, Any]) -> None:
     """Strict JSON (RFC 8259 has no NaN or Infinity): every non-finite number becomes null."""
     text = json.dumps(finite_json(report), indent=2, sort_keys=False, allow_nan=False, default=str)
-    path.write_text(text + "\n", encoding="utf-8")
+    from etcs_common.files import write_text
+
+    write_text(path, text + "\n")
 
 
 def finite_json(value: Any) -> Any:

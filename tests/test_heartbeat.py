@@ -289,20 +289,20 @@ def test_a_serving_controller_is_healthy_until_sigterm(tmp_path: Path) -> None:
 
 @pytest.mark.parametrize("how", ["flag", "env", "flag over env"])
 def test_etcs_hil_run_writes_its_heartbeat_during_the_run_and_removes_it(how: str, tmp_path: Path) -> None:
-    """A hard link to the file proves it was touched: it keeps the inode (and its mtime) after the unlink.
+    """The files exist before the run as stale heartbeats (a pid line, an hour old), as a killed node leaves them.
 
-    The files exist before the run, with an mtime an hour back: a beat on an existing file is a
-    touch, so the witness's mtime moves to the run's time.
+    The run takes such a file over: it renames a file of its own onto the name (a hard link to
+    the old one, the witness, keeps the old inode untouched: nothing is written through it) and
+    removes it at the end. The heartbeat the flag overrides is not touched at all.
     """
     hb, env_hb = tmp_path / "run.hb", tmp_path / "env.hb"
     witnesses = {}
     an_hour_ago = time.time() - 3600
     for path in (hb, env_hb):
-        path.write_text("")
+        path.write_text("4000000\n")
         os.utime(path, (an_hour_ago, an_hour_ago))
         witnesses[path] = path.with_suffix(".witness")
         os.link(path, witnesses[path])
-    started = time.time()
     out = tmp_path / "out"
     argv = [console("etcs-hil"), "run", CASE1, "--no-plot", "--quiet", "--out", str(out)]
     env = _env_without_heartbeat()
@@ -315,6 +315,8 @@ def test_etcs_hil_run_writes_its_heartbeat_during_the_run_and_removes_it(how: st
         env[HEARTBEAT_ENV] = str(env_hb)
     child = subprocess.Popen(argv, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, cwd=ROOT, env=env)
     try:
+        _wait_for_file_change(hb, witnesses[hb], child)
+        assert hb.read_text() == f"{child.pid}\n"  # the run's own file, in place during the run
         stdout, err = child.communicate(timeout=600)
     finally:
         child.kill()
@@ -322,6 +324,76 @@ def test_etcs_hil_run_writes_its_heartbeat_during_the_run_and_removes_it(how: st
     assert child.returncode == 0, err
     assert stdout == f"{out}\n" and (out / "report.json").exists()
     assert not hb.exists()
-    assert witnesses[hb].stat().st_mtime >= started - 1  # touched by the run, then unlinked
+    for path in (hb, env_hb):  # the old files' inodes: neither written nor touched
+        assert witnesses[path].read_text() == "4000000\n"
+        assert witnesses[path].stat().st_mtime == pytest.approx(an_hour_ago)
     if how == "flag over env":
-        assert env_hb.exists() and witnesses[env_hb].stat().st_mtime == pytest.approx(an_hour_ago)  # untouched
+        assert env_hb.exists()
+    assert sorted(p.name for p in tmp_path.iterdir() if p.name.startswith(".")) == []  # no temporary left
+
+
+def _wait_for_file_change(path: Path, old: Path, child: subprocess.Popen[str]) -> None:
+    """Until ``path`` is another file than ``old`` (a hard link to what it was), or the child has ended."""
+    deadline = time.monotonic() + 300
+    while path.exists() and path.stat().st_ino == old.stat().st_ino:
+        assert child.poll() is None and time.monotonic() < deadline, "the heartbeat never replaced the stale one"
+        time.sleep(0.01)
+
+
+# -- a heartbeat never writes through, touches or removes what is not its own ------------------
+
+
+@pytest.mark.parametrize("kind", ["empty file", "file with content", "link to a file", "folder"])
+def test_a_heartbeat_leaves_alone_what_is_not_a_heartbeat(kind: str, tmp_path: Path, capsys) -> None:
+    """ETCS_HEARTBEAT=existing-file used to delete that file when the loop ended, and touch it meanwhile."""
+    path, victim = tmp_path / "hb", tmp_path / "victim"
+    victim.write_text("keep me\n")
+    os.utime(victim, (OLD_MTIME, OLD_MTIME))
+    if kind == "empty file":
+        path.write_text("")
+    elif kind == "file with content":
+        path.write_text("keep me too\n")
+    elif kind == "link to a file":
+        path.symlink_to(victim)
+    else:
+        path.mkdir()
+    before = (path.lstat().st_ino, path.lstat().st_mtime)
+    clock = FakeClock(100.0)
+    heartbeat = Heartbeat(path, interval_s=0.5, clock=clock)
+    for t in (100.0, 101.0, 102.0):
+        clock.t = t
+        heartbeat.beat()
+    heartbeat.close()
+    assert heartbeat.beats == 0 and heartbeat.refused
+    assert (path.lstat().st_ino, path.lstat().st_mtime) == before
+    assert victim.read_text() == "keep me\n" and victim.stat().st_mtime == OLD_MTIME
+    err = capsys.readouterr().err
+    assert err.count("\n") == 1 and "warning: not touching the heartbeat" in err and len(err) < 300
+
+
+def test_a_heartbeat_replaced_by_someone_else_is_neither_touched_nor_removed(tmp_path: Path) -> None:
+    path = tmp_path / "hb"
+    clock = FakeClock(100.0)
+    heartbeat = Heartbeat(path, interval_s=0.5, clock=clock)
+    heartbeat.beat()
+    assert heartbeat.beats == 1 and path.read_text() == f"{os.getpid()}\n"
+    path.unlink()
+    path.write_text("someone else's\n")  # a new file at the name, with the name's old owner's rights
+    os.utime(path, (OLD_MTIME, OLD_MTIME))
+    clock.t = 101.0
+    heartbeat.beat()
+    heartbeat.close()
+    assert path.read_text() == "someone else's\n" and path.stat().st_mtime == OLD_MTIME
+
+
+def test_a_heartbeat_is_made_under_an_unpredictable_name(tmp_path: Path) -> None:
+    """The old temporary, ``.<name>.<pid>.tmp``, could be a planted link: its target got the pid written into it."""
+    path, victim = tmp_path / "hb", tmp_path / "victim"
+    victim.write_text("keep me\n")
+    for name in (f".hb.{os.getpid()}.tmp", f".hb.{os.getpid()}", "hb.tmp"):
+        (tmp_path / name).symlink_to(victim)
+    heartbeat = Heartbeat(path, interval_s=0.5, clock=FakeClock(100.0))
+    heartbeat.beat()
+    assert heartbeat.beats == 1 and path.read_text() == f"{os.getpid()}\n" and not path.is_symlink()
+    heartbeat.close()
+    assert victim.read_text() == "keep me\n" and not path.exists()

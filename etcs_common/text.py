@@ -1,0 +1,30 @@
+"""User text made safe for a one-line message: control characters escaped, length capped.
+
+Standard library only, and apart from :mod:`etcs_common.config` (which imports pyyaml): the
+heartbeat's health check quotes paths too, and must start in well under 0.1 s.
+"""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+#: How much of a user value an error line quotes, and of a file path.
+QUOTE_CHARS = 40
+PATH_CHARS = 100
+
+
+def shorten(text: str, limit: int = QUOTE_CHARS, *, keep_tail: bool = False) -> str:
+    """``text`` made safe for a one-line error: control characters escaped, at most ``limit`` chars + '…'.
+
+    Paths keep their tail (the file name); values keep their head.
+    """
+    if len(text) > 4 * limit:  # never escape a megabyte to throw most of it away
+        text = text[-4 * limit :] if keep_tail else text[: 4 * limit]
+    safe = "".join(c if c.isprintable() else repr(c)[1:-1] for c in text)
+    if len(safe) <= limit:
+        return safe
+    return "…" + safe[-(limit - 1) :] if keep_tail else safe[:limit] + "…"
+
+
+def shorten_path(path: str | Path) -> str:
+    return shorten(str(path), PATH_CHARS, keep_tail=True)
