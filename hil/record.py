@@ -26,6 +26,8 @@ from etcs_common.heartbeat import Heartbeat, add_heartbeat_argument, heartbeat_f
 if TYPE_CHECKING:
     import can
 
+    from emulator.runner import LogWriter
+
 PROG = "etcs-hil record"
 #: Longest single wait for a frame: a signal, the idle and the start timeout are noticed this soon.
 POLL_S = 0.05
@@ -102,25 +104,30 @@ def run(args: argparse.Namespace) -> int:
     checked_log_path(args.log, flag="LOG")
     stop = stop_on_signals()
     heartbeat = heartbeat_from(args.heartbeat)
-    writer = open_log_writer(args.log, log_channel(args))
-    try:
-        bus = open_bus(args)
-    except BaseException:
-        writer.stop()
-        raise
+    bus = open_bus(args)
+    # The log is made at the first frame: a recording that gets none leaves what was at LOG alone.
+    writer: LogWriter | None = None
+
+    def write(msg: can.Message) -> None:
+        nonlocal writer
+        if writer is None:
+            writer = open_log_writer(args.log, log_channel(args))
+        writer.on_message_received(msg)
+
     try:
         recording = record(
-            bus, channel_free(writer.on_message_received), stop, idle_timeout_s=args.idle_timeout or None,
+            bus, channel_free(write), stop, idle_timeout_s=args.idle_timeout or None,
             start_timeout_s=args.start_timeout or None, heartbeat=heartbeat,
         )  # fmt: skip
     finally:
         if heartbeat is not None:
             heartbeat.close()
-        writer.stop()  # flushed and closed whatever ended the recording
+        if writer is not None:
+            writer.stop()  # flushed and closed whatever ended the recording
         bus.shutdown()
     how = {"idle": f"the bus was silent for {args.idle_timeout:g} s", "stop": f"stopped by {received_signal()}"}
     if recording.ended_by == "start_timeout":
-        print(f"{PROG}: no frame came within {args.start_timeout:g} s; wrote no frame to {args.log}", file=sys.stderr)
+        print(f"{PROG}: no frame came within {args.start_timeout:g} s; {args.log} not written", file=sys.stderr)
         return EXIT_FAILED
     print(
         f"{PROG}: {recording.frames} frames over {recording.seconds:.2f} s to {args.log} "

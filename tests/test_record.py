@@ -284,7 +284,7 @@ def test_sigterm_mid_recording_leaves_a_complete_log(tmp_path: Path) -> None:
         recorder.wait_listening()
         sender.start()
         deadline = time.monotonic() + DEADLINE_S
-        while log.stat().st_size == 0:  # the writer's buffer went to the file once: frames are written
+        while not log.exists() or log.stat().st_size == 0:  # made at the first frame; its buffer written once
             assert recorder.child.poll() is None and time.monotonic() < deadline, "the recorder wrote nothing"
             time.sleep(0.01)
         recorder.child.send_signal(signal.SIGTERM)
@@ -313,8 +313,10 @@ def test_sigterm_mid_recording_leaves_a_complete_log(tmp_path: Path) -> None:
     assert all(msg.arbitration_id == n % 0x800 and msg.data[4:] == b"\xa5" for msg, n in zip(got, numbers, strict=True))
 
 
-def test_the_start_timeout_with_nobody_sending_is_exit_1(tmp_path: Path) -> None:
+def test_the_start_timeout_with_nobody_sending_is_exit_1_and_leaves_the_log_alone(tmp_path: Path) -> None:
+    """An earlier log at LOG is kept when no frame came: it used to be emptied."""
     log = tmp_path / "bus.log"
+    log.write_text("(1.0) can0 123#00 R\n")
     recorder = Recorder(log, "--start-timeout", "1")
     try:
         code, err = recorder.finish()
@@ -322,8 +324,8 @@ def test_the_start_timeout_with_nobody_sending_is_exit_1(tmp_path: Path) -> None
         recorder.close()
     assert code == 1, err
     assert "no frame" in _one_line(err), err
-    assert err == f"{PROG}: no frame came within 1 s; wrote no frame to {log}\n"
-    assert log.read_text() == "" and not recorder.heartbeat.exists()
+    assert err == f"{PROG}: no frame came within 1 s; {log} not written\n"
+    assert log.read_text() == "(1.0) can0 123#00 R\n" and not recorder.heartbeat.exists()
 
 
 def _bad_input(tmp_path: Path, *argv: str) -> str:
