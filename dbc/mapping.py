@@ -425,6 +425,7 @@ def _message(database: Database, name: str, spec: Any, problems: _Problems) -> M
         problems.add(key, f"expected quantities of one sender, but got those of {' and '.join(sorted(senders))}")
     if len(problems.items) > before:
         return None
+    _check_direction_signals(message, bindings, constants, protected, key, problems)
     _check_overlaps(message, bindings, constants, protected, protection, key, problems)
     if len(problems.items) > before:
         return None
@@ -522,6 +523,57 @@ def _check_overlaps(message: Message, bindings: list[Binding], constants: dict[s
                 continue
             if set(_bit_walk(first)) & set(_bit_walk(second)):
                 problems.add(key, f"{first.name} and {second.name} overlap in {message.name}: the mapping writes both")
+
+
+def _check_direction_signals(message: Message, bindings: list[Binding], constants: dict[str, float],
+                             protected: tuple[str, ...], key: str, problems: _Problems) -> None:  # fmt: skip
+    """A duty cycle's direction signal must be a signal of its own that can read both ``opening`` and ``closing``.
+
+    The encoder writes the direction after the duty cycle, so a direction on the duty's own
+    signal, on another quantity's, on a constant or on the protection's CRC or counter
+    (written last) overwrites or is overwritten: the command collapses to one value and one sign.
+    """
+    carriers = {b.signal: b.quantity for b in bindings}
+    users: dict[str, str] = {}
+    for binding in bindings:
+        name = _direction_signal(binding)
+        if name is None:
+            continue
+        where = f"{key}.signals.{binding.signal}.conversion.direction_signal"
+        signal = message.get_signal_by_name(name)  # _binding found it
+        conversion = cast(DutyCycle, binding.conversion)
+        problem = None
+        if name == binding.signal:
+            problem = f"{name} is the duty cycle's own signal: expected a signal of its own for the direction"
+        elif name in carriers:
+            problem = f"{name} already carries {carriers[name]}: expected a signal of its own for the direction"
+        elif name in users:
+            problem = f"{name} is already the direction of {users[name]}: expected a signal of its own"
+        elif name in protected:
+            problem = f"{name} is the protection's (its CRC or counter): it cannot carry the direction"
+        elif name in constants:
+            problem = f"{name} is declared a constant: it cannot carry the direction"
+        elif signal.is_multiplexer:
+            problem = f"{name} is {message.name}'s multiplexer: it cannot carry the direction"
+        elif signal.multiplexer_ids and binding.multiplexer not in signal.multiplexer_ids:
+            problem = f"{name} is not on the duty cycle's multiplexer page: the direction would be missing"
+        elif not _tells_apart(signal, conversion):
+            problem = (f"{name}'s resolution ({signal.scale:g}) reads opening {conversion.opening:g} and closing "
+                       f"{conversion.closing:g} as one value: the direction would be constant")  # fmt: skip
+        if problem is not None:
+            problems.add(where, problem)
+        users[name] = binding.signal
+
+
+def _tells_apart(signal: Signal, conversion: DutyCycle) -> bool:
+    """Whether ``opening`` and ``closing``, once encoded in ``signal``'s raw steps, still decode as themselves."""
+    def on_the_bus(value: float) -> float:
+        if signal.is_float:
+            return value
+        return round((value - signal.offset) / signal.scale) * signal.scale + signal.offset
+
+    return (conversion.signed(1.0, on_the_bus(conversion.opening)) > 0
+            and conversion.signed(1.0, on_the_bus(conversion.closing)) < 0)  # fmt: skip
 
 
 def _lsb_position(signal: Signal) -> int:

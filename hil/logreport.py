@@ -40,6 +40,8 @@ from etcs_common.cli import (
 
 if TYPE_CHECKING:
     from dbc.contract import Contract
+    from emulator.scenario import Scenario
+    from emulator.trace import Trace
     from hil.logdecode import DecodedLog
     from hil.verdict import Check
 
@@ -115,7 +117,7 @@ def run(args: argparse.Namespace) -> int:
         receive, foreign = translated.receive, {"outside_layout": translated.unknown_frames}
         frames, malformed, unreadable = translated.frames, translated.malformed_lines, translated.unreadable
     logged = log_trace(decoded)
-    trace = logged.trace
+    trace, reference_source = with_scenario_reference(logged.trace, scenario)
     period = decoded.cycle_s if decoded.cycle_s > 0 else 1e-3
     if scenario is not None:
         metrics = compute_metrics(trace, scenario)
@@ -156,6 +158,7 @@ def run(args: argparse.Namespace) -> int:
         "unreadable": unreadable,
         "malformed_lines": malformed,
         "cycle_times": cycles,
+        "reference_source": reference_source,
         "provenance": provenance(path),
     }
     files = write_outputs(out_dir, trace, report, plot_png=not args.no_plot)
@@ -169,8 +172,61 @@ def run(args: argparse.Namespace) -> int:
         print(f"frames: {frames} read, {sum(receive['accepted'].values())} accepted, "
               f"{sum(receive['rejected'].values())} rejected, {outside} outside the layout "
               f"(channel {decoded.channel}, time base {decoded.time_base})")  # fmt: skip
+        print(f"bounds from {_said(reference_source['bounds'])}, target from {_said(reference_source['target'])}")
         print("wrote " + ", ".join([*files.values(), *([str(args.junit)] if args.junit else [])]))
     return 0 if verdict.passed else 1
+
+
+#: The trace columns each reference message fills: ETC_Limits' bounds and envelope, ETC_Target's target.
+_REFERENCE_COLUMNS = {
+    "bounds": ("bound_low", "bound_high", "envelope_low", "envelope_high"),
+    "target": ("theta_ref", "theta_ref_dot"),
+}
+
+
+def with_scenario_reference(trace: Trace, scenario: Scenario | None) -> tuple[Trace, dict[str, Any]]:
+    """The trace with the scenario's bounds and target on the rows the log gave none, and where each came from.
+
+    A log's own ETC_Limits and ETC_Target win; a row before the first of them (a capture that
+    joined late, a layout that carries no limits) takes the scenario's at its plant time, and
+    without a scenario stays unknown (NaN), which the verdict does not take for a bound held.
+    Per part (``bounds``, ``target``): ``source`` ("log", "scenario", "log+scenario" or
+    "none") and the rows from each and still unknown.
+    """
+    import numpy as np
+
+    from emulator.trace import COLUMNS, Trace
+
+    data = trace.data.copy(order="F")
+    col = {c: i for i, c in enumerate(COLUMNS)}
+    t = data[:, col["t"]]
+    known = {part: np.isfinite(data[:, col[columns[0]]]) for part, columns in _REFERENCE_COLUMNS.items()}
+    fill = (~known["bounds"]) | (~known["target"]) if scenario is not None else np.zeros(len(t), dtype=bool)
+    for row in np.flatnonzero(fill):
+        ref = scenario.reference(float(t[row]))  # type: ignore[union-attr]
+        values = {"bounds": (ref.bound_low_rad, ref.bound_high_rad, ref.envelope_low_rad, ref.envelope_high_rad),
+                  "target": (ref.angle_rad, ref.rate_rad_s)}  # fmt: skip
+        for part, columns in _REFERENCE_COLUMNS.items():
+            if not known[part][row]:
+                data[row, [col[c] for c in columns]] = values[part]
+    data[:, col["z1"]] = data[:, col["theta"]] - data[:, col["theta_ref"]]
+    source: dict[str, Any] = {}
+    for part in _REFERENCE_COLUMNS:
+        from_log = int(known[part].sum())
+        from_scenario = int((fill & ~known[part]).sum())
+        named = [name for name, rows in (("log", from_log), ("scenario", from_scenario)) if rows]
+        source[part] = {"source": "+".join(named) or "none", "log_rows": from_log, "scenario_rows": from_scenario,
+                        "unknown_rows": len(t) - from_log - from_scenario}  # fmt: skip
+    return Trace(data), source
+
+
+def _said(part: dict[str, Any]) -> str:
+    """One part of ``reference_source`` in words, for the console."""
+    words = {"log": "the log", "scenario": "the scenario",
+             "log+scenario": f"the log (the scenario on {part['scenario_rows']} rows without)",
+             "none": "nowhere (not in the log: --scenario FILE gives the scenario's)"}  # fmt: skip
+    unknown = f" ({part['unknown_rows']} rows unknown)" if part["unknown_rows"] and part["source"] != "none" else ""
+    return words[part["source"]] + unknown
 
 
 def coverage_check(t: Any, period_s: float, duration_s: float) -> Check:

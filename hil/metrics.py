@@ -13,6 +13,11 @@ Definitions (also in the README):
   band = ``settling_band_fraction`` x |theta*(phase start)| (2 % by default) until the
   window ends; ``None`` if it never settles.
 * Max |z1| ('adjustment error') over the whole run.
+* A quantity that is unknown (NaN: a log without ETC_Target or ETC_Limits before a row) is
+  never taken for a good one: a row whose error is unknown has not settled, a window whose
+  target is unknown has no overshoot (None), maxima and margins are over the known rows
+  (None if there is none), and a row whose bound is unknown is no violation here but is not
+  judged by :mod:`hil.verdict`, which fails it.
 * Bound violations: samples with theta <= k_c low or >= k_c high (the angle constraint),
   and samples with z1 <= -k_a1 or >= k_b1 (the error constraint of eq. 7), with the
   time spent there (samples x control period).
@@ -64,9 +69,10 @@ def _none_if_nan(x: float) -> float | None:
 def settling_time(t: np.ndarray, z1: np.ndarray, band: float, measure_from_s: float) -> float | None:
     """From ``measure_from_s`` until |z1| stays within ``band`` to the last row (None: it is outside at the end).
 
-    The last row outside counts for its whole period: the error is back inside from the next row on.
+    The last row outside counts for its whole period: the error is back inside from the next row on. A row
+    whose error (or band) is unknown counts as outside: it cannot show that the plate settled.
     """
-    outside = np.nonzero(np.abs(z1) > band)[0]
+    outside = np.nonzero(~(np.abs(z1) <= band))[0]
     if len(outside) == 0:
         return 0.0
     if outside[-1] == len(t) - 1:
@@ -86,7 +92,10 @@ def window_metrics(trace: Trace, window: Window, settling_band_fraction: float) 
     e0 = float(theta[0] - level)
     step = abs(e0)
     travel = -math.copysign(1.0, e0) if e0 != 0 else 1.0
-    overshoot = max(0.0, float(np.max(travel * z1))) / step * 100.0 if step > 0 else 0.0
+    known = np.isfinite(z1)
+    overshoot: float | None = None  # not judged: the step or every error of the window is unknown
+    if math.isfinite(step) and known.any():
+        overshoot = max(0.0, float(np.max(travel * z1[known]))) / step * 100.0 if step > 0 else 0.0
     band = settling_band_fraction * abs(level)
     settling = settling_time(tw, z1, band, window.measure_from_s)
     return {
@@ -98,7 +107,7 @@ def window_metrics(trace: Trace, window: Window, settling_band_fraction: float) 
         "settling_band_rad": band,
         "settling_time_s": settling,
         "overshoot_pct": overshoot,
-        "max_abs_error_rad": float(np.max(np.abs(z1))),
+        "max_abs_error_rad": _finite_max(np.abs(z1)),
     }
 
 
@@ -121,9 +130,28 @@ def whole_window(trace: Trace) -> list[Window]:
     return [Window(0, float(t[0]), float(t[0]), float(t[-1]))] if len(t) else []
 
 
+def _finite_max(values: np.ndarray) -> float | None:
+    """The largest known value (NaN rows left out), None when none is known."""
+    known = values[np.isfinite(values)]
+    return float(np.max(known)) if len(known) else None
+
+
+def _finite_min(values: np.ndarray) -> float | None:
+    """The smallest known value (NaN rows left out), None when none is known."""
+    known = values[np.isfinite(values)]
+    return float(np.min(known)) if len(known) else None
+
+
 def barrier_of(trace: Trace) -> tuple[np.ndarray, np.ndarray]:
     """The barrier (k_a1, k_b1) on z1 at every row: the room the envelope leaves inside the bounds."""
     return trace["envelope_low"] - trace["bound_low"], trace["bound_high"] - trace["envelope_high"]
+
+
+def bound_depths(trace: Trace) -> tuple[np.ndarray, np.ndarray]:
+    """Per row, how far past the angle bound and past the error bound (>= 0 outside, NaN where not judged)."""
+    theta, z1 = trace["theta"], trace["z1"]
+    k_a1, k_b1 = barrier_of(trace)
+    return np.maximum(trace["bound_low"] - theta, theta - trace["bound_high"]), np.maximum(-k_a1 - z1, z1 - k_b1)
 
 
 def bound_masks(trace: Trace) -> tuple[np.ndarray, np.ndarray]:
@@ -148,13 +176,11 @@ def metrics_of(
     return {
         "settling_time_s": first.get("settling_time_s"),
         "overshoot_pct": first.get("overshoot_pct"),
-        "max_abs_error_rad": float(np.max(np.abs(z1))) if len(z1) else None,
-        "final_abs_error_rad": float(abs(z1[-1])) if len(z1) else None,
+        "max_abs_error_rad": _finite_max(np.abs(z1)),
+        "final_abs_error_rad": _none_if_nan(float(abs(z1[-1]))) if len(z1) else None,
         "angle_bound_violations": {"samples": int(angle_out.sum()), "time_s": float(angle_out.sum() * dt)},
         "error_bound_violations": {"samples": int(error_out.sum()), "time_s": float(error_out.sum() * dt)},
-        "min_margin_to_bounds_rad": float(np.min(np.minimum(theta - trace["bound_low"], trace["bound_high"] - theta)))
-        if len(theta)
-        else None,
+        "min_margin_to_bounds_rad": _finite_min(np.minimum(theta - trace["bound_low"], trace["bound_high"] - theta)),
         "end_stop_impacts": {
             "count": int(np.sum(impacts > 0)),
             "peak_speed_rad_s": float(np.max(impacts)) if len(impacts) else 0.0,

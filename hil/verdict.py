@@ -5,7 +5,10 @@ One verdict for every way a trace comes about (``simulate``, ``run``, ``etcs-emu
 
 * ``angle_bound``: the angle stayed strictly inside [k_c low, k_c high] (the paper's
   constraint); ``error_bound``: z1 stayed strictly inside (-k_a1, k_b1) (eq. 7). A sample
-  *on* a bound counts as outside, as in :mod:`hil.metrics`. These two always gate.
+  *on* a bound counts as outside, as in :mod:`hil.metrics`. These two always gate. A row
+  where the angle, the bound, the target or the envelope is unknown (NaN: a log without
+  ETC_Limits or ETC_Target before it) is *not judged*, and a check with a row not judged,
+  or with no row at all, fails: a bound nobody knew cannot have held.
 * ``command_timeouts``: the emulator never had to apply its command timeout;
   ``rejected_frames``: no frame of the contract was rejected; ``cycle_times``: every
   message kept its DBC cycle time; ``clock``: a real-time run kept its period (overruns
@@ -28,7 +31,7 @@ from xml.etree import ElementTree
 import numpy as np
 
 from emulator.trace import Trace
-from hil.metrics import barrier_of
+from hil.metrics import bound_depths
 
 #: Checks that always gate, and the ones ``--fail-on`` may add.
 ALWAYS_GATING = ("angle_bound", "error_bound")
@@ -116,10 +119,8 @@ def _episodes(kind: str, t: np.ndarray, depth: np.ndarray, period_s: float) -> l
 
 def bound_episodes(trace: Trace, period_s: float) -> tuple[list[Episode], list[Episode]]:
     """(violations of both bounds in time order, command-timeout episodes)."""
-    t, theta, z1 = trace["t"], trace["theta"], trace["z1"]
-    angle_depth = np.maximum(trace["bound_low"] - theta, theta - trace["bound_high"])
-    k_a1, k_b1 = barrier_of(trace)
-    error_depth = np.maximum(-k_a1 - z1, z1 - k_b1)
+    t = trace["t"]
+    angle_depth, error_depth = bound_depths(trace)
     violations = _episodes("angle_bound", t, angle_depth, period_s) + _episodes("error_bound", t, error_depth, period_s)
     violations.sort(key=lambda e: (e.start_s, e.kind))
     timeouts = [
@@ -133,18 +134,27 @@ def _times(n: int) -> str:
     return "once" if n == 1 else f"{n} times"
 
 
-def _bound_check(name: str, what: str, episodes: Sequence[Episode]) -> Check:
+def _bound_check(name: str, what: str, episodes: Sequence[Episode], t: np.ndarray, depth: np.ndarray) -> Check:
+    """Held when no episode and every row judged; a row not judged (NaN depth), or no row, fails it."""
+    unjudged = np.flatnonzero(np.isnan(depth))
+    if not len(depth):
+        return Check(name, False, f"{what} not judged: the trace has no rows", gating=True)
+    not_judged = ""
+    if len(unjudged):
+        not_judged = (
+            f"{what} not judged on {len(unjudged)} of {len(depth)} rows from t = {float(t[unjudged[0]]):.4f} s: "
+            "no bound or target known there (no ETC_Limits or ETC_Target before them, and no scenario)"
+        )
     if not episodes:
-        return Check(name, True, f"the {what} held", gating=True)
+        return Check(name, not not_judged, not_judged or f"the {what} held", gating=True)
     worst = max(episodes, key=lambda e: e.depth_rad or 0.0)
     total = sum(e.duration_s for e in episodes)
     first = episodes[0]
-    return Check(
-        name, False,
+    violated = (
         f"{what} violated {_times(len(episodes))} for {total:.4g} s in all: first at t = {first.start_s:.4f} s "
-        f"for {first.duration_s:.4g} s, deepest {worst.depth_rad:.4g} rad past it at t = {worst.start_s:.4f} s",
-        gating=True,
-    )  # fmt: skip
+        f"for {first.duration_s:.4g} s, deepest {worst.depth_rad:.4g} rad past it at t = {worst.start_s:.4f} s"
+    )
+    return Check(name, False, f"{violated}; {not_judged}" if not_judged else violated, gating=True)
 
 
 def judge(
@@ -167,9 +177,10 @@ def judge(
     violations, timeouts = bound_episodes(trace, period_s)
     angle = [e for e in violations if e.kind == "angle_bound"]
     error = [e for e in violations if e.kind == "error_bound"]
+    angle_depth, error_depth = bound_depths(trace)
     checks = [
-        _bound_check("angle_bound", "angle bound (k_c low < theta < k_c high)", angle),
-        _bound_check("error_bound", "error bound (-k_a1 < z1 < k_b1)", error),
+        _bound_check("angle_bound", "angle bound (k_c low < theta < k_c high)", angle, trace["t"], angle_depth),
+        _bound_check("error_bound", "error bound (-k_a1 < z1 < k_b1)", error, trace["t"], error_depth),
     ]
     if timeouts:
         total = sum(e.duration_s for e in timeouts)
