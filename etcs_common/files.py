@@ -129,20 +129,19 @@ def open_fresh(target: Path) -> IO[bytes]:
     For files that grow while a run records them (bus logs, ``record LOG``, a sweep's partial
     table): they keep their name from the start, so a killed run leaves what it recorded where
     the user looks for it, and a reader can follow it as it grows. The name is unlinked (a
-    link goes, its target stays) and created with ``O_CREAT|O_EXCL|O_NOFOLLOW``: a link planted
-    in between makes the create fail instead of being followed.
+    link goes, its target stays) and created in mode ``x`` (``O_CREAT|O_EXCL``, which POSIX
+    makes fail on any link, dangling or not): a link planted in between makes the create
+    fail instead of being followed. The file object keeps the name (python-can's TRC writer
+    prints it in its header).
     """
-    flags = os.O_WRONLY | os.O_CREAT | os.O_EXCL | getattr(os, "O_NOFOLLOW", 0) | getattr(os, "O_CLOEXEC", 0)
     for attempt in range(FRESH_TRIES):
         with contextlib.suppress(FileNotFoundError):
             Path(target).unlink()
         try:
-            fd = os.open(target, flags, new_file_mode())
+            return Path(target).open("xb")
         except FileExistsError:
             if attempt == FRESH_TRIES - 1:
                 raise
-            continue
-        return os.fdopen(fd, "wb")
     raise AssertionError("unreachable")
 
 
