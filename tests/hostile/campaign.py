@@ -1072,6 +1072,8 @@ class Builder:
         if kind == "victim_link":
             return p, [("link", rel, "{victims}/target-victim")], "fail" if folder else "any"
         if kind == "victim_dir_link":
+            if folder:  # --out naming a link to a folder is the user's choice of folder: the link's own target is fine
+                return p, [("dir", "out/real-folder"), ("link", rel, "real-folder" if rel.count("/") == 1 else "{out}/real-folder")], "any"
             return p, [("link", rel, "{victims}/vdir")], "any"
         if kind == "dangling":
             return p, [("link", rel, "{victims}/made-through-dangling")], "any"
@@ -1336,6 +1338,8 @@ def build_cases(seed: int, mode: str, surfaces: list[str]) -> list[Case]:
             chosen = named + [mut(b.rng(surface, k), k) for k in range(n_mut)]
         for i, case in enumerate(chosen):
             case.idx = i
+            if mode == "fast":
+                case.timeout = min(case.timeout, 30.0)
         cases.extend(chosen)
     return cases
 
@@ -1742,8 +1746,13 @@ def summarize(outcomes: list[Outcome], seconds: float, seed: int, mode: str) -> 
             s[kind] = s.get(kind, 0) + 1
         s["failing"].append({"input": o.case.label(), "kinds": o.failures, "exit": o.rc, "seconds": round(o.seconds, 2),
                              "command": o.command, "folder": o.folder, "stderr_tail": o.stderr_tail})
+    for o in outcomes:
+        s = surfaces[o.case.surface]
+        s["seconds"] = round(s.get("seconds", 0.0) + o.seconds, 1)
     total = {k: sum(s.get(k, 0) for s in surfaces.values()) for k in ("inputs", "held", *KINDS, "setup")}
-    return {"seed": seed, "mode": mode, "seconds": round(seconds, 1), "total": total, "surfaces": surfaces}
+    slowest = sorted(outcomes, key=lambda o: -o.seconds)[:15]
+    return {"seed": seed, "mode": mode, "seconds": round(seconds, 1), "total": total, "surfaces": surfaces,
+            "slowest": [{"input": o.case.label(), "seconds": round(o.seconds, 1), "failures": sorted(o.failures)} for o in slowest]}
 
 
 def table(summary: dict[str, Any]) -> str:
@@ -1826,7 +1835,7 @@ def main(argv: list[str] | None = None) -> int:
     make_fixtures(fx, big=mode == "full" or bool({"diff", "report", "resim"} & set(surfaces)))
     cases = build_cases(args.seed, mode, surfaces)
     if args.match:
-        cases = [c for c in cases if args.match in c.name]
+        cases = [c for c in cases if args.match in c.label()]
     print(f"campaign: {len(cases)} inputs, {args.workers} workers, in {root}", file=sys.stderr, flush=True)
     fx_before = _snapshot(fx, ("mpl",))
     outcomes = run_campaign(cases, runs, fx, args.workers, keep=args.keep)
