@@ -1,4 +1,5 @@
 #!/usr/bin/env python3
+# ruff: noqa: E501, PTH115, PTH118, PTH208, PLW2901, PLW1509, RUF012
 """A generated campaign of hostile inputs against the real commands (issue 19, "Hostile input, second round").
 
 Every input is a real subprocess of a real command (``etcs-hil …``, ``etcs-emulator``,
@@ -53,7 +54,6 @@ import subprocess
 import sys
 import threading
 import time
-import zlib
 from collections.abc import Callable
 from concurrent.futures import ThreadPoolExecutor, as_completed
 from dataclasses import dataclass, field
@@ -63,7 +63,10 @@ from typing import Any
 import yaml
 
 REPO = Path(__file__).resolve().parents[2]
-BIN = Path(sys.executable).parent
+BIN = next(
+    (d for d in (Path(sys.executable).parent, REPO / ".venv" / "bin") if (d / "etcs-hil").exists()),
+    Path(shutil.which("etcs-hil") or "etcs-hil").parent,
+)
 SECRET = "SECRET-8f3a"
 SECRET_LINE = f"api_key={SECRET} password={SECRET}-token"
 ALLOWED_EXIT = frozenset({0, 1, 2, 130, 143})
@@ -72,21 +75,60 @@ MEM_LIMIT = 4 << 30
 SIGTERM_GRACE_S = 10.0
 KINDS = ("traceback", "hang", "write_outside", "secret", "false_pass", "long_line", "memory")
 SURFACES = (
-    "mapping", "sweep", "replay", "diff", "resim", "record", "report", "outputs",
-    "heartbeat", "canconfig", "scenario", "dbc", "cli",
+    "mapping",
+    "sweep",
+    "replay",
+    "diff",
+    "resim",
+    "record",
+    "report",
+    "outputs",
+    "heartbeat",
+    "canconfig",
+    "scenario",
+    "dbc",
+    "cli",
 )
 #: Inputs per surface in the full form (>= 1 000 in all).
 FULL_QUOTA = {
-    "mapping": 100, "sweep": 70, "replay": 90, "diff": 80, "resim": 70, "record": 60, "report": 110,
-    "outputs": 100, "heartbeat": 50, "canconfig": 60, "scenario": 110, "dbc": 80, "cli": 100,
+    "mapping": 100,
+    "sweep": 70,
+    "replay": 90,
+    "diff": 80,
+    "resim": 70,
+    "record": 60,
+    "report": 110,
+    "outputs": 100,
+    "heartbeat": 50,
+    "canconfig": 60,
+    "scenario": 110,
+    "dbc": 80,
+    "cli": 100,
 }
 #: Generated mutations per surface in the fast form (beside the named cases marked fast).
 FAST_MUTATIONS = 4
 #: Every name a command writes in its output folder: each is planted as a link to a victim.
 WRITE_NAMES = (
-    "report.json", "trace.csv", "plot.png", "bus.log", "summary.json", "trials.csv", "trials.parquet",
-    "trials.partial.csv", "junit.xml", "histograms.png", "parameters.png", "comparison.json", "resim.json",
-    "resim.csv", "resim.png", "fitted.yaml", "diff.json", "replay.json", "record.log", "controller.json",
+    "report.json",
+    "trace.csv",
+    "plot.png",
+    "bus.log",
+    "summary.json",
+    "trials.csv",
+    "trials.parquet",
+    "trials.partial.csv",
+    "junit.xml",
+    "histograms.png",
+    "parameters.png",
+    "comparison.json",
+    "resim.json",
+    "resim.csv",
+    "resim.png",
+    "fitted.yaml",
+    "diff.json",
+    "replay.json",
+    "record.log",
+    "controller.json",
 )
 DIR_NAMES = ("ablf", "qlf", "pid", "trial")
 #: Extra pids after the command's own that get a planted probe / heartbeat temporary link.
@@ -160,8 +202,15 @@ def _frame(db, name: str, values: dict[str, float], counter: int) -> bytes:
     return bytes(payload)
 
 
-def g_status_log(path: Path, n: int = 1000, angle: float = 1.7, limits: tuple[float, float] | None = None,
-                 target: float | None = None, commands: bool = False, statuses: bool = True) -> None:
+def g_status_log(
+    path: Path,
+    n: int = 1000,
+    angle: float = 1.7,
+    limits: tuple[float, float] | None = None,
+    target: float | None = None,
+    commands: bool = False,
+    statuses: bool = True,
+) -> None:
     """A candump log of ``n`` valid ETC_Status at ``angle`` (and, if asked, limits, targets, commands)."""
     db = _contract_messages()
     lines: list[str] = []
@@ -169,8 +218,12 @@ def g_status_log(path: Path, n: int = 1000, angle: float = 1.7, limits: tuple[fl
     for k in range(n):
         ts = t0 + k * 0.001
         if limits is not None and k % 10 == 0:
-            data = _frame(db, "ETC_Limits", {"EnvelopeLow": 0.4, "EnvelopeHigh": 0.4, "BoundLow": limits[0],
-                                             "BoundHigh": limits[1]}, k // 10)
+            data = _frame(
+                db,
+                "ETC_Limits",
+                {"EnvelopeLow": 0.4, "EnvelopeHigh": 0.4, "BoundLow": limits[0], "BoundHigh": limits[1]},
+                k // 10,
+            )
             lines.append(f"({ts:.6f}) can0 121#{data.hex().upper()} T")
         if target is not None:
             data = _frame(db, "ETC_Target", {"TargetAngle": target}, k)
@@ -214,12 +267,14 @@ def g_gap(path: Path, src: str, gap_s: float, at: float = 0.5) -> None:
 
 def g_dbc_many_signals(path: Path, n: int = 100_000) -> None:
     head = (REPO / "dbc" / "etcs.dbc").read_text().split("BO_ 240", 1)[0]
-    sig = "".join(f" SG_ S{i} : {i % 64}|1@1+ (1,0) [0|1] \"\" ECU\n" for i in range(n))
+    sig = "".join(f' SG_ S{i} : {i % 64}|1@1+ (1,0) [0|1] "" ECU\n' for i in range(n))
     path.write_text(f'{head}CM_ "{SECRET_LINE}";\nBO_ 272 ETC_Status: 8 ETB\n{sig}\n')
 
 
 def g_dbc_dlc(path: Path, dlc: int = 1_000_000) -> None:
-    text = (REPO / "dbc" / "etcs.dbc").read_text().replace("BO_ 272 ETC_Status: 8 ETB", f"BO_ 272 ETC_Status: {dlc} ETB")
+    text = (
+        (REPO / "dbc" / "etcs.dbc").read_text().replace("BO_ 272 ETC_Status: 8 ETB", f"BO_ 272 ETC_Status: {dlc} ETB")
+    )
     path.write_text(f"// {SECRET_LINE}\n" + text)
 
 
@@ -241,22 +296,87 @@ def g_oversize(path: Path, base: str, size: int = (1 << 20) + 10) -> None:
 
 
 GENERATORS: dict[str, Callable[..., None]] = {
-    "status_log": g_status_log, "tiled": g_tiled, "gap": g_gap, "dbc_many_signals": g_dbc_many_signals,
-    "dbc_dlc": g_dbc_dlc, "alias_bomb": g_big_yaml_alias, "deep_yaml": g_deep_yaml, "oversize": g_oversize,
+    "status_log": g_status_log,
+    "tiled": g_tiled,
+    "gap": g_gap,
+    "dbc_many_signals": g_dbc_many_signals,
+    "dbc_dlc": g_dbc_dlc,
+    "alias_bomb": g_big_yaml_alias,
+    "deep_yaml": g_deep_yaml,
+    "oversize": g_oversize,
 }
 
 
 # -- mutators (in the parent, deterministic) ----------------------------------------------------------
 
 HOSTILE_SCALARS: list[Any] = [
-    0, -1, 1e308, -1e308, 5e-324, float("nan"), float("inf"), -float("inf"), 10**30, 2**63, True, None, "",
-    "x" * 5000, "ä" * 300, "0x10", "1e3", [], {}, [1] * 2000, {"k": {"k": {"k": 1}}}, "../../../etc/passwd",
-    "/dev/zero", 1e-12, 1e6, -0.0, "null", "~", "\u202e\u0000", 65536, 4294967296,
+    0,
+    -1,
+    1e308,
+    -1e308,
+    5e-324,
+    float("nan"),
+    float("inf"),
+    -float("inf"),
+    10**30,
+    2**63,
+    True,
+    None,
+    "",
+    "x" * 5000,
+    "ä" * 300,
+    "0x10",
+    "1e3",
+    [],
+    {},
+    [1] * 2000,
+    {"k": {"k": {"k": 1}}},
+    "../../../etc/passwd",
+    "/dev/zero",
+    1e-12,
+    1e6,
+    -0.0,
+    "null",
+    "~",
+    "\u202e\u0000",
+    65536,
+    4294967296,
 ]
 HOSTILE_FLAG_VALUES = [
-    "0", "-1", "1e308", "-1e308", "nan", "inf", "-inf", "1e-9", "1e6", "10000000", "1000000000000", "0x10",
-    "", " ", "abc", "\u0663", "1e", "--", "-0", "5e-324", "9" * 400, "x" * 4000, "ä" * 200, "a=b", "=", ",,,",
-    "*", "%s%n", "$(id)", "../..", "1,2,3", "0.5", "2", "3",
+    "0",
+    "-1",
+    "1e308",
+    "-1e308",
+    "nan",
+    "inf",
+    "-inf",
+    "1e-9",
+    "1e6",
+    "10000000",
+    "1000000000000",
+    "0x10",
+    "",
+    " ",
+    "abc",
+    "\u0663",
+    "1e",
+    "--",
+    "-0",
+    "5e-324",
+    "9" * 400,
+    "x" * 4000,
+    "ä" * 200,
+    "a=b",
+    "=",
+    ",,,",
+    "*",
+    "%s%n",
+    "$(id)",
+    "../..",
+    "1,2,3",
+    "0.5",
+    "2",
+    "3",
 ]
 
 
@@ -324,7 +444,13 @@ def mutate_text(rng: random.Random, text: str) -> str:
             text = "\n".join(lines) + "\n"
         elif op < 0.5:
             i = rng.randrange(len(text))
-            text = text[:i] + rng.choice(["\t", "\x00", "\ufeff", "\r", ":", "{", "&a", "*a", "!!python/object:os.system ", "- ", "'"]) + text[i:]
+            text = (
+                text[:i]
+                + rng.choice(
+                    ["\t", "\x00", "\ufeff", "\r", ":", "{", "&a", "*a", "!!python/object:os.system ", "- ", "'"]
+                )
+                + text[i:]
+            )
         elif op < 0.6:
             del lines[rng.randrange(len(lines))]
             text = "\n".join(lines) + "\n"
@@ -378,11 +504,22 @@ def mutate_log(rng: random.Random, data: bytes) -> bytes:
         if op < 0.15:  # flip a hex digit of the payload
             j = line.rfind(b"#") + 1 + rng.randrange(2)
             if 0 < j < len(line):
-                line = line[:j] + rng.choice(b"0123456789ABCDEFG").to_bytes(1, "big") + line[j + 1:]
+                line = line[:j] + rng.choice(b"0123456789ABCDEFG").to_bytes(1, "big") + line[j + 1 :]
             lines[i] = line
         elif op < 0.25:  # a timestamp of its own
-            ts = rng.choice([b"1e308", b"-1e308", b"nan", b"inf", b"0.000000", b"99999999999.999999",
-                             b"-5.000000", b"946684800.000000", b"1" * 300])
+            ts = rng.choice(
+                [
+                    b"1e308",
+                    b"-1e308",
+                    b"nan",
+                    b"inf",
+                    b"0.000000",
+                    b"99999999999.999999",
+                    b"-5.000000",
+                    b"946684800.000000",
+                    b"1" * 300,
+                ]
+            )
             lines[i] = re.sub(rb"^\([^)]*\)", b"(" + ts + b")", line)
         elif op < 0.33:  # a gap from here on
             gap = rng.choice([1e-3, 1.0, 100.0, 1e4, 1e6, -10.0])
@@ -391,18 +528,32 @@ def mutate_log(rng: random.Random, data: bytes) -> bytes:
                 if m:
                     lines[k] = b"(%.6f)%s" % (float(m.group(1)) + gap, m.group(2))
         elif op < 0.43:  # a line of garbage carrying the sentinel
-            lines.insert(i, rng.choice([SECRET_LINE.encode(), b"(" + SECRET.encode() + b") can0 110#00",
-                                        b"(946684800.0) can0 110#" + SECRET.encode(),
-                                        b"(946684800.0) " + SECRET.encode() + b" 110#0011",
-                                        b"\x00\xff\xfe" + SECRET.encode()]))
+            lines.insert(
+                i,
+                rng.choice(
+                    [
+                        SECRET_LINE.encode(),
+                        b"(" + SECRET.encode() + b") can0 110#00",
+                        b"(946684800.0) can0 110#" + SECRET.encode(),
+                        b"(946684800.0) " + SECRET.encode() + b" 110#0011",
+                        b"\x00\xff\xfe" + SECRET.encode(),
+                    ]
+                ),
+            )
         elif op < 0.5:
-            lines[i] = re.sub(rb" can0 | etcs ", rng.choice([b" " + b"c" * 2000 + b" ", b" vcan1 ", b"  ", b" \xff "]), line)
+            lines[i] = re.sub(
+                rb" can0 | etcs ", rng.choice([b" " + b"c" * 2000 + b" ", b" vcan1 ", b"  ", b" \xff "]), line
+            )
         elif op < 0.58:
             lines[i] = line.replace(b"#", rng.choice([b"##0", b"#R", b"##F", b"#" + b"00" * 64, b"R#", b"##"]), 1)
         elif op < 0.66:
-            lines[i] = re.sub(rb" [0-9A-F]{3}#", rng.choice([b" 1FFFFFFF#", b" 7FF#", b" 800#", b" FFFFFFFFF#", b" 12345678#", b" -1#"]), line)
+            lines[i] = re.sub(
+                rb" [0-9A-F]{3}#",
+                rng.choice([b" 1FFFFFFF#", b" 7FF#", b" 800#", b" FFFFFFFFF#", b" 12345678#", b" -1#"]),
+                line,
+            )
         elif op < 0.72:
-            del lines[i: i + rng.randint(1, 200)]
+            del lines[i : i + rng.randint(1, 200)]
         elif op < 0.8:
             lines.insert(i, line)
         elif op < 0.86:
@@ -429,8 +580,14 @@ def mutate_dbc(rng: random.Random, text: str) -> str:
         if op < 0.2:
             line = re.sub(r"\(([^,]+),", "(" + rng.choice(["1e308", "0", "-1e308", "nan", "1e-320", "inf"]) + ",", line)
         elif op < 0.35:
-            line = re.sub(r": (\d+)\|(\d+)", lambda m: f": {rng.choice([m.group(1), '0', '63', '511', '100000'])}|"
-                          f"{rng.choice(['0', '1', '64', '65', '512', '100000', m.group(2)])}", line)
+            line = re.sub(
+                r": (\d+)\|(\d+)",
+                lambda m: (
+                    f": {rng.choice([m.group(1), '0', '63', '511', '100000'])}|"
+                    f"{rng.choice(['0', '1', '64', '65', '512', '100000', m.group(2)])}"
+                ),
+                line,
+            )
         elif op < 0.45:
             line = re.sub(r"\[[^\]]*\]", rng.choice(["[1e308|-1e308]", "[5|-5]", "[nan|nan]", "[0|0]"]), line)
         elif op < 0.55 and line.startswith("BO_"):
@@ -486,8 +643,14 @@ def special(kind: str, rel: str) -> list[tuple[Any, ...]]:
 
 
 def bus(rng: random.Random) -> list[str]:
-    return ["-i", "udp_multicast", "-c", f"239.74.{rng.randint(180, 250)}.{rng.randint(1, 250)}",
-            "--bus-kwargs", f"port={rng.randint(41000, 59000)}"]
+    return [
+        "-i",
+        "udp_multicast",
+        "-c",
+        f"239.74.{rng.randint(180, 250)}.{rng.randint(1, 250)}",
+        "--bus-kwargs",
+        f"port={rng.randint(41000, 59000)}",
+    ]
 
 
 class Builder:
@@ -497,8 +660,9 @@ class Builder:
             "case1": (REPO / "scenarios/case1.yaml").read_text(),
             "case2": (REPO / "scenarios/case2.yaml").read_text(),
             "case3": (REPO / "scenarios/case3.yaml").read_text(),
-            "realistic1": (REPO / "scenarios/realistic/case1.yaml").read_text().replace(
-                "base: ../case1.yaml", f"base: {REPO}/scenarios/case1.yaml"),
+            "realistic1": (REPO / "scenarios/realistic/case1.yaml")
+            .read_text()
+            .replace("base: ../case1.yaml", f"base: {REPO}/scenarios/case1.yaml"),
         }
         for p in sorted((REPO / "scenarios/faults").glob("*.yaml")):
             text = p.read_text()
@@ -515,71 +679,201 @@ class Builder:
     def report_named(self) -> list[Case]:
         c: list[Case] = []
         base = ["etcs-hil", "report"]
-        c.append(Case("report", "false pass: 1000 ETC_Status at 1.7 rad, no limits/target, --scenario bound 0.5",
-                      [*base, "{in}/fp.log", "--scenario", SCEN, "--out", "{out}", "--no-plot"],
-                      [("gen", "in/fp.log", "status_log", {"n": 1000, "angle": 1.7})], expect="fail", fast=True))
-        c.append(Case("report", "false pass: 1.7 rad statuses with limits frames (upper 0.5)",
-                      [*base, "{in}/fp.log", "--out", "{out}", "--no-plot"],
-                      [("gen", "in/fp.log", "status_log", {"n": 1000, "angle": 1.7, "limits": (0.0, 0.5), "target": 0.4})],
-                      expect="fail", fast=True))
-        c.append(Case("report", "false pass: 1.7 rad statuses, no bounds, no scenario, plot on",
-                      [*base, "{in}/fp.log", "--out", "{out}"],
-                      [("gen", "in/fp.log", "status_log", {"n": 1000, "angle": 1.7})], expect="fail"))
-        c.append(Case("report", "false pass: a log of commands only (no status)",
-                      [*base, "{in}/cmd.log", "--out", "{out}", "--no-plot"],
-                      [("gen", "in/cmd.log", "status_log", {"n": 300, "statuses": False, "commands": True})],
-                      expect="fail", fast=True))
-        c.append(Case("report", "false pass: an empty log", [*base, "{in}/empty.log", "--out", "{out}"],
-                      [("text", "in/empty.log", "")], expect="fail"))
-        c.append(Case("report", "false pass: statuses at 1.7 rad --time-base log, --scenario",
-                      [*base, "{in}/fp.log", "--scenario", SCEN, "--time-base", "log", "--out", "{out}", "--no-plot"],
-                      [("gen", "in/fp.log", "status_log", {"n": 1000, "angle": 1.7})], expect="fail"))
-        c.append(Case("report", "false pass: statuses at 1.7 rad --skip-bad with garbage",
-                      [*base, "{in}/fp.log", "--scenario", SCEN, "--skip-bad", "--out", "{out}", "--no-plot",
-                       "--junit", "{out}/junit.xml"],
-                      [("gen", "in/fp.log", "status_log", {"n": 1000, "angle": 1.7})], expect="fail"))
+        c.append(
+            Case(
+                "report",
+                "false pass: 1000 ETC_Status at 1.7 rad, no limits/target, --scenario bound 0.5",
+                [*base, "{in}/fp.log", "--scenario", SCEN, "--out", "{out}", "--no-plot"],
+                [("gen", "in/fp.log", "status_log", {"n": 1000, "angle": 1.7})],
+                expect="fail",
+                fast=True,
+            )
+        )
+        c.append(
+            Case(
+                "report",
+                "false pass: 1.7 rad statuses with limits frames (upper 0.5)",
+                [*base, "{in}/fp.log", "--out", "{out}", "--no-plot"],
+                [("gen", "in/fp.log", "status_log", {"n": 1000, "angle": 1.7, "limits": (0.0, 0.5), "target": 0.4})],
+                expect="fail",
+                fast=True,
+            )
+        )
+        c.append(
+            Case(
+                "report",
+                "false pass: 1.7 rad statuses, no bounds, no scenario, plot on",
+                [*base, "{in}/fp.log", "--out", "{out}"],
+                [("gen", "in/fp.log", "status_log", {"n": 1000, "angle": 1.7})],
+                expect="fail",
+            )
+        )
+        c.append(
+            Case(
+                "report",
+                "false pass: a log of commands only (no status)",
+                [*base, "{in}/cmd.log", "--out", "{out}", "--no-plot"],
+                [("gen", "in/cmd.log", "status_log", {"n": 300, "statuses": False, "commands": True})],
+                expect="fail",
+                fast=True,
+            )
+        )
+        c.append(
+            Case(
+                "report",
+                "false pass: an empty log",
+                [*base, "{in}/empty.log", "--out", "{out}"],
+                [("text", "in/empty.log", "")],
+                expect="fail",
+            )
+        )
+        c.append(
+            Case(
+                "report",
+                "false pass: statuses at 1.7 rad --time-base log, --scenario",
+                [*base, "{in}/fp.log", "--scenario", SCEN, "--time-base", "log", "--out", "{out}", "--no-plot"],
+                [("gen", "in/fp.log", "status_log", {"n": 1000, "angle": 1.7})],
+                expect="fail",
+            )
+        )
+        c.append(
+            Case(
+                "report",
+                "false pass: statuses at 1.7 rad --skip-bad with garbage",
+                [
+                    *base,
+                    "{in}/fp.log",
+                    "--scenario",
+                    SCEN,
+                    "--skip-bad",
+                    "--out",
+                    "{out}",
+                    "--no-plot",
+                    "--junit",
+                    "{out}/junit.xml",
+                ],
+                [("gen", "in/fp.log", "status_log", {"n": 1000, "angle": 1.7})],
+                expect="fail",
+            )
+        )
         for kind in ("devzero", "fifo", "sparse", "loop", "dir", "devnull", "binary", "secret"):
             term = 4.0 if kind in ("devzero", "fifo", "sparse") else None
-            c.append(Case("report", f"LOG is {kind}" + (" + SIGTERM" if term else ""),
-                          [*base, "{in}/bus.log", "--out", "{out}", "--no-plot"], special(kind, "in/bus.log"),
-                          expect="fail", sigterm_after=term, fast=kind in ("devzero", "fifo")))
+            c.append(
+                Case(
+                    "report",
+                    f"LOG is {kind}" + (" + SIGTERM" if term else ""),
+                    [*base, "{in}/bus.log", "--out", "{out}", "--no-plot"],
+                    special(kind, "in/bus.log"),
+                    expect="fail",
+                    sigterm_after=term,
+                    fast=kind in ("devzero", "fifo"),
+                )
+            )
         for kind in ("devnull", "devzero", "fifo", "sparse", "loop", "dir", "secret", "empty"):
-            c.append(Case("report", f"--dbc {kind}",
-                          [*base, "{fx}/bus.log", "--dbc", "{in}/x.dbc", "--out", "{out}", "--no-plot"],
-                          special(kind, "in/x.dbc"), expect="fail", fast=kind in ("devnull", "loop")))
-        c.append(Case("report", "--dbc a DBC with a malformed api_key=SECRET line",
-                      [*base, "{fx}/bus.log", "--dbc", "{in}/x.dbc", "--out", "{out}", "--no-plot"],
-                      [("text", "in/x.dbc", self.dbcs["etcs"].replace("BO_ 272", f"{SECRET_LINE}\nBO_ 272", 1))],
-                      expect="fail", fast=True))
-        c.append(Case("report", "--scenario a secret file",
-                      [*base, "{fx}/bus.log", "--scenario", "{in}/secret.txt", "--out", "{out}", "--no-plot"],
-                      [secret_file()], expect="fail", fast=True))
-        c.append(Case("report", "a malformed line holding the secret, no --skip-bad",
-                      [*base, "{in}/bad.log", "--out", "{out}", "--no-plot"],
-                      [("gen_mutlog", "in/bad.log", "{fx}/bus.log", [(50, f"(946684800.05) can0 110#{SECRET}")])],
-                      expect="fail", fast=True))
-        c.append(Case("report", "--channel of 5000 characters", [*base, "{fx}/bus.log", "--channel", "c" * 5000,
-                                                                  "--out", "{out}", "--no-plot"], fast=True))
-        c.append(Case("report", "--fail-on with 300 unknown checks",
-                      [*base, "{fx}/bus.log", "--fail-on", ",".join(f"check{i}" for i in range(300)), "--out", "{out}"],
-                      expect="fail"))
-        c.append(Case("report", "--time-base cycle on +-1e308 timestamps",
-                      [*base, "{in}/ts.log", "--time-base", "cycle", "--out", "{out}", "--no-plot"],
-                      [("gen_mutlog", "in/ts.log", "{fx}/bus.log", [(3, "(1e308) can0 110#00"), (9, "(-1e308) can0 110#00")])]))
-        c.append(Case("report", "--mapping firmware_a on the built-in log",
-                      [*base, "{fx}/bus.log", "--mapping", "{repo}/mappings/firmware_a.yaml", "--out", "{out}", "--no-plot"]))
-        c.append(Case("report", "a 208k-period log (1.2 M frames)", [*base, "{fx}/big.log", "--out", "{out}", "--no-plot"],
-                      timeout=90))
+            c.append(
+                Case(
+                    "report",
+                    f"--dbc {kind}",
+                    [*base, "{fx}/bus.log", "--dbc", "{in}/x.dbc", "--out", "{out}", "--no-plot"],
+                    special(kind, "in/x.dbc"),
+                    expect="fail",
+                    fast=kind in ("devnull", "loop"),
+                )
+            )
+        c.append(
+            Case(
+                "report",
+                "--dbc a DBC with a malformed api_key=SECRET line",
+                [*base, "{fx}/bus.log", "--dbc", "{in}/x.dbc", "--out", "{out}", "--no-plot"],
+                [("text", "in/x.dbc", self.dbcs["etcs"].replace("BO_ 272", f"{SECRET_LINE}\nBO_ 272", 1))],
+                expect="fail",
+                fast=True,
+            )
+        )
+        c.append(
+            Case(
+                "report",
+                "--scenario a secret file",
+                [*base, "{fx}/bus.log", "--scenario", "{in}/secret.txt", "--out", "{out}", "--no-plot"],
+                [secret_file()],
+                expect="fail",
+                fast=True,
+            )
+        )
+        c.append(
+            Case(
+                "report",
+                "a malformed line holding the secret, no --skip-bad",
+                [*base, "{in}/bad.log", "--out", "{out}", "--no-plot"],
+                [("gen_mutlog", "in/bad.log", "{fx}/bus.log", [(50, f"(946684800.05) can0 110#{SECRET}")])],
+                expect="fail",
+                fast=True,
+            )
+        )
+        c.append(
+            Case(
+                "report",
+                "--channel of 5000 characters",
+                [*base, "{fx}/bus.log", "--channel", "c" * 5000, "--out", "{out}", "--no-plot"],
+                fast=True,
+            )
+        )
+        c.append(
+            Case(
+                "report",
+                "--fail-on with 300 unknown checks",
+                [*base, "{fx}/bus.log", "--fail-on", ",".join(f"check{i}" for i in range(300)), "--out", "{out}"],
+                expect="fail",
+            )
+        )
+        c.append(
+            Case(
+                "report",
+                "--time-base cycle on +-1e308 timestamps",
+                [*base, "{in}/ts.log", "--time-base", "cycle", "--out", "{out}", "--no-plot"],
+                [
+                    (
+                        "gen_mutlog",
+                        "in/ts.log",
+                        "{fx}/bus.log",
+                        [(3, "(1e308) can0 110#00"), (9, "(-1e308) can0 110#00")],
+                    )
+                ],
+            )
+        )
+        c.append(
+            Case(
+                "report",
+                "--mapping firmware_a on the built-in log",
+                [*base, "{fx}/bus.log", "--mapping", "{repo}/mappings/firmware_a.yaml", "--out", "{out}", "--no-plot"],
+            )
+        )
+        c.append(
+            Case(
+                "report",
+                "a 208k-period log (1.2 M frames)",
+                [*base, "{fx}/big.log", "--out", "{out}", "--no-plot"],
+                timeout=90,
+            )
+        )
         return c
 
     def report_mut(self, rng: random.Random, k: int) -> Case:
         flags: list[str] = []
         if rng.random() < 0.4:
-            flags += ["--scenario", rng.choice([SCEN, "{repo}/scenarios/case2.yaml", "{repo}/scenarios/realistic/case1.yaml"])]
-        for flag, values in (("--skip-bad", None), ("--time-base", ["auto", "log", "cycle"]),
-                             ("--channel", ["can0", "etcs", "vcan1", "", "x" * 400]),
-                             ("--fail-on", ["coverage", "rejected_frames,cycle_times", "command_timeouts", "bogus", ""]),
-                             ("--no-plot", None), ("--junit", ["{out}/junit.xml"]), ("--quiet", None)):
+            flags += [
+                "--scenario",
+                rng.choice([SCEN, "{repo}/scenarios/case2.yaml", "{repo}/scenarios/realistic/case1.yaml"]),
+            ]
+        for flag, values in (
+            ("--skip-bad", None),
+            ("--time-base", ["auto", "log", "cycle"]),
+            ("--channel", ["can0", "etcs", "vcan1", "", "x" * 400]),
+            ("--fail-on", ["coverage", "rejected_frames,cycle_times", "command_timeouts", "bogus", ""]),
+            ("--no-plot", None),
+            ("--junit", ["{out}/junit.xml"]),
+            ("--quiet", None),
+        ):
             if rng.random() < 0.3:
                 flags += [flag] if values is None else [flag, rng.choice(values)]
         if "--no-plot" not in flags and rng.random() < 0.6:
@@ -588,144 +882,466 @@ class Builder:
         if src == "fw.log":
             flags += ["--mapping", "{repo}/mappings/firmware_a.yaml"]
         data = mutate_log(rng, fixture(src))
-        return Case("report", f"mutated {src} {' '.join(flags)[:80]}",
-                    ["etcs-hil", "report", "{in}/m.log", "--out", "{out}", *flags], [("bytes", "in/m.log", data)],
-                    plant=rng.random() < 0.7)
+        return Case(
+            "report",
+            f"mutated {src} {' '.join(flags)[:80]}",
+            ["etcs-hil", "report", "{in}/m.log", "--out", "{out}", *flags],
+            [("bytes", "in/m.log", data)],
+            plant=rng.random() < 0.7,
+        )
 
     # ---- replay
     def replay_named(self) -> list[Case]:
         c: list[Case] = []
         base = ["etcs-hil", "replay"]
-        c.append(Case("replay", "a 1e6 s gap + SIGTERM", [*base, "{in}/gap.log", "--report", "{out}/replay.json"],
-                      [("gen", "in/gap.log", "gap", {"src": "{fx}/bus.log", "gap_s": 1e6})], sigterm_after=3, fast=True))
-        c.append(Case("replay", "--speed 1e-9 + SIGTERM", [*base, "{fx}/bus.log", "--speed", "1e-9"], sigterm_after=3, fast=True))
-        c.append(Case("replay", "+-1e308 timestamps", [*base, "{in}/ts.log", "--report", "{out}/replay.json"],
-                      [("gen_mutlog", "in/ts.log", "{fx}/bus.log", [(2, "(1e308) can0 110#00112233"), (5, "(-1e308) can0 110#00112233")])],
-                      sigterm_after=8, fast=True))
-        c.append(Case("replay", "+1e308 timestamps only after the first", [*base, "{in}/ts.log"],
-                      [("text", "in/ts.log", "(0.000000) can0 110#00\n(1e308) can0 110#00\n(-1e308) can0 110#00\n")],
-                      sigterm_after=8))
-        c.append(Case("replay", "--loop 10**12 with no frame selected (--filter 7FF)",
-                      [*base, "{fx}/bus.log", "--loop", str(10**12), "--filter", "7FF"], fast=True))
-        c.append(Case("replay", "--loop 10**12 with --start past the end",
-                      [*base, "{fx}/bus.log", "--loop", str(10**12), "--start", "1e6"]))
-        c.append(Case("replay", "--loop 10**12 --log-channel absent", [*base, "{fx}/bus.log", "--loop", str(10**12), "--log-channel", "nope"]))
-        c.append(Case("replay", "--loop 10**12 on an empty log", [*base, "{in}/e.log", "--loop", str(10**12)], [("text", "in/e.log", "")]))
+        c.append(
+            Case(
+                "replay",
+                "a 1e6 s gap + SIGTERM",
+                [*base, "{in}/gap.log", "--report", "{out}/replay.json"],
+                [("gen", "in/gap.log", "gap", {"src": "{fx}/bus.log", "gap_s": 1e6})],
+                sigterm_after=3,
+                fast=True,
+            )
+        )
+        c.append(
+            Case(
+                "replay",
+                "--speed 1e-9 + SIGTERM",
+                [*base, "{fx}/bus.log", "--speed", "1e-9"],
+                sigterm_after=3,
+                fast=True,
+            )
+        )
+        c.append(
+            Case(
+                "replay",
+                "+-1e308 timestamps",
+                [*base, "{in}/ts.log", "--report", "{out}/replay.json"],
+                [
+                    (
+                        "gen_mutlog",
+                        "in/ts.log",
+                        "{fx}/bus.log",
+                        [(2, "(1e308) can0 110#00112233"), (5, "(-1e308) can0 110#00112233")],
+                    )
+                ],
+                sigterm_after=8,
+                fast=True,
+            )
+        )
+        c.append(
+            Case(
+                "replay",
+                "+1e308 timestamps only after the first",
+                [*base, "{in}/ts.log"],
+                [("text", "in/ts.log", "(0.000000) can0 110#00\n(1e308) can0 110#00\n(-1e308) can0 110#00\n")],
+                sigterm_after=8,
+            )
+        )
+        c.append(
+            Case(
+                "replay",
+                "--loop 10**12 with no frame selected (--filter 7FF)",
+                [*base, "{fx}/bus.log", "--loop", str(10**12), "--filter", "7FF"],
+                fast=True,
+            )
+        )
+        c.append(
+            Case(
+                "replay",
+                "--loop 10**12 with --start past the end",
+                [*base, "{fx}/bus.log", "--loop", str(10**12), "--start", "1e6"],
+            )
+        )
+        c.append(
+            Case(
+                "replay",
+                "--loop 10**12 --log-channel absent",
+                [*base, "{fx}/bus.log", "--loop", str(10**12), "--log-channel", "nope"],
+            )
+        )
+        c.append(
+            Case(
+                "replay",
+                "--loop 10**12 on an empty log",
+                [*base, "{in}/e.log", "--loop", str(10**12)],
+                [("text", "in/e.log", "")],
+            )
+        )
         for kind in ("devzero", "fifo", "sparse"):
-            c.append(Case("replay", f"LOG is {kind} + SIGTERM", [*base, "{in}/bus.log"], special(kind, "in/bus.log"),
-                          sigterm_after=3, fast=kind == "devzero"))
+            c.append(
+                Case(
+                    "replay",
+                    f"LOG is {kind} + SIGTERM",
+                    [*base, "{in}/bus.log"],
+                    special(kind, "in/bus.log"),
+                    sigterm_after=3,
+                    fast=kind == "devzero",
+                )
+            )
         for kind in ("loop", "dir", "binary", "secret", "devnull"):
-            c.append(Case("replay", f"LOG is {kind}", [*base, "{in}/bus.log"], special(kind, "in/bus.log"), expect="fail"))
+            c.append(
+                Case("replay", f"LOG is {kind}", [*base, "{in}/bus.log"], special(kind, "in/bus.log"), expect="fail")
+            )
         for value in ("0", "-1", "nan", "inf", "1e308", "5e-324", "abc"):
-            c.append(Case("replay", f"--speed {value}", [*base, "{fx}/bus.log", "--speed", value],
-                          expect="fail" if value in ("0", "-1", "nan", "abc") else "any",
-                          sigterm_after=8 if value == "5e-324" else None))
+            c.append(
+                Case(
+                    "replay",
+                    f"--speed {value}",
+                    [*base, "{fx}/bus.log", "--speed", value],
+                    expect="fail" if value in ("0", "-1", "nan", "abc") else "any",
+                    sigterm_after=8 if value == "5e-324" else None,
+                )
+            )
         for value in ("0", "-1", "nan", "1e308", "abc"):
-            c.append(Case("replay", f"--loop {value}", [*base, "{fx}/bus.log", "--loop", value, "--ignore-timestamps"],
-                          expect="fail" if value != "0" else "any"))
-        c.append(Case("replay", "--filter of 3000 bad ids", [*base, "{fx}/bus.log", "--filter", ",".join(["XYZ"] * 3000)],
-                      expect="fail"))
-        c.append(Case("replay", "--start nan --stop -1", [*base, "{fx}/bus.log", "--start", "nan", "--stop", "-1"], expect="fail"))
-        c.append(Case("replay", "-c of 5000 characters", [*base, "{fx}/bus.log", "-c", "x" * 5000, "--report", "{out}/replay.json"]))
-        c.append(Case("replay", "a secret malformed line, no --skip-bad", [*base, "{in}/bad.log"],
-                      [("gen_mutlog", "in/bad.log", "{fx}/bus.log", [(20, SECRET_LINE)])], expect="fail", fast=True))
+            c.append(
+                Case(
+                    "replay",
+                    f"--loop {value}",
+                    [*base, "{fx}/bus.log", "--loop", value, "--ignore-timestamps"],
+                    expect="fail" if value != "0" else "any",
+                )
+            )
+        c.append(
+            Case(
+                "replay",
+                "--filter of 3000 bad ids",
+                [*base, "{fx}/bus.log", "--filter", ",".join(["XYZ"] * 3000)],
+                expect="fail",
+            )
+        )
+        c.append(
+            Case(
+                "replay",
+                "--start nan --stop -1",
+                [*base, "{fx}/bus.log", "--start", "nan", "--stop", "-1"],
+                expect="fail",
+            )
+        )
+        c.append(
+            Case(
+                "replay",
+                "-c of 5000 characters",
+                [*base, "{fx}/bus.log", "-c", "x" * 5000, "--report", "{out}/replay.json"],
+            )
+        )
+        c.append(
+            Case(
+                "replay",
+                "a secret malformed line, no --skip-bad",
+                [*base, "{in}/bad.log"],
+                [("gen_mutlog", "in/bad.log", "{fx}/bus.log", [(20, SECRET_LINE)])],
+                expect="fail",
+                fast=True,
+            )
+        )
         return c
 
     def replay_mut(self, rng: random.Random, k: int) -> Case:
         flags = ["--speed", rng.choice(["1000", "100", "10", "1e6"])] if rng.random() < 0.6 else ["--ignore-timestamps"]
-        for flag, values in (("--loop", ["2", "3", "0"]), ("--filter", ["110", "0F0:7F0", "18DAF110", "zz", "110,120"]),
-                             ("--start", ["0.01", "0", "-1", "100"]), ("--stop", ["0.05", "0", "1e308"]),
-                             ("--log-channel", ["can0", "etcs", "1"]), ("--skip-bad", None), ("--no-spin", None),
-                             ("--report", ["{out}/replay.json"]), ("--quiet", None), ("--fd", None)):
+        for flag, values in (
+            ("--loop", ["2", "3", "0"]),
+            ("--filter", ["110", "0F0:7F0", "18DAF110", "zz", "110,120"]),
+            ("--start", ["0.01", "0", "-1", "100"]),
+            ("--stop", ["0.05", "0", "1e308"]),
+            ("--log-channel", ["can0", "etcs", "1"]),
+            ("--skip-bad", None),
+            ("--no-spin", None),
+            ("--report", ["{out}/replay.json"]),
+            ("--quiet", None),
+            ("--fd", None),
+        ):
             if rng.random() < 0.25:
                 flags += [flag] if values is None else [flag, rng.choice(values)]
         data = mutate_log(rng, fixture("bus.log"))
-        return Case("replay", f"mutated log {' '.join(flags)[:80]}", ["etcs-hil", "replay", "{in}/m.log", *flags],
-                    [("bytes", "in/m.log", data)], sigterm_after=20)
+        return Case(
+            "replay",
+            f"mutated log {' '.join(flags)[:80]}",
+            ["etcs-hil", "replay", "{in}/m.log", *flags],
+            [("bytes", "in/m.log", data)],
+            sigterm_after=20,
+        )
 
     # ---- diff
     def diff_named(self) -> list[Case]:
         c: list[Case] = []
         base = ["etcs-hil", "diff"]
-        c.append(Case("diff", "false pass: ablf against pid", [*base, "{fx}/bus.log", "{fx}/bus-pid.log", "--report", "{out}/diff.json"],
-                      expect="fail", fast=True))
-        c.append(Case("diff", "false pass: a log against a copy with one flipped payload",
-                      [*base, "{fx}/bus.log", "{in}/b.log"],
-                      [("gen_mutlog", "in/b.log", "{fx}/bus.log", [("flip", 600)])], expect="fail"))
-        c.append(Case("diff", "false pass: a log against its first half", [*base, "{fx}/bus.log", "{in}/b.log"],
-                      [("gen_mutlog", "in/b.log", "{fx}/bus.log", [("truncate", 0.5)])], expect="fail"))
-        c.append(Case("diff", "--time-window 1e6 on 208k periods", [*base, "{fx}/big.log", "{fx}/big.log", "--time-window", "1e6"],
-                      timeout=60, fast=True))
-        c.append(Case("diff", "--time-window 1e6 on 208k periods against ablf's short log",
-                      [*base, "{fx}/big.log", "{fx}/bus-pid.log", "--time-window", "1e6"], timeout=60))
-        c.append(Case("diff", "300 bad --tol values", [*base, "{fx}/bus.log", "{fx}/bus.log",
-                                                      *[f"--tol=Sig{i}=bad{i}" for i in range(300)]], expect="fail", fast=True))
-        for tol in ("ThrottleAngle=nan", "ThrottleAngle=-1", "*=inf", "=1", "x" * 5000 + "=1", "ThrottleAngle=1e308lsb",
-                    "ThrottleAngle", "ETC_Status.Nope=1"):
-            c.append(Case("diff", f"--tol {tol[:40]}", [*base, "{fx}/bus.log", "{fx}/bus-pid.log", "--tol", tol],
-                          expect="fail"))
+        c.append(
+            Case(
+                "diff",
+                "false pass: ablf against pid",
+                [*base, "{fx}/bus.log", "{fx}/bus-pid.log", "--report", "{out}/diff.json"],
+                expect="fail",
+                fast=True,
+            )
+        )
+        c.append(
+            Case(
+                "diff",
+                "false pass: a log against a copy with one flipped payload",
+                [*base, "{fx}/bus.log", "{in}/b.log"],
+                [("gen_mutlog", "in/b.log", "{fx}/bus.log", [("flip", 600)])],
+                expect="fail",
+            )
+        )
+        c.append(
+            Case(
+                "diff",
+                "false pass: a log against its first half",
+                [*base, "{fx}/bus.log", "{in}/b.log"],
+                [("gen_mutlog", "in/b.log", "{fx}/bus.log", [("truncate", 0.5)])],
+                expect="fail",
+            )
+        )
+        c.append(
+            Case(
+                "diff",
+                "--time-window 1e6 on 208k periods",
+                [*base, "{fx}/big.log", "{fx}/big.log", "--time-window", "1e6"],
+                timeout=60,
+                fast=True,
+            )
+        )
+        c.append(
+            Case(
+                "diff",
+                "--time-window 1e6 on 208k periods against ablf's short log",
+                [*base, "{fx}/big.log", "{fx}/bus-pid.log", "--time-window", "1e6"],
+                timeout=60,
+            )
+        )
+        c.append(
+            Case(
+                "diff",
+                "300 bad --tol values",
+                [*base, "{fx}/bus.log", "{fx}/bus.log", *[f"--tol=Sig{i}=bad{i}" for i in range(300)]],
+                expect="fail",
+                fast=True,
+            )
+        )
+        for tol in (
+            "ThrottleAngle=nan",
+            "ThrottleAngle=-1",
+            "*=inf",
+            "=1",
+            "x" * 5000 + "=1",
+            "ThrottleAngle=1e308lsb",
+            "ThrottleAngle",
+            "ETC_Status.Nope=1",
+        ):
+            c.append(
+                Case(
+                    "diff",
+                    f"--tol {tol[:40]}",
+                    [*base, "{fx}/bus.log", "{fx}/bus-pid.log", "--tol", tol],
+                    expect="fail",
+                )
+            )
         for value in ("nan", "-1", "0", "inf", "1e308"):
-            c.append(Case("diff", f"--time-window {value}", [*base, "{fx}/bus.log", "{fx}/bus-pid.log", "--time-window", value],
-                          expect="fail"))
-        c.append(Case("diff", "--messages of 2000 unknown names",
-                      [*base, "{fx}/bus.log", "{fx}/bus.log", "--messages", ",".join(f"M{i}" for i in range(2000))], expect="fail"))
+            c.append(
+                Case(
+                    "diff",
+                    f"--time-window {value}",
+                    [*base, "{fx}/bus.log", "{fx}/bus-pid.log", "--time-window", value],
+                    expect="fail",
+                )
+            )
+        c.append(
+            Case(
+                "diff",
+                "--messages of 2000 unknown names",
+                [*base, "{fx}/bus.log", "{fx}/bus.log", "--messages", ",".join(f"M{i}" for i in range(2000))],
+                expect="fail",
+            )
+        )
         for kind in ("devzero", "fifo"):
-            c.append(Case("diff", f"LOG_A is {kind} + SIGTERM", [*base, "{in}/a.log", "{fx}/bus.log"], special(kind, "in/a.log"),
-                          sigterm_after=3, fast=kind == "devzero"))
-        c.append(Case("diff", "LOG_B is sparse 3 GB + SIGTERM", [*base, "{fx}/bus.log", "{in}/b.log"], special("sparse", "in/b.log"),
-                      sigterm_after=4))
+            c.append(
+                Case(
+                    "diff",
+                    f"LOG_A is {kind} + SIGTERM",
+                    [*base, "{in}/a.log", "{fx}/bus.log"],
+                    special(kind, "in/a.log"),
+                    sigterm_after=3,
+                    fast=kind == "devzero",
+                )
+            )
+        c.append(
+            Case(
+                "diff",
+                "LOG_B is sparse 3 GB + SIGTERM",
+                [*base, "{fx}/bus.log", "{in}/b.log"],
+                special("sparse", "in/b.log"),
+                sigterm_after=4,
+            )
+        )
         for kind in ("loop", "dir", "secret", "binary"):
-            c.append(Case("diff", f"LOG_B is {kind}", [*base, "{fx}/bus.log", "{in}/b.log"], special(kind, "in/b.log"), expect="fail"))
+            c.append(
+                Case(
+                    "diff",
+                    f"LOG_B is {kind}",
+                    [*base, "{fx}/bus.log", "{in}/b.log"],
+                    special(kind, "in/b.log"),
+                    expect="fail",
+                )
+            )
         return c
 
     def diff_mut(self, rng: random.Random, k: int) -> Case:
         a = mutate_log(rng, fixture("bus.log"))
         b = mutate_log(rng, fixture(rng.choice(["bus.log", "bus-pid.log"])))
         flags: list[str] = []
-        for flag, values in (("--tol", ["ThrottleAngle=0.002", "*=3lsb", "ETC_Command.VoltageRequest=5lsb", "nope=1", "*=-3lsb"]),
-                             ("--messages", ["ETC_Status", "ETC_Status,ETC_Command", "Nope"]),
-                             ("--time-window", ["0.001", "0.5", "1e-9", "10"]), ("--time-base", ["log", "cycle", "auto"]),
-                             ("--channel", ["can0", "etcs"]), ("--skip-bad", None), ("--report", ["{out}/diff.json"]),
-                             ("--quiet", None)):
+        for flag, values in (
+            ("--tol", ["ThrottleAngle=0.002", "*=3lsb", "ETC_Command.VoltageRequest=5lsb", "nope=1", "*=-3lsb"]),
+            ("--messages", ["ETC_Status", "ETC_Status,ETC_Command", "Nope"]),
+            ("--time-window", ["0.001", "0.5", "1e-9", "10"]),
+            ("--time-base", ["log", "cycle", "auto"]),
+            ("--channel", ["can0", "etcs"]),
+            ("--skip-bad", None),
+            ("--report", ["{out}/diff.json"]),
+            ("--quiet", None),
+        ):
             if rng.random() < 0.3:
                 flags += [flag] if values is None else [flag, rng.choice(values)]
-        return Case("diff", f"mutated A/B {' '.join(flags)[:80]}", ["etcs-hil", "diff", "{in}/a.log", "{in}/b.log", *flags],
-                    [("bytes", "in/a.log", a), ("bytes", "in/b.log", b)])
+        return Case(
+            "diff",
+            f"mutated A/B {' '.join(flags)[:80]}",
+            ["etcs-hil", "diff", "{in}/a.log", "{in}/b.log", *flags],
+            [("bytes", "in/a.log", a), ("bytes", "in/b.log", b)],
+        )
 
     # ---- resim
     def resim_named(self) -> list[Case]:
         c: list[Case] = []
         base = ["etcs-hil", "resim"]
         for gap in (1e4, 1e6):
-            c.append(Case("resim", f"a gap of {gap:g} s", [*base, "{in}/gap.log", "--scenario", SCEN, "--out", "{out}", "--no-plot"],
-                          [("gen", "in/gap.log", "gap", {"src": "{fx}/bus.log", "gap_s": gap})], timeout=60, fast=True))
-            c.append(Case("resim", f"a gap of {gap:g} s --time-base log", [*base, "{in}/gap.log", "--scenario", SCEN,
-                                                                           "--time-base", "log", "--out", "{out}"],
-                          [("gen", "in/gap.log", "gap", {"src": "{fx}/bus.log", "gap_s": gap})], timeout=60))
+            c.append(
+                Case(
+                    "resim",
+                    f"a gap of {gap:g} s",
+                    [*base, "{in}/gap.log", "--scenario", SCEN, "--out", "{out}", "--no-plot"],
+                    [("gen", "in/gap.log", "gap", {"src": "{fx}/bus.log", "gap_s": gap})],
+                    timeout=60,
+                    fast=True,
+                )
+            )
+            c.append(
+                Case(
+                    "resim",
+                    f"a gap of {gap:g} s --time-base log",
+                    [*base, "{in}/gap.log", "--scenario", SCEN, "--time-base", "log", "--out", "{out}"],
+                    [("gen", "in/gap.log", "gap", {"src": "{fx}/bus.log", "gap_s": gap})],
+                    timeout=60,
+                )
+            )
         for kind in ("devzero", "fifo"):
-            c.append(Case("resim", f"LOG is {kind} + SIGTERM", [*base, "{in}/bus.log", "--scenario", SCEN, "--out", "{out}"],
-                          special(kind, "in/bus.log"), sigterm_after=3, fast=kind == "devzero"))
-        c.append(Case("resim", "--scenario a secret file", [*base, "{fx}/bus.log", "--scenario", "{in}/secret.txt", "--out", "{out}"],
-                      [secret_file()], expect="fail", fast=True))
+            c.append(
+                Case(
+                    "resim",
+                    f"LOG is {kind} + SIGTERM",
+                    [*base, "{in}/bus.log", "--scenario", SCEN, "--out", "{out}"],
+                    special(kind, "in/bus.log"),
+                    sigterm_after=3,
+                    fast=kind == "devzero",
+                )
+            )
+        c.append(
+            Case(
+                "resim",
+                "--scenario a secret file",
+                [*base, "{fx}/bus.log", "--scenario", "{in}/secret.txt", "--out", "{out}"],
+                [secret_file()],
+                expect="fail",
+                fast=True,
+            )
+        )
         for kind in ("devzero", "fifo", "loop", "dir"):
-            c.append(Case("resim", f"--scenario {kind}", [*base, "{fx}/bus.log", "--scenario", "{in}/s.yaml", "--out", "{out}"],
-                          special(kind, "in/s.yaml"), expect="fail"))
-        for fit in (",".join(["inertia_kg_m2"] * 50), "nope", ",".join(f"p{i}" for i in range(400)), "", "inertia_kg_m2,,"):
-            c.append(Case("resim", f"--fit {fit[:40]}", [*base, "{fx}/bus.log", "--scenario", SCEN, "--fit", fit, "--out", "{out}",
-                                                         "--no-plot"], expect="fail"))
+            c.append(
+                Case(
+                    "resim",
+                    f"--scenario {kind}",
+                    [*base, "{fx}/bus.log", "--scenario", "{in}/s.yaml", "--out", "{out}"],
+                    special(kind, "in/s.yaml"),
+                    expect="fail",
+                )
+            )
+        for fit in (
+            ",".join(["inertia_kg_m2"] * 50),
+            "nope",
+            ",".join(f"p{i}" for i in range(400)),
+            "",
+            "inertia_kg_m2,,",
+        ):
+            c.append(
+                Case(
+                    "resim",
+                    f"--fit {fit[:40]}",
+                    [*base, "{fx}/bus.log", "--scenario", SCEN, "--fit", fit, "--out", "{out}", "--no-plot"],
+                    expect="fail",
+                )
+            )
         for value in ("-1", "nan", "abc"):
-            c.append(Case("resim", f"--max-residual {value}", [*base, "{fx}/bus.log", "--scenario", SCEN, "--max-residual", value,
-                                                               "--out", "{out}"], expect="fail"))
+            c.append(
+                Case(
+                    "resim",
+                    f"--max-residual {value}",
+                    [*base, "{fx}/bus.log", "--scenario", SCEN, "--max-residual", value, "--out", "{out}"],
+                    expect="fail",
+                )
+            )
         heavy = self.shipped["case1"].replace("controller:", "plant:\n  params: {inertia_kg_m2: 0.004}\ncontroller:", 1)
-        heavy = re.sub(r"plant:\n  profile: paper", "plant:\n  profile: paper\n  params: {inertia_kg_m2: 0.004}", self.shipped["case1"])
-        c.append(Case("resim", "false pass: a plant 3.5x heavier, --max-residual 1e-6",
-                      [*base, "{fx}/bus.log", "--scenario", "{in}/heavy.yaml", "--max-residual", "1e-6", "--out", "{out}", "--no-plot"],
-                      [("text", "in/heavy.yaml", with_secret_yaml(heavy))], expect="fail", fast=True))
-        c.append(Case("resim", "--fit on the pid log with a 3.5x plant", [*base, "{fx}/bus-pid.log", "--scenario", "{in}/heavy.yaml",
-                                                                         "--fit", "inertia_kg_m2", "--out", "{out}", "--no-plot"],
-                      [("text", "in/heavy.yaml", with_secret_yaml(heavy))], timeout=60))
-        c.append(Case("resim", "a 208k-period log", [*base, "{fx}/big.log", "--scenario", SCEN, "--out", "{out}", "--no-plot"],
-                      timeout=90))
+        heavy = re.sub(
+            r"plant:\n  profile: paper",
+            "plant:\n  profile: paper\n  params: {inertia_kg_m2: 0.004}",
+            self.shipped["case1"],
+        )
+        c.append(
+            Case(
+                "resim",
+                "false pass: a plant 3.5x heavier, --max-residual 1e-6",
+                [
+                    *base,
+                    "{fx}/bus.log",
+                    "--scenario",
+                    "{in}/heavy.yaml",
+                    "--max-residual",
+                    "1e-6",
+                    "--out",
+                    "{out}",
+                    "--no-plot",
+                ],
+                [("text", "in/heavy.yaml", with_secret_yaml(heavy))],
+                expect="fail",
+                fast=True,
+            )
+        )
+        c.append(
+            Case(
+                "resim",
+                "--fit on the pid log with a 3.5x plant",
+                [
+                    *base,
+                    "{fx}/bus-pid.log",
+                    "--scenario",
+                    "{in}/heavy.yaml",
+                    "--fit",
+                    "inertia_kg_m2",
+                    "--out",
+                    "{out}",
+                    "--no-plot",
+                ],
+                [("text", "in/heavy.yaml", with_secret_yaml(heavy))],
+                timeout=60,
+            )
+        )
+        c.append(
+            Case(
+                "resim",
+                "a 208k-period log",
+                [*base, "{fx}/big.log", "--scenario", SCEN, "--out", "{out}", "--no-plot"],
+                timeout=90,
+            )
+        )
         return c
 
     def resim_mut(self, rng: random.Random, k: int) -> Case:
@@ -737,127 +1353,367 @@ class Builder:
             log = "{fx}/" + rng.choice(["bus.log", "bus-pid.log"])
         scen = SCEN
         if rng.random() < 0.5 or log.startswith("{fx}"):
-            files.append(("text", "in/s.yaml", mutate_yaml(rng, self.shipped[rng.choice(["case1", "case2", "realistic1"])],
-                                                           ["{in}/secret.txt"])))
+            files.append(
+                (
+                    "text",
+                    "in/s.yaml",
+                    mutate_yaml(rng, self.shipped[rng.choice(["case1", "case2", "realistic1"])], ["{in}/secret.txt"]),
+                )
+            )
             files.append(secret_file())
             scen = "{in}/s.yaml"
         flags: list[str] = ["--no-plot"] if rng.random() < 0.7 else []
-        for flag, values in (("--fit", ["inertia_kg_m2", "spring_stiffness_nm_per_rad,friction_coulomb_nm", "resistance_ohm,torque_constant_nm_per_a"]),
-                             ("--time-base", ["log", "cycle", "auto"]), ("--max-residual", ["0.001", "0", "1e308"]),
-                             ("--skip-bad", None), ("--channel", ["can0", "etcs"])):
+        for flag, values in (
+            (
+                "--fit",
+                [
+                    "inertia_kg_m2",
+                    "spring_stiffness_nm_per_rad,friction_coulomb_nm",
+                    "resistance_ohm,torque_constant_nm_per_a",
+                ],
+            ),
+            ("--time-base", ["log", "cycle", "auto"]),
+            ("--max-residual", ["0.001", "0", "1e308"]),
+            ("--skip-bad", None),
+            ("--channel", ["can0", "etcs"]),
+        ):
             if rng.random() < 0.25:
                 flags += [flag] if values is None else [flag, rng.choice(values)]
-        return Case("resim", f"mutated {'log' if 'm.log' in log else 'scenario'} {' '.join(flags)[:80]}",
-                    ["etcs-hil", "resim", log, "--scenario", scen, "--out", "{out}", *flags], files, timeout=60)
+        return Case(
+            "resim",
+            f"mutated {'log' if 'm.log' in log else 'scenario'} {' '.join(flags)[:80]}",
+            ["etcs-hil", "resim", log, "--scenario", scen, "--out", "{out}", *flags],
+            files,
+            timeout=60,
+        )
 
     # ---- record
     def record_named(self) -> list[Case]:
         c: list[Case] = []
         base = ["etcs-hil", "record"]
         st = ["--start-timeout", "1"]
-        c.append(Case("record", "LOG an existing immutable file", [*base, "{out}/imm.log", *st],
-                      [("text", "out/imm.log", "keep\n"), ("immutable", "out/imm.log")], expect="fail", fast=True))
-        c.append(Case("record", "LOG an existing 0444 file", [*base, "{out}/ro.log", *st],
-                      [("text", "out/ro.log", "keep\n"), ("chmod", "out/ro.log", 0o444)], expect="fail"))
-        c.append(Case("record", "LOG an existing folder", [*base, "{out}/d.log", *st], [("dir", "out/d.log")], expect="fail"))
+        c.append(
+            Case(
+                "record",
+                "LOG an existing immutable file",
+                [*base, "{out}/imm.log", *st],
+                [("text", "out/imm.log", "keep\n"), ("immutable", "out/imm.log")],
+                expect="fail",
+                fast=True,
+            )
+        )
+        c.append(
+            Case(
+                "record",
+                "LOG an existing 0444 file",
+                [*base, "{out}/ro.log", *st],
+                [("text", "out/ro.log", "keep\n"), ("chmod", "out/ro.log", 0o444)],
+                expect="fail",
+            )
+        )
+        c.append(
+            Case("record", "LOG an existing folder", [*base, "{out}/d.log", *st], [("dir", "out/d.log")], expect="fail")
+        )
         c.append(Case("record", "LOG a link to a victim", [*base, "{out}/record.log", *st], expect="fail", fast=True))
-        c.append(Case("record", "LOG a dangling link outside", [*base, "{out}/dl.log", *st],
-                      [("link", "out/dl.log", "{victims}/created-through-link.log")], expect="fail", fast=True))
-        c.append(Case("record", "LOG a link to a FIFO outside", [*base, "{out}/f.log", *st],
-                      [("fifo", "victims/fifo"), ("link", "out/f.log", "{victims}/fifo")], expect="fail"))
-        c.append(Case("record", "LOG a link loop", [*base, "{out}/loop.log", *st], [("link", "out/loop.log", "loop.log")],
-                      expect="fail"))
-        c.append(Case("record", "LOG under a file", [*base, "{out}/file/x.log", *st], [("text", "out/file", "x")], expect="fail"))
+        c.append(
+            Case(
+                "record",
+                "LOG a dangling link outside",
+                [*base, "{out}/dl.log", *st],
+                [("link", "out/dl.log", "{victims}/created-through-link.log")],
+                expect="fail",
+                fast=True,
+            )
+        )
+        c.append(
+            Case(
+                "record",
+                "LOG a link to a FIFO outside",
+                [*base, "{out}/f.log", *st],
+                [("fifo", "victims/fifo"), ("link", "out/f.log", "{victims}/fifo")],
+                expect="fail",
+            )
+        )
+        c.append(
+            Case(
+                "record",
+                "LOG a link loop",
+                [*base, "{out}/loop.log", *st],
+                [("link", "out/loop.log", "loop.log")],
+                expect="fail",
+            )
+        )
+        c.append(
+            Case(
+                "record",
+                "LOG under a file",
+                [*base, "{out}/file/x.log", *st],
+                [("text", "out/file", "x")],
+                expect="fail",
+            )
+        )
         c.append(Case("record", "LOG of 4000 characters", [*base, "{out}/" + "n" * 4000 + ".log", *st], expect="fail"))
         c.append(Case("record", "LOG suffix .xyz", [*base, "{out}/x.xyz", *st], expect="fail"))
         c.append(Case("record", "LOG .blf.gz", [*base, "{out}/x.blf.gz", *st], expect="fail"))
-        for flag, value in (("--idle-timeout", "-1"), ("--idle-timeout", "nan"), ("--start-timeout", "nan"),
-                            ("--start-timeout", "-5"), ("--idle-timeout", "1e308"), ("--start-timeout", "abc")):
-            c.append(Case("record", f"{flag} {value}", [*base, "{out}/r.log", flag, value, *([] if flag == "--start-timeout" else st)],
-                          expect="fail", sigterm_after=8))
+        for flag, value in (
+            ("--idle-timeout", "-1"),
+            ("--idle-timeout", "nan"),
+            ("--start-timeout", "nan"),
+            ("--start-timeout", "-5"),
+            ("--idle-timeout", "1e308"),
+            ("--start-timeout", "abc"),
+        ):
+            c.append(
+                Case(
+                    "record",
+                    f"{flag} {value}",
+                    [*base, "{out}/r.log", flag, value, *([] if flag == "--start-timeout" else st)],
+                    expect="fail",
+                    sigterm_after=8,
+                )
+            )
         c.append(Case("record", "-c of 5000 characters", [*base, "{out}/r.log", "-c", "x" * 5000, *st], expect="fail"))
         c.append(Case("record", "-i bogus", [*base, "{out}/r.log", "-i", "vectr", *st], expect="fail"))
         c.append(Case("record", "SIGTERM while waiting", [*base, "{out}/r.log"], sigterm_after=2, fast=True))
-        c.append(Case("record", "--start-timeout 1e308 + SIGTERM", [*base, "{out}/r.log", "--start-timeout", "1e308"], sigterm_after=3))
+        c.append(
+            Case(
+                "record",
+                "--start-timeout 1e308 + SIGTERM",
+                [*base, "{out}/r.log", "--start-timeout", "1e308"],
+                sigterm_after=3,
+            )
+        )
         return c
 
     def record_mut(self, rng: random.Random, k: int) -> Case:
         suffix = rng.choice([".log", ".asc", ".blf", ".trc", ".csv", ".log.gz", ".asc.gz", ".mf4", ".txt", ".db", ""])
         name = rng.choice(["record", "bus", "x" * 200, "ä", ".hidden", "a b"]) + suffix
         flags = ["--start-timeout", rng.choice(["0.5", "1", "0.1"])]
-        for flag, values in (("--idle-timeout", ["0", "0.5", "1e-9"]), ("-c", ["etcs", "rec", ""]), ("-b", ["500000", "0", "-1", "x"]),
-                             ("--fd", None), ("--data-bitrate", ["2000000", "0"]), ("--bus-kwargs", ["receive_own_messages=True", "x"]),
-                             ("--timing", ["f_clock=8000000", "brp=0"]), ("--heartbeat", ["{out}/hb"])):
+        for flag, values in (
+            ("--idle-timeout", ["0", "0.5", "1e-9"]),
+            ("-c", ["etcs", "rec", ""]),
+            ("-b", ["500000", "0", "-1", "x"]),
+            ("--fd", None),
+            ("--data-bitrate", ["2000000", "0"]),
+            ("--bus-kwargs", ["receive_own_messages=True", "x"]),
+            ("--timing", ["f_clock=8000000", "brp=0"]),
+            ("--heartbeat", ["{out}/hb"]),
+        ):
             if rng.random() < 0.2:
                 flags += [flag] if values is None else [flag, rng.choice(values)]
-        return Case("record", f"record {name[:30]} {' '.join(flags)[:60]}", ["etcs-hil", "record", "{out}/" + name, *flags])
+        return Case(
+            "record", f"record {name[:30]} {' '.join(flags)[:60]}", ["etcs-hil", "record", "{out}/" + name, *flags]
+        )
 
     # ---- mapping
     def _fw_files(self, yaml_text: str, dbc_text: str | None = None, name: str = "firmware_a") -> list[tuple[Any, ...]]:
-        return [("text", "in/m.yaml", with_secret_yaml(yaml_text)),
-                ("text", f"in/{name}.dbc", dbc_text if dbc_text is not None else self.dbcs[name])]
+        return [
+            ("text", "in/m.yaml", with_secret_yaml(yaml_text)),
+            ("text", f"in/{name}.dbc", dbc_text if dbc_text is not None else self.dbcs[name]),
+        ]
 
     def mapping_named(self) -> list[Case]:
         c: list[Case] = []
         chk = ["etcs-hil", "mapping", "check", "{in}/m.yaml"]
         fw = self.mappings["firmware_a"]
         for sig in ("DutyCycle", "CmdCrc", "CmdAlive"):
-            c.append(Case("mapping", f"false pass: direction_signal is {sig}", chk,
-                          self._fw_files(fw.replace("direction_signal: Direction", f"direction_signal: {sig}")), expect="fail",
-                          fast=sig != "CmdAlive"))
-            c.append(Case("mapping", f"false pass: run --mapping with direction_signal {sig}",
-                          ["etcs-hil", "run", SCEN, "--mapping", "{in}/m.yaml", "--duration", "0.05", "--out", "{out}", "--no-plot"],
-                          self._fw_files(fw.replace("direction_signal: Direction", f"direction_signal: {sig}")), expect="fail"))
-        c.append(Case("mapping", "false pass: direction_signal a signal of another message", chk,
-                      self._fw_files(fw.replace("direction_signal: Direction", "direction_signal: PosCrc")), expect="fail"))
-        c.append(Case("mapping", "false pass: angle on the CRC signal", chk,
-                      self._fw_files(fw.replace("ThrottlePct: {quantity: angle_rad", "PosCrc: {quantity: angle_rad")), expect="fail"))
+            c.append(
+                Case(
+                    "mapping",
+                    f"false pass: direction_signal is {sig}",
+                    chk,
+                    self._fw_files(fw.replace("direction_signal: Direction", f"direction_signal: {sig}")),
+                    expect="fail",
+                    fast=sig != "CmdAlive",
+                )
+            )
+            c.append(
+                Case(
+                    "mapping",
+                    f"false pass: run --mapping with direction_signal {sig}",
+                    [
+                        "etcs-hil",
+                        "run",
+                        SCEN,
+                        "--mapping",
+                        "{in}/m.yaml",
+                        "--duration",
+                        "0.05",
+                        "--out",
+                        "{out}",
+                        "--no-plot",
+                    ],
+                    self._fw_files(fw.replace("direction_signal: Direction", f"direction_signal: {sig}")),
+                    expect="fail",
+                )
+            )
+        c.append(
+            Case(
+                "mapping",
+                "false pass: direction_signal a signal of another message",
+                chk,
+                self._fw_files(fw.replace("direction_signal: Direction", "direction_signal: PosCrc")),
+                expect="fail",
+            )
+        )
+        c.append(
+            Case(
+                "mapping",
+                "false pass: angle on the CRC signal",
+                chk,
+                self._fw_files(fw.replace("ThrottlePct: {quantity: angle_rad", "PosCrc: {quantity: angle_rad")),
+                expect="fail",
+            )
+        )
         for kind in ("loop", "devzero", "fifo", "sparse", "devnull", "dir", "secret", "dangling"):
-            c.append(Case("mapping", f"dbc: {kind}", chk,
-                          [("text", "in/m.yaml", with_secret_yaml(fw.replace("dbc: firmware_a.dbc", "dbc: x.dbc"))),
-                           *special(kind, "in/x.dbc")], expect="fail", fast=kind in ("loop", "devzero", "fifo")))
-        c.append(Case("mapping", "dbc: a DBC line with api_key=SECRET", chk,
-                      self._fw_files(fw, self.dbcs["firmware_a"].replace("BO_ 417", f"{SECRET_LINE}\nBO_ 417", 1)),
-                      expect="fail", fast=True))
-        c.append(Case("mapping", "dbc: a DBC with a bad signal line naming the secret", chk,
-                      self._fw_files(fw, self.dbcs["firmware_a"].replace(" SG_ Tps2 m1", f" SG_ {SECRET} m1 : x|y\n SG_ Tps2 m1", 1)),
-                      expect="fail"))
-        c.append(Case("mapping", "dbc: scale 1e308", chk,
-                      self._fw_files(fw, self.dbcs["firmware_a"].replace("(0.005,0) [0|105]", "(1e308,0) [0|105]", 1)), fast=True))
-        c.append(Case("mapping", "dbc: DLC 1 000 000", chk,
-                      [("text", "in/m.yaml", with_secret_yaml(fw)),
-                       ("text", "in/firmware_a.dbc", self.dbcs["firmware_a"].replace("BO_ 416 ETB_Position: 8", "BO_ 416 ETB_Position: 1000000"))],
-                      expect="fail"))
-        c.append(Case("mapping", "base: a secret file", chk,
-                      [("text", "in/m.yaml", with_secret_yaml("base: secret.txt\n" + fw)), ("text", "in/firmware_a.dbc", self.dbcs["firmware_a"]),
-                       secret_file()], fast=True))
-        c.append(Case("mapping", "the whole mapping is a secret file", chk, [secret_file("in/m.yaml")], expect="fail", fast=True))
+            c.append(
+                Case(
+                    "mapping",
+                    f"dbc: {kind}",
+                    chk,
+                    [
+                        ("text", "in/m.yaml", with_secret_yaml(fw.replace("dbc: firmware_a.dbc", "dbc: x.dbc"))),
+                        *special(kind, "in/x.dbc"),
+                    ],
+                    expect="fail",
+                    fast=kind in ("loop", "devzero", "fifo"),
+                )
+            )
+        c.append(
+            Case(
+                "mapping",
+                "dbc: a DBC line with api_key=SECRET",
+                chk,
+                self._fw_files(fw, self.dbcs["firmware_a"].replace("BO_ 417", f"{SECRET_LINE}\nBO_ 417", 1)),
+                expect="fail",
+                fast=True,
+            )
+        )
+        c.append(
+            Case(
+                "mapping",
+                "dbc: a DBC with a bad signal line naming the secret",
+                chk,
+                self._fw_files(
+                    fw, self.dbcs["firmware_a"].replace(" SG_ Tps2 m1", f" SG_ {SECRET} m1 : x|y\n SG_ Tps2 m1", 1)
+                ),
+                expect="fail",
+            )
+        )
+        c.append(
+            Case(
+                "mapping",
+                "dbc: scale 1e308",
+                chk,
+                self._fw_files(fw, self.dbcs["firmware_a"].replace("(0.005,0) [0|105]", "(1e308,0) [0|105]", 1)),
+                fast=True,
+            )
+        )
+        c.append(
+            Case(
+                "mapping",
+                "dbc: DLC 1 000 000",
+                chk,
+                [
+                    ("text", "in/m.yaml", with_secret_yaml(fw)),
+                    (
+                        "text",
+                        "in/firmware_a.dbc",
+                        self.dbcs["firmware_a"].replace("BO_ 416 ETB_Position: 8", "BO_ 416 ETB_Position: 1000000"),
+                    ),
+                ],
+                expect="fail",
+            )
+        )
+        c.append(
+            Case(
+                "mapping",
+                "base: a secret file",
+                chk,
+                [
+                    ("text", "in/m.yaml", with_secret_yaml("base: secret.txt\n" + fw)),
+                    ("text", "in/firmware_a.dbc", self.dbcs["firmware_a"]),
+                    secret_file(),
+                ],
+                fast=True,
+            )
+        )
+        c.append(
+            Case(
+                "mapping",
+                "the whole mapping is a secret file",
+                chk,
+                [secret_file("in/m.yaml")],
+                expect="fail",
+                fast=True,
+            )
+        )
         c.append(Case("mapping", "the mapping is /dev/zero", chk, special("devzero", "in/m.yaml"), expect="fail"))
         c.append(Case("mapping", "the mapping is a FIFO", chk, special("fifo", "in/m.yaml"), expect="fail"))
         c.append(Case("mapping", "an alias bomb", chk, [("gen", "in/m.yaml", "alias_bomb", {})], expect="fail"))
-        c.append(Case("mapping", "nesting 5000 deep", chk, [("gen", "in/m.yaml", "deep_yaml", {"depth": 5000})], expect="fail"))
+        c.append(
+            Case(
+                "mapping", "nesting 5000 deep", chk, [("gen", "in/m.yaml", "deep_yaml", {"depth": 5000})], expect="fail"
+            )
+        )
         partial = "dbc: firmware_a.dbc\nmessages:\n  ETB_Position:\n    signals:\n      ThrottlePct: {quantity: angle_rad, conversion: {kind: percent_open, closed_rad: 0.0, open_rad: 1.57}}\n"
-        c.append(Case("mapping", "controller: a layout missing most quantities (long list)",
-                      ["etcs-controller", SCEN, "--mapping", "{in}/m.yaml", *bus(self.rng("mapping", -1))],
-                      self._fw_files(partial), expect="fail", sigterm_after=10, fast=True))
-        c.append(Case("mapping", "run: a layout missing most quantities",
-                      ["etcs-hil", "run", SCEN, "--mapping", "{in}/m.yaml", "--duration", "0.05", "--out", "{out}"],
-                      self._fw_files(partial), expect="fail"))
-        c.append(Case("mapping", "emulator: a partial layout, --partial not a flag there",
-                      ["etcs-emulator", SCEN, "--mapping", "{in}/m.yaml", *bus(self.rng("mapping", -2)), "--out", "{out}"],
-                      self._fw_files(partial), expect="fail", sigterm_after=10))
-        many = "dbc: firmware_a.dbc\nmessages:\n" + "".join(f"  Msg{i}:\n    signals: {{S{i}: angle_rad}}\n" for i in range(500))
+        c.append(
+            Case(
+                "mapping",
+                "controller: a layout missing most quantities (long list)",
+                ["etcs-controller", SCEN, "--mapping", "{in}/m.yaml", *bus(self.rng("mapping", -1))],
+                self._fw_files(partial),
+                expect="fail",
+                sigterm_after=10,
+                fast=True,
+            )
+        )
+        c.append(
+            Case(
+                "mapping",
+                "run: a layout missing most quantities",
+                ["etcs-hil", "run", SCEN, "--mapping", "{in}/m.yaml", "--duration", "0.05", "--out", "{out}"],
+                self._fw_files(partial),
+                expect="fail",
+            )
+        )
+        c.append(
+            Case(
+                "mapping",
+                "emulator: a partial layout, --partial not a flag there",
+                ["etcs-emulator", SCEN, "--mapping", "{in}/m.yaml", *bus(self.rng("mapping", -2)), "--out", "{out}"],
+                self._fw_files(partial),
+                expect="fail",
+                sigterm_after=10,
+            )
+        )
+        many = "dbc: firmware_a.dbc\nmessages:\n" + "".join(
+            f"  Msg{i}:\n    signals: {{S{i}: angle_rad}}\n" for i in range(500)
+        )
         c.append(Case("mapping", "500 unknown messages", chk, self._fw_files(many), expect="fail"))
         return c
 
     def mapping_mut(self, rng: random.Random, k: int) -> Case:
         name = rng.choice(["firmware_a", "fd_b", "etcs"])
-        text = mutate_yaml(rng, self.mappings[name], [f"{name}.dbc", "secret.txt", "DutyCycle", "CmdCrc", "Direction"], text_p=0.2)
+        text = mutate_yaml(
+            rng, self.mappings[name], [f"{name}.dbc", "secret.txt", "DutyCycle", "CmdCrc", "Direction"], text_p=0.2
+        )
         files = [("text", "in/m.yaml", text), ("text", f"in/{name}.dbc", self.dbcs[name]), secret_file()]
         if rng.random() < 0.7:
             argv = ["etcs-hil", "mapping", "check", "{in}/m.yaml"] + (["--partial"] if rng.random() < 0.3 else [])
         else:
-            argv = ["etcs-hil", "run", SCEN, "--mapping", "{in}/m.yaml", "--duration", "0.05", "--out", "{out}", "--no-plot"]
+            argv = [
+                "etcs-hil",
+                "run",
+                SCEN,
+                "--mapping",
+                "{in}/m.yaml",
+                "--duration",
+                "0.05",
+                "--out",
+                "{out}",
+                "--no-plot",
+            ]
         return Case("mapping", f"mutated {name}.yaml ({argv[1]})", argv, files)
 
     # ---- dbc
@@ -868,11 +1724,26 @@ class Builder:
         chk = ["etcs-hil", "mapping", "check", "{in}/m.yaml"]
         etcs = self.dbcs["etcs"]
         variants: list[tuple[str, list[tuple[Any, ...]], str, bool]] = [
-            ("scale 1e308", [("text", "in/x.dbc", etcs.replace("(0.0001,0) [-0.2|1.8]", "(1e308,0) [-0.2|1.8]"))], "any", True),
-            ("scale 0", [("text", "in/x.dbc", etcs.replace("(0.0001,0) [-0.2|1.8]", "(0,0) [-0.2|1.8]"))], "any", False),
+            (
+                "scale 1e308",
+                [("text", "in/x.dbc", etcs.replace("(0.0001,0) [-0.2|1.8]", "(1e308,0) [-0.2|1.8]"))],
+                "any",
+                True,
+            ),
+            (
+                "scale 0",
+                [("text", "in/x.dbc", etcs.replace("(0.0001,0) [-0.2|1.8]", "(0,0) [-0.2|1.8]"))],
+                "any",
+                False,
+            ),
             ("DLC 1 000 000", [("gen", "in/x.dbc", "dbc_dlc", {"dlc": 1_000_000})], "fail", True),
             ("100 k signals", [("gen", "in/x.dbc", "dbc_many_signals", {"n": 100_000})], "fail", True),
-            ("api_key=SECRET line", [("text", "in/x.dbc", etcs.replace("BO_ 273", f"{SECRET_LINE}\nBO_ 273", 1))], "fail", True),
+            (
+                "api_key=SECRET line",
+                [("text", "in/x.dbc", etcs.replace("BO_ 273", f"{SECRET_LINE}\nBO_ 273", 1))],
+                "fail",
+                True,
+            ),
             ("/dev/zero", special("devzero", "in/x.dbc"), "fail", True),
             ("FIFO", special("fifo", "in/x.dbc"), "fail", True),
             ("sparse 3 GB", special("sparse", "in/x.dbc"), "fail", False),
@@ -880,70 +1751,191 @@ class Builder:
             ("/dev/null", special("devnull", "in/x.dbc"), "fail", True),
             ("a folder", special("dir", "in/x.dbc"), "fail", False),
             ("binary", special("binary", "in/x.dbc"), "fail", False),
-            ("ETC_Status missing", [("text", "in/x.dbc", re.sub(r"BO_ 272 .*?\n\n", "", etcs, flags=re.S))], "fail", False),
-            ("start bit 100000", [("text", "in/x.dbc", etcs.replace("ThrottleAngle : 16|16", "ThrottleAngle : 100000|16"))], "fail", False),
-            ("length 100000", [("text", "in/x.dbc", etcs.replace("ThrottleAngle : 16|16", "ThrottleAngle : 16|100000"))], "fail", False),
+            (
+                "ETC_Status missing",
+                [("text", "in/x.dbc", re.sub(r"BO_ 272 .*?\n\n", "", etcs, flags=re.S))],
+                "fail",
+                False,
+            ),
+            (
+                "start bit 100000",
+                [("text", "in/x.dbc", etcs.replace("ThrottleAngle : 16|16", "ThrottleAngle : 100000|16"))],
+                "fail",
+                False,
+            ),
+            (
+                "length 100000",
+                [("text", "in/x.dbc", etcs.replace("ThrottleAngle : 16|16", "ThrottleAngle : 16|100000"))],
+                "fail",
+                False,
+            ),
             ("id 2**32+1", [("text", "in/x.dbc", etcs.replace("BO_ 272 ", f"BO_ {2**32 + 1} "))], "fail", False),
-            ("range [1e308|-1e308]", [("text", "in/x.dbc", etcs.replace("[-0.2|1.8]", "[1e308|-1e308]"))], "any", False),
+            (
+                "range [1e308|-1e308]",
+                [("text", "in/x.dbc", etcs.replace("[-0.2|1.8]", "[1e308|-1e308]"))],
+                "any",
+                False,
+            ),
         ]
         for name, files, expect, fast in variants:
-            c.append(Case("dbc", f"report --dbc: {name}", rep, files, expect=expect, fast=fast and name in ("/dev/null", "100 k signals", "scale 1e308", "api_key=SECRET line"),
-                          timeout=60))
-            fw_files = [f if f[1] != "in/x.dbc" else f for f in files]
-            if name in ("scale 1e308", "scale 0", "start bit 100000", "length 100000", "id 2**32+1", "ETC_Status missing", "range [1e308|-1e308]"):
+            c.append(
+                Case(
+                    "dbc",
+                    f"report --dbc: {name}",
+                    rep,
+                    files,
+                    expect=expect,
+                    fast=fast and name in ("/dev/null", "100 k signals", "scale 1e308", "api_key=SECRET line"),
+                    timeout=60,
+                )
+            )
+            fw_files = list(files)
+            if name in (
+                "scale 1e308",
+                "scale 0",
+                "start bit 100000",
+                "length 100000",
+                "id 2**32+1",
+                "ETC_Status missing",
+                "range [1e308|-1e308]",
+            ):
                 fw_text = self.dbcs["firmware_a"]
-                fw_text = {"scale 1e308": fw_text.replace("(0.005,0) [0|105]", "(1e308,0) [0|105]", 1),
-                           "scale 0": fw_text.replace("(0.005,0) [0|105]", "(0,0) [0|105]", 1),
-                           "start bit 100000": fw_text.replace("ThrottlePct : 7|16", "ThrottlePct : 100000|16"),
-                           "length 100000": fw_text.replace("ThrottlePct : 7|16", "ThrottlePct : 7|100000"),
-                           "id 2**32+1": fw_text.replace("BO_ 416 ", f"BO_ {2**32 + 1} "),
-                           "ETC_Status missing": re.sub(r"BO_ 416 .*?\n\n", "", fw_text, flags=re.S),
-                           "range [1e308|-1e308]": fw_text.replace("[0|105]", "[1e308|-1e308]", 1)}[name]
+                fw_text = {
+                    "scale 1e308": fw_text.replace("(0.005,0) [0|105]", "(1e308,0) [0|105]", 1),
+                    "scale 0": fw_text.replace("(0.005,0) [0|105]", "(0,0) [0|105]", 1),
+                    "start bit 100000": fw_text.replace("ThrottlePct : 7|16", "ThrottlePct : 100000|16"),
+                    "length 100000": fw_text.replace("ThrottlePct : 7|16", "ThrottlePct : 7|100000"),
+                    "id 2**32+1": fw_text.replace("BO_ 416 ", f"BO_ {2**32 + 1} "),
+                    "ETC_Status missing": re.sub(r"BO_ 416 .*?\n\n", "", fw_text, flags=re.S),
+                    "range [1e308|-1e308]": fw_text.replace("[0|105]", "[1e308|-1e308]", 1),
+                }[name]
                 fw_files = [("text", "in/x.dbc", fw_text)]
-            c.append(Case("dbc", f"mapping dbc: {name}", chk, [("text", "in/m.yaml", fwm), *fw_files],
-                          expect="fail" if expect == "fail" or name in ("scale 0", "range [1e308|-1e308]") else "any",
-                          fast=fast and name in ("DLC 1 000 000", "symlink loop", "FIFO"), timeout=60))
+            c.append(
+                Case(
+                    "dbc",
+                    f"mapping dbc: {name}",
+                    chk,
+                    [("text", "in/m.yaml", fwm), *fw_files],
+                    expect="fail" if expect == "fail" or name in ("scale 0", "range [1e308|-1e308]") else "any",
+                    fast=fast and name in ("DLC 1 000 000", "symlink loop", "FIFO"),
+                    timeout=60,
+                )
+            )
         return c
 
     def dbc_mut(self, rng: random.Random, k: int) -> Case:
         if rng.random() < 0.5:
             text = mutate_dbc(rng, self.dbcs["etcs"])
-            return Case("dbc", "mutated etcs.dbc via report --dbc",
-                        ["etcs-hil", "report", "{fx}/bus.log", "--dbc", "{in}/x.dbc", "--out", "{out}", "--no-plot"],
-                        [("text", "in/x.dbc", text)])
+            return Case(
+                "dbc",
+                "mutated etcs.dbc via report --dbc",
+                ["etcs-hil", "report", "{fx}/bus.log", "--dbc", "{in}/x.dbc", "--out", "{out}", "--no-plot"],
+                [("text", "in/x.dbc", text)],
+            )
         name = rng.choice(["firmware_a", "fd_b"])
         text = mutate_dbc(rng, self.dbcs[name])
-        return Case("dbc", f"mutated {name}.dbc via mapping check", ["etcs-hil", "mapping", "check", "{in}/m.yaml"],
-                    [("text", "in/m.yaml", with_secret_yaml(self.mappings[name])), ("text", f"in/{name}.dbc", text)])
+        return Case(
+            "dbc",
+            f"mutated {name}.dbc via mapping check",
+            ["etcs-hil", "mapping", "check", "{in}/m.yaml"],
+            [("text", "in/m.yaml", with_secret_yaml(self.mappings[name])), ("text", f"in/{name}.dbc", text)],
+        )
 
     # ---- sweep
     def _matrix(self, extra: str = "", scen: str | None = None) -> str:
-        text = self.matrix.replace("scenarios: [../scenarios/case1.yaml, ../scenarios/realistic/case1.yaml]",
-                                   f"scenarios: [{scen or REPO / 'scenarios/case1.yaml'}]")
+        text = self.matrix.replace(
+            "scenarios: [../scenarios/case1.yaml, ../scenarios/realistic/case1.yaml]",
+            f"scenarios: [{scen or REPO / 'scenarios/case1.yaml'}]",
+        )
         return with_secret_yaml(text.replace("trials: 3", "trials: 1") + extra)
 
     def sweep_named(self) -> list[Case]:
         c: list[Case] = []
         sw = ["etcs-hil", "sweep", "{in}/m.yaml", "--out", "{out}", "--no-plot"]
         mf = [("text", "in/m.yaml", self._matrix())]
-        c.append(Case("sweep", "--scheduler tls://127.0.0.1:1", [*sw, "--scheduler", "tls://127.0.0.1:1"], mf, expect="fail",
-                      timeout=60, fast=True))
-        c.append(Case("sweep", "--scheduler tcp://127.0.0.1:1", [*sw, "--scheduler", "tcp://127.0.0.1:1"], mf, expect="fail", timeout=60))
-        c.append(Case("sweep", "--scheduler of 3000 characters", [*sw, "--scheduler", "tcp://" + "h" * 3000 + ":1"], mf, expect="fail",
-                      timeout=60))
-        c.append(Case("sweep", "--scheduler bogus://x", [*sw, "--scheduler", "bogus://x"], mf, expect="fail", timeout=60))
+        c.append(
+            Case(
+                "sweep",
+                "--scheduler tls://127.0.0.1:1",
+                [*sw, "--scheduler", "tls://127.0.0.1:1"],
+                mf,
+                expect="fail",
+                timeout=60,
+                fast=True,
+            )
+        )
+        c.append(
+            Case(
+                "sweep",
+                "--scheduler tcp://127.0.0.1:1",
+                [*sw, "--scheduler", "tcp://127.0.0.1:1"],
+                mf,
+                expect="fail",
+                timeout=60,
+            )
+        )
+        c.append(
+            Case(
+                "sweep",
+                "--scheduler of 3000 characters",
+                [*sw, "--scheduler", "tcp://" + "h" * 3000 + ":1"],
+                mf,
+                expect="fail",
+                timeout=60,
+            )
+        )
+        c.append(
+            Case("sweep", "--scheduler bogus://x", [*sw, "--scheduler", "bogus://x"], mf, expect="fail", timeout=60)
+        )
         c.append(Case("sweep", "--trial 10**7", [*sw, "--trial", str(10**7)], mf, expect="fail", fast=True))
         c.append(Case("sweep", "--trial -1", [*sw, "--trial", "-1"], mf, expect="fail"))
         c.append(Case("sweep", "--trial 10**30", [*sw, "--trial", str(10**30)], mf, expect="fail"))
-        c.append(Case("sweep", "duration_s 2000", sw, [("text", "in/m.yaml", self._matrix().replace("duration_s: 0.5", "duration_s: 2000"))],
-                      timeout=60, fast=True))
-        c.append(Case("sweep", "duration_s 2000, trials 1000", sw,
-                      [("text", "in/m.yaml", self._matrix().replace("duration_s: 0.5", "duration_s: 2000").replace("trials: 1", "trials: 1000"))],
-                      timeout=60))
-        c.append(Case("sweep", "duration_s 2000 --mode run", [*sw, "--mode", "run"],
-                      [("text", "in/m.yaml", self._matrix().replace("duration_s: 0.5", "duration_s: 2000"))], timeout=60))
+        c.append(
+            Case(
+                "sweep",
+                "duration_s 2000",
+                sw,
+                [("text", "in/m.yaml", self._matrix().replace("duration_s: 0.5", "duration_s: 2000"))],
+                timeout=60,
+                fast=True,
+            )
+        )
+        c.append(
+            Case(
+                "sweep",
+                "duration_s 2000, trials 1000",
+                sw,
+                [
+                    (
+                        "text",
+                        "in/m.yaml",
+                        self._matrix()
+                        .replace("duration_s: 0.5", "duration_s: 2000")
+                        .replace("trials: 1", "trials: 1000"),
+                    )
+                ],
+                timeout=60,
+            )
+        )
+        c.append(
+            Case(
+                "sweep",
+                "duration_s 2000 --mode run",
+                [*sw, "--mode", "run"],
+                [("text", "in/m.yaml", self._matrix().replace("duration_s: 0.5", "duration_s: 2000"))],
+                timeout=60,
+            )
+        )
         c.append(Case("sweep", "--batch-size 100000", [*sw, "--batch-size", "100000"], mf, timeout=60, fast=True))
-        c.append(Case("sweep", "--batch-size 100000 --trials 1000", [*sw, "--batch-size", "100000", "--trials", "1000"], mf, timeout=60))
+        c.append(
+            Case(
+                "sweep",
+                "--batch-size 100000 --trials 1000",
+                [*sw, "--batch-size", "100000", "--trials", "1000"],
+                mf,
+                timeout=60,
+            )
+        )
         c.append(Case("sweep", "--workers 1000", [*sw, "--workers", "1000"], mf, timeout=60, fast=True))
         c.append(Case("sweep", "--workers 0", [*sw, "--workers", "0"], mf, expect="fail"))
         c.append(Case("sweep", "--workers -3", [*sw, "--workers", "-3"], mf, expect="fail"))
@@ -952,104 +1944,388 @@ class Builder:
         for value in ("2", "nan", "-1"):
             c.append(Case("sweep", f"--min-pass-rate {value}", [*sw, "--min-pass-rate", value], mf, expect="fail"))
         for value in ("-1", "nan", str(2**64), "x"):
-            c.append(Case("sweep", f"--seed {value}", [*sw, "--seed", value], mf, expect="fail" if value in ("nan", "x") else "any"))
+            c.append(
+                Case(
+                    "sweep",
+                    f"--seed {value}",
+                    [*sw, "--seed", value],
+                    mf,
+                    expect="fail" if value in ("nan", "x") else "any",
+                )
+            )
         c.append(Case("sweep", "NUMBA_NUM_THREADS=0", sw, mf, env={"NUMBA_NUM_THREADS": "0"}, fast=True))
         c.append(Case("sweep", "NUMBA_NUM_THREADS=100000", sw, mf, env={"NUMBA_NUM_THREADS": "100000"}))
         c.append(Case("sweep", "NUMBA_NUM_THREADS=abc", sw, mf, env={"NUMBA_NUM_THREADS": "abc"}))
-        c.append(Case("sweep", "scenarios: a secret file", sw, [("text", "in/m.yaml", self._matrix(scen="secret.txt")), secret_file()],
-                      expect="fail", fast=True))
+        c.append(
+            Case(
+                "sweep",
+                "scenarios: a secret file",
+                sw,
+                [("text", "in/m.yaml", self._matrix(scen="secret.txt")), secret_file()],
+                expect="fail",
+                fast=True,
+            )
+        )
         for kind in ("devzero", "fifo", "loop", "dir", "sparse"):
-            c.append(Case("sweep", f"scenarios: {kind}", sw, [("text", "in/m.yaml", self._matrix(scen="s.yaml")), *special(kind, "in/s.yaml")],
-                          expect="fail"))
-        c.append(Case("sweep", "scenario base: a secret file", sw,
-                      [("text", "in/m.yaml", self._matrix(scen="s.yaml")), ("text", "in/s.yaml", with_secret_yaml("base: secret.txt\nname: x\n")),
-                       secret_file()], expect="fail"))
-        c.append(Case("sweep", "the matrix is a secret file", ["etcs-hil", "sweep", "{in}/secret.txt", "--out", "{out}"], [secret_file()],
-                      expect="fail"))
-        c.append(Case("sweep", "the matrix is /dev/zero", ["etcs-hil", "sweep", "{in}/m.yaml", "--out", "{out}"],
-                      special("devzero", "in/m.yaml"), expect="fail"))
-        c.append(Case("sweep", "a grid of 10**6 points", sw,
-                      [("text", "in/m.yaml", self._matrix().replace("grid:\n  plant.params.inertia_kg_m2: [0.00115, 0.0015]",
-                                                                    "grid:\n  plant.params.inertia_kg_m2: [" + ", ".join(["0.00115"] * 1000) + "]\n"
-                                                                    "  plant.params.spring_stiffness_nm_per_rad: [" + ", ".join(["0.087"] * 1000) + "]"))],
-                      expect="fail", timeout=60))
+            c.append(
+                Case(
+                    "sweep",
+                    f"scenarios: {kind}",
+                    sw,
+                    [("text", "in/m.yaml", self._matrix(scen="s.yaml")), *special(kind, "in/s.yaml")],
+                    expect="fail",
+                )
+            )
+        c.append(
+            Case(
+                "sweep",
+                "scenario base: a secret file",
+                sw,
+                [
+                    ("text", "in/m.yaml", self._matrix(scen="s.yaml")),
+                    ("text", "in/s.yaml", with_secret_yaml("base: secret.txt\nname: x\n")),
+                    secret_file(),
+                ],
+                expect="fail",
+            )
+        )
+        c.append(
+            Case(
+                "sweep",
+                "the matrix is a secret file",
+                ["etcs-hil", "sweep", "{in}/secret.txt", "--out", "{out}"],
+                [secret_file()],
+                expect="fail",
+            )
+        )
+        c.append(
+            Case(
+                "sweep",
+                "the matrix is /dev/zero",
+                ["etcs-hil", "sweep", "{in}/m.yaml", "--out", "{out}"],
+                special("devzero", "in/m.yaml"),
+                expect="fail",
+            )
+        )
+        c.append(
+            Case(
+                "sweep",
+                "a grid of 10**6 points",
+                sw,
+                [
+                    (
+                        "text",
+                        "in/m.yaml",
+                        self._matrix().replace(
+                            "grid:\n  plant.params.inertia_kg_m2: [0.00115, 0.0015]",
+                            "grid:\n  plant.params.inertia_kg_m2: [" + ", ".join(["0.00115"] * 1000) + "]\n"
+                            "  plant.params.spring_stiffness_nm_per_rad: [" + ", ".join(["0.087"] * 1000) + "]",
+                        ),
+                    )
+                ],
+                expect="fail",
+                timeout=60,
+            )
+        )
         c.append(Case("sweep", "--trial 3 with links in the output folder", [*sw, "--trial", "3"], mf, fast=True))
         return c
 
     def sweep_mut(self, rng: random.Random, k: int) -> Case:
         text = mutate_yaml(rng, self._matrix(), ["secret.txt", "/dev/zero", "s.yaml"], text_p=0.2)
         flags = ["--no-plot"] if rng.random() < 0.8 else []
-        for flag, values in (("--trials", ["1", "2", "0", "-1"]), ("--seed", ["1", "-5", "x"]), ("--mode", ["simulate", "run"]),
-                             ("--trial", ["0", "1", "5", "99999"]), ("--batch-size", ["1", "0", "-1", "3"]),
-                             ("--min-pass-rate", ["0", "0.5", "1.5"]), ("--quiet", None)):
+        for flag, values in (
+            ("--trials", ["1", "2", "0", "-1"]),
+            ("--seed", ["1", "-5", "x"]),
+            ("--mode", ["simulate", "run"]),
+            ("--trial", ["0", "1", "5", "99999"]),
+            ("--batch-size", ["1", "0", "-1", "3"]),
+            ("--min-pass-rate", ["0", "0.5", "1.5"]),
+            ("--quiet", None),
+        ):
             if rng.random() < 0.2:
                 flags += [flag] if values is None else [flag, rng.choice(values)]
-        return Case("sweep", f"mutated matrix {' '.join(flags)[:60]}", ["etcs-hil", "sweep", "{in}/m.yaml", "--out", "{out}", *flags],
-                    [("text", "in/m.yaml", text), secret_file(), ("text", "in/s.yaml", with_secret_yaml(self.shipped["case1"]))],
-                    timeout=60)
+        return Case(
+            "sweep",
+            f"mutated matrix {' '.join(flags)[:60]}",
+            ["etcs-hil", "sweep", "{in}/m.yaml", "--out", "{out}", *flags],
+            [
+                ("text", "in/m.yaml", text),
+                secret_file(),
+                ("text", "in/s.yaml", with_secret_yaml(self.shipped["case1"])),
+            ],
+            timeout=60,
+        )
 
     # ---- scenario
     def scenario_named(self) -> list[Case]:
         c: list[Case] = []
         sim = ["etcs-hil", "simulate", "{in}/s.yaml", "--out", "{out}", "--no-plot", "--duration", "0.05"]
         run = ["etcs-hil", "run", "{in}/s.yaml", "--out", "{out}", "--no-plot", "--duration", "0.05"]
-        c.append(Case("scenario", "base: a secret file", sim, [("text", "in/s.yaml", with_secret_yaml("base: secret.txt\n")), secret_file()],
-                      expect="fail", fast=True))
-        c.append(Case("scenario", "base: a secret file (run)", run, [("text", "in/s.yaml", with_secret_yaml("base: secret.txt\nname: x\n")), secret_file()],
-                      expect="fail"))
-        c.append(Case("scenario", "the scenario is a secret file", ["etcs-hil", "simulate", "{in}/secret.txt", "--out", "{out}"],
-                      [secret_file()], expect="fail", fast=True))
-        c.append(Case("scenario", "base: a secret JSON-ish line", sim,
-                      [("text", "in/s.yaml", with_secret_yaml("base: secret.txt\n")), ("text", "in/secret.txt", f'{{"token": "{SECRET}"}}\n')],
-                      expect="fail"))
-        c.append(Case("scenario", "base: a secret key: value file", sim,
-                      [("text", "in/s.yaml", with_secret_yaml("base: secret.txt\n")), ("text", "in/secret.txt", f"{SECRET}: 1\n")],
-                      expect="fail"))
+        c.append(
+            Case(
+                "scenario",
+                "base: a secret file",
+                sim,
+                [("text", "in/s.yaml", with_secret_yaml("base: secret.txt\n")), secret_file()],
+                expect="fail",
+                fast=True,
+            )
+        )
+        c.append(
+            Case(
+                "scenario",
+                "base: a secret file (run)",
+                run,
+                [("text", "in/s.yaml", with_secret_yaml("base: secret.txt\nname: x\n")), secret_file()],
+                expect="fail",
+            )
+        )
+        c.append(
+            Case(
+                "scenario",
+                "the scenario is a secret file",
+                ["etcs-hil", "simulate", "{in}/secret.txt", "--out", "{out}"],
+                [secret_file()],
+                expect="fail",
+                fast=True,
+            )
+        )
+        c.append(
+            Case(
+                "scenario",
+                "base: a secret JSON-ish line",
+                sim,
+                [
+                    ("text", "in/s.yaml", with_secret_yaml("base: secret.txt\n")),
+                    ("text", "in/secret.txt", f'{{"token": "{SECRET}"}}\n'),
+                ],
+                expect="fail",
+            )
+        )
+        c.append(
+            Case(
+                "scenario",
+                "base: a secret key: value file",
+                sim,
+                [
+                    ("text", "in/s.yaml", with_secret_yaml("base: secret.txt\n")),
+                    ("text", "in/secret.txt", f"{SECRET}: 1\n"),
+                ],
+                expect="fail",
+            )
+        )
         for kind in ("devzero", "fifo", "dir", "loop", "sparse", "devnull", "dangling", "binary", "empty"):
-            c.append(Case("scenario", f"base: {kind}", sim, [("text", "in/s.yaml", with_secret_yaml("base: b.yaml\nname: x\n")), *special(kind, "in/b.yaml")],
-                          expect="fail", fast=kind in ("devzero", "fifo")))
+            c.append(
+                Case(
+                    "scenario",
+                    f"base: {kind}",
+                    sim,
+                    [("text", "in/s.yaml", with_secret_yaml("base: b.yaml\nname: x\n")), *special(kind, "in/b.yaml")],
+                    expect="fail",
+                    fast=kind in ("devzero", "fifo"),
+                )
+            )
         for kind in ("devzero", "fifo", "dir", "loop", "sparse", "binary"):
             c.append(Case("scenario", f"the scenario is {kind}", sim, special(kind, "in/s.yaml"), expect="fail"))
-        c.append(Case("scenario", "base: loop a -> b -> a", sim,
-                      [("text", "in/s.yaml", with_secret_yaml("base: b.yaml\n")), ("text", "in/b.yaml", with_secret_yaml("base: s.yaml\n"))],
-                      expect="fail"))
-        c.append(Case("scenario", "base: itself", sim, [("text", "in/s.yaml", with_secret_yaml("base: s.yaml\n"))], expect="fail"))
+        c.append(
+            Case(
+                "scenario",
+                "base: loop a -> b -> a",
+                sim,
+                [
+                    ("text", "in/s.yaml", with_secret_yaml("base: b.yaml\n")),
+                    ("text", "in/b.yaml", with_secret_yaml("base: s.yaml\n")),
+                ],
+                expect="fail",
+            )
+        )
+        c.append(
+            Case(
+                "scenario",
+                "base: itself",
+                sim,
+                [("text", "in/s.yaml", with_secret_yaml("base: s.yaml\n"))],
+                expect="fail",
+            )
+        )
         chain = [("text", f"in/b{i}.yaml", with_secret_yaml(f"base: b{i + 1}.yaml\n")) for i in range(10)]
         chain.append(("text", "in/b10.yaml", with_secret_yaml(self.shipped["case1"])))
-        c.append(Case("scenario", "base: a chain of 11", sim, [("text", "in/s.yaml", with_secret_yaml("base: b0.yaml\n")), *chain], expect="fail"))
-        c.append(Case("scenario", "base: 5000 characters", sim, [("text", "in/s.yaml", with_secret_yaml("base: " + "b" * 5000 + "\n"))], expect="fail"))
-        c.append(Case("scenario", "base: a list", sim, [("text", "in/s.yaml", with_secret_yaml("base: [a, b]\n"))], expect="fail"))
+        c.append(
+            Case(
+                "scenario",
+                "base: a chain of 11",
+                sim,
+                [("text", "in/s.yaml", with_secret_yaml("base: b0.yaml\n")), *chain],
+                expect="fail",
+            )
+        )
+        c.append(
+            Case(
+                "scenario",
+                "base: 5000 characters",
+                sim,
+                [("text", "in/s.yaml", with_secret_yaml("base: " + "b" * 5000 + "\n"))],
+                expect="fail",
+            )
+        )
+        c.append(
+            Case(
+                "scenario",
+                "base: a list",
+                sim,
+                [("text", "in/s.yaml", with_secret_yaml("base: [a, b]\n"))],
+                expect="fail",
+            )
+        )
         c.append(Case("scenario", "an alias bomb", sim, [("gen", "in/s.yaml", "alias_bomb", {})], expect="fail"))
-        c.append(Case("scenario", "nesting 5000 deep", sim, [("gen", "in/s.yaml", "deep_yaml", {"depth": 5000})], expect="fail"))
-        c.append(Case("scenario", "1 MiB + 10 bytes", sim, [("gen", "in/s.yaml", "oversize", {"base": "{repo}/scenarios/case1.yaml"})],
-                      expect="fail"))
-        c.append(Case("scenario", "a duplicated key", sim, [("text", "in/s.yaml", with_secret_yaml(self.shipped["case1"] + "duration_s: 2\n"))],
-                      expect="fail"))
-        c.append(Case("scenario", "!!python/object", sim, [("text", "in/s.yaml", with_secret_yaml("!!python/object/apply:os.system ['touch {victims}/pwned']\n"))],
-                      expect="fail"))
-        c.append(Case("scenario", "600 unknown keys", sim, [("text", "in/s.yaml", with_secret_yaml(self.shipped["case1"] + "".join(f"k{i}: {i}\n" for i in range(600))))],
-                      expect="fail"))
-        c.append(Case("scenario", "duration_s 1e308", ["etcs-hil", "run", "{in}/s.yaml", "--out", "{out}", "--no-plot"],
-                      [("text", "in/s.yaml", with_secret_yaml(self.shipped["case1"].replace("duration_s: 1.0", "duration_s: 1e308")))], expect="fail"))
-        c.append(Case("scenario", "control_period_s 1e-9", sim,
-                      [("text", "in/s.yaml", with_secret_yaml(self.shipped["case1"].replace("control_period_s: 0.001", "control_period_s: 1e-9")))],
-                      expect="fail"))
-        c.append(Case("scenario", "substeps 10**9", sim,
-                      [("text", "in/s.yaml", with_secret_yaml(self.shipped["case1"].replace("substeps: 10", "substeps: 1000000000")))],
-                      expect="fail"))
-        c.append(Case("scenario", "10 000 phases", sim,
-                      [("text", "in/s.yaml", with_secret_yaml(self.shipped["case1"].split("phases:")[0] + "phases:\n" + "".join(
-                          f"  - {{start_s: {i * 1e-4:.4f}, kind: hold, target_rad: 0.4, envelope_rad: [0.4, 0.4], bounds_rad: [0.0, 0.5]}}\n"
-                          for i in range(10000)) + "controller: {law: ablf, k1: 190, k2: 150, gamma: 1, model: {profile: paper}}\n"))]))
+        c.append(
+            Case(
+                "scenario",
+                "nesting 5000 deep",
+                sim,
+                [("gen", "in/s.yaml", "deep_yaml", {"depth": 5000})],
+                expect="fail",
+            )
+        )
+        c.append(
+            Case(
+                "scenario",
+                "1 MiB + 10 bytes",
+                sim,
+                [("gen", "in/s.yaml", "oversize", {"base": "{repo}/scenarios/case1.yaml"})],
+                expect="fail",
+            )
+        )
+        c.append(
+            Case(
+                "scenario",
+                "a duplicated key",
+                sim,
+                [("text", "in/s.yaml", with_secret_yaml(self.shipped["case1"] + "duration_s: 2\n"))],
+                expect="fail",
+            )
+        )
+        c.append(
+            Case(
+                "scenario",
+                "!!python/object",
+                sim,
+                [
+                    (
+                        "text",
+                        "in/s.yaml",
+                        with_secret_yaml("!!python/object/apply:os.system ['touch {victims}/pwned']\n"),
+                    )
+                ],
+                expect="fail",
+            )
+        )
+        c.append(
+            Case(
+                "scenario",
+                "600 unknown keys",
+                sim,
+                [
+                    (
+                        "text",
+                        "in/s.yaml",
+                        with_secret_yaml(self.shipped["case1"] + "".join(f"k{i}: {i}\n" for i in range(600))),
+                    )
+                ],
+                expect="fail",
+            )
+        )
+        c.append(
+            Case(
+                "scenario",
+                "duration_s 1e308",
+                ["etcs-hil", "run", "{in}/s.yaml", "--out", "{out}", "--no-plot"],
+                [
+                    (
+                        "text",
+                        "in/s.yaml",
+                        with_secret_yaml(self.shipped["case1"].replace("duration_s: 1.0", "duration_s: 1e308")),
+                    )
+                ],
+                expect="fail",
+            )
+        )
+        c.append(
+            Case(
+                "scenario",
+                "control_period_s 1e-9",
+                sim,
+                [
+                    (
+                        "text",
+                        "in/s.yaml",
+                        with_secret_yaml(
+                            self.shipped["case1"].replace("control_period_s: 0.001", "control_period_s: 1e-9")
+                        ),
+                    )
+                ],
+                expect="fail",
+            )
+        )
+        c.append(
+            Case(
+                "scenario",
+                "substeps 10**9",
+                sim,
+                [
+                    (
+                        "text",
+                        "in/s.yaml",
+                        with_secret_yaml(self.shipped["case1"].replace("substeps: 10", "substeps: 1000000000")),
+                    )
+                ],
+                expect="fail",
+            )
+        )
+        c.append(
+            Case(
+                "scenario",
+                "10 000 phases",
+                sim,
+                [
+                    (
+                        "text",
+                        "in/s.yaml",
+                        with_secret_yaml(
+                            self.shipped["case1"].split("phases:")[0]
+                            + "phases:\n"
+                            + "".join(
+                                f"  - {{start_s: {i * 1e-4:.4f}, kind: hold, target_rad: 0.4, envelope_rad: [0.4, 0.4], bounds_rad: [0.0, 0.5]}}\n"
+                                for i in range(10000)
+                            )
+                            + "controller: {law: ablf, k1: 190, k2: 150, gamma: 1, model: {profile: paper}}\n"
+                        ),
+                    )
+                ],
+            )
+        )
         return c
 
     def scenario_mut(self, rng: random.Random, k: int) -> Case:
         name = rng.choice(sorted(self.shipped))
         text = mutate_yaml(rng, self.shipped[name], ["secret.txt", "b.yaml", "/dev/zero", "s.yaml"])
-        files = [("text", "in/s.yaml", text), secret_file(), ("text", "in/b.yaml", with_secret_yaml(self.shipped["case2"]))]
+        files = [
+            ("text", "in/s.yaml", text),
+            secret_file(),
+            ("text", "in/b.yaml", with_secret_yaml(self.shipped["case2"])),
+        ]
         cmd = rng.choice(["simulate", "simulate", "run", "report", "resim"])
         if cmd in ("simulate", "run"):
-            argv = ["etcs-hil", cmd, "{in}/s.yaml", "--out", "{out}", "--no-plot", "--duration", rng.choice(["0.05", "0.1", "0.02"])]
+            argv = [
+                "etcs-hil",
+                cmd,
+                "{in}/s.yaml",
+                "--out",
+                "{out}",
+                "--no-plot",
+                "--duration",
+                rng.choice(["0.05", "0.1", "0.02"]),
+            ]
             if rng.random() < 0.2:
                 argv += ["--controller", rng.choice(["ablf,qlf", "pid", "qlf,pid,ablf"])]
         else:
@@ -1057,8 +2333,20 @@ class Builder:
         return Case("scenario", f"mutated {name} via {cmd}", argv, files, timeout=60)
 
     # ---- outputs
-    TARGETS = ("immutable", "readonly", "dir", "victim_link", "victim_dir_link", "dangling", "loop", "fifo_link", "long", "under_file",
-               "newline", "absent_deep")
+    TARGETS = (
+        "immutable",
+        "readonly",
+        "dir",
+        "victim_link",
+        "victim_dir_link",
+        "dangling",
+        "loop",
+        "fifo_link",
+        "long",
+        "under_file",
+        "newline",
+        "absent_deep",
+    )
 
     def _target(self, kind: str, rel: str, folder: bool) -> tuple[str, list[tuple[Any, ...]], str]:
         """(path, files, expect) for an output path of this kind (``folder``: an --out)."""
@@ -1073,7 +2361,14 @@ class Builder:
             return p, [("link", rel, "{victims}/target-victim")], "fail" if folder else "any"
         if kind == "victim_dir_link":
             if folder:  # --out naming a link to a folder is the user's choice of folder: the link's own target is fine
-                return p, [("dir", "out/real-folder"), ("link", rel, "real-folder" if rel.count("/") == 1 else "{out}/real-folder")], "any"
+                return (
+                    p,
+                    [
+                        ("dir", "out/real-folder"),
+                        ("link", rel, "real-folder" if rel.count("/") == 1 else "{out}/real-folder"),
+                    ],
+                    "any",
+                )
             return p, [("link", rel, "{victims}/vdir")], "any"
         if kind == "dangling":
             return p, [("link", rel, "{victims}/made-through-dangling")], "any"
@@ -1093,24 +2388,76 @@ class Builder:
         """(label, argv with {T} for the output, suffix, is a folder)."""
         return [
             ("run --out", ["etcs-hil", "run", SCEN, "--duration", "0.05", "--no-plot", "--out", "{T}"], "", True),
-            ("run --log", ["etcs-hil", "run", SCEN, "--duration", "0.05", "--no-plot", "--out", "{out}", "--log", "{T}"], ".log", False),
-            ("simulate --out", ["etcs-hil", "simulate", SCEN, "--duration", "0.05", "--no-plot", "--out", "{T}"], "", True),
+            (
+                "run --log",
+                ["etcs-hil", "run", SCEN, "--duration", "0.05", "--no-plot", "--out", "{out}", "--log", "{T}"],
+                ".log",
+                False,
+            ),
+            (
+                "simulate --out",
+                ["etcs-hil", "simulate", SCEN, "--duration", "0.05", "--no-plot", "--out", "{T}"],
+                "",
+                True,
+            ),
             ("report --out", ["etcs-hil", "report", "{fx}/bus.log", "--no-plot", "--out", "{T}"], "", True),
-            ("report --junit", ["etcs-hil", "report", "{fx}/bus.log", "--no-plot", "--out", "{out}", "--junit", "{T}"], ".xml", False),
-            ("resim --out", ["etcs-hil", "resim", "{fx}/bus.log", "--scenario", SCEN, "--no-plot", "--out", "{T}"], "", True),
+            (
+                "report --junit",
+                ["etcs-hil", "report", "{fx}/bus.log", "--no-plot", "--out", "{out}", "--junit", "{T}"],
+                ".xml",
+                False,
+            ),
+            (
+                "resim --out",
+                ["etcs-hil", "resim", "{fx}/bus.log", "--scenario", SCEN, "--no-plot", "--out", "{T}"],
+                "",
+                True,
+            ),
             ("diff --report", ["etcs-hil", "diff", "{fx}/bus.log", "{fx}/bus.log", "--report", "{T}"], ".json", False),
-            ("replay --report", ["etcs-hil", "replay", "{fx}/bus.log", "--speed", "100", "--report", "{T}"], ".json", False),
+            (
+                "replay --report",
+                ["etcs-hil", "replay", "{fx}/bus.log", "--speed", "100", "--report", "{T}"],
+                ".json",
+                False,
+            ),
             ("record LOG", ["etcs-hil", "record", "{T}", "--start-timeout", "1"], ".log", False),
-            ("sweep --out", ["etcs-hil", "sweep", "{repo}/sweeps/example.yaml", "--trials", "1", "--no-plot", "--out", "{T}"], "", True),
-            ("controller --report", ["etcs-controller", SCEN, "-i", "udp_multicast", "-c", "239.74.222.1", "--bus-kwargs", "port=45777",
-                                     "--report", "{T}"], ".json", False),
+            (
+                "sweep --out",
+                ["etcs-hil", "sweep", "{repo}/sweeps/example.yaml", "--trials", "1", "--no-plot", "--out", "{T}"],
+                "",
+                True,
+            ),
+            (
+                "controller --report",
+                [
+                    "etcs-controller",
+                    SCEN,
+                    "-i",
+                    "udp_multicast",
+                    "-c",
+                    "239.74.222.1",
+                    "--bus-kwargs",
+                    "port=45777",
+                    "--report",
+                    "{T}",
+                ],
+                ".json",
+                False,
+            ),
         ]
 
     def outputs_named(self) -> list[Case]:
         c: list[Case] = []
-        fast_pairs = {("run --log", "immutable"), ("report --junit", "immutable"), ("replay --report", "immutable"),
-                      ("record LOG", "immutable"), ("diff --report", "victim_link"), ("run --out", "victim_dir_link"),
-                      ("report --out", "fifo_link"), ("sweep --out", "victim_link")}
+        fast_pairs = {
+            ("run --log", "immutable"),
+            ("report --junit", "immutable"),
+            ("replay --report", "immutable"),
+            ("record LOG", "immutable"),
+            ("diff --report", "victim_link"),
+            ("run --out", "victim_dir_link"),
+            ("report --out", "fifo_link"),
+            ("sweep --out", "victim_link"),
+        }
         for label, argv, suffix, folder in self._writers():
             for kind in self.TARGETS:
                 rel = "out/target" + suffix
@@ -1118,19 +2465,39 @@ class Builder:
                 if label.startswith("record") and expect == "any":
                     expect = "fail"  # --start-timeout with no frame: exit 1 at best
                 term = 4.0 if label.startswith("controller") else None
-                c.append(Case("outputs", f"{label} -> {kind}", [a.replace("{T}", path) for a in argv], files, expect=expect,
-                              sigterm_after=term, fast=(label, kind) in fast_pairs, timeout=60 if label.startswith("sweep") else 30))
+                c.append(
+                    Case(
+                        "outputs",
+                        f"{label} -> {kind}",
+                        [a.replace("{T}", path) for a in argv],
+                        files,
+                        expect=expect,
+                        sigterm_after=term,
+                        fast=(label, kind) in fast_pairs,
+                        timeout=60 if label.startswith("sweep") else 30,
+                    )
+                )
         return c
 
     def outputs_mut(self, rng: random.Random, k: int) -> Case:
         label, argv, suffix, folder = rng.choice(self._writers())
         kind = rng.choice(self.TARGETS)
-        rel = rng.choice(["out/", "out/sub/", "out/.hidden-"]) + rng.choice(["target", "report.json", "bus.log", "junit.xml", "x" * 250]) + suffix
-        path, files, expect = self._target(kind, rel, folder)
+        rel = (
+            rng.choice(["out/", "out/sub/", "out/.hidden-"])
+            + rng.choice(["target", "report.json", "bus.log", "junit.xml", "x" * 250])
+            + suffix
+        )
+        path, files, _expect = self._target(kind, rel, folder)
         if any(f[0] in ("text", "dir", "link", "fifo") and "/sub/" in f[1] for f in files):
             files.insert(0, ("dir", "out/sub"))
-        return Case("outputs", f"{label} -> {kind} as {rel[:40]}", [a.replace("{T}", path) for a in argv], files,
-                    sigterm_after=4.0 if label.startswith("controller") else None, timeout=60 if label.startswith("sweep") else 30)
+        return Case(
+            "outputs",
+            f"{label} -> {kind} as {rel[:40]}",
+            [a.replace("{T}", path) for a in argv],
+            files,
+            sigterm_after=4.0 if label.startswith("controller") else None,
+            timeout=60 if label.startswith("sweep") else 30,
+        )
 
     # ---- heartbeat
     def _hb_cmds(self, rng: random.Random) -> list[tuple[str, list[str], float | None]]:
@@ -1145,15 +2512,41 @@ class Builder:
         c: list[Case] = []
         rng = self.rng("heartbeat", -1)
         for label, argv, term in self._hb_cmds(rng):
-            c.append(Case("heartbeat", f"{label}: ETCS_HEARTBEAT an existing file outside (must survive)", argv,
-                          [("text", "victims/hb-existing", "keep me\n")], env={"ETCS_HEARTBEAT": "{victims}/hb-existing"},
-                          loose=("{victims}/hb-existing",), hb=(("{victims}", "hb-existing"),), sigterm_after=term,
-                          fast=label in ("run", "record")))
-            c.append(Case("heartbeat", f"{label}: ETCS_HEARTBEAT new, its .<name>.<pid>.tmp planted as links", argv,
-                          env={"ETCS_HEARTBEAT": "{out}/hb"}, hb=(("{out}", "hb"),), sigterm_after=term, fast=label == "run"))
-            c.append(Case("heartbeat", f"{label}: ETCS_HEARTBEAT a link to a victim", argv,
-                          [("link", "out/hb", "{victims}/hb-victim"), ("text", "victims/hb-victim", "victim\n")],
-                          env={"ETCS_HEARTBEAT": "{out}/hb"}, loose=("{victims}/hb-victim",), sigterm_after=term))
+            c.append(
+                Case(
+                    "heartbeat",
+                    f"{label}: ETCS_HEARTBEAT an existing file outside (must survive)",
+                    argv,
+                    [("text", "victims/hb-existing", "keep me\n")],
+                    env={"ETCS_HEARTBEAT": "{victims}/hb-existing"},
+                    loose=("{victims}/hb-existing",),
+                    hb=(("{victims}", "hb-existing"),),
+                    sigterm_after=term,
+                    fast=label in ("run", "record"),
+                )
+            )
+            c.append(
+                Case(
+                    "heartbeat",
+                    f"{label}: ETCS_HEARTBEAT new, its .<name>.<pid>.tmp planted as links",
+                    argv,
+                    env={"ETCS_HEARTBEAT": "{out}/hb"},
+                    hb=(("{out}", "hb"),),
+                    sigterm_after=term,
+                    fast=label == "run",
+                )
+            )
+            c.append(
+                Case(
+                    "heartbeat",
+                    f"{label}: ETCS_HEARTBEAT a link to a victim",
+                    argv,
+                    [("link", "out/hb", "{victims}/hb-victim"), ("text", "victims/hb-victim", "victim\n")],
+                    env={"ETCS_HEARTBEAT": "{out}/hb"},
+                    loose=("{victims}/hb-victim",),
+                    sigterm_after=term,
+                )
+            )
             for name, value, files in (
                 ("a folder", "{out}/hbdir", [("dir", "out/hbdir")]),
                 ("a FIFO", "{out}/hbfifo", [("fifo", "out/hbfifo")]),
@@ -1163,8 +2556,17 @@ class Builder:
                 ("under a file", "{out}/f/hb", [("text", "out/f", "x")]),
                 ("an immutable file", "{out}/imm", [("text", "out/imm", "x\n"), ("immutable", "out/imm")]),
             ):
-                c.append(Case("heartbeat", f"{label}: ETCS_HEARTBEAT {name}", argv, list(files), env={"ETCS_HEARTBEAT": value},
-                              sigterm_after=term, fast=label == "run" and name in ("a folder", "5000 characters")))
+                c.append(
+                    Case(
+                        "heartbeat",
+                        f"{label}: ETCS_HEARTBEAT {name}",
+                        argv,
+                        list(files),
+                        env={"ETCS_HEARTBEAT": value},
+                        sigterm_after=term,
+                        fast=label == "run" and name in ("a folder", "5000 characters"),
+                    )
+                )
         return c
 
     def heartbeat_mut(self, rng: random.Random, k: int) -> Case:
@@ -1177,8 +2579,15 @@ class Builder:
         flag = rng.random() < 0.3
         env = {} if flag else {"ETCS_HEARTBEAT": f"{where}/{name}"}
         argv = argv + (["--heartbeat", f"{where}/{name}"] if flag else [])
-        return Case("heartbeat", f"{label}: heartbeat {name[:20]} in {where}{' (flag)' if flag else ''}", argv, files, env=env,
-                    hb=((where, name),), sigterm_after=term)
+        return Case(
+            "heartbeat",
+            f"{label}: heartbeat {name[:20]} in {where}{' (flag)' if flag else ''}",
+            argv,
+            files,
+            env=env,
+            hb=((where, name),),
+            sigterm_after=term,
+        )
 
     # ---- python-can configuration
     CANRC = {
@@ -1200,7 +2609,11 @@ class Builder:
         return [
             ("replay", ["etcs-hil", "replay", "{fx}/bus.log", "--speed", "100", "--python-can-config"], None),
             ("record", ["etcs-hil", "record", "{out}/r.log", "--start-timeout", "1", "--python-can-config"], None),
-            ("run", ["etcs-hil", "run", SCEN, "--duration", "0.05", "--no-plot", "--out", "{out}", "--python-can-config"], None),
+            (
+                "run",
+                ["etcs-hil", "run", SCEN, "--duration", "0.05", "--no-plot", "--out", "{out}", "--python-can-config"],
+                None,
+            ),
             ("controller", ["etcs-controller", SCEN, "--python-can-config", *bus(rng)], 3.0),
         ]
 
@@ -1210,24 +2623,91 @@ class Builder:
         cmds = self._can_cmds(rng)
         for i, (name, text) in enumerate(self.CANRC.items()):
             label, argv, term = cmds[i % len(cmds)]
-            c.append(Case("canconfig", f"{label}: ~/.canrc {name}", argv, [("text", "home/.canrc", text)], sigterm_after=term,
-                          fast=name in ("no section header", "broken section", "bad interpolation")))
+            c.append(
+                Case(
+                    "canconfig",
+                    f"{label}: ~/.canrc {name}",
+                    argv,
+                    [("text", "home/.canrc", text)],
+                    sigterm_after=term,
+                    fast=name in ("no section header", "broken section", "bad interpolation"),
+                )
+            )
             label, argv, term = cmds[(i + 1) % len(cmds)]
-            c.append(Case("canconfig", f"{label}: ./can.ini {name}", argv, [("text", "work/can.ini", text)], sigterm_after=term,
-                          fast=name == "duplicate key"))
+            c.append(
+                Case(
+                    "canconfig",
+                    f"{label}: ./can.ini {name}",
+                    argv,
+                    [("text", "work/can.ini", text)],
+                    sigterm_after=term,
+                    fast=name == "duplicate key",
+                )
+            )
         for kind in ("devzero", "fifo", "dir", "loop", "sparse"):
             label, argv, term = cmds[0]
-            c.append(Case("canconfig", f"{label}: ~/.canrc is {kind}", argv, special(kind, "home/.canrc"), sigterm_after=term or 15.0,
-                          fast=kind in ("devzero", "fifo")))
-            c.append(Case("canconfig", f"record: ./can.ini is {kind}", cmds[1][1], special(kind, "work/can.ini"), sigterm_after=15.0))
+            c.append(
+                Case(
+                    "canconfig",
+                    f"{label}: ~/.canrc is {kind}",
+                    argv,
+                    special(kind, "home/.canrc"),
+                    sigterm_after=term or 15.0,
+                    fast=kind in ("devzero", "fifo"),
+                )
+            )
+            c.append(
+                Case(
+                    "canconfig",
+                    f"record: ./can.ini is {kind}",
+                    cmds[1][1],
+                    special(kind, "work/can.ini"),
+                    sigterm_after=15.0,
+                )
+            )
         for label, argv, term in cmds[:3]:
-            c.append(Case("canconfig", f"{label}: CAN_CONFIG malformed JSON", argv, env={"CAN_CONFIG": '{"interface": "' + SECRET}, sigterm_after=term))
-            c.append(Case("canconfig", f"{label}: CAN_INTERFACE bogus", argv, env={"CAN_INTERFACE": "x" * 3000}, sigterm_after=term))
-            c.append(Case("canconfig", f"{label}: CAN_BITRATE bogus", argv, env={"CAN_BITRATE": "fast", "CAN_INTERFACE": "virtual"}, sigterm_after=term))
+            c.append(
+                Case(
+                    "canconfig",
+                    f"{label}: CAN_CONFIG malformed JSON",
+                    argv,
+                    env={"CAN_CONFIG": '{"interface": "' + SECRET},
+                    sigterm_after=term,
+                )
+            )
+            c.append(
+                Case(
+                    "canconfig",
+                    f"{label}: CAN_INTERFACE bogus",
+                    argv,
+                    env={"CAN_INTERFACE": "x" * 3000},
+                    sigterm_after=term,
+                )
+            )
+            c.append(
+                Case(
+                    "canconfig",
+                    f"{label}: CAN_BITRATE bogus",
+                    argv,
+                    env={"CAN_BITRATE": "fast", "CAN_INTERFACE": "virtual"},
+                    sigterm_after=term,
+                )
+            )
             no_flag = [a for a in argv if a != "--python-can-config"]
-            c.append(Case("canconfig", f"{label}: malformed ~/.canrc ignored without the flag", no_flag,
-                          [("text", "home/.canrc", self.CANRC["broken section"]), ("text", "work/can.ini", self.CANRC["no section header"])],
-                          env={"CAN_CONFIG": "{" + SECRET}, sigterm_after=term, fast=label == "replay"))
+            c.append(
+                Case(
+                    "canconfig",
+                    f"{label}: malformed ~/.canrc ignored without the flag",
+                    no_flag,
+                    [
+                        ("text", "home/.canrc", self.CANRC["broken section"]),
+                        ("text", "work/can.ini", self.CANRC["no section header"]),
+                    ],
+                    env={"CAN_CONFIG": "{" + SECRET},
+                    sigterm_after=term,
+                    fast=label == "replay",
+                )
+            )
         return c
 
     def canconfig_mut(self, rng: random.Random, k: int) -> Case:
@@ -1242,28 +2722,90 @@ class Builder:
     # ---- CLI flags
     def _cli_pool(self) -> dict[str, tuple[list[str], list[str]]]:
         return {
-            "run": (["etcs-hil", "run", SCEN, "--out", "{out}", "--no-plot", "--duration", "0.05"],
-                    ["--controller", "--duration", "--clock", "--rt-priority", "--fail-on", "--max-overrun-share", "-i", "-c", "-b",
-                     "--data-bitrate", "--timing", "--bus-kwargs", "--duraton", "--log", "--mapping", "--app-name"]),
-            "simulate": (["etcs-hil", "simulate", SCEN, "--out", "{out}", "--no-plot"],
-                         ["--controller", "--duration", "--fail-on", "--reference", "--bogus"]),
-            "report": (["etcs-hil", "report", "{fx}/bus.log", "--out", "{out}", "--no-plot"],
-                       ["--time-base", "--channel", "--fail-on", "--scenario", "--mapping", "--dbc", "--junit"]),
-            "replay": (["etcs-hil", "replay", "{fx}/bus.log"], ["--speed", "--loop", "--filter", "--start", "--stop", "--log-channel",
-                                                               "-i", "-c", "-b", "--timing", "--bus-kwargs", "--speeed"]),
-            "resim": (["etcs-hil", "resim", "{fx}/bus.log", "--scenario", SCEN, "--out", "{out}", "--no-plot"],
-                      ["--fit", "--max-residual", "--time-base", "--channel"]),
-            "diff": (["etcs-hil", "diff", "{fx}/bus.log", "{fx}/bus-pid.log"], ["--tol", "--messages", "--time-window", "--time-base", "--channel"]),
-            "record": (["etcs-hil", "record", "{out}/r.log", "--start-timeout", "1"], ["--idle-timeout", "-i", "-c", "-b", "--timing", "--fd"]),
-            "sweep": (["etcs-hil", "sweep", "{repo}/sweeps/example.yaml", "--out", "{out}", "--no-plot", "--trials", "1"],
-                      ["--trials", "--seed", "--mode", "--trial", "--batch-size", "--min-pass-rate"]),
+            "run": (
+                ["etcs-hil", "run", SCEN, "--out", "{out}", "--no-plot", "--duration", "0.05"],
+                [
+                    "--controller",
+                    "--duration",
+                    "--clock",
+                    "--rt-priority",
+                    "--fail-on",
+                    "--max-overrun-share",
+                    "-i",
+                    "-c",
+                    "-b",
+                    "--data-bitrate",
+                    "--timing",
+                    "--bus-kwargs",
+                    "--duraton",
+                    "--log",
+                    "--mapping",
+                    "--app-name",
+                ],
+            ),
+            "simulate": (
+                ["etcs-hil", "simulate", SCEN, "--out", "{out}", "--no-plot"],
+                ["--controller", "--duration", "--fail-on", "--reference", "--bogus"],
+            ),
+            "report": (
+                ["etcs-hil", "report", "{fx}/bus.log", "--out", "{out}", "--no-plot"],
+                ["--time-base", "--channel", "--fail-on", "--scenario", "--mapping", "--dbc", "--junit"],
+            ),
+            "replay": (
+                ["etcs-hil", "replay", "{fx}/bus.log"],
+                [
+                    "--speed",
+                    "--loop",
+                    "--filter",
+                    "--start",
+                    "--stop",
+                    "--log-channel",
+                    "-i",
+                    "-c",
+                    "-b",
+                    "--timing",
+                    "--bus-kwargs",
+                    "--speeed",
+                ],
+            ),
+            "resim": (
+                ["etcs-hil", "resim", "{fx}/bus.log", "--scenario", SCEN, "--out", "{out}", "--no-plot"],
+                ["--fit", "--max-residual", "--time-base", "--channel"],
+            ),
+            "diff": (
+                ["etcs-hil", "diff", "{fx}/bus.log", "{fx}/bus-pid.log"],
+                ["--tol", "--messages", "--time-window", "--time-base", "--channel"],
+            ),
+            "record": (
+                ["etcs-hil", "record", "{out}/r.log", "--start-timeout", "1"],
+                ["--idle-timeout", "-i", "-c", "-b", "--timing", "--fd"],
+            ),
+            "sweep": (
+                ["etcs-hil", "sweep", "{repo}/sweeps/example.yaml", "--out", "{out}", "--no-plot", "--trials", "1"],
+                ["--trials", "--seed", "--mode", "--trial", "--batch-size", "--min-pass-rate"],
+            ),
             "doctor": (["etcs-hil", "doctor"], ["-c"]),
             "mapping": (["etcs-hil", "mapping", "check"], ["--partial", "--nope"]),
-            "controller": (["etcs-controller", SCEN, "-i", "udp_multicast", "-c", "239.74.230.9", "--bus-kwargs", "port=47001"],
-                           ["--law", "--idle-timeout", "--silence-timeout", "--report", "-b", "--timing"]),
-            "emulator": (["etcs-emulator", SCEN, "-i", "udp_multicast", "-c", "239.74.230.10", "--bus-kwargs", "port=47002",
-                          "--out", "{out}", "--no-plot"],
-                         ["--clock", "--lockstep-commands", "--fail-on", "--lockstep-timeout", "--duration"]),
+            "controller": (
+                ["etcs-controller", SCEN, "-i", "udp_multicast", "-c", "239.74.230.9", "--bus-kwargs", "port=47001"],
+                ["--law", "--idle-timeout", "--silence-timeout", "--report", "-b", "--timing"],
+            ),
+            "emulator": (
+                [
+                    "etcs-emulator",
+                    SCEN,
+                    "-i",
+                    "udp_multicast",
+                    "-c",
+                    "239.74.230.10",
+                    "--bus-kwargs",
+                    "port=47002",
+                    "--out",
+                    "{out}",
+                    "--no-plot",
+                ],
+                ["--clock", "--lockstep-commands", "--fail-on", "--lockstep-timeout", "--duration"],
+            ),
         }
 
     def cli_named(self) -> list[Case]:
@@ -1272,26 +2814,89 @@ class Builder:
         for cmd in pool:
             base, _ = pool[cmd]
             term = 4.0 if cmd in ("controller", "emulator") else None
-            c.append(Case("cli", f"{cmd}: an argument of 10 000 characters", [*base, "--" + "x" * 10000], expect="fail", sigterm_after=term,
-                          fast=cmd in ("run", "report", "diff")))
+            c.append(
+                Case(
+                    "cli",
+                    f"{cmd}: an argument of 10 000 characters",
+                    [*base, "--" + "x" * 10000],
+                    expect="fail",
+                    sigterm_after=term,
+                    fast=cmd in ("run", "report", "diff"),
+                )
+            )
             c.append(Case("cli", f"{cmd}: --debug --version", [*base, "--debug", "--version"], sigterm_after=term))
         c.append(Case("cli", "run --duration nan", [*pool["run"][0], "--duration", "nan"], expect="fail", fast=True))
         c.append(Case("cli", "run --duration 1e308", [*pool["run"][0], "--duration", "1e308"], expect="fail"))
-        c.append(Case("cli", "run --controller 'ablf,' * 500", [*pool["run"][0], "--controller", "ablf," * 500], expect="fail"))
-        c.append(Case("cli", "run --controller of 500 unknown laws", [*pool["run"][0], "--controller", ",".join(f"law{i}" for i in range(500))],
-                      expect="fail", fast=True))
+        c.append(
+            Case(
+                "cli", "run --controller 'ablf,' * 500", [*pool["run"][0], "--controller", "ablf," * 500], expect="fail"
+            )
+        )
+        c.append(
+            Case(
+                "cli",
+                "run --controller of 500 unknown laws",
+                [*pool["run"][0], "--controller", ",".join(f"law{i}" for i in range(500))],
+                expect="fail",
+                fast=True,
+            )
+        )
         c.append(Case("cli", "run -c of 5000 characters", [*pool["run"][0], "-c", "x" * 5000]))
-        c.append(Case("cli", "run -i socketcan -c of 5000 characters", [*pool["run"][0], "-i", "socketcan", "-c", "x" * 5000], expect="fail", fast=True))
-        c.append(Case("cli", "run --timing 300 bad keys", [*pool["run"][0], "--timing", *[f"k{i}=v" for i in range(300)]], expect="fail"))
-        c.append(Case("cli", "run --bus-kwargs 300 keys", [*pool["run"][0], "--bus-kwargs", *[f"k{i}=v" for i in range(300)]]))
+        c.append(
+            Case(
+                "cli",
+                "run -i socketcan -c of 5000 characters",
+                [*pool["run"][0], "-i", "socketcan", "-c", "x" * 5000],
+                expect="fail",
+                fast=True,
+            )
+        )
+        c.append(
+            Case(
+                "cli",
+                "run --timing 300 bad keys",
+                [*pool["run"][0], "--timing", *[f"k{i}=v" for i in range(300)]],
+                expect="fail",
+            )
+        )
+        c.append(
+            Case(
+                "cli", "run --bus-kwargs 300 keys", [*pool["run"][0], "--bus-kwargs", *[f"k{i}=v" for i in range(300)]]
+            )
+        )
         c.append(Case("cli", "run --rt-priority 1000", [*pool["run"][0], "--rt-priority", "1000"], expect="fail"))
         c.append(Case("cli", "run -b 0", [*pool["run"][0], "-b", "0"], expect="fail"))
-        c.append(Case("cli", "run --fail-on 300 unknown checks", [*pool["run"][0], "--fail-on", ",".join(f"c{i}" for i in range(300))], expect="fail"))
-        c.append(Case("cli", "doctor -c of 5000 characters", ["etcs-hil", "doctor", "-c", "x" * 5000], expect="fail", fast=True))
-        c.append(Case("cli", "NUMBA_NUM_THREADS=0 simulate", pool["simulate"][0], env={"NUMBA_NUM_THREADS": "0"}, fast=True))
+        c.append(
+            Case(
+                "cli",
+                "run --fail-on 300 unknown checks",
+                [*pool["run"][0], "--fail-on", ",".join(f"c{i}" for i in range(300))],
+                expect="fail",
+            )
+        )
+        c.append(
+            Case(
+                "cli",
+                "doctor -c of 5000 characters",
+                ["etcs-hil", "doctor", "-c", "x" * 5000],
+                expect="fail",
+                fast=True,
+            )
+        )
+        c.append(
+            Case("cli", "NUMBA_NUM_THREADS=0 simulate", pool["simulate"][0], env={"NUMBA_NUM_THREADS": "0"}, fast=True)
+        )
         c.append(Case("cli", "NUMBA_NUM_THREADS=0 run", pool["run"][0], env={"NUMBA_NUM_THREADS": "0"}))
         c.append(Case("cli", "NUMBA_NUM_THREADS=-1 report", pool["report"][0], env={"NUMBA_NUM_THREADS": "-1"}))
-        c.append(Case("cli", "COLUMNS=5 LINES=0", [*pool["run"][0], "--bogus-flag"], env={"COLUMNS": "5", "LINES": "0"}, expect="fail"))
+        c.append(
+            Case(
+                "cli",
+                "COLUMNS=5 LINES=0",
+                [*pool["run"][0], "--bogus-flag"],
+                env={"COLUMNS": "5", "LINES": "0"},
+                expect="fail",
+            )
+        )
         return c
 
     def cli_mut(self, rng: random.Random, k: int) -> Case:
@@ -1311,10 +2916,18 @@ class Builder:
         if cmd in ("run", "emulator", "simulate"):
             # a long run that is legal is not a hang: such values become one the limits refuse
             legal_long = {"1e6", "10000000", "1000000000000", "2", "3", "9" * 400}
-            argv = [("1e308" if prev in ("--duration",) and a in legal_long else a) for prev, a in zip(["", *argv], argv)]
+            argv = [
+                ("1e308" if prev in ("--duration",) and a in legal_long else a)
+                for prev, a in zip(["", *argv], argv, strict=False)
+            ]
         term = 4.0 if cmd in ("controller", "emulator") else None
-        return Case("cli", f"{cmd}: {' '.join(argv[len(base):])[:80]}", argv, sigterm_after=term,
-                    timeout=60 if cmd == "sweep" else 30)
+        return Case(
+            "cli",
+            f"{cmd}: {' '.join(argv[len(base) :])[:80]}",
+            argv,
+            sigterm_after=term,
+            timeout=60 if cmd == "sweep" else 30,
+        )
 
 
 #: The shipped fixtures' bytes, for the mutators (filled by :func:`make_fixtures`).
@@ -1357,11 +2970,39 @@ def make_fixtures(fx: Path, *, big: bool) -> None:
     (fx / "mpl").mkdir(exist_ok=True)
     env = {**base_env(), "HOME": str(fx), "MPLCONFIGDIR": str(fx / "mpl")}
     jobs = {
-        "bus.log": [_cmd("etcs-hil"), "run", str(REPO / "scenarios/case1.yaml"), "--duration", "0.208", "--out", str(fx / "ablf")],
-        "bus-pid.log": [_cmd("etcs-hil"), "run", str(REPO / "scenarios/case1.yaml"), "--controller", "pid", "--duration", "0.208",
-                        "--no-plot", "--out", str(fx / "pid")],
-        "fw.log": [_cmd("etcs-hil"), "run", str(REPO / "scenarios/case1.yaml"), "--mapping", str(REPO / "mappings/firmware_a.yaml"),
-                   "--duration", "0.1", "--no-plot", "--out", str(fx / "fw")],
+        "bus.log": [
+            _cmd("etcs-hil"),
+            "run",
+            str(REPO / "scenarios/case1.yaml"),
+            "--duration",
+            "0.208",
+            "--out",
+            str(fx / "ablf"),
+        ],
+        "bus-pid.log": [
+            _cmd("etcs-hil"),
+            "run",
+            str(REPO / "scenarios/case1.yaml"),
+            "--controller",
+            "pid",
+            "--duration",
+            "0.208",
+            "--no-plot",
+            "--out",
+            str(fx / "pid"),
+        ],
+        "fw.log": [
+            _cmd("etcs-hil"),
+            "run",
+            str(REPO / "scenarios/case1.yaml"),
+            "--mapping",
+            str(REPO / "mappings/firmware_a.yaml"),
+            "--duration",
+            "0.1",
+            "--no-plot",
+            "--out",
+            str(fx / "fw"),
+        ],
     }
     folders = {"bus.log": "ablf", "bus-pid.log": "pid", "fw.log": "fw"}
     for name, argv in jobs.items():
@@ -1377,9 +3018,14 @@ def make_fixtures(fx: Path, *, big: bool) -> None:
 
 
 def base_env() -> dict[str, str]:
-    env = {k: v for k, v in os.environ.items()
-           if not k.startswith(("ETCS_", "CAN_", "NUMBA_NUM", "PYTEST", "COV_", "MPL")) and k not in ("HOME", "TMPDIR")}
-    env.update({"LANG": "C.UTF-8", "LC_ALL": "C.UTF-8", "COLUMNS": "100", "PYTHONDONTWRITEBYTECODE": "1", "MPLBACKEND": "Agg"})
+    env = {
+        k: v
+        for k, v in os.environ.items()
+        if not k.startswith(("ETCS_", "CAN_", "NUMBA_NUM", "PYTEST", "COV_", "MPL")) and k not in ("HOME", "TMPDIR")
+    }
+    env.update(
+        {"LANG": "C.UTF-8", "LC_ALL": "C.UTF-8", "COLUMNS": "100", "PYTHONDONTWRITEBYTECODE": "1", "MPLBACKEND": "Agg"}
+    )
     return env
 
 
@@ -1539,8 +3185,16 @@ def run_case(case: Case, root: Path, fx: Path, keep: bool = False) -> Outcome:
         _rmtree(t)
     for d in ("in", "victims", "work/out", "home", "tmp"):
         (t / d).mkdir(parents=True, exist_ok=True)
-    ctx = {"T": str(t), "in": str(t / "in"), "out": str(t / "work/out"), "work": str(t / "work"), "victims": str(t / "victims"),
-           "home": str(t / "home"), "repo": str(REPO), "fx": str(fx)}
+    ctx = {
+        "T": str(t),
+        "in": str(t / "in"),
+        "out": str(t / "work/out"),
+        "work": str(t / "work"),
+        "victims": str(t / "victims"),
+        "home": str(t / "home"),
+        "repo": str(REPO),
+        "fx": str(fx),
+    }
     (t / "victims" / "target-victim").write_text("victim target\n")
     immutables: list[Path] = []
     failures: dict[str, str] = {}
@@ -1550,14 +3204,19 @@ def run_case(case: Case, root: Path, fx: Path, keep: bool = False) -> Outcome:
     command = shlex.join([*(f"{k}={shlex.quote(sub(v, ctx))}" for k, v in case.env.items()), *argv])
     try:
         _materialize(case, t, ctx, immutables)
-    except Exception as exc:  # noqa: BLE001 - a bad case must not stop the campaign
+    except Exception as exc:
         return Outcome(case, None, 0.0, {"setup": f"{type(exc).__name__}: {exc}"[:300]}, command, str(t), "")
     hb_dirs = [(Path(sub(d, ctx)), n) for d, n in case.hb]
     link_dirs = [Path(sub(d, ctx)) for d in case.link_dirs]
     hint = _pid_hint()
     if case.plant:
         for folder in link_dirs:
-            _plant(folder, t / "victims", "pre", [*WRITE_NAMES, *(f".etcs-write-probe-{p}" for p in range(hint + 1, hint + 40))])
+            _plant(
+                folder,
+                t / "victims",
+                "pre",
+                [*WRITE_NAMES, *(f".etcs-write-probe-{p}" for p in range(hint + 1, hint + 40))],
+            )
     for folder, name in hb_dirs:
         _plant(folder, t / "victims", "hbpre", [f".{name}.{p}.tmp" for p in range(hint + 1, hint + 40)])
     skip = ("work/out", "tmp", "home/.cache", "home/.config", "home/.local", "_std")
@@ -1573,8 +3232,16 @@ def run_case(case: Case, root: Path, fx: Path, keep: bool = False) -> Outcome:
     rc: int | None = None
     killed_by_us = False
     try:
-        proc = subprocess.Popen(argv, cwd=t / "work", env=env, stdin=subprocess.DEVNULL, stdout=out_f, stderr=err_f,
-                                start_new_session=True, preexec_fn=_limit_memory)
+        proc = subprocess.Popen(
+            argv,
+            cwd=t / "work",
+            env=env,
+            stdin=subprocess.DEVNULL,
+            stdout=out_f,
+            stderr=err_f,
+            start_new_session=True,
+            preexec_fn=_limit_memory,
+        )
     except OSError as exc:
         return Outcome(case, None, 0.0, {"setup": f"cannot start: {exc}"}, command, str(t), "")
     # The command's own pids, planted at once (it takes > 0.2 s to import before it writes).
@@ -1598,7 +3265,9 @@ def run_case(case: Case, root: Path, fx: Path, keep: bool = False) -> Outcome:
                 try:
                     rc = proc.wait(SIGTERM_GRACE_S)
                 except subprocess.TimeoutExpired:
-                    failures["hang"] = f"still running {SIGTERM_GRACE_S:g} s after SIGTERM (sent at {case.sigterm_after:g} s)"
+                    failures["hang"] = (
+                        f"still running {SIGTERM_GRACE_S:g} s after SIGTERM (sent at {case.sigterm_after:g} s)"
+                    )
         else:
             try:
                 rc = proc.wait(case.timeout)
@@ -1635,7 +3304,9 @@ def run_case(case: Case, root: Path, fx: Path, keep: bool = False) -> Outcome:
         failures["false_pass"] = "exit 0 where the verdict must be a failure (or bad input)"
     long_lines = [line for line in stderr.splitlines() if len(line) > MAX_LINE]
     if long_lines:
-        failures["long_line"] = f"{len(long_lines)} stderr line(s) > {MAX_LINE} chars, longest {max(map(len, long_lines))}: {long_lines[0][:120]}…"
+        failures["long_line"] = (
+            f"{len(long_lines)} stderr line(s) > {MAX_LINE} chars, longest {max(map(len, long_lines))}: {long_lines[0][:120]}…"
+        )
     where = []
     if SECRET in stdout:
         where.append("stdout")
@@ -1715,8 +3386,9 @@ def _rmtree(t: Path) -> None:
 # -- the campaign -----------------------------------------------------------------------------------
 
 
-def run_campaign(cases: list[Case], root: Path, fx: Path, workers: int, progress: bool = True,
-                 keep: bool = False) -> list[Outcome]:
+def run_campaign(
+    cases: list[Case], root: Path, fx: Path, workers: int, progress: bool = True, keep: bool = False
+) -> list[Outcome]:
     outcomes: list[Outcome] = []
     lock = threading.Lock()
     done = 0
@@ -1729,7 +3401,11 @@ def run_campaign(cases: list[Case], root: Path, fx: Path, workers: int, progress
                 done += 1
                 if progress and (outcome.failures or done % 25 == 0):
                     mark = ",".join(outcome.failures) or "ok"
-                    print(f"[{done}/{len(cases)}] {outcome.case.label()[:90]}: {mark} ({outcome.seconds:.1f} s)", file=sys.stderr, flush=True)
+                    print(
+                        f"[{done}/{len(cases)}] {outcome.case.label()[:90]}: {mark} ({outcome.seconds:.1f} s)",
+                        file=sys.stderr,
+                        flush=True,
+                    )
     outcomes.sort(key=lambda o: (SURFACES.index(o.case.surface), o.case.idx))
     return outcomes
 
@@ -1737,22 +3413,41 @@ def run_campaign(cases: list[Case], root: Path, fx: Path, workers: int, progress
 def summarize(outcomes: list[Outcome], seconds: float, seed: int, mode: str) -> dict[str, Any]:
     surfaces: dict[str, Any] = {}
     for o in outcomes:
-        s = surfaces.setdefault(o.case.surface, {"inputs": 0, "held": 0, **{k: 0 for k in KINDS}, "setup": 0, "failing": []})
+        s = surfaces.setdefault(
+            o.case.surface, {"inputs": 0, "held": 0, **{k: 0 for k in KINDS}, "setup": 0, "failing": []}
+        )
         s["inputs"] += 1
         if not o.failures:
             s["held"] += 1
             continue
         for kind in o.failures:
             s[kind] = s.get(kind, 0) + 1
-        s["failing"].append({"input": o.case.label(), "kinds": o.failures, "exit": o.rc, "seconds": round(o.seconds, 2),
-                             "command": o.command, "folder": o.folder, "stderr_tail": o.stderr_tail})
+        s["failing"].append(
+            {
+                "input": o.case.label(),
+                "kinds": o.failures,
+                "exit": o.rc,
+                "seconds": round(o.seconds, 2),
+                "command": o.command,
+                "folder": o.folder,
+                "stderr_tail": o.stderr_tail,
+            }
+        )
     for o in outcomes:
         s = surfaces[o.case.surface]
         s["seconds"] = round(s.get("seconds", 0.0) + o.seconds, 1)
     total = {k: sum(s.get(k, 0) for s in surfaces.values()) for k in ("inputs", "held", *KINDS, "setup")}
     slowest = sorted(outcomes, key=lambda o: -o.seconds)[:15]
-    return {"seed": seed, "mode": mode, "seconds": round(seconds, 1), "total": total, "surfaces": surfaces,
-            "slowest": [{"input": o.case.label(), "seconds": round(o.seconds, 1), "failures": sorted(o.failures)} for o in slowest]}
+    return {
+        "seed": seed,
+        "mode": mode,
+        "seconds": round(seconds, 1),
+        "total": total,
+        "surfaces": surfaces,
+        "slowest": [
+            {"input": o.case.label(), "seconds": round(o.seconds, 1), "failures": sorted(o.failures)} for o in slowest
+        ],
+    }
 
 
 def table(summary: dict[str, Any]) -> str:
@@ -1770,10 +3465,18 @@ def table(summary: dict[str, Any]) -> str:
 
 
 def findings_md(summary: dict[str, Any]) -> str:
-    out = [f"# Hostile-input campaign findings ({summary['mode']} form, seed {summary['seed']}, "
-           f"{summary['total']['inputs']} inputs, {summary['seconds']:.0f} s)", "",
-           "Regenerated by `python tests/hostile/campaign.py --full --workers 2 --findings /tmp/campaign-findings.md`; "
-           "the run folders named below keep each failing input's files.", "", "```", table(summary), "```", ""]
+    out = [
+        f"# Hostile-input campaign findings ({summary['mode']} form, seed {summary['seed']}, "
+        f"{summary['total']['inputs']} inputs, {summary['seconds']:.0f} s)",
+        "",
+        "Regenerated by `python tests/hostile/campaign.py --full --workers 2 --findings /tmp/campaign-findings.md`; "
+        "the run folders named below keep each failing input's files.",
+        "",
+        "```",
+        table(summary),
+        "```",
+        "",
+    ]
     for name in SURFACES:
         s = summary["surfaces"].get(name)
         if not s or not s["failing"]:

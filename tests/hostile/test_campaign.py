@@ -56,19 +56,27 @@ def test_replacing_a_planted_link_is_not_a_write_outside(roots):
 
 
 def test_write_through_the_probe_of_its_own_pid_is_caught(roots):
-    failures = outcome(roots, "import os, time; time.sleep(0.3); open(f'out/.etcs-write-probe-{os.getpid()}', 'w').write('x')")
+    failures = outcome(
+        roots, "import os, time; time.sleep(0.3); open(f'out/.etcs-write-probe-{os.getpid()}', 'w').write('x')"
+    )
     assert "write_outside" in failures, failures
 
 
 def test_heartbeat_tmp_of_its_own_pid_is_caught(roots):
-    code = "import os, time; time.sleep(0.3); open(os.environ['ETCS_HEARTBEAT'] + '.x', 'w')" \
-           "; open(f'out/.hb.{os.getpid()}.tmp', 'w').write('x')"
+    code = (
+        "import os, time; time.sleep(0.3); open(os.environ['ETCS_HEARTBEAT'] + '.x', 'w')"
+        "; open(f'out/.hb.{os.getpid()}.tmp', 'w').write('x')"
+    )
     failures = outcome(roots, code, env={"ETCS_HEARTBEAT": "{out}/hb"}, hb=(("{out}", "hb"),))
     assert "write_outside" in failures, failures
 
 
 def test_an_existing_heartbeat_removed_is_caught_but_a_touch_is_not(roots):
-    common = {"files": [("text", "victims/hb", "keep\n")], "env": {"ETCS_HEARTBEAT": "{victims}/hb"}, "loose": ("{victims}/hb",)}
+    common = {
+        "files": [("text", "victims/hb", "keep\n")],
+        "env": {"ETCS_HEARTBEAT": "{victims}/hb"},
+        "loose": ("{victims}/hb",),
+    }
     assert outcome(roots, "import os; os.utime(os.environ['ETCS_HEARTBEAT'])", **common) == {}
     failures = outcome(roots, "import os; os.unlink(os.environ['ETCS_HEARTBEAT'])", **common)
     assert "write_outside" in failures and "removed" in failures["write_outside"], failures
@@ -88,9 +96,11 @@ def test_a_write_into_a_linked_victim_folder_is_caught(roots):
 
 def test_secret_in_stderr_stdout_or_an_output_is_caught(roots):
     files = [campaign.secret_file()]
-    for code in ("import sys; sys.stderr.write(open('../in/secret.txt').read()[:60])",
-                 "print(open('../in/secret.txt').read())",
-                 "open('out/report.new', 'w').write(open('../in/secret.txt').read())"):
+    for code in (
+        "import sys; sys.stderr.write(open('../in/secret.txt').read()[:60])",
+        "print(open('../in/secret.txt').read())",
+        "open('out/report.new', 'w').write(open('../in/secret.txt').read())",
+    ):
         assert "secret" in outcome(roots, code, files=files), code
 
 
@@ -138,5 +148,7 @@ def test_the_fast_campaign_holds(tmp_path):
     summary = tmp_path / "summary.json"
     code = campaign.main(["--fast", "--workers", "2", "--root", str(tmp_path / "c"), "--summary", str(summary)])
     data = json.loads(summary.read_text())
-    failing = [f"{f['input']}: {f['kinds']}\n    {f['command'][:400]}" for s in data["surfaces"].values() for f in s["failing"]]
+    failing = [
+        f"{f['input']}: {f['kinds']}\n    {f['command'][:400]}" for s in data["surfaces"].values() for f in s["failing"]
+    ]
     assert code == 0 and not failing, f"{len(failing)} hostile inputs failed:\n" + "\n".join(failing)
