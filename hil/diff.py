@@ -11,7 +11,10 @@ overrides both):
 
 * each frame of A is *matched* when B has at least one frame within ``[t - w, t + w]``; its
   difference for a signal is the smallest ``|A - B|`` over those B frames (a jittered frame
-  still finds its partner, and a value sent twice on change finds the right one);
+  still finds its partner, and a value sent twice on change finds the right one), at most
+  :data:`MAX_PARTNERS` of them: those around its place in B (the frame of B with the same rank
+  among B's frames at its time), so a wide window or thousands of frames stamped alike cost
+  N x 64, not N²;
 * the same from B's side, so the comparison is symmetric: diff(A, B) and diff(B, A) find
   the same differences with A and B swapped;
 * a frame with no partner within the window is a *missing* frame of the other log, reported
@@ -53,6 +56,14 @@ MAX_EPISODE_REASONS = 3
 #: Float slack on a tolerance comparison, as a share of the signal's LSB: values decoded from
 #: raw integers differ by multiples of the LSB up to rounding of the last bits.
 _LSB_SLACK = 1e-6
+#: Frames of the other log a frame is compared with, at most: half before its place there, half from it on.
+MAX_PARTNERS = 64
+#: The widest --time-window [s]: a window is for jitter (the defaults are 0.5 and 5 ms), not for logs of other runs.
+MAX_TIME_WINDOW_S = 1.0
+
+
+class _StopRequestedError(Exception):
+    """A signal asked the comparison to stop."""
 
 
 @dataclass(frozen=True)
@@ -290,22 +301,40 @@ def _value(value: float, unit: str) -> str:
 # --- alignment (pure functions over arrays) ---------------------------------------------------
 
 
-def partner_windows(t: np.ndarray, t_other: np.ndarray, window_s: float) -> tuple[np.ndarray, np.ndarray]:
-    """For each time of ``t``, the index range [lo, hi) of ``t_other`` (sorted) within ``±window_s``."""
+def partner_windows(
+    t: np.ndarray, t_other: np.ndarray, window_s: float, max_partners: int = MAX_PARTNERS
+) -> tuple[np.ndarray, np.ndarray]:
+    """For each time of ``t`` (sorted), an index range [lo, hi) of ``t_other`` (sorted) within ``±window_s``.
+
+    The range holds every frame in the window, or ``max_partners`` of them around the frame's
+    place in ``t_other``: the first frame there at or after its time, moved on by its rank among
+    the frames of ``t`` at that very time (the k-th of a run of equal times faces the other's k-th).
+    A range is empty exactly when the window is.
+    """
     import numpy as np
 
     lo = np.searchsorted(t_other, t - window_s, side="left")
     hi = np.searchsorted(t_other, t + window_s, side="right")
+    wide = hi - lo > max_partners
+    if not wide.any():
+        return lo, hi
+    rows = np.flatnonzero(wide)
+    rank = rows - np.searchsorted(t, t[rows], side="left")
+    place = np.searchsorted(t_other, t[rows], side="left") + rank
+    start = np.clip(place - max_partners // 2, lo[rows], hi[rows] - max_partners)
+    lo, hi = lo.copy(), hi.copy()
+    lo[rows], hi[rows] = start, start + max_partners
     return lo, hi
 
 
 def closest_partner(
-    values: np.ndarray, other: np.ndarray, lo: np.ndarray, hi: np.ndarray
+    values: np.ndarray, other: np.ndarray, lo: np.ndarray, hi: np.ndarray, stop: Callable[[], bool] | None = None
 ) -> tuple[np.ndarray, np.ndarray]:
     """Per point with a non-empty window [lo, hi): the smallest |value - other| in it, and that other value.
 
     Points with an empty window get an infinite difference and NaN. Work is the sum of the
     window sizes (one pass per window offset over the points whose window is that long).
+    ``stop`` is asked before each pass; True raises :class:`_StopRequestedError`.
     """
     import numpy as np
 
@@ -315,6 +344,8 @@ def closest_partner(
     offset = 0
     active = np.nonzero(sizes > 0)[0]
     while len(active):
+        if stop is not None and stop():
+            raise _StopRequestedError
         candidate = other[lo[active] + offset]
         diff = _nan_aware_abs_diff(values[active], candidate)
         # The first candidate is always taken (even at an infinite difference): a matched point has a partner.
@@ -383,8 +414,12 @@ def compare_message(
     specs: Sequence[SignalSpec],
     tolerances: Tolerances,
     window_s: float,
+    stop: Callable[[], bool] | None = None,
 ) -> MessageComparison:
-    """Compare one message's frames of two logs (see the module docstring for the alignment)."""
+    """Compare one message's frames of two logs (see the module docstring for the alignment).
+
+    ``stop`` is asked during the alignment; True raises :class:`_StopRequestedError`.
+    """
     import numpy as np
 
     names = [spec.signal for spec in specs]
@@ -403,7 +438,7 @@ def compare_message(
         for index, side in enumerate(sides):
             other = sides[1 - index]
             mine = side.signals[spec.signal]
-            diff, partner = closest_partner(mine, other.signals[spec.signal], side.lo, side.hi)
+            diff, partner = closest_partner(mine, other.signals[spec.signal], side.lo, side.hi, stop)
             matched = np.nonzero(side.matched)[0]
             compared += len(matched)
             if not len(matched):
@@ -427,10 +462,10 @@ def compare_message(
         runs = missing_runs(side.matched)
         counts.append(len(runs))
         kept = []
-        for start, stop in runs[:MAX_EPISODES]:
+        for start, end in runs[:MAX_EPISODES]:
             after = float(other_t[-1]) if len(other_t) and other_t[-1] < side.t[start] else None
-            kept.append(MissingEpisode(name, side.label, float(side.t[start]), float(side.t[stop - 1]),
-                                       stop - start, after, len(other_t)))  # fmt: skip
+            kept.append(MissingEpisode(name, side.label, float(side.t[start]), float(side.t[end - 1]),
+                                       end - start, after, len(other_t)))  # fmt: skip
         episodes.append(tuple(kept))
     return MessageComparison(
         name, window_s, (len(t_a), len(t_b)),
@@ -474,8 +509,12 @@ def compare_logs(
     *,
     messages: Sequence[str] | None = None,
     window_s: float | None = None,
+    stop: Callable[[], bool] | None = None,
 ) -> DiffResult:
-    """Compare every message present in either log (or those of ``messages``), in the contract's order."""
+    """Compare every message present in either log (or those of ``messages``), in the contract's order.
+
+    ``stop`` is asked during the alignment; True raises :class:`_StopRequestedError`.
+    """
     names = [m.name for m in contract.database.messages if m.name in a.messages or m.name in b.messages]
     if messages is not None:
         names = [n for n in names if n in messages]
@@ -485,7 +524,8 @@ def compare_logs(
         if not (arrays_a is not None and len(arrays_a)) and not (arrays_b is not None and len(arrays_b)):
             continue
         window = default_window_s(contract, name) if window_s is None else window_s
-        results.append(compare_message(name, arrays_a, arrays_b, compared_signals(contract, name), tolerances, window))
+        specs = compared_signals(contract, name)
+        results.append(compare_message(name, arrays_a, arrays_b, specs, tolerances, window, stop))
     return DiffResult(tuple(results))
 
 
@@ -589,8 +629,9 @@ def add_parser(subparsers: Any) -> argparse.ArgumentParser:
     )  # fmt: skip
     p.add_argument("--messages", default=None, metavar="NAME,...", help="compare only these messages")
     p.add_argument(
-        "--time-window", type=number(ge=0.0), default=None, metavar="S",
-        help="a frame's partner is looked for within ±S seconds (default: half the message's cycle time)",
+        "--time-window", type=number(ge=0.0, le=MAX_TIME_WINDOW_S), default=None, metavar="S",
+        help="a frame's partner is looked for within ±S seconds, at most 1 (default: half the message's cycle "
+        f"time); of the frames in the window, the {MAX_PARTNERS} around the frame's place are compared",
     )  # fmt: skip
     p.add_argument(
         "--time-base", choices=("auto", "log", "cycle"), default=None,
@@ -724,7 +765,13 @@ def run(args: argparse.Namespace) -> int:
         # Half-read logs would differ in their missing frames: nothing is compared.
         print(f"etcs-hil diff: stopped by {signal_name} while reading the logs; nothing compared", file=sys.stderr)
         return exit_code_of_signal(Signals[signal_name].value)
-    result = compare_logs(log_a, log_b, contract, tolerances, messages=messages, window_s=args.time_window)
+    try:
+        result = compare_logs(log_a, log_b, contract, tolerances, messages=messages, window_s=args.time_window,
+                              stop=stop.is_set)  # fmt: skip
+    except _StopRequestedError:
+        signal_name = received_signal() or "SIGTERM"
+        print(f"etcs-hil diff: stopped by {signal_name} while comparing the logs; nothing compared", file=sys.stderr)
+        return exit_code_of_signal(Signals[signal_name].value)
     if not result.messages:
         which = f" of {', '.join(messages)}" if messages else ""
         raise ConfigError([f"{args.log_a} and {args.log_b}: expected accepted frames{which} of the contract in at "

@@ -567,10 +567,14 @@ def _candump_channel(raw: bytes) -> str:
 class _CandumpChunks:
     """A candump -L log as chunks of frames, read in blocks; damaged lines handled as :class:`_LogFrames` does."""
 
-    def __init__(self, path: Path, compressed: bool, channels: _Channels, *, skip_bad: bool) -> None:
-        from hil.logtrace import _open_gzip
+    def __init__(
+        self, path: Path, compressed: bool, channels: _Channels, *, skip_bad: bool,
+        stop: Callable[[], bool] | None = None,
+    ) -> None:  # fmt: skip
+        from hil.logtrace import _open_gzip, open_regular
 
         self.path = path
+        self.stop = stop
         self.channels = channels
         self.skip_bad = skip_bad
         self.frames = 0
@@ -578,7 +582,7 @@ class _CandumpChunks:
         self.first_malformed: str | None = None
         self.stopped: str | None = None
         self.lines = 0
-        self._stream = cast(IO[bytes], _open_gzip(path, "candump -L") if compressed else path.open("rb"))
+        self._stream = cast(IO[bytes], _open_gzip(path, "candump -L") if compressed else open_regular(path))
         self._read_size = _GZIP_READ if compressed else CHUNK_BYTES
 
     def close(self) -> None:
@@ -607,6 +611,8 @@ class _CandumpChunks:
         carry = b""
         eof = False
         while not eof:
+            if self._stop_requested():
+                return
             try:
                 data = self._read()
             except _FileError as exc:
@@ -631,6 +637,8 @@ class _CandumpChunks:
                 except _FileError as exc:
                     self._stop(str(exc))
                     return
+                if skipped < 0:
+                    return  # a stop request in the middle of the line
                 self.lines += 1
                 reason = f"expected a line of at most {MAX_LINE_CHARS} characters, but got {len(data) + skipped}"
                 if self._bad(OverlongLineError(reason), line=self.lines, frames_before=self.frames):
@@ -642,10 +650,18 @@ class _CandumpChunks:
             if self.stopped is not None:
                 return
 
+    def _stop_requested(self) -> bool:
+        return self.stop is not None and self.stop()
+
     def _skip_line(self) -> tuple[int, bytes]:
-        """Read past the rest of an over-long line: its length (newline included) and what follows it."""
+        """Read past the rest of an over-long line: its length (newline included) and what follows it.
+
+        (-1, b"") when a stop was requested on the way: a line of gigabytes takes a while.
+        """
         length = 0
         while True:
+            if self._stop_requested():
+                return -1, b""
             data = self._read()
             if not data:
                 return length, b""
@@ -756,13 +772,15 @@ def _python_can_line(text: str) -> Any:
 class _ReaderChunks:
     """Any format python-can reads, as chunks of frames."""
 
-    def __init__(self, path: Path, channels: _Channels, *, skip_bad: bool) -> None:
+    def __init__(
+        self, path: Path, channels: _Channels, *, skip_bad: bool, stop: Callable[[], bool] | None = None
+    ) -> None:
         from hil.logtrace import _LogFrames
 
         self.path = path
         self.skip_bad = skip_bad
         self.channels = channels
-        self._log = _LogFrames(path)
+        self._log = _LogFrames(path, stop=stop)
 
     @property
     def frames(self) -> int:
@@ -781,6 +799,8 @@ class _ReaderChunks:
                 batch = []
         if batch:
             yield _frames_of_messages(batch, self.channels)
+        if self._log.stopped_by_request:
+            return  # the caller asked to stop: what was read is kept, and is no damage
         problem = self._log.summary()
         if problem is not None and not self.skip_bad:
             raise ConfigError([f"{self.path}: {problem} (--skip-bad keeps what could be read)"])
@@ -1189,7 +1209,8 @@ def decode_log(
 ) -> DecodedLog:
     """Decode ``path`` (any format python-can reads, by suffix): streaming, vectorised (see the module's docstring).
 
-    ``stop``: asked between chunks; True ends the read there (a signal), keeping what was read.
+    ``stop``: asked between chunks, and per block where no chunk comes (a stretch of blank or
+    skipped lines, an over-long line); True ends the read there (a signal), keeping what was read.
     Each message's signals are decoded from its accepted payloads when first read
     (:class:`DecodedSignals`): memory holds 24 bytes a frame, and 8 a value read.
     """
@@ -1200,9 +1221,9 @@ def decode_log(
     channels = _Channels()
     reader: _CandumpChunks | _ReaderChunks
     if suffix == ".log":
-        reader = _CandumpChunks(path, compressed, channels, skip_bad=skip_bad)
+        reader = _CandumpChunks(path, compressed, channels, skip_bad=skip_bad, stop=stop)
     else:
-        reader = _ReaderChunks(path, channels, skip_bad=skip_bad)
+        reader = _ReaderChunks(path, channels, skip_bad=skip_bad, stop=stop)
     checker = _Checker(contract)
     try:
         for frames in reader:

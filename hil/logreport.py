@@ -23,6 +23,7 @@ bad input (one line on stderr).
 from __future__ import annotations
 
 import argparse
+import sys
 import tempfile
 from pathlib import Path
 from typing import TYPE_CHECKING, Any
@@ -35,6 +36,7 @@ from etcs_common.cli import (
     log_stem,
     prepare_out_dir,
     prepare_out_file,
+    received_signal,
     stop_on_signals,
 )
 
@@ -105,12 +107,17 @@ def run(args: argparse.Namespace) -> int:
     with tempfile.TemporaryDirectory(prefix="etcs-report-") as tmp:
         translated = None
         if layout is not None:  # the layout's frames, read as the contract's (hil.maplog)
-            translated = translate_log(path, layout, contract, Path(tmp) / "contract.log", skip_bad=args.skip_bad)
+            translated = translate_log(path, layout, contract, Path(tmp) / "contract.log", skip_bad=args.skip_bad,
+                                       stop=stop.is_set)  # fmt: skip
         decoded = decode_log(
             translated.path if translated is not None else path, contract, channel=args.channel,
             time_base=args.time_base, skip_bad=args.skip_bad,
             cycle_s=scenario.control_period_s if scenario is not None else None, stop=stop.is_set,
         )  # fmt: skip
+    if stop.is_set():  # a verdict on the part read would judge a log nobody recorded: nothing is written
+        print(f"etcs-hil report: stopped by {received_signal() or 'a signal'} while reading the log; nothing written",
+              file=sys.stderr)  # fmt: skip
+        return 0  # run_cli turns it into 130/143
     receive, foreign = decoded.receive, decoded.foreign
     frames, malformed, unreadable = decoded.frames, decoded.malformed_lines, decoded.unreadable
     if translated is not None:

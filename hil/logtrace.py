@@ -21,7 +21,9 @@ import gzip
 import io
 import logging
 import math
-from collections.abc import Iterator
+import os
+import stat
+from collections.abc import Callable, Iterator
 from contextlib import contextmanager, suppress
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -186,6 +188,18 @@ class _FileError(Exception):
     """Reading the file itself failed (decompression, I/O): the read cannot go on."""
 
 
+class _ReadStopped(BaseException):
+    """A stop was requested (a signal) in the middle of a reader's loop.
+
+    A BaseException: python-can's readers, and the handlers here that take any Exception of a
+    reader for damage, must not catch it.
+    """
+
+
+#: Lines of a text log between two looks at the stop request (a look costs one test per line).
+_LINES_PER_STOP_CHECK = 1 << 14
+
+
 class OverlongLineError(ValueError):
     """A line of a text log longer than MAX_LINE_CHARS (skipped, never held whole)."""
 
@@ -201,6 +215,7 @@ class _Lines:
     def __init__(self, stream: IO[str]) -> None:
         self._stream = stream
         self.number = 0
+        self.stop: Callable[[], bool] | None = None  # asked every _LINES_PER_STOP_CHECK lines and per long-line chunk
 
     def __iter__(self) -> _Lines:
         return self
@@ -210,9 +225,13 @@ class _Lines:
         if not line:
             raise StopIteration
         self.number += 1
+        if not self.number % _LINES_PER_STOP_CHECK and self.stop is not None and self.stop():
+            raise _ReadStopped
         if len(line) > MAX_LINE_CHARS and not line.endswith("\n"):
             length = len(line)
             while (chunk := self._readline(MAX_LINE_CHARS)) and not chunk.endswith("\n"):
+                if self.stop is not None and self.stop():
+                    raise _ReadStopped
                 length += len(chunk)
             length += len(chunk)
             raise OverlongLineError(f"expected a line of at most {MAX_LINE_CHARS} characters, but got {length}")
@@ -234,8 +253,11 @@ class _Bytes:
     def __init__(self, stream: io.BufferedIOBase) -> None:
         self._stream = stream
         self.position = 0
+        self.stop: Callable[[], bool] | None = None  # asked at every read (a BLF reads once per container)
 
     def read(self, size: int | None = -1) -> bytes:
+        if self.stop is not None and self.stop():
+            raise _ReadStopped
         try:
             data = self._stream.read(size)
         except Exception as exc:  # gzip, zlib and OS errors of a damaged file: all of them end the read
@@ -255,10 +277,13 @@ class _LogFrames:
 
     Opening raises :class:`ConfigError` (the file cannot be read at all). Iterating yields
     frames until the end or until the reader fails; :meth:`summary` says what was lost.
+    ``stop``, when given, is asked while reading (also through long stretches of lines that
+    hold no frame); True ends the iteration there and sets :attr:`stopped_by_request`.
     """
 
-    def __init__(self, path: Path) -> None:
+    def __init__(self, path: Path, *, stop: Callable[[], bool] | None = None) -> None:
         self.path = path
+        self.stopped_by_request = False
         self.frames = 0
         self.malformed = 0
         self._first_malformed: str | None = None
@@ -270,28 +295,33 @@ class _LogFrames:
         self._lines: _Lines | None = None
         self._binary: _Bytes | None = None
         try:
+            # A reader may read in its constructor (ASC: up to its header, which may never come): stop asked there too.
             if issubclass(reader_class, TextIOMessageReader):
                 self._lines = _Lines(self._open_text(compressed))
+                self._lines.stop = stop
                 self._reader: Any = reader_class(cast(Any, self._lines))
             elif issubclass(reader_class, BinaryIOMessageReader):
                 self._binary = _Bytes(self._open_binary(compressed))
+                self._binary.stop = stop
                 self._reader = reader_class(cast(Any, self._binary))
             else:  # readers that take only a path (SQLite)
                 self._reader = reader_class(str(path))
         except ConfigError:
             raise
+        except _ReadStopped:
+            self.stopped_by_request = True
+            self._reader = iter(())  # nothing more is read: iterating ends at once
         except Exception as exc:  # python-can's readers raise many types on a file they cannot parse
             self.close()
             raise ConfigError([f"{path}: expected a {self.kind} log, but got {_reason(exc)}"]) from None
 
     def _open_text(self, compressed: bool) -> IO[str]:
         # Undecodable bytes become U+FFFD: the line is then malformed, not the whole file.
-        if compressed:
-            return io.TextIOWrapper(self._open_gzip(), encoding="utf-8", errors="replace", newline=None)
-        return self.path.open(encoding="utf-8", errors="replace", newline=None)
+        raw = self._open_gzip() if compressed else open_regular(self.path)
+        return io.TextIOWrapper(raw, encoding="utf-8", errors="replace", newline=None)
 
     def _open_binary(self, compressed: bool) -> io.BufferedIOBase:
-        return self._open_gzip() if compressed else self.path.open("rb")
+        return self._open_gzip() if compressed else open_regular(self.path)
 
     def _open_gzip(self) -> gzip.GzipFile:
         return _open_gzip(self.path, self.kind)
@@ -307,6 +337,9 @@ class _LogFrames:
                         self.frames += 1
                         yield msg
                     self._check_complete()
+                    return
+                except _ReadStopped:
+                    self.stopped_by_request = True
                     return
                 except _FileError as exc:
                     self._stop(str(exc))
@@ -364,18 +397,71 @@ def log_format(path: Path) -> tuple[str, bool]:
     suffixes = [s.lower() for s in path.suffixes]
     compressed = bool(suffixes) and suffixes[-1] == ".gz"
     suffix = suffixes[-2] if compressed and len(suffixes) > 1 else (suffixes[-1] if suffixes else "")
-    if not path.exists():
-        raise ConfigError([f"{path}: no such file"])
-    if path.is_dir():
-        raise ConfigError([f"{path}: expected a CAN log file, but got a folder"])
+    regular_file(path)
     if can.io.MESSAGE_READERS.get(suffix) is None or (compressed and suffix not in _FORMATS):
         known = ", ".join(_FORMATS)
         raise ConfigError([f"{path}: expected a CAN log ({known}, or one of them .gz), but got {path.name!r}"])
     return suffix, compressed
 
 
+def regular_file(path: Path) -> None:
+    """ConfigError unless ``path`` is, after following links, a regular file: a device, FIFO or folder never is read.
+
+    /dev/zero would be read for ever, a FIFO blocks until someone writes, and stat-ing
+    first opens nothing (opening some devices does something).
+    """
+    from etcs_common.config import shorten_path
+
+    try:
+        info = path.stat()
+    except FileNotFoundError:
+        raise ConfigError([f"{path}: no such file"]) from None
+    except ValueError:  # a NUL byte in the name
+        raise ConfigError([f"{shorten_path(path)}: expected a file name without NUL bytes"]) from None
+    except OSError as exc:
+        raise ConfigError([f"{shorten_path(path)}: cannot read ({exc.strerror})"]) from None
+    if stat.S_ISDIR(info.st_mode):
+        raise ConfigError([f"{path}: expected a CAN log file, but got a folder"])
+    if not stat.S_ISREG(info.st_mode):
+        raise ConfigError([
+            f"{shorten_path(path)}: expected a CAN log as a regular file, but got {_file_kind(info.st_mode)}"
+        ])  # fmt: skip
+
+
+def _file_kind(mode: int) -> str:
+    kinds = ((stat.S_ISFIFO, "a FIFO"), (stat.S_ISCHR, "a character device"), (stat.S_ISBLK, "a block device"),
+             (stat.S_ISSOCK, "a socket"), (stat.S_ISDIR, "a folder"))  # fmt: skip
+    return next((name for test, name in kinds if test(mode)), "a special file")
+
+
+def open_regular(path: Path) -> io.BufferedReader:
+    """``path`` opened for reading in binary, if it is still a regular file (never blocks on a FIFO put there since)."""
+    from etcs_common.config import shorten_path
+
+    def nonblocking(name: str, flags: int) -> int:
+        return os.open(name, flags | getattr(os, "O_NONBLOCK", 0))
+
+    try:
+        stream = open(path, "rb", opener=nonblocking)  # noqa: SIM115 - the caller closes it
+    except OSError as exc:
+        raise ConfigError([f"{shorten_path(path)}: cannot read ({exc.strerror})"]) from None
+    try:
+        mode = os.fstat(stream.fileno()).st_mode
+        if not stat.S_ISREG(mode):
+            raise ConfigError([
+                f"{shorten_path(path)}: expected a CAN log as a regular file, but got {_file_kind(mode)}"
+            ])  # fmt: skip
+        os.set_blocking(stream.fileno(), True)
+    except BaseException:
+        stream.close()
+        raise
+    return stream
+
+
 def _open_gzip(path: Path, kind: str) -> gzip.GzipFile:
-    stream = gzip.GzipFile(path, "rb")
+    raw = open_regular(path)
+    stream = gzip.GzipFile(fileobj=raw, mode="rb")
+    stream.myfileobj = cast(Any, raw)  # closed with the gzip stream, as when GzipFile opens the file by name
     try:
         stream.peek(1)  # reads the gzip header: a file that is not gzip fails here, not mid-way
     except Exception as exc:

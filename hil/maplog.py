@@ -15,6 +15,7 @@ scaling once more (the angle to 1e-4 rad), finer than every shipped layout's own
 
 from __future__ import annotations
 
+from collections.abc import Callable
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
@@ -54,14 +55,18 @@ class TranslatedLog:
 
 
 def translate_log(
-    source: Path, layout: BusMapping, contract: Contract, target: Path, *, skip_bad: bool = False
+    source: Path, layout: BusMapping, contract: Contract, target: Path, *, skip_bad: bool = False,
+    stop: Callable[[], bool] | None = None,
 ) -> TranslatedLog:
-    """Write ``source``'s frames of ``layout`` as contract frames to ``target`` (a candump ``.log``)."""
+    """Write ``source``'s frames of ``layout`` as contract frames to ``target`` (a candump ``.log``).
+
+    ``stop``: asked while reading (see :class:`hil.logtrace._LogFrames`); True ends the read there.
+    """
     from etcs_common.errors import ConfigError
 
     receiver = LayoutReceiver(layout, "monitor")
     encoders = {name: FrameEncoder(contract.message(name)) for name in _CARRIED}
-    log = _LogFrames(source)
+    log = _LogFrames(source, stop=stop)
     writer: MessageWriter = can.Logger(str(target))
     try:
         for msg in log:
@@ -70,7 +75,7 @@ def translate_log(
         writer.stop()
         log.close()
     problem = log.summary()
-    if problem is not None and not skip_bad:
+    if problem is not None and not skip_bad and not log.stopped_by_request:
         raise ConfigError([f"{source}: {problem} (--skip-bad keeps what could be read)"])
     stats = receiver.stats
     receive = {"accepted": dict(sorted(stats.accepted.items())), "rejected": dict(sorted(stats.rejected.items())),

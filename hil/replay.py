@@ -46,6 +46,12 @@ KINDS = ("data", "remote", "error", "fd")
 MAX_STANDARD_ID = 0x7FF
 MAX_EXTENDED_ID = 0x1FFFFFFF
 _REASON_CHARS = 120
+#: The command's default --max-gap [s]: a longer pause between frames (a capture left running, a
+#: stamp years off) is shortened to it, as canplayer -s skips gaps longer than its argument.
+MAX_GAP_S = 1.0
+#: The longest replay planned (passes x the selection's span / --speed, after --max-gap): beyond it
+#: a replay would outlast any test bench, so it is refused before the bus is opened.
+MAX_PLANNED_S = 7 * 86400.0
 
 
 # --- which frames go out ------------------------------------------------------------------------
@@ -109,6 +115,79 @@ class Selection:
     start_s: float = 0.0  # seconds after the log's first frame
     stop_s: float = math.inf
     log_channel: str | None = None  # as python-can reads it: candump's "can0", an .asc/.blf channel number
+
+
+#: What :func:`left_out_by` says of the first frame past ``--stop``: the pass ends there.
+PAST_STOP = "past_stop"
+
+
+def left_out_by(selection: Selection, since_start_s: float, channel: str, msg: can.Message) -> str | None:
+    """Why ``msg`` is not replayed ("range", PAST_STOP, "log_channel", "filter"), or None when it is."""
+    if since_start_s > selection.stop_s:
+        return PAST_STOP
+    if since_start_s < selection.start_s:
+        return "range"
+    if selection.log_channel is not None and channel != selection.log_channel:
+        return "log_channel"
+    filters = selection.filters
+    if filters and not any(f.matches(msg.arbitration_id, msg.is_extended_id) for f in filters):
+        return "filter"
+    return None
+
+
+@dataclass(frozen=True)
+class ReplayPlan:
+    """One pass over the log, read before the replay: what it will send and how long it will take."""
+
+    frames: int  # frames selected
+    span_s: float  # the selection's span in log time, gaps longer than --max-gap shortened
+    min_offset_s: float  # the earliest offset of a frame from the first (below 0: stamps going back)
+    gaps_shortened: int
+    gap_time_removed_s: float
+    first_ts: float = 0.0  # the first selected frame's timestamp, and the extremes of the selection's
+    min_ts: float = 0.0
+    max_ts: float = 0.0
+
+    @property
+    def schedulable(self) -> bool:
+        """Whether every offset is a finite number (timestamps of ±1e308 overflow the subtraction)."""
+        return math.isfinite(self.span_s) and math.isfinite(self.min_offset_s)
+
+    def duration_s(self, passes: int, speed: float) -> float:
+        """The planned wall time of ``passes`` passes at ``speed``, each one mean frame interval after the last."""
+        gap = self.span_s / (self.frames - 1) if self.frames > 1 else 0.0
+        return (passes * self.span_s + (passes - 1) * gap) / speed
+
+
+def plan_replay(
+    messages: Iterable[can.Message], selection: Selection, max_gap_s: float, stop: threading.Event | None = None
+) -> ReplayPlan | None:
+    """The plan of one pass over ``messages``: as :func:`replay` selects and times them; None if stopped."""
+    log_t0: float | None = None
+    timeline: Timeline | None = None
+    frames = 0
+    span = low = first_ts = min_ts = max_ts = 0.0
+    for msg in messages:
+        if stop is not None and stop.is_set():
+            return None
+        ts = msg.timestamp
+        if log_t0 is None:
+            log_t0 = ts
+        left_out = left_out_by(selection, ts - log_t0, str(msg.channel), msg)
+        if left_out == PAST_STOP:
+            break
+        if left_out is not None:
+            continue
+        if timeline is None:
+            timeline = Timeline(ts, max_gap_s)
+            first_ts = min_ts = max_ts = ts
+        offset = timeline.offset(ts)
+        frames += 1
+        span, low = max(span, offset), min(low, offset)
+        min_ts, max_ts = min(min_ts, ts), max(max_ts, ts)
+    if timeline is None:
+        return ReplayPlan(0, 0.0, 0.0, 0, 0.0)
+    return ReplayPlan(frames, span, low, timeline.shortened, timeline.removed_s, first_ts, min_ts, max_ts)
 
 
 # --- lateness, in bounded memory --------------------------------------------------------------------
@@ -186,6 +265,42 @@ class Pacing:
     speed: float | None = 1.0
     spin_s: float = SPIN_S  # 0: sleep only
     max_sleep_s: float = MAX_SLEEP_S
+    #: A gap in log time longer than this (after the latest frame so far) is shortened to it; inf keeps them all.
+    max_gap_s: float = math.inf
+
+
+class Timeline:
+    """A pass's schedule: each frame's offset from the pass's first, every gap longer than ``max_gap_s`` shortened.
+
+    A gap is measured from the latest timestamp so far (a frame stamped earlier is due at once,
+    as before; it opens no gap). Without a long gap the offset is ``ts - first_ts`` exactly:
+    offsets are counted from the start of the current stretch, never summed frame by frame.
+    """
+
+    def __init__(self, first_ts: float, max_gap_s: float) -> None:
+        self.max_gap_s = max_gap_s
+        self._stretch_ts = first_ts  # the log time the current stretch (no long gap in it) starts at
+        self._stretch_offset = 0.0  # and its offset in the schedule
+        self._latest_ts = first_ts
+        self.shortened = 0  # gaps shortened
+        self.removed_s = 0.0  # log time they lost
+
+    def offset(self, ts: float) -> float:
+        gap = ts - self._latest_ts
+        if gap > self.max_gap_s:
+            self.shortened += 1
+            self.removed_s += gap - self.max_gap_s
+            self._stretch_offset = self.span_s + self.max_gap_s
+            self._stretch_ts = self._latest_ts = ts
+            return self._stretch_offset
+        if gap > 0:
+            self._latest_ts = ts
+        return self._stretch_offset + (ts - self._stretch_ts)
+
+    @property
+    def span_s(self) -> float:
+        """The offset of the latest frame so far."""
+        return self._stretch_offset + (self._latest_ts - self._stretch_ts)
 
 
 def wait_until(
@@ -240,6 +355,8 @@ class ReplayResult:
     log_channels: dict[str, int] = field(default_factory=dict)
     lateness: LatenessHistogram = field(default_factory=LatenessHistogram)
     log_s: float = 0.0  # log time covered by the frames sent (spans of the passes plus the gaps between them)
+    gaps_shortened: int = 0  # gaps longer than --max-gap, over all passes
+    gap_time_removed_s: float = 0.0  # the log time they lost (log_s counts them at --max-gap)
     wall_s: float = 0.0  # from the first frame's deadline to the end of the last send
     stopped: bool = False  # the stop event ended it
     aborted: str | None = None  # why it gave up (the bus refused frame after frame)
@@ -249,6 +366,7 @@ class ReplayResult:
         data.pop("lateness")
         data["lateness_us"] = self.lateness.summary() if pacing.speed is not None else None
         data["log_s"] = round(self.log_s, 6)
+        data["gap_time_removed_s"] = round(self.gap_time_removed_s, 6)
         data["wall_s"] = round(self.wall_s, 6)
         expected_s = self.log_s / pacing.speed if pacing.speed else None
         data["wall_over_schedule"] = round(self.wall_s / expected_s, 5) if expected_s else None
@@ -284,15 +402,13 @@ def replay(
     lateness = result.lateness
     channels = result.log_channels
     skipped = result.skipped
-    start_s, stop_s = selection.start_s, selection.stop_s
-    wanted_channel, filters = selection.log_channel, selection.filters
     first_anchor: float | None = None
     next_pass_at: float | None = None  # the planned anchor of the next pass (log-time gaps at speed)
     refused_in_a_row = 0
     for _ in range(passes):
         log_t0: float | None = None
-        first_ts = 0.0
-        last_ts = -math.inf
+        timeline: Timeline | None = None
+        span = -math.inf  # the latest offset of a frame sent
         selected = 0
         anchor = 0.0
         for msg in open_pass():
@@ -309,28 +425,22 @@ def replay(
                 channels[OTHER_CHANNELS] = channels.get(OTHER_CHANNELS, 0) + 1
             if log_t0 is None:
                 log_t0 = ts
-            since_start = ts - log_t0
-            if since_start > stop_s:
-                skipped["range"] += 1
-                break  # the read ends at the first frame past --stop
-            if since_start < start_s:
-                skipped["range"] += 1
+            left_out = left_out_by(selection, ts - log_t0, channel, msg)
+            if left_out is not None:
+                skipped["range" if left_out == PAST_STOP else left_out] += 1
+                if left_out == PAST_STOP:
+                    break  # the read ends at the first frame past --stop
                 continue
-            if wanted_channel is not None and channel != wanted_channel:
-                skipped["log_channel"] += 1
-                continue
-            if filters and not any(f.matches(msg.arbitration_id, msg.is_extended_id) for f in filters):
-                skipped["filter"] += 1
-                continue
-            if selected == 0:
-                first_ts = ts
+            if timeline is None:
+                timeline = Timeline(ts, pacing.max_gap_s)
                 now = monotonic()
                 anchor = now if next_pass_at is None else max(next_pass_at, now)
                 if first_anchor is None:
                     first_anchor = anchor
             selected += 1
+            offset = timeline.offset(ts)
             if speed is not None:
-                deadline = anchor + (ts - first_ts) / speed
+                deadline = anchor + offset / speed
                 sent_at = wait_until(deadline, monotonic, sleep, pacing, stop)
                 if stop.is_set():
                     break
@@ -340,7 +450,7 @@ def replay(
             elif observe is not None:
                 now = monotonic()
                 observe(msg, now, now)
-            last_ts = max(last_ts, ts)
+            span = max(span, offset)
             kind = kind_of(msg)
             refusal = send(msg)
             if refusal is None:
@@ -361,8 +471,10 @@ def replay(
                 )
                 break
         ended_early = stop.is_set() or result.aborted is not None
-        if selected and last_ts > -math.inf:
-            span = last_ts - first_ts
+        if timeline is not None:
+            result.gaps_shortened += timeline.shortened
+            result.gap_time_removed_s += timeline.removed_s
+        if selected and span > -math.inf:
             result.log_s += span
             gap = span / (selected - 1) if selected > 1 else 0.0
             if not ended_early and result.passes_done + 1 < passes:
@@ -399,6 +511,14 @@ def add_parser(subparsers: Any) -> argparse.ArgumentParser:
         default=1.0,
         metavar="X",
         help="play X times as fast as recorded (default 1; 0.5 is half speed)",
+    )
+    p.add_argument(
+        "--max-gap",
+        type=_max_gap,
+        default=MAX_GAP_S,
+        metavar="S",
+        help=f"shorten every pause of more than S seconds of log time to S (default {MAX_GAP_S:g}; 'none' keeps "
+        "them all); they are counted in the summary",
     )
     p.add_argument(
         "--ignore-timestamps",
@@ -458,6 +578,15 @@ def add_parser(subparsers: Any) -> argparse.ArgumentParser:
     return p
 
 
+def _max_gap(text: str) -> float:
+    if text.strip().lower() == "none":
+        return math.inf
+    try:
+        return number(gt=0.0)(text)
+    except argparse.ArgumentTypeError:
+        raise argparse.ArgumentTypeError(f"expected a finite number > 0 or 'none', but got {text[:40]!r}") from None
+
+
 def _count(text: str) -> int:
     if not text.isdigit() or int(text) < 1:
         raise argparse.ArgumentTypeError(f"expected a whole number >= 1, but got {text[:40]!r}")
@@ -500,13 +629,14 @@ class _LogPasses:
     malformed: int = 0
     unreadable: str | None = None  # the reader's summary of the first pass that lost something
     fatal: str | None = None  # one line: why the replay stopped on bad input
+    stop: threading.Event | None = None  # asked inside the reader too (a long stretch of lines without a frame)
 
     def __call__(self) -> Iterator[can.Message]:
         from hil.logtrace import _LogFrames
 
         if self.fatal is not None:
             return
-        log = _LogFrames(self.path)
+        log = _LogFrames(self.path, stop=self.stop.is_set if self.stop is not None else None)
         try:
             for msg in log:
                 if log.malformed and not self.skip_bad:
@@ -543,17 +673,26 @@ def run(args: argparse.Namespace) -> int:
         prepare_out_file(args.report, flag="--report")
     _LogFrames(args.log).close()  # a file that cannot be opened at all is one line before the bus is opened
     selection = Selection(tuple(args.filter), args.start, args.stop, args.log_channel)
-    pacing = Pacing(None if args.ignore_timestamps else args.speed, 0.0 if args.no_spin else SPIN_S)
+    pacing = Pacing(None if args.ignore_timestamps else args.speed, 0.0 if args.no_spin else SPIN_S,
+                    max_gap_s=args.max_gap)  # fmt: skip
+    # One pass read first (a signal now unwinds at once, nothing sent): the plan is said, or refused, before the bus.
+    planning = _LogPasses(args.log, args.skip_bad)
+    plan = plan_replay(planning(), selection, pacing.max_gap_s)
+    if plan is None or planning.fatal is not None:
+        raise ConfigError([planning.fatal or f"{shorten_path(args.log)}: the log could not be read"])
+    planned_s = check_plan(plan, args.log, pacing, args.loop)
     source = _LogPasses(args.log, args.skip_bad)
     bus = open_bus(args)
     where = f"{args.interface} {log_channel(args)!r}"
     try:
         stop = stop_on_signals()  # before the start line: a signal after it stops the replay, summary and all
+        source.stop = stop
         if not args.quiet:
             passes = f"{args.loop} passes" if args.loop > 1 else "1 pass"
             pace = "as fast as the bus takes them" if pacing.speed is None else f"speed {pacing.speed:g}"
             print(
-                f"etcs-hil replay: {shorten_path(args.log)} onto {where} ({pace}, {passes}); Ctrl-C stops",
+                f"etcs-hil replay: {shorten_path(args.log)} onto {where} ({pace}, {passes}): "
+                f"{plan_text(plan, planned_s, pacing)}; Ctrl-C stops",
                 file=sys.stderr,
                 flush=True,
             )
@@ -572,6 +711,8 @@ def run(args: argparse.Namespace) -> int:
             "log_channel": selection.log_channel,
         },
         **result.as_dict(pacing),
+        "max_gap_s": pacing.max_gap_s if math.isfinite(pacing.max_gap_s) else None,
+        "planned_s": round(planned_s, 6) if planned_s is not None else None,
         "stopped_by": received_signal() if result.stopped else None,
         "malformed_lines": source.malformed,
         "unreadable": source.unreadable,
@@ -587,6 +728,45 @@ def run(args: argparse.Namespace) -> int:
     if result.stopped:
         return 0  # run_cli turns it into 130/143
     return EXIT_FAILED if result.aborted or result.refused_data else 0
+
+
+def check_plan(plan: ReplayPlan, log: Path, pacing: Pacing, passes: int) -> float | None:
+    """The planned wall time [s] (None: as fast as the bus goes); ConfigError for a replay that would not end."""
+    from etcs_common.config import shorten_path
+    from etcs_common.errors import ConfigError
+
+    shown = shorten_path(log)
+    if plan.frames == 0:
+        if passes > 1:
+            raise ConfigError([f"--loop {passes}: expected a selection to repeat, but no frame of {shown} is "
+                               "selected (see --start/--stop, --filter, --log-channel)"])  # fmt: skip
+        return None if pacing.speed is None else 0.0
+    if pacing.speed is None:
+        return None
+    if not plan.schedulable:
+        extreme = plan.max_ts if plan.span_s == math.inf else plan.min_ts
+        raise ConfigError([f"{shown}: expected timestamps a replay can be timed by, but they go from "
+                           f"{plan.first_ts:g} to {extreme:g} s (--ignore-timestamps sends without them)"])  # fmt: skip
+    planned = plan.duration_s(passes, pacing.speed)
+    if not planned <= MAX_PLANNED_S:  # also NaN and inf
+        raise ConfigError([
+            f"{shown}: expected a replay planned for at most {MAX_PLANNED_S:.0f} s (7 days), but {passes} x "
+            f"{plan.span_s:.6g} s of log at --speed {pacing.speed:g} make {planned:.4g} s (--speed, --max-gap, "
+            "--start/--stop or --loop shorten it)"
+        ])  # fmt: skip
+    return planned
+
+
+def plan_text(plan: ReplayPlan, planned_s: float | None, pacing: Pacing) -> str:
+    """The start line's plan: frames per pass, log time, the planned wall time, and the gaps shortened."""
+    text = f"{plan.frames} frame{'s' * (plan.frames != 1)} a pass"
+    if planned_s is not None:
+        hours = f" = {planned_s / 3600:.3g} h" if planned_s >= 3600 else ""
+        text += f", {plan.span_s:.3f} s of log, planned {planned_s:.3f} s{hours}"
+    if plan.gaps_shortened:
+        text += (f", {plan.gaps_shortened} gap{'s' * (plan.gaps_shortened != 1)} over {pacing.max_gap_s:g} s "
+                 f"shortened ({plan.gap_time_removed_s:.6g} s of log left out)")  # fmt: skip
+    return text
 
 
 def summary_text(report: dict[str, Any], where: str) -> str:
@@ -606,6 +786,10 @@ def summary_text(report: dict[str, Any], where: str) -> str:
             f"lateness after each deadline: p50 {late['p50_us']:g} µs, p99 {late['p99_us']:g} µs, "
             f"max {late['max_us']:g} µs"
         )
+    if report["gaps_shortened"]:
+        n = report["gaps_shortened"]
+        lines.append(f"shortened {n} gap{'s' * (n != 1)} of more than {report['max_gap_s']:g} s to it "
+                     f"({report['gap_time_removed_s']:.6g} s of log left out)")  # fmt: skip
     skipped = report["skipped"]
     if any(skipped.values()):
         lines.append("left out: " + ", ".join(f"{n} by {why.replace('_', ' ')}" for why, n in skipped.items() if n))

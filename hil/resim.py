@@ -68,6 +68,12 @@ SINGULAR_CONDITION = 1e12
 #: Jacobian leaves such a JᵀJ invertible, but not meaningfully so). Measured on case 1:
 #: k_t and R_a 0.999999; spring stiffness and Coulomb friction, told apart to 0.2 %, -0.9992.
 TIED_CORRELATION = 0.99999
+#: Plant sub-steps a re-simulation may take (the statuses' span in periods x substeps): a little more
+#: than an hour of a 1 ms, 10-sub-step loop. The arrays are sized from the log's timestamps, so one
+#: status stamped 1e6 s late would otherwise ask for gigabytes and hours of integration.
+MAX_RESIM_SUBSTEPS = 40_000_000
+#: Periods scheduled between two looks at the stop request (a signal).
+_PERIODS_PER_STOP_CHECK = 1000
 
 
 def add_parser(subparsers: Any) -> argparse.ArgumentParser:
@@ -200,6 +206,7 @@ def request_schedule(
     step_s: float,
     timeout_s: float,
     initial_v: float = 0.0,
+    stop: threading.Event | None = None,
 ) -> tuple[np.ndarray, np.ndarray]:
     """The voltage requested at each of ``periods x substeps`` sub-steps, and where the timeout held.
 
@@ -220,6 +227,8 @@ def request_schedule(
     timeout_subs = round(timeout_s / step_s)
     voltage, last_valid = initial_v, cast(int | None, 0)
     for tick in range(periods):
+        if stop is not None and tick % _PERIODS_PER_STOP_CHECK == 0 and stop.is_set():
+            raise _StopRequestedError
         lo, hi = bounds[tick], bounds[tick + 1]
         switches = sorted(((math.ceil(float(offsets[i]) / step_s - 1e-9), float(volts[i])) for i in range(lo, hi)),
                           key=lambda switch: switch[0])  # fmt: skip
@@ -231,8 +240,13 @@ def request_schedule(
     return request, timeout
 
 
-def recorded_run(decoded: DecodedLog, scenario: Scenario, time_base: str) -> RecordedRun:
-    """The log's statuses and commands on the scenario's sub-step grid; ConfigError if it holds too few."""
+def recorded_run(
+    decoded: DecodedLog, scenario: Scenario, time_base: str, stop: threading.Event | None = None
+) -> RecordedRun:
+    """The log's statuses and commands on the scenario's sub-step grid; ConfigError if it holds too few, or too many.
+
+    ``stop``: asked while the schedule is built; set, it raises :class:`_StopRequestedError`.
+    """
 
     from dbc.contract import COMMAND, COUNTER_SIGNAL, STATUS
     from dbc.messages import STATUS_ANGLE, STATUS_APPLIED_VOLTAGE, STATUS_RATE, commanded_voltages
@@ -247,6 +261,7 @@ def recorded_run(decoded: DecodedLog, scenario: Scenario, time_base: str) -> Rec
         raise ConfigError([f"{decoded.path}: expected accepted {COMMAND} frames (the recorded input), but got none"])
     period = scenario.control_period_s
     base, ticks, why = choose_time_base(status.timestamp, status.signals[COUNTER_SIGNAL], period, time_base)
+    check_span(decoded.path, status.timestamp, ticks, period, scenario.substeps)
     slot_ticks, offsets = command_slots(
         status.timestamp, ticks, command.timestamp, period, at_period_start=base == "cycle"
     )
@@ -258,7 +273,7 @@ def recorded_run(decoded: DecodedLog, scenario: Scenario, time_base: str) -> Rec
     used = ~before & ~after
     request, timeout = request_schedule(
         slot_ticks[used], offsets[used], volts[used], periods=periods, substeps=scenario.substeps,
-        step_s=scenario.step_s, timeout_s=scenario.command_timeout_s, initial_v=initial_v,
+        step_s=scenario.step_s, timeout_s=scenario.command_timeout_s, initial_v=initial_v, stop=stop,
     )  # fmt: skip
     return RecordedRun(
         time_base=base, time_base_reason=why, status_ticks=ticks, angle_rad=status.signals[STATUS_ANGLE],
@@ -266,6 +281,30 @@ def recorded_run(decoded: DecodedLog, scenario: Scenario, time_base: str) -> Rec
         request_v=request, timeout=timeout, commands_used=int(used.sum()),
         commands_before_first_status=int(before.sum()), commands_after_last_status=int(after.sum()),
     )  # fmt: skip
+
+
+def check_span(path: Path, status_ts: np.ndarray, ticks: np.ndarray, period_s: float, substeps: int) -> None:
+    """ConfigError, naming the largest gap between two statuses, if they span more than MAX_RESIM_SUBSTEPS."""
+    import numpy as np
+
+    from etcs_common.config import ConfigError, shorten_path
+
+    periods = int(ticks[-1])
+    if periods >= 0 and periods * substeps <= MAX_RESIM_SUBSTEPS:
+        return
+    # Periods counted from timestamps beyond int64 wrap around: the gap in log time is named then.
+    wrapped = periods < 0 or bool(np.any(np.diff(ticks) < 0))
+    gaps = np.diff(status_ts) if wrapped else np.diff(ticks)
+    k = int(np.argmax(gaps))
+    after_s = float(status_ts[k] - status_ts[0])
+    gap_s = float(status_ts[k + 1] - status_ts[k])
+    span = "more than 2^63 periods" if wrapped else f"{periods} periods"
+    in_periods = "" if wrapped else f" ({int(gaps[k])} periods)"
+    raise ConfigError([
+        f"{shorten_path(path)}: expected statuses spanning at most {MAX_RESIM_SUBSTEPS:.0e} plant sub-steps "
+        f"({MAX_RESIM_SUBSTEPS // substeps} periods of {period_s * 1e3:g} ms), but got {span}; "
+        f"the largest gap: {gap_s:.6g} s{in_periods} after the status at {after_s:.6g} s"
+    ])  # fmt: skip
 
 
 # -- the open-loop plant -------------------------------------------------------------------
@@ -642,7 +681,11 @@ def run(args: argparse.Namespace) -> int:
     if stop.is_set():
         print(f"etcs-hil resim: stopped by {received_signal() or 'a signal'}; nothing written", file=sys.stderr)
         return 0  # run_cli turns it into 130/143
-    recorded = recorded_run(decoded, scenario, args.time_base)
+    try:
+        recorded = recorded_run(decoded, scenario, args.time_base, stop=stop)
+    except _StopRequestedError:
+        print(f"etcs-hil resim: stopped by {received_signal() or 'a signal'}; nothing written", file=sys.stderr)
+        return 0  # run_cli turns it into 130/143
     status_message = contract.message(STATUS)
     angle_lsb = float(status_message.get_signal_by_name(STATUS_ANGLE).scale)
     voltage_lsb = float(status_message.get_signal_by_name(STATUS_APPLIED_VOLTAGE).scale)

@@ -236,7 +236,7 @@ def test_bad_flags_are_one_line_and_exit_2(
 def test_bad_time_window_is_argparse_usage_error(runs: Runs, capsys: pytest.CaptureFixture[str]) -> None:
     assert diff(runs.a, runs.b, "--time-window", "-1") == 2
     last = capsys.readouterr().err.strip().splitlines()[-1]
-    assert last == "etcs-hil diff: error: argument --time-window: expected a finite number >= 0, but got '-1'"
+    assert last == "etcs-hil diff: error: argument --time-window: expected a finite number >= 0 and <= 1, but got '-1'"
 
 
 def test_bad_files_are_one_line_and_exit_2(runs: Runs, tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
