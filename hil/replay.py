@@ -47,8 +47,9 @@ MAX_STANDARD_ID = 0x7FF
 MAX_EXTENDED_ID = 0x1FFFFFFF
 _REASON_CHARS = 120
 #: The command's default --max-gap [s]: a longer pause between frames (a capture left running, a
-#: stamp years off) is shortened to it, as canplayer -s skips gaps longer than its argument.
-MAX_GAP_S = 1.0
+#: stamp years off) is shortened to it, as canplayer -s skips gaps longer than its argument. Long
+#: enough to keep every silence an ECU's timeouts are tested with (they are tens of ms to a few s).
+MAX_GAP_S = 10.0
 #: The longest replay planned (passes x the selection's span / --speed, after --max-gap): beyond it
 #: a replay would outlast any test bench, so it is refused before the bus is opened.
 MAX_PLANNED_S = 7 * 86400.0

@@ -324,7 +324,7 @@ def _candump(path: Path, stamps: list[str]) -> Path:
 def test_replay_shortens_a_gap_of_a_million_seconds_and_says_so(tmp_path: Path) -> None:
     log = _candump(tmp_path / "gap.log", ["1000.000000", "1000.100000", "1001000.000000", "1001000.100000"])
     report = tmp_path / "replay.json"
-    done = etcs_hil("replay", log, "--report", report, cwd=tmp_path)
+    done = etcs_hil("replay", log, "--report", report, "--max-gap", "1", cwd=tmp_path)
     assert done.returncode == 0, done.stderr[-2000:]
     first = done.stderr.splitlines()[0]
     assert "4 frames a pass, 1.200 s of log, planned 1.200 s" in first
@@ -335,6 +335,17 @@ def test_replay_shortens_a_gap_of_a_million_seconds_and_says_so(tmp_path: Path) 
     assert summary["planned_s"] == pytest.approx(1.2) and summary["log_s"] == pytest.approx(1.2)
     assert summary["gap_time_removed_s"] == pytest.approx(999998.9)
     assert summary["max_gap_s"] == 1.0
+
+
+def test_replay_shortens_gaps_by_default_to_ten_seconds(tmp_path: Path) -> None:
+    """Without --max-gap a gap of 1e6 s still ends in seconds; a gap of 9 s would be kept (it is below the cap)."""
+    log = _candump(tmp_path / "gap.log", ["0.000000", "1000000.000000"])
+    report = tmp_path / "replay.json"
+    done = etcs_hil("replay", log, "--report", report, "--speed", "100", cwd=tmp_path)
+    assert done.returncode == 0, done.stderr[-2000:]
+    assert "1 gap over 10 s shortened" in done.stderr.splitlines()[0]
+    summary = json.loads(report.read_text())
+    assert summary["max_gap_s"] == 10.0 and summary["planned_s"] == pytest.approx(0.1)
 
 
 def test_replay_refuses_a_plan_beyond_seven_days_in_one_line(tmp_path: Path) -> None:
