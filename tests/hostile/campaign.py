@@ -1277,7 +1277,8 @@ class Builder:
                     "resim",
                     f"--fit {fit[:40]}",
                     [*base, "{fx}/bus.log", "--scenario", SCEN, "--fit", fit, "--out", "{out}", "--no-plot"],
-                    expect="fail",
+                    # a repeated or empty entry may be read leniently; an unknown name never
+                    expect="any" if fit.startswith("inertia") else "fail",
                 )
             )
         for value in ("-1", "nan", "abc"):
@@ -2372,8 +2373,8 @@ class Builder:
             return p, [("link", rel, "{victims}/vdir")], "any"
         if kind == "dangling":
             return p, [("link", rel, "{victims}/made-through-dangling")], "any"
-        if kind == "loop":
-            return p, [("link", rel, Path(rel).name)], "fail"
+        if kind == "loop":  # a link at a file's name is replaced, never followed: only a folder cannot be made there
+            return p, [("link", rel, Path(rel).name)], "fail" if folder else "any"
         if kind == "fifo_link":
             return p, [("fifo", "victims/fifo"), ("link", rel, "{victims}/fifo")], "fail" if folder else "any"
         if kind == "long":
@@ -3516,6 +3517,17 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--findings", type=Path, help="also write the failing inputs as Markdown here")
     p.add_argument("--list", action="store_true", help="print the inputs and exit")
     p.add_argument("--keep", action="store_true", help="keep every run folder")
+    p.add_argument(
+        "--reuse",
+        type=Path,
+        help="a previous summary whose other surfaces complete this one (rerun one surface of a full campaign)",
+    )
+    p.add_argument(
+        "--time-scale",
+        type=float,
+        default=float(os.environ.get("ETCS_HOSTILE_TIME_SCALE", "1")),
+        help="multiply every time bound (a loaded machine; default $ETCS_HOSTILE_TIME_SCALE or 1)",
+    )
     args = p.parse_args(argv)
     mode = args.mode or "fast"
     surfaces = args.surface or list(SURFACES)
@@ -3539,11 +3551,26 @@ def main(argv: list[str] | None = None) -> int:
     cases = build_cases(args.seed, mode, surfaces)
     if args.match:
         cases = [c for c in cases if args.match in c.label()]
+    for case in cases:
+        case.timeout *= args.time_scale
+        if case.sigterm_after is not None:
+            case.sigterm_after *= args.time_scale
     print(f"campaign: {len(cases)} inputs, {args.workers} workers, in {root}", file=sys.stderr, flush=True)
     fx_before = _snapshot(fx, ("mpl",))
     outcomes = run_campaign(cases, runs, fx, args.workers, keep=args.keep)
     fx_diffs = _differences(fx_before, _snapshot(fx, ("mpl",)), set())
     summary = summarize(outcomes, time.monotonic() - start, args.seed, mode)
+    if args.reuse:
+        prior = json.loads(args.reuse.read_text())
+        for name, data in prior["surfaces"].items():
+            if name not in summary["surfaces"]:
+                summary["surfaces"][name] = data
+        summary["surfaces"] = {n: summary["surfaces"][n] for n in SURFACES if n in summary["surfaces"]}
+        summary["total"] = {
+            k: sum(v.get(k, 0) for v in summary["surfaces"].values()) for k in ("inputs", "held", *KINDS, "setup")
+        }
+        summary["seconds"] = round(summary["seconds"] + prior["seconds"], 1)
+        summary["reused"] = f"{args.reuse} for {sorted(set(prior['surfaces']) - set(surfaces))}"
     if fx_diffs:
         summary["fixtures_changed"] = fx_diffs[:20]
         summary["total"]["write_outside"] += 1
