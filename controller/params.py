@@ -7,7 +7,7 @@ mismatch can be tested: by default both are the paper's Table 2.
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass, field, replace
+from dataclasses import dataclass, field, fields, replace
 from pathlib import Path
 from typing import Any, Literal
 
@@ -155,13 +155,24 @@ def controller_params_from_mapping(data: Any, *, source: str, key: str = "contro
     return build(ControllerParams, {} if data is None else data, source=source, key=key)
 
 
+#: The top-level keys of a scenario file (emulator.scenario.scenario_keys(): the controller reads scenario
+#: files but may not import the emulator; a test holds the two equal).
+SCENARIO_KEYS = ("name", "description", "duration_s", "control_period_s", "substeps", "seed", "command_timeout_s",
+                 "initial_state", "plant", "disturbance", "phases", "metrics", "faults", "rig_control", "controller")
+
+
+def controller_file_keys() -> tuple[str, ...]:
+    """The top-level keys of a file the controller reads: a scenario's, or its ``controller`` section's."""
+    return (*SCENARIO_KEYS, *(f.name for f in fields(ControllerParams) if f.init))
+
+
 def load_controller_params(path: str | Path) -> ControllerParams:
     """The ``controller`` section of a scenario file, or a file holding only that section.
 
     A scenario (it has ``phases``) without the section gets the defaults; any other file
     is the section itself, so a mistyped key in it is reported, not ignored.
     """
-    data = read_yaml(path)
+    data = read_yaml(path, kind="scenario or controller", known=controller_file_keys())
     if "controller" in data:
         return controller_params_from_mapping(data["controller"], source=str(path))
     return controller_params_from_mapping({} if "phases" in data else data, source=str(path), key="")

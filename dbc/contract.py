@@ -8,6 +8,8 @@ encodes and decodes); this module adds the end-to-end protection the DBC comment
 
 from __future__ import annotations
 
+import math
+import re
 from collections import deque
 from collections.abc import Callable, Hashable, Iterable, Mapping
 from dataclasses import dataclass, field
@@ -19,7 +21,7 @@ from typing import Any
 import can
 import cantools
 from can.typechecking import CanFilter
-from cantools.database.can import Database, Message
+from cantools.database.can import Database, Message, Signal
 
 from dbc import codec as _codec
 from dbc.codec import COUNTER_SIGNAL, CRC_SIGNAL, MessageCodec, frame_crc, message_codec
@@ -56,18 +58,144 @@ def dbc_path() -> Path:
     return Path(str(resources.files("dbc").joinpath("etcs.dbc")))
 
 
+#: What a DBC file is called: anything else (``/dev/null``, a text file, a secrets file) is refused unparsed.
+DBC_SUFFIX = ".dbc"
+#: Bytes of a DBC file: real ones are kilobytes to a megabyte or two (VW's PQ catalogue, the largest
+#: of the real DBCs this project is tested on, is 100 kB); cantools parses 4 MiB in about 10 s.
+MAX_DBC_BYTES = 4 << 20
+#: A frame's data length in bytes (CAN FD's largest): cantools' own check of a DBC's DLC of 10^6
+#: walks the bits and takes minutes.
+MAX_DLC = 64
+#: Messages and signals in a DBC: real ones have tens to a few hundred messages and hundreds to a
+#: few thousand signals (VW's PQ catalogue: 86 and 1331); cantools and the checks after it take
+#: seconds per ten thousand of either.
+MAX_DBC_MESSAGES = 10_000
+MAX_DBC_SIGNALS = 20_000
+
+# cantools' DBC tokens, in its order (formats/dbc: SKIP, NUMBER, WORD, STRING, then one character):
+# scanned before cantools parses, so that the limits above are checked before its slow parts run.
+_DBC_TOKEN = re.compile(
+    r'(?P<skip>[ \r\n\t]+|//.*?\n)|(?P<number>[-+]?\d+\.?\d*(?:[eE][+-]?\d+)?)|(?P<word>[A-Za-z0-9_]+)'
+    r'|(?P<string>"(?:\\"|[^"])*?")|(?P<char>.)',
+    re.DOTALL,
+)
+
+
+def load_dbc(path: str | Path, *, overlaps_allowed: bool = False) -> tuple[Database, str | None]:
+    """A DBC file, through the bounded reader of every input file and within the limits above.
+
+    Any failure is one ContractError line naming the file and quoting nothing of it: a file
+    not named ``*.dbc`` is refused unparsed, and a syntax error is its line and column only
+    (cantools quotes the line, which may be a secret). ``overlaps_allowed``: a file that
+    cantools' strict check refuses only for overlapping signals (real catalogues have some)
+    is loaded leniently, and the reason returned.
+    """
+    from etcs_common.config import read_bounded, shorten, shorten_path
+    from etcs_common.errors import ConfigError
+
+    path = Path(path)
+    shown = shorten_path(path)
+    try:
+        raw = read_bounded(path, max_bytes=MAX_DBC_BYTES)
+    except ConfigError as exc:
+        raise ContractError(str(exc)) from None
+    if path.suffix.lower() != DBC_SUFFIX:
+        raise ContractError(f"{shown}: expected a DBC file (a name ending in {DBC_SUFFIX}), but got another name")
+    text = raw.decode("cp1252", errors="replace")  # cantools' own reading of a .dbc
+    _check_dbc_limits(text, shown)
+    note = None
+    try:
+        try:
+            db = cantools.database.load_string(text, database_format="dbc", strict=True)
+        except cantools.database.UnsupportedDatabaseFormatError as exc:
+            if not overlaps_allowed or "overlapping" not in str(exc):
+                raise
+            note = shorten(" ".join(str(exc).split()), 160)
+            db = cantools.database.load_string(text, database_format="dbc", strict=False)
+    except cantools.database.UnsupportedDatabaseFormatError as exc:
+        raise ContractError(f"{shown}: cannot load as a DBC: {_dbc_problem(exc, text)}") from exc
+    except (ValueError, TypeError, OverflowError, RecursionError) as exc:  # a cantools check of its own
+        raise ContractError(f"{shown}: cannot load as a DBC: {type(exc).__name__}") from exc
+    if not isinstance(db, Database):
+        raise ContractError(f"{shown}: not a CAN database")
+    for message in db.messages:
+        for signal in message.signals:
+            if not _finite_range(signal):  # scale 1e308: every range check after this would overflow
+                raise ContractError(f"{shown}: signal {shorten(message.name)}.{shorten(signal.name)}: expected a "
+                                    "scale, offset and range whose physical values are finite floats, but got more")
+    return db, note
+
+
+def _finite_range(signal: Signal) -> bool:
+    """Whether the physical values of a signal's raw range (and its DBC minimum and maximum) are finite floats."""
+    try:
+        scale, offset = float(signal.scale), float(signal.offset)
+        ends = [float(end) for end in (signal.minimum, signal.maximum) if end is not None]
+        if not signal.is_float:  # a float signal's raw range is the float's own
+            raw_low = -(1 << (signal.length - 1)) if signal.is_signed else 0
+            raw_high = (1 << (signal.length - 1)) - 1 if signal.is_signed else (1 << signal.length) - 1
+            ends += [float(raw_low) * scale + offset, float(raw_high) * scale + offset]
+    except OverflowError:  # cantools keeps an integral scale as an int: 1e308 is 309 digits
+        return False
+    return all(math.isfinite(x) for x in (scale, offset, *ends))
+
+
+def _check_dbc_limits(text: str, shown: str) -> None:
+    """Refuse a DLC above MAX_DLC, more than MAX_DBC_MESSAGES or MAX_DBC_SIGNALS, from cantools' tokens, unparsed."""
+    recent: deque[tuple[str, str]] = deque(maxlen=5)  # the last tokens (kind, text), whitespace left out
+    messages = signals = 0
+    for match in _DBC_TOKEN.finditer(text):
+        kind = match.lastgroup or "char"
+        if kind == "skip":
+            continue
+        recent.append((kind, match.group()))
+        if len(recent) == 5 and recent[0] == ("word", "BO_") and [k for k, _ in recent] == [
+            "word", "number", "word", "char", "number"
+        ] and recent[3][1] == ":":  # BO_ <id> <name> : <dlc>
+            messages += 1
+            if messages > MAX_DBC_MESSAGES:
+                raise ContractError(f"{shown}: expected at most {MAX_DBC_MESSAGES} messages, but got more")
+            if _number(recent[4][1]) > MAX_DLC:
+                line = text.count("\n", 0, match.start()) + 1
+                raise ContractError(f"{shown}: expected a message length (DLC) of at most {MAX_DLC} bytes, "
+                                    f"but got more at line {line}")  # fmt: skip
+        elif kind == "char" and match.group() == ":" and len(recent) >= 3:  # SG_ <name> [<multiplexing>] :
+            before = list(recent)[-4:-1]
+            starts = [i for i, token in enumerate(before) if token == ("word", "SG_")]
+            if starts and all(k == "word" for k, _ in before[starts[-1] + 1 :]) and len(before) - starts[-1] in (2, 3):
+                signals += 1
+                if signals > MAX_DBC_SIGNALS:
+                    raise ContractError(f"{shown}: expected at most {MAX_DBC_SIGNALS} signals, but got more")
+
+
+def _number(text: str) -> float:
+    """A DBC number as cantools reads a DLC (int(x, 0)); what it cannot read, cantools refuses itself."""
+    try:
+        return int(text, 0)
+    except ValueError:
+        return 0
+
+
+def _dbc_problem(exc: Exception, text: str) -> str:
+    """cantools' reason, without the file's text: a syntax error's line and column, a check's own words."""
+    import textparser
+
+    cause = getattr(exc, "e_dbc", None) or exc.__cause__ or exc
+    if isinstance(cause, (textparser.ParseError, textparser.TokenizeError)):
+        offset = min(max(cause.offset, 0), len(text))
+        line = text.count("\n", 0, offset) + 1
+        column = offset - (text.rfind("\n", 0, offset) + 1) + 1
+        return f"invalid syntax at line {line}, column {column}"
+    from etcs_common.config import shorten
+
+    if isinstance(cause, cantools.database.errors.Error):  # its checks name messages and signals, as a key is named
+        return shorten(" ".join(str(exc).split()), 160)
+    return f"cantools refuses it ({type(cause).__name__})"  # its words quote the file's lines
+
+
 @cache
 def _load_database(path: str) -> Database:
-    try:
-        db = cantools.database.load_file(path, strict=True)
-    except FileNotFoundError:
-        raise ContractError(f"{path}: no such file") from None
-    except (cantools.database.UnsupportedDatabaseFormatError, OSError, UnicodeDecodeError) as exc:
-        detail = " ".join(str(exc).split())
-        raise ContractError(f"{path}: cannot load as a DBC: {detail}") from exc
-    if not isinstance(db, Database):
-        raise ContractError(f"{path}: not a CAN database")
-    return db
+    return load_dbc(path)[0]
 
 
 class FrameEncoder:

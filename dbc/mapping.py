@@ -41,13 +41,13 @@ from importlib import resources
 from pathlib import Path
 from typing import Any, Protocol, cast
 
-import cantools
 from cantools.database.can import Database, Message, Signal
 
 from dbc.codec import MessageCodec, generated, payload_codec, signal_range
+from dbc.contract import load_dbc
 from dbc.protection import Protection, protection_from, validate_fits
 from etcs_common.config import describe_given, read_yaml, shorten, shorten_path, suggest
-from etcs_common.errors import ConfigError
+from etcs_common.errors import ConfigError, ContractError
 
 #: Who sends a quantity: the emulated throttle body, the ECU, or the rig (the rest of the car).
 ETB, ECU, RIG = "etb", "ecu", "rig"
@@ -334,7 +334,7 @@ def load_mapping(path: str | Path, *, require: tuple[str, ...] = REQUIRED) -> Bu
     """
     path = Path(path)
     source = shorten_path(path)
-    data = read_yaml(path)
+    data = read_yaml(path, kind="mapping", known=_TOP_KEYS)
     problems = _Problems(source)
     for key in data:
         if key not in _TOP_KEYS:
@@ -345,7 +345,12 @@ def load_mapping(path: str | Path, *, require: tuple[str, ...] = REQUIRED) -> Bu
             "dbc", f"expected the DBC's file name (relative to the mapping), but got {describe_given(dbc_name)}"
         )
         raise ConfigError(problems.items)
-    dbc_path = (path.parent / dbc_name).resolve()
+    try:
+        dbc_path = (path.parent / dbc_name).resolve()
+    except (OSError, RuntimeError, ValueError) as exc:  # a symlink loop (RuntimeError before Python 3.13)
+        reason = "a loop of symbolic links" if isinstance(exc, RuntimeError) else getattr(exc, "strerror", None)
+        problems.add("dbc", f"cannot resolve {describe_given(dbc_name)} ({reason or type(exc).__name__})")
+        raise ConfigError(problems.items) from exc
     database, dbc_note = _load_dbc(dbc_path, source)
     messages_data = data.get("messages")
     if not isinstance(messages_data, dict) or not messages_data:
@@ -363,10 +368,10 @@ def load_mapping(path: str | Path, *, require: tuple[str, ...] = REQUIRED) -> Bu
                 problems.add(f"messages.{message.name}.signals.{binding.signal}",
                              f"{binding.quantity} is already carried by {seen[binding.quantity]}")  # fmt: skip
             seen[binding.quantity] = f"{message.name}.{binding.signal}"
-    if not problems.items:
-        for quantity in require:
-            if quantity not in seen:
-                problems.add("messages", f"expected a signal carrying {quantity}: every layout needs it")
+    missing = [quantity for quantity in require if quantity not in seen]
+    if missing and not problems.items:  # one problem for all: each would repeat the path
+        problems.add("messages", f"expected a signal carrying {' and '.join(missing)}: every layout needs "
+                     f"{'them' if len(missing) > 1 else 'it'}")  # fmt: skip
     if problems.items:
         raise ConfigError(problems.items)
     return BusMapping(path=path, dbc_path=dbc_path, database=database, messages=tuple(messages), dbc_note=dbc_note)
@@ -377,25 +382,13 @@ def _load_dbc(path: Path, source: str) -> tuple[Database, str | None]:
 
     cantools' strict load refuses a whole file for two overlapping signals in any message
     (VW's PQ catalogue has some). Such a file is loaded leniently, the reason kept, and the
-    messages the mapping uses are checked for overlaps among the signals it writes.
+    messages the mapping uses are checked for overlaps among the signals it writes. The file
+    is read as every DBC is (:func:`dbc.contract.load_dbc`: bounded, its text never quoted).
     """
-    note = None
     try:
-        try:
-            db = cantools.database.load_file(str(path), strict=True)
-        except cantools.database.UnsupportedDatabaseFormatError as exc:
-            if "overlapping" not in str(exc):
-                raise
-            note = shorten(" ".join(str(exc).split()), 160)
-            db = cantools.database.load_file(str(path), strict=False)
-    except FileNotFoundError:
-        raise ConfigError([f"{source}: key 'dbc': no such file {shorten_path(path)}"]) from None
-    except (cantools.database.UnsupportedDatabaseFormatError, OSError, UnicodeDecodeError, ValueError) as exc:
-        detail = shorten(" ".join(str(exc).split()), 120)
-        raise ConfigError([f"{source}: key 'dbc': cannot load {shorten_path(path)} as a DBC: {detail}"]) from exc
-    if not isinstance(db, Database):
-        raise ConfigError([f"{source}: key 'dbc': {shorten_path(path)} is not a CAN database"])
-    return db, note
+        return load_dbc(path, overlaps_allowed=True)
+    except ContractError as exc:
+        raise ConfigError([f"{source}: key 'dbc': {exc}"]) from exc
 
 
 def _message(database: Database, name: str, spec: Any, problems: _Problems) -> MappedMessage | None:

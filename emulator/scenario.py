@@ -14,7 +14,7 @@ from __future__ import annotations
 
 import math
 from bisect import bisect_right
-from dataclasses import dataclass, field, replace
+from dataclasses import dataclass, field, fields, replace
 from pathlib import Path
 from typing import Any, Literal
 
@@ -275,6 +275,11 @@ class Scenario:
 CONTROLLER_SECTION = "controller"
 
 
+def scenario_keys() -> tuple[str, ...]:
+    """The top-level keys a scenario file may have: a file (or a ``base:``) with none of them is not one."""
+    return (*(f.name for f in fields(Scenario) if f.init), CONTROLLER_SECTION)
+
+
 def scenario_from_mapping(data: dict[str, Any], *, source: str) -> Scenario:
     """Build the rig side of a scenario; the ``controller`` section is left to the ECU side."""
     rig_part = {k: v for k, v in data.items() if k != CONTROLLER_SECTION}
@@ -283,7 +288,7 @@ def scenario_from_mapping(data: dict[str, Any], *, source: str) -> Scenario:
 
 def load_scenario(path: str | Path, *, duration_s: float | None = None) -> Scenario:
     """Load and check a scenario; ``duration_s`` overrides its length (the CLIs' --duration)."""
-    scenario = scenario_from_mapping(read_yaml(path), source=str(path))
+    scenario = scenario_from_mapping(read_yaml(path, kind="scenario", known=scenario_keys()), source=str(path))
     if duration_s is None:
         return scenario
     if not 0 < duration_s <= 1e5:

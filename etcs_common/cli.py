@@ -21,7 +21,7 @@ import traceback
 from collections.abc import Callable, Iterable, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any
+from typing import Any, NoReturn
 
 from etcs_common.errors import EXIT_BAD_INPUT, BusSetupError, ConfigError, EtcsError, Interrupted, OutputError
 
@@ -369,19 +369,49 @@ def open_bus(args: argparse.Namespace, **extra: Any) -> Any:
     for key, value in given.items():
         if value is not None:
             setattr(namespace, key, value)
-    where = f"on {channel!r}" if channel is not None else "on its default channel"
+    import configparser
+
+    from etcs_common.config import shorten
+
+    where = f"on '{shorten(channel)}'" if channel is not None else "on its default channel"
     try:
         return can.cli.create_bus_from_namespace(namespace, ignore_config=not args.python_can_config, **extra)
-    except argparse.ArgumentError as exc:  # its message holds the whole namespace: the cause says what went wrong
-        cause = exc.__cause__ if exc.__cause__ is not None else exc
+    except (argparse.ArgumentError, configparser.Error) as exc:  # the ArgumentError's message holds the namespace
+        cause = exc.__cause__ if isinstance(exc, argparse.ArgumentError) and exc.__cause__ is not None else exc
+        if isinstance(cause, configparser.Error):
+            raise BusSetupError(_config_file_problem(cause)) from cause
         if isinstance(cause, TypeError) and channel is None and "channel" in str(cause):  # no default channel
             raise BusSetupError(f"-i {args.interface} needs a channel: give it with -c CHANNEL") from cause
-        reason = str(cause) or type(cause).__name__
+        reason = shorten(" ".join(str(cause).split()), 120) or type(cause).__name__
         raise BusSetupError(f"cannot open {args.interface} bus {where}: {reason}") from cause
+
+
+def _config_file_problem(exc: Exception) -> str:
+    """configparser's error on python-can's configuration file, as its file and line: its own words quote the line."""
+    import configparser
+
+    from etcs_common.config import shorten_path
+
+    kinds = ((configparser.MissingSectionHeaderError, "no [section] header before it"),
+             (configparser.DuplicateSectionError, "a section given twice"),
+             (configparser.DuplicateOptionError, "an option given twice in a section"),
+             (configparser.ParsingError, "expected KEY = VALUE"),
+             (configparser.InterpolationError, "a bad %-interpolation"))  # fmt: skip
+    what = next((text for kind, text in kinds if isinstance(exc, kind)), type(exc).__name__)
+    source = getattr(exc, "source", None)
+    line = getattr(exc, "lineno", None)
+    errors = getattr(exc, "errors", None)
+    if line is None and errors:
+        line = errors[0][0]
+    place = f"{shorten_path(source)}" if isinstance(source, str) else "a file"
+    at = f" at line {line}" if isinstance(line, int) else ""
+    return f"--python-can-config: cannot read python-can's configuration {place}{at}: {what}"
 
 
 #: Problems shown on the error line (each names its file and key); the rest are counted.
 MAX_PROBLEMS_SHOWN = 5
+#: The longest error line, ``prog: error: `` included: one a user reads whole, whatever the input.
+MAX_ERROR_LINE_CHARS = 300
 
 
 @dataclass
@@ -493,14 +523,32 @@ def prepare_out_file(path: Path, *, flag: str) -> Path:
     return path
 
 
-def _error_line(exc: EtcsError) -> str:
-    """One line whatever the error: a ConfigError shows its first problems and counts the rest."""
-    if isinstance(exc, ConfigError) and len(exc.problems) > MAX_PROBLEMS_SHOWN:
-        more = len(exc.problems) - MAX_PROBLEMS_SHOWN
-        text = "; ".join(exc.problems[:MAX_PROBLEMS_SHOWN]) + f"; and {more} more problem{'s' * (more > 1)}"
-    else:
-        text = str(exc)
-    return " ".join(text.splitlines())
+def _error_line(exc: EtcsError, prefix: str = "") -> str:
+    """One line whatever the error, ``prefix`` and all within MAX_ERROR_LINE_CHARS.
+
+    A ConfigError shows as many of its first MAX_PROBLEMS_SHOWN problems as fit and counts the rest.
+    """
+    problems = exc.problems if isinstance(exc, ConfigError) and exc.problems else [str(exc)]
+    return fit_error_line([" ".join(problem.splitlines()) for problem in problems], MAX_ERROR_LINE_CHARS - len(prefix))
+
+
+def fit_error_line(problems: Sequence[str], budget: int) -> str:
+    """``problems`` joined by '; ', as many whole ones as fit in ``budget`` characters, then "and N more problems"."""
+    budget = max(budget, 60)  # a prog name of hundreds of characters still leaves the problem some room
+
+    def more(count: int) -> str:
+        return f"; and {count} more problem{'s' * (count > 1)}" if count else ""
+
+    shown = 1
+    for count in range(min(len(problems), MAX_PROBLEMS_SHOWN), 1, -1):
+        if len("; ".join(problems[:count])) + len(more(len(problems) - count)) <= budget:
+            shown = count
+            break
+    tail = more(len(problems) - shown)
+    text = "; ".join(problems[:shown])
+    if len(text) + len(tail) > budget:
+        text = text[: budget - len(tail) - 1] + "…"
+    return text + tail
 
 
 def _redeliver_interrupts(previous: Callable[[Any], object]) -> Callable[[Any], object]:
@@ -652,10 +700,27 @@ def _bus_parameters(interface: str) -> set[str]:
     return names - {"self", "args", "kwargs"}
 
 
+def _cap_usage_errors(parser: argparse.ArgumentParser) -> None:
+    """argparse's own error lines within MAX_ERROR_LINE_CHARS too: it quotes a bad choice or number whole."""
+    print_error = parser.error
+    prefix = f"{parser.prog}: error: "
+
+    def error(message: str) -> NoReturn:
+        print_error(fit_error_line([" ".join(message.splitlines())], MAX_ERROR_LINE_CHARS - len(prefix)))
+        raise AssertionError("unreachable: argparse's error() exits")
+
+    parser.error = error  # type: ignore[method-assign]
+    for action in parser._actions:
+        if isinstance(action, argparse._SubParsersAction):
+            for sub in dict.fromkeys(action.choices.values()):
+                _cap_usage_errors(sub)
+
+
 def _parse_and_run(
     body: Callable[[argparse.Namespace], int], parser: argparse.ArgumentParser, argv: Sequence[str] | None
 ) -> int:
     _add_debug(parser)
+    _cap_usage_errors(parser)
     try:
         args, unknown = parser.parse_known_args(argv)
         if not args.debug:
@@ -672,7 +737,8 @@ def _parse_and_run(
     except EtcsError as exc:
         if args.debug:
             traceback.print_exc()
-        print(f"{parser.prog}: error: {_error_line(exc)}", file=sys.stderr)
+        prefix = f"{parser.prog}: error: "
+        print(f"{prefix}{_error_line(exc, prefix)}", file=sys.stderr)
         return EXIT_BAD_INPUT
     except KeyboardInterrupt:
         return 130

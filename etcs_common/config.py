@@ -22,7 +22,7 @@ import re
 import stat
 import types
 import typing
-from collections.abc import Iterable, Mapping
+from collections.abc import Collection, Iterable, Mapping
 from pathlib import Path
 from typing import Any, TypeVar
 
@@ -139,16 +139,28 @@ def param(
 BASE_KEY = "base"
 
 
-def read_yaml(path: str | Path, *, _seen: tuple[Path, ...] = ()) -> dict[str, Any]:
+#: What a YAML input file is called: anything else (``/etc/shadow``, a log) is refused unread.
+YAML_SUFFIXES = (".yaml", ".yml")
+
+
+def read_yaml(path: str | Path, *, kind: str = "YAML", known: Collection[str] = (),
+              _seen: tuple[Path, ...] = ()) -> dict[str, Any]:  # fmt: skip
     """Load a YAML mapping (pyyaml's safe loader, within the limits above); any failure is a one-line ConfigError.
 
     A file may name another with ``base: other.yaml`` (relative to itself): it is loaded
     first and this file's mappings are merged into it key by key (lists and scalars
     replace), so a variant states only what differs.
+
+    ``known``: the top-level keys a file of this ``kind`` may have. Each file of the chain
+    that has keys must have one of them: one that has none is not a file of this kind (a
+    secrets file named as a ``base:``), and is refused without quoting any of its keys.
     """
     path = Path(path)
     shown = shorten_path(path)
     data = _read_one(path)
+    if known and data and not any(isinstance(key, str) and (key in known or key == BASE_KEY) for key in data):
+        raise ConfigError([f"{shown}: expected a {kind} file, but none of its top-level keys is one "
+                           f"({shorten(', '.join(sorted(known)), 80)})"])  # fmt: skip
     base = data.pop(BASE_KEY, None)
     if base is None:
         return data
@@ -165,7 +177,7 @@ def read_yaml(path: str | Path, *, _seen: tuple[Path, ...] = ()) -> dict[str, An
         raise ConfigError([f"{where}: cannot resolve {describe_given(base)} ({exc})"]) from exc
     if base_path in _seen or base_path == own:
         raise ConfigError([f"{where}: {describe_given(base)} includes itself"])
-    merged = read_yaml(base_path, _seen=(*_seen, own))
+    merged = read_yaml(base_path, kind=kind, known=known, _seen=(*_seen, own))
     return _merge(merged, data)
 
 
@@ -182,6 +194,9 @@ def _merge(base: dict[str, Any], override: dict[str, Any]) -> dict[str, Any]:
 def _read_one(path: Path) -> dict[str, Any]:
     shown = shorten_path(path)
     raw = _read_bytes(path, shown)
+    if path.suffix.lower() not in YAML_SUFFIXES:  # after the regular-file check: a FIFO or device says so
+        raise ConfigError([f"{shown}: expected a YAML file (a name ending in {' or '.join(YAML_SUFFIXES)}), "
+                           "but got another name"])  # fmt: skip
     try:
         text = raw.decode("utf-8")
     except UnicodeDecodeError as exc:
@@ -201,7 +216,16 @@ def _read_one(path: Path) -> dict[str, Any]:
     return data
 
 
-def _read_bytes(path: Path, shown: str) -> bytes:
+def read_bounded(path: str | Path, *, max_bytes: int = MAX_FILE_BYTES) -> bytes:
+    """An untrusted input file's bytes: a regular file of at most ``max_bytes``, else one ConfigError line.
+
+    The reader of every input file (YAML and DBC alike): never blocks on a FIFO, never reads a device.
+    """
+    path = Path(path)
+    return _read_bytes(path, shorten_path(path), max_bytes)
+
+
+def _read_bytes(path: Path, shown: str, max_bytes: int = MAX_FILE_BYTES) -> bytes:
     """The file's bytes, if it is a regular file within the size cap (never blocks on a FIFO or device)."""
     fd = -1
     try:
@@ -222,10 +246,10 @@ def _read_bytes(path: Path, shown: str) -> bytes:
         if not stat.S_ISREG(info.st_mode):
             raise ConfigError([f"{shown}: expected a regular file, but got {_filedescribe_given(info.st_mode)}"])
         # /proc files say size 0 and have content: the read itself is capped too
-        raw = f.read(MAX_FILE_BYTES + 1) if info.st_size <= MAX_FILE_BYTES else b""
-    if info.st_size > MAX_FILE_BYTES or len(raw) > MAX_FILE_BYTES:
-        size = f"{info.st_size} bytes" if info.st_size > MAX_FILE_BYTES else "more"
-        raise ConfigError([f"{shown}: expected a file of at most {MAX_FILE_BYTES} bytes, but got {size}"])
+        raw = f.read(max_bytes + 1) if info.st_size <= max_bytes else b""
+    if info.st_size > max_bytes or len(raw) > max_bytes:
+        size = f"{info.st_size} bytes" if info.st_size > max_bytes else "more"
+        raise ConfigError([f"{shown}: expected a file of at most {max_bytes} bytes, but got {size}"])
     return raw
 
 

@@ -564,7 +564,7 @@ def load_matrix(path: str | Path, *, trials: int | None = None, seed: int | None
     Raises one ConfigError listing every problem found, each naming the file and the key.
     """
     path = Path(path)
-    data = read_yaml(path)  # hostile files (a list, a bomb, a megabyte) end here, in one line
+    data = read_yaml(path, kind="sweep", known=TOP_KEYS)  # hostile files (a list, a bomb, a secret) end here
     loader = _Loader(path)
     problems = loader.problems
     for key in data:

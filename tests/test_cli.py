@@ -219,7 +219,8 @@ def test_more_problems_than_fit_are_counted_not_printed(tmp_path: Path, capsys) 
     bad.write_text((SCENARIOS / "case1.yaml").read_text() + "".join(f"junk{i}: 1\n" for i in range(40)))
     assert hil_main(["simulate", str(bad)]) == 2
     err = _one_error_line(capsys.readouterr().err, "etcs-hil")
-    assert err.count("unknown key") == 5 and err.endswith("; and 35 more problems\n")
+    shown = err.count("unknown key")  # at most 5, as many as fit in the line's 300 characters
+    assert 1 <= shown <= 5 and err.endswith(f"; and {40 - shown} more problems\n") and len(err) <= 301, err
 
 
 # -- non-finite states, strict JSON, metrics of a run that ended early -------------------

@@ -156,8 +156,8 @@ def test_a_hostile_scenario_is_one_short_line(case: str, short_tmp: Path) -> Non
         ("/dev/zero", "/dev/zero: expected a regular file, but got a character device"),
         ("fifo", "fifo: expected a regular file, but got a FIFO"),
         (".", "expected a regular file, but got a directory"),
-        ("/etc/passwd", "/etc/passwd: expected a mapping at the top level, but got a string"),
-        ("/proc/self/environ", "unacceptable character #x0000"),
+        ("/etc/passwd", "/etc/passwd: expected a YAML file (a name ending in .yaml or .yml), but got another name"),
+        ("/proc/self/environ", "/environ: expected a YAML file"),  # read (size 0, capped), then refused
         ("bomb.yaml", "bomb.yaml: invalid YAML at line 5, column 5: expected at most 100000 values"),
         ("recursive.yaml", "recursive.yaml: invalid YAML at line 1, column 4: expected an alias outside"),
         ("huge.yaml", f"huge.yaml: expected a file of at most {MAX_FILE_BYTES} bytes, but got {MAX_FILE_BYTES + 1}"),
@@ -185,7 +185,10 @@ def test_a_fifo_or_a_big_log_as_the_scenario_itself(short_tmp: Path) -> None:
     log = short_tmp / "bus.log"  # a candump log is one long YAML string: it used to be printed whole
     log.write_text("".join(f"({i / 1000:.6f}) vcan0 110#{i % 256:02X}00112233445566 R\n" for i in range(20000)))
     problems = outcome(load_scenario, log)
-    assert problems == [f"{log}: expected a mapping at the top level, but got a string"]
+    assert problems == [f"{log}: expected a YAML file (a name ending in .yaml or .yml), but got another name"]
+    log.rename(short_tmp / "bus.yaml")  # named as YAML, it is still not a mapping
+    problems = outcome(load_scenario, short_tmp / "bus.yaml")
+    assert problems == [f"{short_tmp}/bus.yaml: expected a mapping at the top level, but got a string"]
 
 
 # -- the fuzz ---------------------------------------------------------------------------
