@@ -54,6 +54,7 @@ import subprocess
 import sys
 import threading
 import time
+import zlib
 from collections.abc import Callable
 from concurrent.futures import ThreadPoolExecutor, as_completed
 from dataclasses import dataclass, field
@@ -642,15 +643,19 @@ def special(kind: str, rel: str) -> list[tuple[Any, ...]]:
     return [("bytes", rel, b"\x00\xff" + SECRET.encode() + bytes(range(256)))]
 
 
-def bus(rng: random.Random) -> list[str]:
-    return [
-        "-i",
-        "udp_multicast",
-        "-c",
-        f"239.74.{rng.randint(180, 250)}.{rng.randint(1, 250)}",
-        "--bus-kwargs",
-        f"port={rng.randint(41000, 59000)}",
-    ]
+def bus(rng: random.Random | None = None) -> list[str]:
+    """A private udp_multicast bus: expanded per input when it runs (two inputs never share one)."""
+    return ["{BUS}"]
+
+
+def expand_bus(argv: list[str], label: str) -> list[str]:
+    h = zlib.crc32(label.encode())
+    group = f"239.74.{180 + h % 70}.{1 + (h >> 8) % 250}"
+    port = 41000 + (h >> 16) % 18000
+    out: list[str] = []
+    for a in argv:
+        out += ["-i", "udp_multicast", "-c", group, "--bus-kwargs", f"port={port}"] if a == "{BUS}" else [a]
+    return out
 
 
 class Builder:
@@ -2433,12 +2438,7 @@ class Builder:
                 [
                     "etcs-controller",
                     SCEN,
-                    "-i",
-                    "udp_multicast",
-                    "-c",
-                    "239.74.222.1",
-                    "--bus-kwargs",
-                    "port=45777",
+                    "{BUS}",
                     "--report",
                     "{T}",
                 ],
@@ -2788,19 +2788,14 @@ class Builder:
             "doctor": (["etcs-hil", "doctor"], ["-c"]),
             "mapping": (["etcs-hil", "mapping", "check"], ["--partial", "--nope"]),
             "controller": (
-                ["etcs-controller", SCEN, "-i", "udp_multicast", "-c", "239.74.230.9", "--bus-kwargs", "port=47001"],
+                ["etcs-controller", SCEN, "{BUS}"],
                 ["--law", "--idle-timeout", "--silence-timeout", "--report", "-b", "--timing"],
             ),
             "emulator": (
                 [
                     "etcs-emulator",
                     SCEN,
-                    "-i",
-                    "udp_multicast",
-                    "-c",
-                    "239.74.230.10",
-                    "--bus-kwargs",
-                    "port=47002",
+                    "{BUS}",
                     "--out",
                     "{out}",
                     "--no-plot",
@@ -3199,7 +3194,7 @@ def run_case(case: Case, root: Path, fx: Path, keep: bool = False) -> Outcome:
     (t / "victims" / "target-victim").write_text("victim target\n")
     immutables: list[Path] = []
     failures: dict[str, str] = {}
-    argv = [sub(a, ctx) for a in case.argv]
+    argv = [sub(a, ctx) for a in expand_bus(case.argv, case.label())]
     if argv[0] in ("etcs-hil", "etcs-emulator", "etcs-controller"):
         argv[0] = _cmd(argv[0])
     command = shlex.join([*(f"{k}={shlex.quote(sub(v, ctx))}" for k, v in case.env.items()), *argv])
