@@ -374,6 +374,8 @@ def open_bus(args: argparse.Namespace, **extra: Any) -> Any:
     from etcs_common.config import shorten
 
     where = f"on '{shorten(channel)}'" if channel is not None else "on its default channel"
+    if args.python_can_config:
+        _check_python_can_config_files()
     try:
         return can.cli.create_bus_from_namespace(namespace, ignore_config=not args.python_can_config, **extra)
     except (argparse.ArgumentError, configparser.Error) as exc:  # the ArgumentError's message holds the namespace
@@ -384,6 +386,25 @@ def open_bus(args: argparse.Namespace, **extra: Any) -> Any:
             raise BusSetupError(f"-i {args.interface} needs a channel: give it with -c CHANNEL") from cause
         reason = shorten(" ".join(str(cause).split()), 120) or type(cause).__name__
         raise BusSetupError(f"cannot open {args.interface} bus {where}: {reason}") from cause
+
+
+def _check_python_can_config_files() -> None:
+    """python-can reads each of its configuration files whole, whatever it is: each that exists must be a small file.
+
+    A ``~/.canrc`` that is /dev/zero fills the memory, a FIFO blocks for good (checked as every input file is).
+    """
+    import can.util
+
+    from etcs_common.config import read_bounded
+
+    for name in can.util.CONFIG_FILES:
+        path = Path(name).expanduser()
+        if not path.exists():  # python-can skips a missing file (and a dangling link) too
+            continue
+        try:
+            read_bounded(path)
+        except ConfigError as exc:
+            raise BusSetupError(f"--python-can-config: python-can's configuration {exc}") from None
 
 
 def _config_file_problem(exc: Exception) -> str:

@@ -283,6 +283,23 @@ def test_a_malformed_canrc_is_its_file_and_line(
     assert line.endswith(f"{home / '.canrc'} at line 3: a section given twice"), line
 
 
+@pytest.mark.parametrize("kind", ["fifo", "/dev/zero"])
+def test_a_canrc_that_is_a_fifo_or_a_device_is_refused_unread(kind: str, folder: Path, monkeypatch: pytest.MonkeyPatch,
+                                                              capsys: pytest.CaptureFixture[str]) -> None:  # fmt: skip
+    home = folder / "home"
+    home.mkdir()
+    if kind == "fifo":
+        os.mkfifo(home / ".canrc")  # nobody writes to it: python-can's read blocks for ever
+    else:
+        (home / ".canrc").symlink_to(kind)  # python-can's read fills the memory
+    monkeypatch.setenv("HOME", str(home))
+    argv = ["run", str(CASE1), "--duration", "0.01", "--out", str(folder / "o"), "--python-can-config",
+            "-i", "socketcan"]  # fmt: skip
+    line = refused(capsys, hil_main, argv)
+    expected = "a FIFO" if kind == "fifo" else "a character device"
+    assert line.endswith(f"python-can's configuration {home / '.canrc'}: expected a regular file, but got {expected}")
+
+
 # -- every error line within 300 characters -------------------------------------------------------
 
 

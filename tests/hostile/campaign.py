@@ -654,7 +654,8 @@ def expand_bus(argv: list[str], label: str) -> list[str]:
     port = 41000 + (h >> 16) % 18000
     out: list[str] = []
     for a in argv:
-        out += ["-i", "udp_multicast", "-c", group, "--bus-kwargs", f"port={port}"] if a == "{BUS}" else [a]
+        flags = ["-i", "udp_multicast", "-c", group, "--bus-kwargs", f"port={port}"]
+        out += flags if a == "{BUS}" else [a.replace("{BUS}", " ".join(flags))]
     return out
 
 
@@ -2893,7 +2894,18 @@ class Builder:
                 expect="fail",
             )
         )
+        c.append(self.cli_two_rigs())
         return c
+
+    def cli_two_rigs(self) -> Case:
+        emu = "{bin}/etcs-emulator {repo}/scenarios/case1.yaml {BUS} --no-plot --out {out}/"
+        return Case(
+            "cli",
+            "two emulators on one channel: the refusal is one line of at most 300 characters",
+            ["sh", "-c", f"{emu}a & {emu}b; r=$?; wait; exit $r"],
+            expect="fail",
+            fast=True,
+        )
 
     def cli_mut(self, rng: random.Random, k: int) -> Case:
         pool = self._cli_pool()
@@ -3189,6 +3201,7 @@ def run_case(case: Case, root: Path, fx: Path, keep: bool = False) -> Outcome:
         "victims": str(t / "victims"),
         "home": str(t / "home"),
         "repo": str(REPO),
+        "bin": str(BIN),
         "fx": str(fx),
     }
     (t / "victims" / "target-victim").write_text("victim target\n")
