@@ -1,13 +1,106 @@
-"""numba's ``njit`` as the project uses it: cached on disk where it can be, compiled anew where not."""
+"""numba's ``njit`` as the project uses it: cached on disk where it can be, compiled anew where not.
+
+numba reads its ``NUMBA_*`` environment variables once, when it is first imported, and takes
+some of them on trust: ``NUMBA_NUM_THREADS=0`` ends that import in a traceback, ``100000``
+ends the first parallel kernel in a segmentation fault (more threads than the machine starts),
+an unknown ``NUMBA_THREADING_LAYER`` ends it in a traceback, and a value it cannot parse at
+all is ignored with a warning a dozen lines long. Every compiled module imports numba through
+this one, so the variables are checked here, before that import: a thread count that is not
+an integer >= 1 or a threading layer numba does not know is one line and exit 2; a thread
+count over the usable cores is lowered to them with a one-line warning (the kernels are
+compute-bound: more threads only share the cores); any other value numba cannot parse is
+a one-line warning (numba uses its default for it, as it says).
+"""
 
 from __future__ import annotations
 
+import os
+import re
+import sys
+import warnings
 from collections.abc import Callable
+from pathlib import Path
 from typing import Any, TypeVar, cast
 
-import numba
+from etcs_common.errors import ConfigError
+from etcs_common.text import shorten
 
 F = TypeVar("F", bound=Callable[..., Any])
+
+#: The names numba's ``NUMBA_THREADING_LAYER`` takes (numba.np.ufunc.parallel's own list, and its default).
+THREADING_LAYERS = ("default", "safe", "threadsafe", "forksafe", "tbb", "omp", "workqueue")
+#: numba's warning about a variable it could not parse (numba.core.config._readenv), up to the traceback it appends.
+_UNPARSED = re.compile(r"Environment variable '(?P<name>[^']*)' is defined but its associated value '(?P<value>.*?)' "
+                       r"could not be parsed", re.DOTALL)  # fmt: skip
+
+
+def usable_cores() -> int:
+    """The cores this process may run on (its CPU affinity, as taskset or a container's cpuset sets it)."""
+    try:
+        return len(os.sched_getaffinity(0)) or 1
+    except (AttributeError, OSError):  # not Linux
+        return os.cpu_count() or 1
+
+
+def _prog() -> str:
+    """The command's name for a warning line: ``etcs-hil``, also under ``python -m hil``."""
+    argv0 = Path(sys.argv[0]) if sys.argv and sys.argv[0] else Path("etcs")
+    if argv0.name == "__main__.py":
+        return {"hil": "etcs-hil", "emulator": "etcs-emulator", "controller": "etcs-controller"}.get(
+            argv0.parent.name, argv0.parent.name
+        )
+    return argv0.name
+
+
+def _warn(text: str) -> None:
+    print(f"{_prog()}: warning: {text}", file=sys.stderr)
+
+
+def check_numba_environment(environ: Any = os.environ) -> None:
+    """Refuse the ``NUMBA_*`` values numba would crash on, and lower a thread count over the usable cores.
+
+    Changes ``environ`` (the process's environment: Dask's local workers inherit it) only to
+    lower ``NUMBA_NUM_THREADS``. Raises one ConfigError naming every variable refused.
+    """
+    problems: list[str] = []
+    threads_text = environ.get("NUMBA_NUM_THREADS")
+    if threads_text is not None:
+        try:
+            threads: int | None = int(threads_text)  # numba's own parse: int() of the text
+        except ValueError:
+            threads = None
+        if threads is None or threads < 1:
+            problems.append(f"environment variable NUMBA_NUM_THREADS: expected an integer >= 1 (numba's thread count; "
+                            f"unset it for one thread per core), but got '{shorten(threads_text)}'")  # fmt: skip
+        elif threads > (cores := usable_cores()):
+            environ["NUMBA_NUM_THREADS"] = str(cores)
+            _warn(f"NUMBA_NUM_THREADS={threads} is more than the {cores} usable cores: {cores} threads instead")
+    layer = environ.get("NUMBA_THREADING_LAYER")
+    if layer is not None and layer.lower() not in THREADING_LAYERS:
+        problems.append(f"environment variable NUMBA_THREADING_LAYER: expected one of {', '.join(THREADING_LAYERS)}, "
+                        f"but got '{shorten(layer)}'")  # fmt: skip
+    if problems:
+        raise ConfigError(problems)
+
+
+def _import_numba() -> Any:
+    """``import numba``, its warnings about values it could not parse each made one line."""
+    with warnings.catch_warnings(record=True) as caught:
+        warnings.simplefilter("always")
+        import numba
+    for warning in caught:
+        match = _UNPARSED.match(str(warning.message))
+        if match:
+            _warn(f"{shorten(match['name'])}='{shorten(match['value'])}' in the environment is not a value numba "
+                  "can parse: ignored (numba's default)")  # fmt: skip
+        else:  # anything else numba said while importing, as it said it (the filters in force decide)
+            warnings.warn_explicit(warning.message, warning.category, warning.filename, warning.lineno)
+    return numba
+
+
+if "numba" not in sys.modules:  # once, before numba reads its environment
+    check_numba_environment()
+numba = _import_numba()
 
 
 def compiled(function: F) -> F:

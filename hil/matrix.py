@@ -63,6 +63,8 @@ __all__ = [
     "Matrix",
     "TrialSpec",
     "Variation",
+    "base_cases",
+    "iter_trial_specs",
     "load_matrix",
     "trial_case",
     "trial_count",
@@ -72,7 +74,7 @@ __all__ = [
 
 #: The top-level keys of a matrix file.
 TOP_KEYS = ("name", "seed", "scenarios", "laws", "trials", "duration_s", "grid", "random")
-#: Draws per (scenario, law, grid point), and trials in the whole sweep: the enumeration is a list in memory.
+#: Draws per (scenario, law, grid point), and trials in the whole sweep (enumerated lazily, but one row each is kept).
 MAX_TRIALS = 10**7
 #: The seed is an unsigned 63-bit integer (numpy's SeedSequence takes any; a results table's int64 column does not).
 SEED_LIMIT = 2**63
@@ -721,8 +723,18 @@ def trial_spec(matrix: Matrix, index: int) -> TrialSpec:
 
 def trial_specs(matrix: Matrix) -> list[TrialSpec]:
     """Every trial, in order: scenario, law, grid point (itertools.product, file order), draw."""
+    return list(iter_trial_specs(matrix))
+
+
+def iter_trial_specs(matrix: Matrix) -> Iterator[TrialSpec]:
+    """The trials of :func:`trial_specs` one at a time: a sweep of 10**7 never holds their list."""
     plan = _Plan(matrix)
-    return [plan.spec(i) for i in range(plan.count)]
+    return map(plan.spec, range(plan.count))
+
+
+def base_cases(matrix: Matrix) -> tuple[tuple[Scenario, ControllerParams], ...]:
+    """Each scenario of the matrix (its duration applied) and its controller params, before any trial's values."""
+    return _matrix_cases(matrix)
 
 
 def trial_case(spec: TrialSpec, matrix: Matrix) -> tuple[Scenario, ControllerParams]:

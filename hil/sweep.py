@@ -30,7 +30,7 @@ import math
 import shlex
 import sys
 import time
-from collections.abc import Callable, Iterator, Sequence
+from collections.abc import Callable, Iterable, Iterator, Sequence
 from dataclasses import dataclass
 from pathlib import Path
 from typing import TYPE_CHECKING, Any
@@ -55,6 +55,20 @@ _SMALLEST_IS_WORST = {"min_margin_to_bounds_rad"}
 #: Trajectories per batch: enough to keep the batched kernel's threads busy, few enough that a
 #: batch's rows (trajectories x periods x 19 float64) stay small and the progress bar moves.
 DEFAULT_BATCH = {"simulate": 64, "run": 4}
+#: The memory the batches running at once may take, unless --max-memory says: this share of the memory
+#: available (the machine's, or its cgroup's if less), at most MEMORY_CAP_BYTES. Speed needs no more: the
+#: batched kernel is as fast from 100 trajectories on, whatever their length (benchmarks/batch_speed.py).
+MEMORY_SHARE = 0.5
+MEMORY_CAP_BYTES = 4 * 2**30
+#: Bytes per trace row each trial of a batch keeps until the batch ends (its rows, 19 float64, hil.batch.ROW_BYTES;
+#: run mode's array with its overhead, rounded up), and those the one trial being worked on takes besides: the
+#: report's metrics (~80 measured), in run mode the emulator's recorder, a tuple per row (~1 100 measured).
+KEPT_BYTES_PER_ROW = {"simulate": 152, "run": 256}
+WORKING_BYTES_PER_ROW = {"simulate": 128, "run": 1536}
+#: A remote cluster's batches: this share of a worker's memory limit per thread (Dask pauses a worker at 80 %).
+WORKER_MEMORY_SHARE = 0.5
+#: Schemes a remote scheduler's address may have, and what the others need.
+SCHEDULER_SCHEMES = ("tcp", "tls", "ws", "wss", "ucx")
 
 
 def add_parser(subparsers: Any) -> argparse.ArgumentParser:
@@ -63,7 +77,8 @@ def add_parser(subparsers: Any) -> argparse.ArgumentParser:
     p.add_argument("matrix", type=Path, help="the matrix YAML, e.g. sweeps/robustness.yaml")
     where = p.add_mutually_exclusive_group()
     where.add_argument("--workers", type=integer(ge=1, le=1024), default=None, metavar="N",
-                       help="start a Dask LocalCluster of N worker processes")  # fmt: skip
+                       help="start a Dask LocalCluster of N worker processes (at most one per usable core)",
+                       )  # fmt: skip
     where.add_argument("--scheduler", default=None, metavar="ADDRESS",
                        help="use a running Dask cluster, e.g. tcp://10.0.0.5:8786")  # fmt: skip
     p.add_argument("--out", type=Path, default=None, help="output folder (default: out/sweep-<matrix name>)")
@@ -77,7 +92,11 @@ def add_parser(subparsers: Any) -> argparse.ArgumentParser:
     p.add_argument("--trial", type=integer(ge=0), default=None, metavar="INDEX",
                    help="run this one trial alone (as summary.json's rerun commands do)")  # fmt: skip
     p.add_argument("--batch-size", type=integer(ge=1, le=100_000), default=None, metavar="N",
-                   help="trials per batch (default: 64 in simulate mode, 4 in run mode)")  # fmt: skip
+                   help="trials per batch (default: 64 in simulate mode, 4 in run mode; fewer when the memory "
+                   "budget holds fewer)")  # fmt: skip
+    p.add_argument("--max-memory", type=number(gt=0.0, le=1024.0), default=None, metavar="GIB",
+                   help=f"memory in GiB the batches running at once may take on this machine (default: "
+                   f"{MEMORY_SHARE:g} of the available memory, at most {MEMORY_CAP_BYTES / 2**30:g})")  # fmt: skip
     p.add_argument("--min-pass-rate", type=number(ge=0.0, le=1.0), default=1.0, metavar="X",
                    help="exit 0 when at least this share of the trials passed (default 1: all of them)")  # fmt: skip
     p.add_argument("--no-plot", action="store_true", help="do not write the plots")
@@ -152,12 +171,153 @@ class _Batch:
     cases: tuple[tuple[Scenario, ControllerParams], ...]
 
 
-def _batches(matrix: Matrix, specs: Sequence[TrialSpec], size: int) -> Iterator[_Batch]:
+def _batches(matrix: Matrix, specs: Iterable[TrialSpec], size: int) -> Iterator[_Batch]:
+    """The trials ``size`` at a time, each batch made when it is asked for (a sweep of 10**7 holds no list)."""
+    import itertools
+
     from hil.matrix import trial_case
 
-    for start in range(0, len(specs), size):
-        chunk = tuple(specs[start : start + size])
+    remaining = iter(specs)
+    while chunk := tuple(itertools.islice(remaining, size)):
         yield _Batch(chunk, tuple(trial_case(spec, matrix) for spec in chunk))
+
+
+# -- how many trials a batch holds, and how many workers ---------------------------------------
+
+
+def available_memory_bytes() -> int | None:
+    """The memory this process may still take: the machine's MemAvailable, or its cgroup's headroom if less."""
+    import contextlib
+    import os
+
+    known: list[int] = []
+    try:
+        with Path("/proc/meminfo").open(encoding="ascii") as meminfo:
+            known += [int(line.split()[1]) * 1024 for line in meminfo if line.startswith("MemAvailable:")]
+    except (OSError, ValueError, IndexError):
+        pass
+    if not known:  # not Linux
+        with contextlib.suppress(AttributeError, OSError, ValueError):
+            known.append(os.sysconf("SC_AVPHYS_PAGES") * os.sysconf("SC_PAGE_SIZE"))
+    for limit_file, usage_file in (("memory.max", "memory.current"),  # cgroup v2, then v1
+                                   ("memory/memory.limit_in_bytes", "memory/memory.usage_in_bytes")):  # fmt: skip
+        try:
+            limit = Path("/sys/fs/cgroup", limit_file).read_text().strip()
+            if limit != "max" and int(limit) < 2**60:  # v1 writes "no limit" as a huge number
+                known.append(max(0, int(limit) - int(Path("/sys/fs/cgroup", usage_file).read_text())))
+        except (OSError, ValueError):
+            pass
+    return min(known) if known else None
+
+
+def _gib(n_bytes: float) -> str:
+    return f"{n_bytes / 2**30:.3g} GiB" if n_bytes >= 2**30 else f"{n_bytes / 2**20:.3g} MiB"
+
+
+@dataclass(frozen=True)
+class _Budget:
+    """The bytes one batch may take, and how that was decided (for the messages)."""
+
+    batch_bytes: int
+    why: str
+
+
+def _memory_budget(max_memory_gib: float | None, batches_at_once: int) -> _Budget:
+    """This machine's budget (--max-memory, else MEMORY_SHARE of the available memory, capped), split between
+    the batches that run on it at once (one per local worker)."""
+    available = available_memory_bytes()
+    if max_memory_gib is not None:
+        total, why = int(max_memory_gib * 2**30), f"--max-memory {max_memory_gib:g}"
+        if available is not None and total > available:
+            print(f"etcs-hil: warning: --max-memory {max_memory_gib:g}: only {_gib(available)} is available: "
+                  f"{_gib(available)} instead", file=sys.stderr)  # fmt: skip
+            total, why = available, f"the {_gib(available)} available"
+    elif available is None:
+        total, why = MEMORY_CAP_BYTES, f"{_gib(MEMORY_CAP_BYTES)}: the available memory is unknown"
+    else:
+        total = min(MEMORY_CAP_BYTES, int(MEMORY_SHARE * available))
+        why = f"{MEMORY_SHARE:g} of the {_gib(available)} available, at most {_gib(MEMORY_CAP_BYTES)}"
+    if batches_at_once > 1:
+        why += f", shared by {batches_at_once} workers"
+    return _Budget(total // batches_at_once, why)
+
+
+def _batch_size(matrix: Matrix, mode: str, requested: int | None, budget: _Budget) -> int:
+    """Trials per batch: ``requested`` (or the default), fewer if that many of the longest trial would not fit.
+
+    The longest scenario decides: a batch may hold trials of any scenario, each keeping (ticks + 1) rows until
+    the batch ends. A requested size over the budget is lowered with a warning rather than refused: the batch
+    size changes no result (the table is the same byte for byte), only the speed.
+    """
+    from hil.matrix import base_cases
+
+    scenarios = [scenario for scenario, _ in base_cases(matrix)]
+    longest = max(range(len(scenarios)), key=lambda i: scenarios[i].ticks)
+    scenario = scenarios[longest]
+    rows = scenario.ticks + 1
+    kept, working = rows * KEPT_BYTES_PER_ROW[mode], rows * WORKING_BYTES_PER_ROW[mode]
+    fits = (budget.batch_bytes - working) // kept
+    if fits < 1:
+        from etcs_common.errors import ConfigError
+        from etcs_common.text import shorten, shorten_path
+
+        raise ConfigError([
+            f"{shorten_path(matrix.path)}: one trial of {shorten(matrix.scenarios[longest].name, 60)} "
+            f"({scenario.duration_s:g} s, {rows} rows) needs {_gib(kept + working)}, more than the sweep's memory "
+            f"budget of {_gib(budget.batch_bytes)} ({budget.why}): shorten duration_s or raise --max-memory"
+        ])  # fmt: skip
+    size = requested or DEFAULT_BATCH[mode]
+    if size <= fits:
+        return size
+    if requested is not None:
+        print(f"etcs-hil: warning: --batch-size {requested}: {requested} trials of {scenario.duration_s:g} s need "
+              f"{_gib(requested * kept + working)}, more than the memory budget of {_gib(budget.batch_bytes)} "
+              f"({budget.why}): batches of {fits} instead", file=sys.stderr)  # fmt: skip
+    return int(fits)
+
+
+def _local_workers(requested: int) -> int:
+    """``--workers``, at most one per usable core: each is a process, and more would only share the cores."""
+    from etcs_common.jit import usable_cores
+
+    cores = usable_cores()
+    if requested <= cores:
+        return requested
+    print(f"etcs-hil: warning: --workers {requested}: this machine has {cores} usable cores: {cores} workers "
+          "instead", file=sys.stderr)  # fmt: skip
+    return cores
+
+
+def _check_scheduler_address(address: str) -> str:
+    """The address, or a BusSetupError saying why it cannot name a running scheduler (before Dask tries it)."""
+    from etcs_common.errors import BusSetupError
+    from etcs_common.text import shorten
+
+    scheme, sep, location = address.partition("://")
+    if not sep:  # Dask's default scheme
+        scheme, location = "tcp", address
+    wanted = "an address such as tcp://10.0.0.5:8786"
+    if scheme not in SCHEDULER_SCHEMES:
+        reason = ("inproc:// is a scheduler inside one process, not one to connect to" if scheme == "inproc"
+                  else f"the scheme is one of {', '.join(SCHEDULER_SCHEMES)}")  # fmt: skip
+        raise BusSetupError(f"--scheduler: expected {wanted}, but got '{shorten(address)}' ({reason})")
+    host, colon, port = location.rpartition(":")
+    if not colon or not host or len(host) > 253 or not port.isdigit() or not 0 < int(port) < 65536:  # DNS: <= 253
+        raise BusSetupError(f"--scheduler: expected {wanted} (a host and a port in 1-65535), but got "
+                            f"'{shorten(address)}'")  # fmt: skip
+    return address
+
+
+def _scheduler_hint(address: str, error: Exception) -> str:
+    """Why Dask could not use the address, in a few words: what its own exception says, or what it means."""
+    from etcs_common.text import shorten
+
+    scheme = address.partition("://")[0] if "://" in address else "tcp"
+    if scheme in ("tls", "wss") and isinstance(error, TypeError):  # Dask: "TLS expects a `ssl_context` argument"
+        return f"{scheme}:// needs Dask's TLS certificates in its configuration (distributed.comm.tls.*)"
+    if scheme == "ucx" and isinstance(error, (TypeError, ImportError)):  # "Can't instantiate abstract class"
+        return "ucx:// needs UCX support for Dask installed (distributed-ucxx)"
+    return f"{type(error).__name__}: {shorten(' '.join(str(error).split()), 120)}"
 
 
 class _Serial:
@@ -197,7 +357,10 @@ class _Dask:
 
     def __init__(self, workers: int | None, scheduler: str | None) -> None:
         from etcs_common.errors import BusSetupError
+        from etcs_common.text import shorten
 
+        if scheduler is not None:
+            _check_scheduler_address(scheduler)
         try:
             from dask.distributed import Client, LocalCluster
         except ImportError as exc:
@@ -210,10 +373,30 @@ class _Dask:
                 self._cluster = LocalCluster(n_workers=workers, threads_per_worker=1, processes=True,
                                              dashboard_address=None)  # fmt: skip
                 self.client = Client(self._cluster)
-        except (OSError, TimeoutError, ValueError) as exc:
+            self._workers_info = dict(self.client.scheduler_info().get("workers", {}))
+        except BaseException as exc:
             self.close()
-            raise BusSetupError(f"cannot reach the Dask scheduler {scheduler or '(local)'}: {exc}") from exc
-        self.workers = max(1, len(self.client.scheduler_info().get("workers", {})))
+            if not isinstance(exc, Exception):  # a signal (Interrupted) unwinds as it came
+                raise
+            if scheduler is None:
+                raise BusSetupError(f"cannot start a local Dask cluster: {_scheduler_hint('tcp://', exc)}") from exc
+            raise BusSetupError(f"--scheduler '{shorten(scheduler)}': cannot use the Dask scheduler: "
+                                f"{_scheduler_hint(scheduler, exc)}") from exc  # fmt: skip
+        self.remote = scheduler is not None
+        self.workers = max(1, len(self._workers_info))
+
+    def batch_budget(self, max_memory_gib: float | None) -> _Budget | None:
+        """A remote cluster's budget per batch: its smallest worker's memory limit per thread, times
+        WORKER_MEMORY_SHARE (capped as on this machine); None for a local cluster, or workers that state none."""
+        limits = [info.get("memory_limit") or 0 for info in self._workers_info.values()]
+        threads = [max(1, int(info.get("nthreads") or 1)) for info in self._workers_info.values()]
+        per_thread = [limit // n for limit, n in zip(limits, threads, strict=True) if limit > 0]
+        if not self.remote or not per_thread or len(per_thread) < len(limits):
+            return None
+        cap = int(max_memory_gib * 2**30) if max_memory_gib is not None else MEMORY_CAP_BYTES
+        share = int(WORKER_MEMORY_SHARE * min(per_thread))
+        why = f"{WORKER_MEMORY_SHARE:g} of a worker's {_gib(min(per_thread))} per thread, at most {_gib(cap)}"
+        return _Budget(min(cap, share), why)
 
     def results(self, batches: Iterator[_Batch], mode: str, varied: Sequence[str],
                 stop: Callable[[], bool]) -> Iterator[list[dict[str, Any]]]:  # fmt: skip
@@ -253,24 +436,37 @@ class _Dask:
 
 def run(args: argparse.Namespace) -> int:
     from etcs_common.errors import ConfigError
-    from hil.matrix import load_matrix, trial_specs
+    from hil.matrix import iter_trial_specs, load_matrix, trial_count, trial_spec
     from hil.progress import Progress
     from hil.report import write_json
 
     matrix = load_matrix(args.matrix, trials=args.trials, seed=args.seed)
-    specs = trial_specs(matrix)
+    planned = trial_count(matrix)
+    specs: Iterable[TrialSpec] = iter_trial_specs(matrix)  # made one batch at a time: 10**7 of them fit nowhere
     if args.trial is not None:
-        if args.trial >= len(specs):
-            raise ConfigError([f"--trial: expected a trial index in [0, {len(specs) - 1}], but got {args.trial}"])
-        specs = [specs[args.trial]]
+        if args.trial >= planned:
+            raise ConfigError([f"--trial: expected a trial index in [0, {planned - 1}], but got {args.trial}"])
+        specs, planned = [trial_spec(matrix, args.trial)], 1
+    workers = _local_workers(args.workers) if args.workers else None
+    if args.scheduler is not None:
+        _check_scheduler_address(args.scheduler)  # before any folder is made
+    # Sized before the output folder or a cluster exists: a trial too long for any batch is refused at once.
+    size = _batch_size(matrix, args.mode, args.batch_size, _memory_budget(args.max_memory, workers or 1))
     suffix = f"-trial{args.trial}" if args.trial is not None else ""
     out_dir = prepare_out_dir(args.out or Path("out") / f"sweep-{matrix.name}{suffix}", files=OUTPUT_FILES)
     stop = stop_on_signals()
-    size = args.batch_size or DEFAULT_BATCH[args.mode]
-    executor: _Serial | _Dask = _Dask(args.workers, args.scheduler) if args.workers or args.scheduler else _Serial()
+    remote = args.scheduler is not None  # --scheduler "" too: not a reason to run here instead
+    executor: _Serial | _Dask = _Dask(workers, args.scheduler) if workers or remote else _Serial()
+    remote_budget = executor.batch_budget(args.max_memory) if isinstance(executor, _Dask) else None
+    if remote_budget is not None:  # the workers' own memory decides, not this machine's
+        try:
+            size = _batch_size(matrix, args.mode, args.batch_size, remote_budget)
+        except BaseException:
+            executor.close()
+            raise
     rows: list[dict[str, Any]] = []
     started = time.monotonic()
-    progress = Progress(len(specs), unit="trial", desc=matrix.name, enabled=not args.quiet)
+    progress = Progress(planned, unit="trial", desc=matrix.name, enabled=not args.quiet)
     partial = out_dir / "trials.partial.csv"
     try:
         with _PartialCsv(partial) as keep:
@@ -283,12 +479,13 @@ def run(args: argparse.Namespace) -> int:
         executor.close()
     rows.sort(key=lambda row: row["trial"])
     elapsed = time.monotonic() - started
-    summary = _summary(matrix, args, rows, planned=len(specs), elapsed_s=elapsed, workers=executor.workers)
+    summary = _summary(matrix, args, rows, planned=planned, elapsed_s=elapsed, workers=executor.workers,
+                       batch_size=size)  # fmt: skip
     _write_table(out_dir, rows)
     partial.unlink(missing_ok=True)
     write_json(out_dir / "summary.json", summary)
     if args.trial is not None and rows:  # one trial alone: its own files too, as simulate or run writes them
-        _write_trial(out_dir, matrix, specs[0], args, plot=not args.no_plot)
+        _write_trial(out_dir, matrix, trial_spec(matrix, args.trial), args, plot=not args.no_plot)
     elif not args.no_plot and rows:
         _plots(out_dir, rows, matrix.varied)
     if args.quiet:
@@ -358,7 +555,7 @@ def _csv_value(value: Any) -> Any:
 
 
 def _summary(matrix: Matrix, args: argparse.Namespace, rows: list[dict[str, Any]], *, planned: int,
-             elapsed_s: float, workers: int) -> dict[str, Any]:  # fmt: skip
+             elapsed_s: float, workers: int, batch_size: int) -> dict[str, Any]:  # fmt: skip
     passed = sum(row["verdict"] == "pass" for row in rows)
     groups: dict[str, dict[str, int]] = {}
     for row in rows:
@@ -387,7 +584,8 @@ def _summary(matrix: Matrix, args: argparse.Namespace, rows: list[dict[str, Any]
         "failed": len(rows) - passed, "pass_rate": passed / len(rows) if rows else 0.0,
         "by_scenario_and_law": {k: {**v, "pass_rate": v["passed"] / v["trials"]} for k, v in sorted(groups.items())},
         "worst": worst, "bound_violations": violated, "varied": list(matrix.varied),
-        "workers": workers, "wall_time_s": elapsed_s, "trials_per_s": len(rows) / elapsed_s if elapsed_s > 0 else None,
+        "workers": workers, "batch_size": batch_size,
+        "wall_time_s": elapsed_s, "trials_per_s": len(rows) / elapsed_s if elapsed_s > 0 else None,
     }  # fmt: skip
 
 
