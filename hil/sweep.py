@@ -415,8 +415,16 @@ class _Dask:
                 yield future.result()
                 if stop():
                     return
-        except Exception:
+        except Exception as exc:
             if not stop():
+                from distributed import KilledWorker
+
+                if isinstance(exc, KilledWorker):  # e.g. a worker whose memory limit is below its batch's need
+                    from etcs_common.errors import BusSetupError
+                    from etcs_common.text import shorten
+
+                    raise BusSetupError(f"the Dask workers died running a batch (is their memory limit too small "
+                                        f"for it? see their logs): {shorten(str(exc), 120)}") from exc  # fmt: skip
                 raise
             # Ctrl-C reaches the local workers too (one process group): what finished is kept.
         finally:

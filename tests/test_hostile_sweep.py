@@ -197,6 +197,34 @@ def test_more_workers_than_cores_are_capped_at_the_cores(tmp_path: Path, capsys:
                         f"{cores} workers instead"]  # fmt: skip
 
 
+def test_a_remote_clusters_batches_are_sized_to_its_workers_memory(tmp_path: Path) -> None:
+    """Over --scheduler, the workers' own memory limit decides (here 1 GiB: 512 MiB a batch), not this machine's."""
+    from dask.distributed import LocalCluster
+
+    matrix = _matrix(tmp_path, trials=20, duration_s=200.0)
+    kept, working = _rows_bytes(200.0)
+    out = tmp_path / "out"
+    with LocalCluster(n_workers=1, threads_per_worker=1, processes=True, memory_limit=1024 * MiB,
+                      dashboard_address=None) as cluster:  # fmt: skip
+        assert hil_main(["sweep", str(matrix), "--out", str(out), "--scheduler", cluster.scheduler_address,
+                         "--no-plot", "--quiet"]) == 0  # fmt: skip
+    summary = json.loads((out / "summary.json").read_text())
+    assert summary["batch_size"] == (512 * MiB - working) // kept == 16 and summary["trials"] == 20
+
+
+def test_workers_that_die_running_a_batch_are_one_line(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
+    """A worker limited to 100 MiB is killed by its nanny once numba is loaded: Dask's KilledWorker, one line."""
+    from dask.distributed import LocalCluster
+
+    matrix = _matrix(tmp_path, trials=1, duration_s=0.05)
+    with LocalCluster(n_workers=1, threads_per_worker=1, processes=True, memory_limit=100 * MiB,
+                      dashboard_address=None) as cluster:  # fmt: skip
+        code = hil_main(["sweep", str(matrix), "--out", str(tmp_path / "out"), "--scheduler",
+                         cluster.scheduler_address, "--no-plot", "--quiet"])  # fmt: skip
+    line = _one_error_line(capsys.readouterr().err)
+    assert code == 2 and "the Dask workers died running a batch (is their memory limit too small" in line
+
+
 @pytest.mark.parametrize(
     ("address", "expected"),
     [
