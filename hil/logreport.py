@@ -48,6 +48,9 @@ if TYPE_CHECKING:
     from hil.verdict import Check
 
 #: Checks --fail-on may name for a log (a log has no real-time clock of ours to judge).
+#: The longest stretch without a status that still counts as covered [s]: five times the
+#: emulator's 20 ms command timeout, so a few lost frames or a loaded recorder pass.
+MAX_COVERAGE_HOLE_S = 0.1
 REPORT_CHECKS = ("command_timeouts", "rejected_frames", "cycle_times", "coverage")
 #: The cycle-time check's tolerances, as shares of the message's GenMsgCycleTime.
 CYCLE_MEAN_SHARE = 0.10
@@ -243,18 +246,25 @@ def coverage_check(t: Any, period_s: float, duration_s: float) -> Check:
     saw. The span is from the first status to the last, plus one period; half a period of slack.
     Listed in the reasons when it fails, gating with ``--fail-on coverage`` (a run made with
     ``--duration`` shorter than its scenario's is judged against the scenario all the same).
+    A hole counts too: statuses more than :data:`MAX_COVERAGE_HOLE_S` apart leave the time
+    between them unjudged (a log with a jump of 10⁶ s in its stamps spans any scenario).
     """
+    import numpy as np
+
     from hil.verdict import Check
 
     covered_s = float(t[-1] - t[0]) + period_s if len(t) else 0.0
-    held = covered_s >= duration_s - 0.5 * period_s
-    message = (
-        f"the log spans the scenario's {duration_s:g} s"
-        if held
-        else f"the log spans {covered_s:.3f} s of the scenario's {duration_s:g} s: a partial capture cannot "
-        "show that the bounds held over the whole run"
-    )
-    return Check("coverage", held, message)
+    hole_s = float(np.max(np.diff(t))) if len(t) > 1 else 0.0
+    if covered_s < duration_s - 0.5 * period_s:
+        message = (f"the log spans {covered_s:.3f} s of the scenario's {duration_s:g} s: a partial capture cannot "
+                   "show that the bounds held over the whole run")  # fmt: skip
+        return Check("coverage", False, message)
+    if not hole_s <= MAX_COVERAGE_HOLE_S:
+        at = float(t[int(np.argmax(np.diff(t)))])
+        message = (f"the log has no status for {hole_s:.4g} s after t = {at:.3f} s (at most "
+                   f"{MAX_COVERAGE_HOLE_S:g} s): the bounds are not judged there")  # fmt: skip
+        return Check("coverage", False, message)
+    return Check("coverage", True, f"the log spans the scenario's {duration_s:g} s")
 
 
 def _law(decoded: DecodedLog) -> str:

@@ -22,6 +22,7 @@ import io
 import logging
 import math
 import os
+import re
 import stat
 from collections.abc import Callable, Iterator
 from contextlib import contextmanager, suppress
@@ -483,9 +484,14 @@ def _summary(malformed: int, first_malformed: str | None, stopped: str | None) -
     return text if len(text) <= _SUMMARY_CHARS else text[: _SUMMARY_CHARS - 1] + "…"
 
 
+#: A quoted stretch of an exception's message: readers and parsers quote the text they choked
+#: on ("could not convert string to float: 'api_key=...'"), which is the file's content.
+_QUOTED = re.compile(r"'[^']*'?|\"[^\"]*\"?")
+
+
 def _reason(exc: BaseException) -> str:
-    """One short line for an exception, whatever its message holds (a reader may quote a whole line)."""
-    text = " ".join(str(exc)[: 4 * _REASON_CHARS].split())
+    """One short line for an exception, quoting nothing of what its message quotes (a reader may quote a line)."""
+    text = _QUOTED.sub("'…'", " ".join(str(exc)[: 4 * _REASON_CHARS].split()))
     name = type(exc).__name__
     if name == "error":  # struct.error, zlib.error
         name = f"{type(exc).__module__}.error"

@@ -93,6 +93,9 @@ def metric_rows(report: dict[str, Any], *, reasons: bool = True, split_windows: 
     ]
     for w in m["windows"][1:]:
         window = f"  window {w['from_s']:g}-{w['to_s']:g} s"
+        if not w.get("samples"):  # a log that ends, or has a hole, before the window: nothing measured
+            rows.append((window, "no samples"))
+            continue
         cells = (
             ("settling", _fmt(w["settling_time_s"], ".3f", " s")),
             ("overshoot", _fmt(w["overshoot_pct"], ".1f", " %")),

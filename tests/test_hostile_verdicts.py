@@ -256,3 +256,65 @@ def test_mapping_check_refuses_a_direction_off_the_duty_cycles_page(
     signals["AppliedVolt"]["conversion"]["direction_signal"] = "SensAlive"  # the sum checksum's counter
     path.write_text(yaml.safe_dump(data, sort_keys=False))
     assert main(["mapping", "check", str(path)]) == 2
+
+
+# -- a log with a hole in its stamps, and a window it never reaches -----------------------------
+
+
+def _hole_log(tmp_path: Path) -> Path:
+    """A real run's bus.log of case 2 whose second half is stamped 10⁶ s later (a recorder's clock jumped)."""
+    out = tmp_path / "run"
+    case2 = str(SCENARIOS / "case2.yaml")
+    assert main(["run", case2, "--duration", "0.3", "--out", str(out), "--no-plot", "--quiet"]) == 0
+    lines = (out / "bus.log").read_text().splitlines(keepends=True)
+    half = len(lines) // 2
+    shifted = []
+    for line in lines[half:]:
+        stamp, rest = line[1:].split(")", 1)
+        shifted.append(f"({float(stamp) + 1e6:.6f}){rest}")
+    path = tmp_path / "hole.log"
+    path.write_text("".join(lines[:half] + shifted))
+    return path
+
+
+def test_coverage_fails_a_log_with_a_hole_of_a_million_seconds(tmp_path: Path, capsys) -> None:
+    """Its span covered any scenario, so --fail-on coverage passed; and a window with no samples was a KeyError."""
+    log = _hole_log(tmp_path)
+    argv = ["report", str(log), "--scenario", str(SCENARIOS / "case2.yaml"), "--time-base", "log",
+            "--fail-on", "coverage", "--no-plot", "--out", str(tmp_path / "r")]  # fmt: skip
+    assert main(argv) == 1
+    out = capsys.readouterr().out
+    assert "no samples" in out  # the table row of a window the log never reaches
+    report = json.loads((tmp_path / "r" / "report.json").read_text())
+    coverage = report["checks"]["coverage"]
+    assert not coverage["passed"] and "no status for 1e+06 s" in coverage["message"]
+
+
+def test_coverage_passes_a_whole_run(tmp_path: Path) -> None:
+    out = tmp_path / "run"
+    assert main(["run", str(CASE1), "--out", str(out), "--no-plot", "--quiet"]) == 0
+    argv = ["report", str(out / "bus.log"), "--scenario", str(CASE1), "--fail-on", "coverage", "--no-plot",
+            "--quiet", "--out", str(tmp_path / "r")]  # fmt: skip
+    assert main(argv) == 0
+
+
+def test_a_malformed_line_is_named_by_its_number_never_quoted(tmp_path: Path, capsys) -> None:
+    """python-can's parse errors quote the text ("could not convert string to float: 'SECRET'")."""
+    out = tmp_path / "run"
+    assert main(["run", str(CASE1), "--duration", "0.2", "--out", str(out), "--no-plot", "--quiet"]) == 0
+    lines = (out / "bus.log").read_text().splitlines(keepends=True)
+    for k, bad in enumerate(("(SECRET-4242) can0 110#0102\n", "(1.0) can0 SECRET#00\n", "(1.0) can0 110#SECRET\n")):
+        log = tmp_path / f"m{k}.log"
+        log.write_text("".join([*lines[:50], bad, *lines[50:]]))
+        for argv in (["report", str(log), "--no-plot", "--out", str(tmp_path / f"r{k}")],
+                     ["report", str(log), "--no-plot", "--skip-bad", "--out", str(tmp_path / f"s{k}")],
+                     ["diff", str(log), str(out / "bus.log")], ["diff", str(log), str(out / "bus.log"), "--skip-bad"],
+                     ["replay", str(log), "--speed", "1000"]):  # fmt: skip
+            code = main(argv)
+            captured = capsys.readouterr()
+            assert "SECRET" not in captured.out + captured.err, argv
+            if "--skip-bad" not in argv:  # refused, naming the line
+                assert code == 2 and "line 51" in captured.err, (argv, captured)
+        for folder in (tmp_path / f"r{k}", tmp_path / f"s{k}"):
+            for path in folder.glob("*") if folder.exists() else ():
+                assert b"SECRET" not in path.read_bytes(), path
