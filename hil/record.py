@@ -22,6 +22,7 @@ from typing import TYPE_CHECKING
 from etcs_common.cli import add_bus_arguments, log_channel, number, open_bus, received_signal, stop_on_signals
 from etcs_common.errors import EXIT_FAILED
 from etcs_common.heartbeat import Heartbeat, add_heartbeat_argument, heartbeat_from
+from etcs_common.text import shorten_path
 
 if TYPE_CHECKING:
     import can
@@ -127,10 +128,11 @@ def run(args: argparse.Namespace) -> int:
         bus.shutdown()
     how = {"idle": f"the bus was silent for {args.idle_timeout:g} s", "stop": f"stopped by {received_signal()}"}
     if recording.ended_by == "start_timeout":
-        print(f"{PROG}: no frame came within {args.start_timeout:g} s; {args.log} not written", file=sys.stderr)
+        print(f"{PROG}: no frame came within {args.start_timeout:g} s; {shorten_path(args.log)} not written",
+              file=sys.stderr)  # fmt: skip
         return EXIT_FAILED
     print(
-        f"{PROG}: {recording.frames} frames over {recording.seconds:.2f} s to {args.log} "
+        f"{PROG}: {recording.frames} frames over {recording.seconds:.2f} s to {shorten_path(args.log)} "
         f"({how.get(recording.ended_by, recording.ended_by)})",
         file=sys.stderr,
     )

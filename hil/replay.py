@@ -25,6 +25,7 @@ from pathlib import Path
 from typing import TYPE_CHECKING, Any
 
 from etcs_common.cli import number
+from etcs_common.text import shorten, shorten_path
 
 if TYPE_CHECKING:
     import can
@@ -663,7 +664,6 @@ class _LogPasses:
 
 def run(args: argparse.Namespace) -> int:
     from etcs_common.cli import channel_of, log_channel, open_bus, prepare_out_file, received_signal, stop_on_signals
-    from etcs_common.config import shorten_path
     from etcs_common.errors import EXIT_FAILED, ConfigError
     from hil.logtrace import _LogFrames
     from hil.report import write_json
@@ -684,7 +684,7 @@ def run(args: argparse.Namespace) -> int:
     planned_s = check_plan(plan, args.log, pacing, args.loop)
     source = _LogPasses(args.log, args.skip_bad)
     bus = open_bus(args)
-    where = f"{args.interface} {log_channel(args)!r}"
+    where = f"{args.interface} '{shorten(log_channel(args))}'"
     try:
         stop = stop_on_signals()  # before the start line: a signal after it stops the replay, summary and all
         source.stop = stop
@@ -733,7 +733,6 @@ def run(args: argparse.Namespace) -> int:
 
 def check_plan(plan: ReplayPlan, log: Path, pacing: Pacing, passes: int) -> float | None:
     """The planned wall time [s] (None: as fast as the bus goes); ConfigError for a replay that would not end."""
-    from etcs_common.config import shorten_path
     from etcs_common.errors import ConfigError
 
     shown = shorten_path(log)
@@ -795,8 +794,12 @@ def summary_text(report: dict[str, Any], where: str) -> str:
     if any(skipped.values()):
         lines.append("left out: " + ", ".join(f"{n} by {why.replace('_', ' ')}" for why, n in skipped.items() if n))
     if skipped["log_channel"] and not report["sent"]:
-        channels = ", ".join(f"{name[:40]!r} ({n})" for name, n in report["log_channels"].items())
-        lines.append(f"no frame on log channel {report['selection']['log_channel']!r}; the log's channels: {channels}")
+        shown = list(report["log_channels"].items())[:5]
+        channels = ", ".join(f"'{shorten(name)}' ({n})" for name, n in shown)
+        more = len(report["log_channels"]) - len(shown)
+        channels += f" and {more} more" if more > 0 else ""
+        lines.append(f"no frame on log channel '{shorten(report['selection']['log_channel'])}'; the log's channels: "
+                     f"{channels}")  # fmt: skip
     not_sendable = {kind: n for kind, n in report["not_sendable"].items() if n}
     if not_sendable or report["refused_data"]:
         parts = [f"{n} {kind} frame{'s' * (n != 1)} the bus cannot carry" for kind, n in not_sendable.items()]

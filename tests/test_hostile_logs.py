@@ -391,3 +391,16 @@ def test_timeline_is_the_recorded_offset_until_a_long_gap() -> None:
     assert timeline.span_s == pytest.approx(1.8)
     unlimited = Timeline(stamps[0], float("inf"))
     assert [unlimited.offset(ts) for ts in stamps] == [ts - stamps[0] for ts in stamps]
+
+
+def test_long_names_on_the_status_lines_are_shortened(tmp_path: Path) -> None:
+    """replay's start line echoed a 5000-character -c whole; record's last line a 250-character log name."""
+    from tests.conftest import lonely_bus
+
+    log = _candump(tmp_path / "short.log", ["5.000000", "5.001000"])
+    done = etcs_hil("replay", log, "-c", "x" * 5000, "--speed", "100", cwd=tmp_path)
+    assert done.returncode == 0, done.stderr[-2000:]
+    assert max(map(len, (done.stdout + done.stderr).splitlines())) <= 300
+    done = etcs_hil("record", tmp_path / ("y" * 240 + ".log"), *lonely_bus(), "--start-timeout", "0.1", cwd=tmp_path)
+    assert done.returncode == 1 and "not written" in done.stderr, done.stderr[-2000:]
+    assert max(map(len, done.stderr.splitlines())) <= 300
