@@ -8,7 +8,6 @@ cantools, python-can and the rest, so a SIGTERM in the first second is handled t
 from __future__ import annotations
 
 import argparse
-import contextlib
 import difflib
 import logging
 import math
@@ -493,7 +492,9 @@ def exit_code_of_signal(signum: int) -> int:
 def prepare_out_dir(path: Path, *, flag: str = "--out", files: Iterable[str] = ()) -> Path:
     """Create an output folder and prove it is writable, before the run rather than as a traceback after it.
 
-    ``files`` are the names the run will write there: each must not be a folder or the like.
+    ``files`` are the names the run will write there: each must be absent, a link (replaced,
+    never followed) or a regular file this user may write, not a folder, a device or a
+    read-only file. Outputs are written new and renamed into place (:mod:`etcs_common.files`).
     """
     from etcs_common.config import shorten_path
 
@@ -505,18 +506,16 @@ def prepare_out_dir(path: Path, *, flag: str = "--out", files: Iterable[str] = (
     except (OSError, ValueError) as exc:
         reason = exc.strerror if isinstance(exc, OSError) else "NUL byte in the name"
         raise OutputError(f"{where}: cannot create the folder ({reason})") from exc
+    from etcs_common.files import probe_folder, replaceable_problem
+
     for name in files:
-        target = path / name
-        if target.exists() and not target.is_file():
-            raise OutputError(f"{where}: expected {name} to be a file it can replace, but got a folder or device")
-    probe = path / f".etcs-write-probe-{os.getpid()}"
+        problem = replaceable_problem(path / name)
+        if problem is not None:
+            raise OutputError(f"{where}: cannot replace {shorten_path(name)}: {problem}")
     try:
-        probe.write_bytes(b"")
+        probe_folder(path)
     except OSError as exc:
         raise OutputError(f"{where}: cannot write in the folder ({exc.strerror})") from exc
-    finally:
-        with contextlib.suppress(OSError):
-            probe.unlink(missing_ok=True)
     return path
 
 

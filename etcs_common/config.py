@@ -30,6 +30,7 @@ import yaml
 from yaml.nodes import MappingNode, Node, ScalarNode, SequenceNode
 
 from etcs_common.errors import ConfigError
+from etcs_common.text import QUOTE_CHARS, shorten, shorten_path
 
 T = TypeVar("T")
 
@@ -45,26 +46,6 @@ MAX_DEPTH = 32
 MAX_NODES = 100_000
 #: ``base:`` chains (a variant of a variant of ...).
 MAX_BASE_DEPTH = 8
-#: How much of a user value an error line quotes, and of a file path.
-QUOTE_CHARS = 40
-PATH_CHARS = 100
-
-
-def shorten(text: str, limit: int = QUOTE_CHARS, *, keep_tail: bool = False) -> str:
-    """``text`` made safe for a one-line error: control characters escaped, at most ``limit`` chars + '…'.
-
-    Paths keep their tail (the file name); values keep their head.
-    """
-    if len(text) > 4 * limit:  # never escape a megabyte to throw most of it away
-        text = text[-4 * limit :] if keep_tail else text[: 4 * limit]
-    safe = "".join(c if c.isprintable() else repr(c)[1:-1] for c in text)
-    if len(safe) <= limit:
-        return safe
-    return "…" + safe[-(limit - 1) :] if keep_tail else safe[:limit] + "…"
-
-
-def shorten_path(path: str | Path) -> str:
-    return shorten(str(path), PATH_CHARS, keep_tail=True)
 
 
 @dataclasses.dataclass(frozen=True)

@@ -38,6 +38,7 @@ from pathlib import Path
 from typing import TYPE_CHECKING, Any, cast
 
 from etcs_common.cli import add_log_input_arguments
+from etcs_common.files import replacing, write_text
 
 if TYPE_CHECKING:
     import threading
@@ -604,7 +605,7 @@ def _ci_text(p: FittedParam) -> str:
 def write_csv(path: Path, columns: dict[str, np.ndarray]) -> None:
     rows = zip(*(c.tolist() for c in columns.values()), strict=True)
     text = ",".join(columns) + "\n" + "".join(",".join(repr(float(v)) for v in row) + "\n" for row in rows)
-    path.write_text(text, encoding="utf-8")
+    write_text(path, text)
 
 
 def write_plot(path: Path, t_s: np.ndarray, recorded: np.ndarray, simulated: dict[str, np.ndarray],
@@ -629,7 +630,8 @@ def write_plot(path: Path, t_s: np.ndarray, recorded: np.ndarray, simulated: dic
     bottom.set_ylabel("simulated - recorded [rad]")
     bottom.set_xlabel("plant time [s]")
     fig.tight_layout()
-    fig.savefig(path, dpi=110)
+    with replacing(path) as new:
+        fig.savefig(new, dpi=110, format="png")
 
 
 def _decode(
@@ -765,7 +767,7 @@ def run(args: argparse.Namespace) -> int:
             **{f"after_{k}": v for k, v in residual_summary(t_s, fit.residual, threshold).items()},
         }
         final_max = fit.summary["residual_max_after_rad"]
-        (out_dir / "fitted.yaml").write_text(fitted_yaml(scenario, args.scenario, out_dir, fit), encoding="utf-8")
+        write_text(out_dir / "fitted.yaml", fitted_yaml(scenario, args.scenario, out_dir, fit))
         files.append("fitted.yaml")
     verdict = None
     if args.max_residual is not None:

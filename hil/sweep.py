@@ -26,6 +26,7 @@ from __future__ import annotations
 
 import argparse
 import csv
+import io
 import math
 import shlex
 import sys
@@ -36,6 +37,7 @@ from pathlib import Path
 from typing import TYPE_CHECKING, Any
 
 from etcs_common.cli import integer, number, prepare_out_dir, stop_on_signals
+from etcs_common.files import open_fresh, open_replacing, replacing
 
 if TYPE_CHECKING:
     from controller.params import ControllerParams
@@ -524,7 +526,7 @@ class _PartialCsv:
         self._writer: csv.DictWriter[str] | None = None
 
     def __enter__(self) -> _PartialCsv:
-        self._file = self.path.open("w", newline="", encoding="utf-8")
+        self._file = io.TextIOWrapper(open_fresh(self.path), newline="", encoding="utf-8")
         return self
 
     def write(self, rows: list[dict[str, Any]]) -> None:
@@ -542,7 +544,7 @@ class _PartialCsv:
 
 def _write_table(out_dir: Path, rows: list[dict[str, Any]]) -> None:
     columns = list(rows[0]) if rows else ["trial", "scenario", "law", "seed", "verdict", "reasons"]
-    with (out_dir / "trials.csv").open("w", newline="", encoding="utf-8") as f:
+    with open_replacing(out_dir / "trials.csv", "w", newline="", encoding="utf-8") as f:
         writer = csv.DictWriter(f, fieldnames=columns)
         writer.writeheader()
         writer.writerows({k: _csv_value(v) for k, v in row.items()} for row in rows)
@@ -555,7 +557,8 @@ def _write_table(out_dir: Path, rows: list[dict[str, Any]]) -> None:
               file=sys.stderr)  # fmt: skip
         return
     table = pa.Table.from_pylist(rows) if rows else pa.table({c: [] for c in columns})
-    pq.write_table(table, out_dir / "trials.parquet")
+    with replacing(out_dir / "trials.parquet") as new:
+        pq.write_table(table, new)
 
 
 def _csv_value(value: Any) -> Any:
@@ -628,7 +631,8 @@ def _plots(out_dir: Path, rows: list[dict[str, Any]], varied: Sequence[str]) -> 
         ax.tick_params(labelsize=7)
     fig.axes[0].legend(fontsize=7)
     fig.tight_layout()
-    fig.savefig(out_dir / "histograms.png", dpi=90)
+    with replacing(out_dir / "histograms.png") as new:
+        fig.savefig(new, dpi=90, format="png")
     if not varied:
         return
     shown = metrics[:5]
@@ -648,4 +652,5 @@ def _plots(out_dir: Path, rows: list[dict[str, Any]], varied: Sequence[str]) -> 
             ax.tick_params(labelsize=6)
     fig.axes[0].legend(fontsize=6, markerscale=3)
     fig.tight_layout()
-    fig.savefig(out_dir / "parameters.png", dpi=90)
+    with replacing(out_dir / "parameters.png") as new:
+        fig.savefig(new, dpi=90, format="png")

@@ -25,12 +25,14 @@ from __future__ import annotations
 
 from collections.abc import Iterable, Sequence
 from dataclasses import dataclass, field
+from pathlib import Path
 from typing import Any
 from xml.etree import ElementTree
 
 import numpy as np
 
 from emulator.trace import Trace
+from etcs_common.files import open_replacing
 from hil.metrics import bound_depths
 
 #: Checks that always gate, and the ones ``--fail-on`` may add.
@@ -241,4 +243,5 @@ def write_junit(path: str, verdict: Verdict, *, suite: str, time_s: float = 0.0)
         else:
             ElementTree.SubElement(case, "system-out").text = check.message
     ElementTree.indent(root)
-    ElementTree.ElementTree(root).write(path, encoding="utf-8", xml_declaration=True)
+    with open_replacing(Path(path), "wb") as file:
+        ElementTree.ElementTree(root).write(file, encoding="utf-8", xml_declaration=True)
