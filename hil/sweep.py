@@ -67,6 +67,9 @@ MEMORY_CAP_BYTES = 4 * 2**30
 #: report's metrics (~80 measured), in run mode the emulator's recorder, a tuple per row (~1 100 measured).
 KEPT_BYTES_PER_ROW = {"simulate": 152, "run": 256}
 WORKING_BYTES_PER_ROW = {"simulate": 128, "run": 1536}
+#: Bytes each finished trial's row keeps until the sweep ends (the table is sorted and summarised
+#: whole): about 2.3 kB measured (a dict of some 60 metrics and values), rounded up.
+TABLE_BYTES_PER_TRIAL = 2500
 #: A remote cluster's batches: this share of a worker's memory limit per thread (Dask pauses a worker at 80 %).
 WORKER_MEMORY_SHARE = 0.5
 #: Schemes a remote scheduler's address may have, and what the others need.
@@ -242,6 +245,21 @@ def _memory_budget(max_memory_gib: float | None, batches_at_once: int) -> _Budge
     if batches_at_once > 1:
         why += f", shared by {batches_at_once} workers"
     return _Budget(total // batches_at_once, why)
+
+
+def _check_table_fits(planned: int) -> None:
+    """Refuse, before anything runs, a sweep whose rows alone would outgrow the memory (10**7 trials: 23 GiB)."""
+    from etcs_common.errors import ConfigError
+
+    available = available_memory_bytes()
+    needed = planned * TABLE_BYTES_PER_TRIAL
+    if available is not None and needed > MEMORY_SHARE * available:
+        fits = int(MEMORY_SHARE * available) // TABLE_BYTES_PER_TRIAL
+        raise ConfigError([
+            f"{planned} trials keep about {_gib(needed)} of results until the sweep ends, more than "
+            f"{MEMORY_SHARE:g} of the {_gib(available)} available: at most {fits} trials fit (fewer trials:, "
+            "--trials, or a smaller grid)"
+        ])  # fmt: skip
 
 
 def _batch_size(matrix: Matrix, mode: str, requested: int | None, budget: _Budget) -> int:
@@ -457,6 +475,7 @@ def run(args: argparse.Namespace) -> int:
         if args.trial >= planned:
             raise ConfigError([f"--trial: expected a trial index in [0, {planned - 1}], but got {args.trial}"])
         specs, planned = [trial_spec(matrix, args.trial)], 1
+    _check_table_fits(planned)
     workers = _local_workers(args.workers) if args.workers else None
     if args.scheduler is not None:
         _check_scheduler_address(args.scheduler)  # before any folder is made

@@ -72,9 +72,19 @@ def test_one_trial_of_ten_million_is_run_alone_at_once(tmp_path: Path) -> None:
     assert f",{spec.seed},{spec.values['plant.params.inertia_kg_m2']!r}," in table[1]
 
 
-def test_a_sweep_of_ten_million_streams_its_trials_and_stops_on_sigterm(tmp_path: Path) -> None:
-    """The whole sweep makes its trials a batch at a time: the first rows come at once, memory stays small."""
+def test_a_sweep_of_ten_million_is_refused_at_once_for_its_table(tmp_path: Path) -> None:
+    """Its rows alone would take some 23 GiB by its end: refused before anything runs, in one line."""
     matrix = _matrix(tmp_path, trials=2_500_000, duration_s=0.05, two=True)
+    out = tmp_path / "big"
+    done = _cli("sweep", str(matrix), "--out", str(out), "--no-plot", "--quiet")
+    assert done.returncode == 2, done.stderr
+    assert "10000000 trials keep about 23.3 GiB of results" in _one_error_line(done.stderr)
+    assert not out.exists()
+
+
+def test_a_sweep_of_a_million_streams_its_trials_and_stops_on_sigterm(tmp_path: Path) -> None:
+    """The whole sweep makes its trials a batch at a time: the first rows come at once, memory stays small."""
+    matrix = _matrix(tmp_path, trials=250_000, duration_s=0.05, two=True)
     out = tmp_path / "big"
     proc = subprocess.Popen([sys.executable, "-m", "hil", "sweep", str(matrix), "--out", str(out), "--no-plot",
                              "--quiet"], cwd=ROOT, stdout=subprocess.PIPE, stderr=subprocess.PIPE,
@@ -94,9 +104,9 @@ def test_a_sweep_of_ten_million_streams_its_trials_and_stops_on_sigterm(tmp_path
             proc.kill()
             proc.wait()
     assert proc.returncode == 143, err
-    assert peak_kib < 1024 * 1024, f"{peak_kib} KiB resident"  # the list of 10**7 trials alone was several GiB
+    assert peak_kib < 1024 * 1024, f"{peak_kib} KiB resident"  # the list of 10**6 trials alone was some 500 MiB
     summary = json.loads((out / "summary.json").read_text())
-    assert summary["planned"] == 10**7 and 64 <= summary["trials"] < 10**7 and not summary["completed"]
+    assert summary["planned"] == 10**6 and 64 <= summary["trials"] < 10**6 and not summary["completed"]
 
 
 # -- batches sized to the memory budget ------------------------------------------------------
