@@ -295,9 +295,11 @@ class ReceiveStats:
 
     def second_sender_line(self, node: str) -> str:
         if self.foreign_sequence >= SECOND_SENDER_RUN:
-            counts = ", ".join(f"{n} {name}" for name, n in sorted(self.foreign_own_frames.items()))
-            evidence = (f"another node sends this {node}'s frames on the bus ({counts} valid frames it did not send, "
-                        f"{self.foreign_sequence + 1} with consecutive counters)")  # fmt: skip
+            names = sorted(self.foreign_own_frames, key=lambda name: -self.foreign_own_frames[name])
+            shown = ", ".join(names[:2]) + (f" and {len(names) - 2} more" if len(names) > 2 else "")
+            evidence = (f"another node sends this {node}'s frames on the bus ({sum(self.foreign_own_frames.values())} "
+                        f"valid frames it did not send, of {shown}; {self.foreign_sequence + 1} with consecutive "
+                        "counters)")  # fmt: skip
         else:
             evidence = (f"two nodes send {self.interleaved_message} on the bus ({self.interleaved_sequence + 2} "
                         "frames whose alive counters interleave two sequences)")  # fmt: skip

@@ -144,7 +144,13 @@ def end_of_run(
     if written:
         end += "; everything up to there is written"
     if abort is not None:
-        print(f"{prog}: error: {abort.reason} (stopped at {end})", file=sys.stderr)
+        from etcs_common.cli import MAX_ERROR_LINE_CHARS
+
+        head, tail = f"{prog}: error: ", f" (stopped at {end})"
+        reason = abort.reason
+        if len(head) + len(reason) + len(tail) > MAX_ERROR_LINE_CHARS:  # one line, whatever the reason says
+            reason = reason[: max(MAX_ERROR_LINE_CHARS - len(head) - len(tail) - 1, 40)] + "…"
+        print(head + reason + tail, file=sys.stderr)
         return abort.exit_code
     if foreign_frames:
         counts = ", ".join(f"{n} {name}" for name, n in sorted(foreign_frames.items()))

@@ -169,6 +169,18 @@ def test_a_second_emulator_on_the_bus_stops_the_run(contract: Contract) -> None:
         node.handle(frame)
     assert node.abort is not None and node.abort.exit_code == EXIT_BAD_INPUT
     assert "another node sends this emulator's frames" in node.abort.reason
+    assert len(node.abort.reason) < 220  # two of the message names, the rest counted (it was 328 characters)
+
+
+def test_an_abort_line_stays_one_line_within_300_characters(capsys) -> None:
+    from emulator.node import Abort
+    from emulator.trace import COLUMNS, Trace
+    from hil.outputs import end_of_run
+
+    trace = Trace(np.zeros((3, len(COLUMNS))))
+    assert end_of_run("etcs-emulator", trace, 1.0, Abort("x" * 1000, 2), written=True) == 2
+    err = capsys.readouterr().err
+    assert err.count("\n") == 1 and len(err) <= 301 and err.rstrip().endswith("everything up to there is written)")
 
 
 def test_its_own_frames_looped_back_are_not_a_second_emulator(contract: Contract) -> None:
