@@ -536,9 +536,8 @@ def mutate_log(rng: random.Random, data: bytes) -> bytes:
                         SECRET_LINE.encode(),
                         b"(" + SECRET.encode() + b") can0 110#00",
                         b"(946684800.0) can0 110#" + SECRET.encode(),
-                        b"(946684800.0) can0 "
-                        + SECRET.encode()
-                        + b"#0011"  # a channel name is data a report names: never there,
+                        # (in a malformed ID: a channel name is data a report names, by design)
+                        b"(946684800.0) can0 " + SECRET.encode() + b"#0011",
                         b"\x00\xff\xfe" + SECRET.encode(),
                     ]
                 ),
