@@ -71,6 +71,9 @@ MAX_DLC = 64
 #: seconds per ten thousand of either.
 MAX_DBC_MESSAGES = 10_000
 MAX_DBC_SIGNALS = 20_000
+#: A DBC message ID: 32 bits, the extended flag (bit 31) included; cantools keeps the low 31 bits
+#: of a larger one without a word.
+MAX_DBC_FRAME_ID = 0xFFFFFFFF
 
 # cantools' DBC tokens, in its order (formats/dbc: SKIP, NUMBER, WORD, STRING, then one character):
 # scanned before cantools parses, so that the limits above are checked before its slow parts run.
@@ -153,6 +156,10 @@ def _check_dbc_limits(text: str, shown: str) -> None:
             "word", "number", "word", "char", "number"
         ] and recent[3][1] == ":":  # BO_ <id> <name> : <dlc>
             messages += 1
+            if _number(recent[1][1]) > MAX_DBC_FRAME_ID:  # cantools keeps the low 31 bits: 2**32 + 1 read as 0x001
+                line = text.count("\n", 0, match.start()) + 1
+                raise ContractError(f"{shown}: expected a message ID of at most 32 bits (an extended ID with its "
+                                    f"flag bit 31), but got more at line {line}")  # fmt: skip
             if messages > MAX_DBC_MESSAGES:
                 raise ContractError(f"{shown}: expected at most {MAX_DBC_MESSAGES} messages, but got more")
             if _number(recent[4][1]) > MAX_DLC:

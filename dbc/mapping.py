@@ -642,7 +642,7 @@ def _binding(message: Message, signal: Signal, entry: dict[str, Any], where: str
 def _conversion(spec: Any, where: str, problems: _Problems) -> Conversion | None:
     if spec is None:
         return Linear()
-    if not isinstance(spec, dict) or spec.get("kind") not in CONVERSIONS:
+    if not isinstance(spec, dict) or not isinstance(spec.get("kind"), str) or spec["kind"] not in CONVERSIONS:
         kind = spec.get("kind") if isinstance(spec, dict) else spec
         problems.add(f"{where}.kind", f"expected one of {', '.join(CONVERSIONS)}, but got {describe_given(kind)}")
         return None
@@ -682,7 +682,10 @@ def _conversion(spec: Any, where: str, problems: _Problems) -> Conversion | None
 
 
 def _check_range(signal: Signal, quantity: Quantity, conversion: Conversion, where: str, problems: _Problems) -> None:
-    """The signal's range must hold the quantity's, once converted."""
+    """The signal's range must hold the quantity's, once converted; and a value must map back to one raw step."""
+    if signal.scale == 0:  # every raw value reads the offset: nothing can be sent or read through it
+        problems.add(where, f"{signal.name} has a DBC scale (factor) of 0: it carries no value")
+        return
     ends = sorted((conversion.to_signal(quantity.low), conversion.to_signal(quantity.high)))
     if isinstance(conversion, DutyCycle) and conversion.direction_signal is not None:
         ends = [0.0, max(abs(e) for e in ends)]

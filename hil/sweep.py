@@ -212,7 +212,27 @@ def available_memory_bytes() -> int | None:
                 known.append(max(0, int(limit) - int(Path("/sys/fs/cgroup", usage_file).read_text())))
         except (OSError, ValueError):
             pass
+    known += _address_space_headroom()
     return min(known) if known else None
+
+
+def _address_space_headroom() -> list[int]:
+    """What ``ulimit -v`` (RLIMIT_AS) leaves beside the address space this process already maps, if it is set.
+
+    The mapped space (numba's and LLVM's libraries, a gigabyte and more) counts against the limit
+    whether it is resident or not, so the headroom is the limit less VmSize, not less RSS.
+    """
+    import resource
+
+    try:
+        limit = resource.getrlimit(resource.RLIMIT_AS)[0]
+        if limit == resource.RLIM_INFINITY:
+            return []
+        with Path("/proc/self/status").open(encoding="ascii") as status:
+            size = next(int(line.split()[1]) * 1024 for line in status if line.startswith("VmSize:"))
+    except (OSError, ValueError, StopIteration):
+        return []
+    return [max(0, limit - size)]
 
 
 def _gib(n_bytes: float) -> str:
@@ -503,6 +523,9 @@ def run(args: argparse.Namespace) -> int:
                 rows.extend(batch_rows)
                 keep.write(batch_rows)
                 progress.add(len(batch_rows))
+    except MemoryError:  # the budget is an estimate: a machine that has less than it said still gets one line
+        raise ConfigError([f"out of memory running batches of {size} trials (the {len(rows)} finished are in "
+                           f"{partial.name}): give a smaller --max-memory or --batch-size"]) from None  # fmt: skip
     finally:
         progress.close()
         executor.close()

@@ -246,6 +246,31 @@ def test_a_scale_whose_range_overflows_is_refused_by_mapping_check(
     assert "ETB_Position.ThrottleRate" in line, line
 
 
+def test_a_mapped_signal_of_scale_0_is_refused(folder: Path, capsys: pytest.CaptureFixture[str]) -> None:
+    """It was accepted, with an LSB of "0 rad": every raw value reads the offset."""
+    original = " SG_ ThrottleRate : 23|16@0- (0.1,0) [-3000|3000]"
+    mapping = _firmware_with(folder, replace=(original, original.replace("(0.1,0)", "(0,0)")))
+    line = refused(capsys, hil_main, ["mapping", "check", str(mapping)])
+    assert "ThrottleRate has a DBC scale (factor) of 0: it carries no value" in line, line
+
+
+def test_a_message_id_beyond_32_bits_is_refused(folder: Path, capsys: pytest.CaptureFixture[str]) -> None:
+    """cantools keeps the low 31 bits: BO_ 4294967297 was silently message 0x001."""
+    mapping = _firmware_with(folder, '\nBO_ 4294967297 Wide: 8 ETB\n SG_ W : 0|8@1+ (1,0) [0|1] "" ECU\n')
+    line = refused(capsys, hil_main, ["mapping", "check", str(mapping)])
+    assert "expected a message ID of at most 32 bits" in line and "at line" in line, line
+
+
+def test_a_conversion_kind_that_is_a_list_is_one_line(folder: Path, capsys: pytest.CaptureFixture[str]) -> None:
+    """``kind: [linear]`` was a TypeError (unhashable type: 'list')."""
+    text = FIRMWARE_MAPPING.read_text()
+    assert "kind: percent_open" in text
+    write(folder / "firmware_a.dbc", FIRMWARE_DBC.read_text(encoding="cp1252"))
+    mapping = write(folder / "firmware_a.yaml", text.replace("kind: percent_open", "kind: [percent_open]", 1))
+    line = refused(capsys, hil_main, ["mapping", "check", str(mapping)])
+    assert "conversion.kind': expected one of linear, percent_open, duty_cycle, but got a list" in line, line
+
+
 @pytest.mark.skipif(not REALDATA.exists(), reason=f"no real data at {REALDATA} (set ETCS_REALDATA)")
 def test_the_limits_leave_every_real_dbc_that_cantools_loads_alone() -> None:
     """Read-only use of the real catalogues: the guarded loader refuses none that cantools itself takes."""

@@ -295,3 +295,18 @@ def test_more_numba_threads_than_cores_are_lowered_and_unparsable_values_warned_
         "default)",
     ]
     assert json.loads((out / "summary.json").read_text())["trials"] == 3
+
+
+def test_the_budget_counts_an_address_space_limit(tmp_path: Path) -> None:
+    """Under ``ulimit -v 4 GiB`` a batch sized to MemAvailable alone (3.7 GiB) was a MemoryError traceback."""
+    code = (
+        "import resource\n"
+        "resource.setrlimit(resource.RLIMIT_AS, (3 * 2**30, resource.RLIM_INFINITY))\n"
+        "from hil.sweep import available_memory_bytes\n"
+        "print(available_memory_bytes())\n"
+    )
+    done = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=HANG_GUARD_S,
+                          cwd=ROOT, check=False)  # fmt: skip
+    assert done.returncode == 0, done.stderr
+    headroom = int(done.stdout)
+    assert 0 < headroom < 3 * 2**30  # the limit less what the interpreter and its imports already map
