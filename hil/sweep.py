@@ -40,6 +40,8 @@ from etcs_common.cli import integer, number, prepare_out_dir, stop_on_signals
 from etcs_common.files import open_fresh, open_replacing, replacing
 
 if TYPE_CHECKING:
+    import threading
+
     from controller.params import ControllerParams
     from emulator.scenario import Scenario
     from hil.matrix import Matrix, TrialSpec
@@ -57,6 +59,10 @@ _SMALLEST_IS_WORST = {"min_margin_to_bounds_rad"}
 #: Trajectories per batch: enough to keep the batched kernel's threads busy, few enough that a
 #: batch's rows (trajectories x periods x 19 float64) stay small and the progress bar moves.
 DEFAULT_BATCH = {"simulate": 64, "run": 4}
+#: The control periods of a default simulate batch, at most: a batch is one numba call that no
+#: signal interrupts, so this bounds how long a SIGTERM waits (some 5 s at the 0.5-1 M periods/s
+#: of this 2-core machine). Short trials never meet it (64 trials of 10 s are 640 000 periods).
+MAX_BATCH_PERIODS = 2_500_000
 #: The memory the batches running at once may take, unless --max-memory says: this share of the memory
 #: available (the machine's, or its cgroup's if less), at most MEMORY_CAP_BYTES. Speed needs no more: the
 #: batched kernel is as fast from 100 trajectories on, whatever their length (benchmarks/batch_speed.py).
@@ -113,17 +119,26 @@ def add_parser(subparsers: Any) -> argparse.ArgumentParser:
 
 
 def run_batch(cases: Sequence[tuple[Scenario, ControllerParams]], specs: Sequence[TrialSpec], mode: str,
-              varied: Sequence[str]) -> list[dict[str, Any]]:  # fmt: skip
-    """The rows of one batch: each trial's values, metrics and verdict (a pure function of its inputs)."""
-    return [row for row, _, _ in _trials(cases, specs, mode, varied)]
+              varied: Sequence[str], *, stop: threading.Event | None = None) -> list[dict[str, Any]]:  # fmt: skip
+    """The rows of one batch: each trial's values, metrics and verdict (a pure function of its inputs).
+
+    ``stop``: a run-mode trial ends when it is set, and the batch raises :class:`_BatchStoppedError`
+    (a simulate batch is one numba call, which nothing interrupts: its size is capped instead).
+    """
+    return [row for row, _, _ in _trials(cases, specs, mode, varied, stop=stop)]
+
+
+class _BatchStoppedError(Exception):
+    """A signal came while a batch ran: its trials did not all reach their end."""
 
 
 def _trials(cases: Sequence[tuple[Scenario, ControllerParams]], specs: Sequence[TrialSpec], mode: str,
-            varied: Sequence[str]) -> list[tuple[dict[str, Any], Any, dict[str, Any]]]:  # fmt: skip
+            varied: Sequence[str], *, stop: threading.Event | None = None,
+            ) -> list[tuple[dict[str, Any], Any, dict[str, Any]]]:  # fmt: skip
     """Each trial's row, trace and report."""
     from hil.outputs import build_report
 
-    traces = _simulate(cases) if mode == "simulate" else _run(cases)
+    traces = _simulate(cases) if mode == "simulate" else _run(cases, stop)
     out = []
     for (scenario, controller), spec, (trace, completed, aborted) in zip(cases, specs, traces, strict=True):
         report = build_report(trace, scenario, mode=mode, law=controller.law, completed=completed, aborted=aborted)
@@ -143,7 +158,8 @@ def _simulate(cases: Sequence[tuple[Scenario, ControllerParams]]) -> list[tuple[
     return [(r.trace, r.completed, r.abort.reason if r.abort else None) for r in simulate_batch(cases)]
 
 
-def _run(cases: Sequence[tuple[Scenario, ControllerParams]]) -> list[tuple[Any, bool, str | None]]:
+def _run(cases: Sequence[tuple[Scenario, ControllerParams]],
+         stop: threading.Event | None = None) -> list[tuple[Any, bool, str | None]]:  # fmt: skip
     """Each trial closed over a bus of its own (a fresh virtual channel): trials never see each other's frames."""
     from dbc.contract import load_contract
     from hil.run import run_virtual
@@ -151,7 +167,9 @@ def _run(cases: Sequence[tuple[Scenario, ControllerParams]]) -> list[tuple[Any, 
     contract = load_contract()
     out = []
     for scenario, controller in cases:
-        emulator = run_virtual(scenario, controller, contract, "lockstep").emulator
+        emulator = run_virtual(scenario, controller, contract, "lockstep", stop=stop).emulator
+        if stop is not None and stop.is_set():
+            raise _BatchStoppedError
         out.append((emulator.trace, emulator.completed, emulator.abort.reason if emulator.abort else None))
     return out
 
@@ -307,6 +325,8 @@ def _batch_size(matrix: Matrix, mode: str, requested: int | None, budget: _Budge
             f"budget of {_gib(budget.batch_bytes)} ({budget.why}): shorten duration_s or raise --max-memory"
         ])  # fmt: skip
     size = requested or DEFAULT_BATCH[mode]
+    if requested is None and mode == "simulate":  # a batch no signal interrupts is kept short, in periods
+        size = max(1, min(size, MAX_BATCH_PERIODS // rows))
     if size <= fits:
         return size
     if requested is not None:
@@ -361,16 +381,22 @@ def _scheduler_hint(address: str, error: Exception) -> str:
 
 
 class _Serial:
-    """The batches here, one after another (no cluster)."""
+    """The batches here, one after another (no cluster); ``stop`` also cuts a run-mode trial short."""
 
     workers = 1
+
+    def __init__(self, stop: threading.Event | None = None) -> None:
+        self.stop = stop
 
     def results(self, batches: Iterator[_Batch], mode: str, varied: Sequence[str],
                 stop: Callable[[], bool]) -> Iterator[list[dict[str, Any]]]:  # fmt: skip
         for batch in batches:
             if stop():
                 return
-            yield run_batch(batch.cases, batch.specs, mode, varied)
+            try:
+                yield run_batch(batch.cases, batch.specs, mode, varied, stop=self.stop)
+            except _BatchStoppedError:  # a signal cut one of its trials short: the batch is not a result
+                return
 
     def close(self) -> None:
         pass
@@ -505,7 +531,7 @@ def run(args: argparse.Namespace) -> int:
     out_dir = prepare_out_dir(args.out or Path("out") / f"sweep-{matrix.name}{suffix}", files=OUTPUT_FILES)
     stop = stop_on_signals()
     remote = args.scheduler is not None  # --scheduler "" too: not a reason to run here instead
-    executor: _Serial | _Dask = _Dask(workers, args.scheduler) if workers or remote else _Serial()
+    executor: _Serial | _Dask = _Dask(workers, args.scheduler) if workers or remote else _Serial(stop)
     remote_budget = executor.batch_budget(args.max_memory) if isinstance(executor, _Dask) else None
     if remote_budget is not None:  # the workers' own memory decides, not this machine's
         try:

@@ -9,6 +9,7 @@ a sweep of 10**7 trials that must start at once).
 
 from __future__ import annotations
 
+import csv
 import json
 import os
 import signal
@@ -216,8 +217,9 @@ def test_a_remote_clusters_batches_are_sized_to_its_workers_memory(tmp_path: Pat
     out = tmp_path / "out"
     with LocalCluster(n_workers=1, threads_per_worker=1, processes=True, memory_limit=1024 * MiB,
                       dashboard_address=None) as cluster:  # fmt: skip
+        # --batch-size 64 asked for: the memory budget lowers it (a default batch would be capped by its periods)
         assert hil_main(["sweep", str(matrix), "--out", str(out), "--scheduler", cluster.scheduler_address,
-                         "--no-plot", "--quiet"]) == 0  # fmt: skip
+                         "--no-plot", "--quiet", "--batch-size", "64"]) == 0  # fmt: skip
     summary = json.loads((out / "summary.json").read_text())
     assert summary["batch_size"] == (512 * MiB - working) // kept == 16 and summary["trials"] == 20
 
@@ -310,3 +312,40 @@ def test_the_budget_counts_an_address_space_limit(tmp_path: Path) -> None:
     assert done.returncode == 0, done.stderr
     headroom = int(done.stdout)
     assert 0 < headroom < 3 * 2**30  # the limit less what the interpreter and its imports already map
+
+
+@pytest.mark.parametrize("mode", ["simulate", "run"])
+def test_sigterm_stops_a_sweep_of_long_trials_within_seconds(mode: str, tmp_path: Path) -> None:
+    """2 000 s trials: a run-mode trial ignored the signal to its end (minutes), a simulate batch of 64 too.
+
+    The run-mode trial now takes the stop event; a default simulate batch holds at most
+    MAX_BATCH_PERIODS periods (one trial here). What finished is written, and no cut trial is a row.
+    """
+    from hil.sweep import MAX_BATCH_PERIODS
+
+    matrix = _matrix(tmp_path, trials=4, duration_s=2000)
+    out = tmp_path / "long"
+    proc = subprocess.Popen([sys.executable, "-m", "hil", "sweep", str(matrix), "--out", str(out), "--no-plot",
+                             "--quiet", "--mode", mode], cwd=ROOT, stdout=subprocess.PIPE, stderr=subprocess.PIPE,
+                            text=True)  # fmt: skip
+    try:
+        partial = out / "trials.partial.csv"
+        deadline = time.monotonic() + HANG_GUARD_S
+        while not partial.exists():  # created when the batches start
+            assert proc.poll() is None and time.monotonic() < deadline, proc.stderr.read() if proc.stderr else ""
+            time.sleep(0.1)
+        time.sleep(2.0)  # inside the first trial
+        proc.send_signal(signal.SIGTERM)
+        _, err = proc.communicate(timeout=HANG_GUARD_S)  # minutes before
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+            proc.wait()
+    assert proc.returncode == 143, err
+    summary = json.loads((out / "summary.json").read_text())
+    assert not summary["completed"] and summary["trials"] < 4
+    with (out / "trials.csv").open(newline="") as table:
+        rows = list(csv.DictReader(table))
+    assert all(row["verdict"] == "pass" for row in rows)  # a trial cut short is not a (failed) row
+    if mode == "simulate":
+        assert summary["batch_size"] == max(1, MAX_BATCH_PERIODS // 2_000_001)

@@ -1923,6 +1923,7 @@ class Builder:
                     )
                 ],
                 timeout=60,
+                sigterm_after=15,  # days of honest work: it must start in bounded memory and stop when told
             )
         )
         c.append(
@@ -1932,6 +1933,7 @@ class Builder:
                 [*sw, "--mode", "run"],
                 [("text", "in/m.yaml", self._matrix().replace("duration_s: 0.5", "duration_s: 2000"))],
                 timeout=60,
+                sigterm_after=15,  # hours of honest lock-step work: it must stop when told
             )
         )
         c.append(Case("sweep", "--batch-size 100000", [*sw, "--batch-size", "100000"], mf, timeout=60, fast=True))
