@@ -209,7 +209,8 @@ def test_an_unwritable_out_is_one_line_before_the_run(where: str, tmp_path: Path
 def test_a_folder_where_an_output_file_goes_is_found_before_the_run(tmp_path: Path, capsys) -> None:
     (tmp_path / "trace.csv").mkdir()
     assert hil_main(["simulate", CASE1, "--out", str(tmp_path)]) == 2
-    assert "cannot replace trace.csv: it exists and is not a regular file" in _one_error_line(capsys.readouterr().err, "etcs-hil")
+    line = _one_error_line(capsys.readouterr().err, "etcs-hil")
+    assert "cannot replace trace.csv: it exists and is not a regular file" in line
     assert controller_main([CASE1, "--report", str(tmp_path)]) == 2
     _one_error_line(capsys.readouterr().err, "etcs-controller")
 
