@@ -12,7 +12,6 @@ from __future__ import annotations
 
 import contextlib
 import os
-import signal
 import subprocess
 import sys
 import tempfile
@@ -28,6 +27,7 @@ from emulator.scenario import scenario_keys
 from etcs_common.cli import MAX_ERROR_LINE_CHARS
 from hil.cli import main as hil_main
 from tests.conftest import ROOT, SCENARIOS
+from tests.test_hostile_config import time_limit as hang_guard
 
 SECRET = "SECRET-1234"
 #: A secrets file as a YAML parser sees it: keys and values, one of the keys the secret itself.
@@ -40,24 +40,11 @@ REALDATA = Path(os.environ.get("ETCS_REALDATA", "/work/shared/realdata"))
 TIME_LIMIT_S = 20.0
 
 
-class HangError(Exception):
-    pass
-
-
 @contextlib.contextmanager
 def time_limit(seconds: float = TIME_LIMIT_S) -> Iterator[None]:
-    """Raise HangError in the main thread after ``seconds`` (SIGALRM interrupts a blocking open() too)."""
-
-    def on_alarm(signum: int, frame: object) -> None:
-        raise HangError(f"still running after {seconds:g} s")
-
-    old = signal.signal(signal.SIGALRM, on_alarm)
-    signal.setitimer(signal.ITIMER_REAL, seconds)
-    try:
+    """test_hostile_config's hang guard, with this file's default."""
+    with hang_guard(seconds):
         yield
-    finally:
-        signal.setitimer(signal.ITIMER_REAL, 0)
-        signal.signal(signal.SIGALRM, old)
 
 
 @pytest.fixture
