@@ -73,7 +73,9 @@ SECRET_LINE = f"api_key={SECRET} password={SECRET}-token"
 ALLOWED_EXIT = frozenset({0, 1, 2, 130, 143})
 MAX_LINE = 300
 MEM_LIMIT = 4 << 30
-SIGTERM_GRACE_S = 10.0
+#: How soon after a SIGTERM a command must have exited: a sweep finishes the trial it is in (one
+#: numba call; a 2 000 s trial is 3 s on an idle core, several times that beside a CPU hog).
+SIGTERM_GRACE_S = 20.0
 KINDS = ("traceback", "hang", "write_outside", "secret", "false_pass", "long_line", "memory")
 SURFACES = (
     "mapping",
@@ -160,6 +162,8 @@ class Case:
     loose: tuple[str, ...] = ()
     fast: bool = False
     idx: int = 0
+    #: --time-scale, for the grace after a SIGTERM too
+    grace_scale: float = 1.0
 
     def label(self) -> str:
         return f"{self.surface}#{self.idx} {self.name}"
@@ -1905,6 +1909,7 @@ class Builder:
                 sw,
                 [("text", "in/m.yaml", self._matrix().replace("duration_s: 0.5", "duration_s: 2000"))],
                 timeout=60,
+                sigterm_after=10,  # honest work (4 trials of 2 M periods, longer on a loaded machine): stop when told
                 fast=True,
             )
         )
@@ -3276,10 +3281,11 @@ def run_case(case: Case, root: Path, fx: Path, keep: bool = False) -> Outcome:
                 with contextlib.suppress(ProcessLookupError):
                     os.kill(proc.pid, signal.SIGTERM)
                 try:
-                    rc = proc.wait(SIGTERM_GRACE_S)
+                    rc = proc.wait(SIGTERM_GRACE_S * case.grace_scale)
                 except subprocess.TimeoutExpired:
                     failures["hang"] = (
-                        f"still running {SIGTERM_GRACE_S:g} s after SIGTERM (sent at {case.sigterm_after:g} s)"
+                        f"still running {SIGTERM_GRACE_S * case.grace_scale:g} s after SIGTERM "
+                        f"(sent at {case.sigterm_after:g} s)"
                     )
         else:
             try:
@@ -3565,6 +3571,7 @@ def main(argv: list[str] | None = None) -> int:
         cases = [c for c in cases if args.match in c.label()]
     for case in cases:
         case.timeout *= args.time_scale
+        case.grace_scale = args.time_scale
         if case.sigterm_after is not None:
             case.sigterm_after *= args.time_scale
     print(f"campaign: {len(cases)} inputs, {args.workers} workers, in {root}", file=sys.stderr, flush=True)
