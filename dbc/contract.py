@@ -157,15 +157,13 @@ def _check_dbc_limits(text: str, shown: str) -> None:
         ] and recent[3][1] == ":":  # BO_ <id> <name> : <dlc>
             messages += 1
             if _number(recent[1][1]) > MAX_DBC_FRAME_ID:  # cantools keeps the low 31 bits: 2**32 + 1 read as 0x001
-                line = text.count("\n", 0, match.start()) + 1
                 raise ContractError(f"{shown}: expected a message ID of at most 32 bits (an extended ID with its "
-                                    f"flag bit 31), but got more at line {line}")  # fmt: skip
+                                    f"flag bit 31), but got more at line {_line_at(text, match.start())}")  # fmt: skip
             if messages > MAX_DBC_MESSAGES:
                 raise ContractError(f"{shown}: expected at most {MAX_DBC_MESSAGES} messages, but got more")
             if _number(recent[4][1]) > MAX_DLC:
-                line = text.count("\n", 0, match.start()) + 1
                 raise ContractError(f"{shown}: expected a message length (DLC) of at most {MAX_DLC} bytes, "
-                                    f"but got more at line {line}")  # fmt: skip
+                                    f"but got more at line {_line_at(text, match.start())}")  # fmt: skip
         elif kind == "char" and match.group() == ":" and len(recent) >= 3:  # SG_ <name> [<multiplexing>] :
             before = list(recent)[-4:-1]
             starts = [i for i, token in enumerate(before) if token == ("word", "SG_")]
@@ -173,6 +171,10 @@ def _check_dbc_limits(text: str, shown: str) -> None:
                 signals += 1
                 if signals > MAX_DBC_SIGNALS:
                     raise ContractError(f"{shown}: expected at most {MAX_DBC_SIGNALS} signals, but got more")
+
+
+def _line_at(text: str, offset: int) -> int:
+    return text.count("\n", 0, offset) + 1
 
 
 def _number(text: str) -> float:
@@ -190,9 +192,8 @@ def _dbc_problem(exc: Exception, text: str) -> str:
     cause = getattr(exc, "e_dbc", None) or exc.__cause__ or exc
     if isinstance(cause, (textparser.ParseError, textparser.TokenizeError)):
         offset = min(max(cause.offset, 0), len(text))
-        line = text.count("\n", 0, offset) + 1
         column = offset - (text.rfind("\n", 0, offset) + 1) + 1
-        return f"invalid syntax at line {line}, column {column}"
+        return f"invalid syntax at line {_line_at(text, offset)}, column {column}"
     from etcs_common.config import shorten
 
     if isinstance(cause, cantools.database.errors.Error):  # its checks name messages and signals, as a key is named

@@ -370,7 +370,7 @@ def open_bus(args: argparse.Namespace, **extra: Any) -> Any:
             setattr(namespace, key, value)
     import configparser
 
-    from etcs_common.config import shorten
+    from etcs_common.text import shorten
 
     where = f"on '{shorten(channel)}'" if channel is not None else "on its default channel"
     if args.python_can_config:
@@ -410,7 +410,7 @@ def _config_file_problem(exc: Exception) -> str:
     """configparser's error on python-can's configuration file, as its file and line: its own words quote the line."""
     import configparser
 
-    from etcs_common.config import shorten_path
+    from etcs_common.text import shorten_path
 
     kinds = ((configparser.MissingSectionHeaderError, "no [section] header before it"),
              (configparser.DuplicateSectionError, "a section given twice"),
@@ -496,7 +496,7 @@ def prepare_out_dir(path: Path, *, flag: str = "--out", files: Iterable[str] = (
     never followed) or a regular file this user may write, not a folder, a device or a
     read-only file. Outputs are written new and renamed into place (:mod:`etcs_common.files`).
     """
-    from etcs_common.config import shorten_path
+    from etcs_common.text import shorten_path
 
     where = f"{flag} {shorten_path(path)}"
     try:

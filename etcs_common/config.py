@@ -221,11 +221,11 @@ def _read_bytes(path: Path, shown: str, max_bytes: int = MAX_FILE_BYTES) -> byte
     except OSError as exc:
         raise ConfigError([f"{shown}: cannot read ({exc.strerror})"]) from exc
     if fd < 0:
-        raise ConfigError([f"{shown}: expected a regular file, but got {_filedescribe_given(info.st_mode)}"])
+        raise ConfigError([f"{shown}: expected a regular file, but got {describe_file_kind(info.st_mode)}"])
     with os.fdopen(fd, "rb") as f:
         info = os.fstat(f.fileno())
         if not stat.S_ISREG(info.st_mode):
-            raise ConfigError([f"{shown}: expected a regular file, but got {_filedescribe_given(info.st_mode)}"])
+            raise ConfigError([f"{shown}: expected a regular file, but got {describe_file_kind(info.st_mode)}"])
         # /proc files say size 0 and have content: the read itself is capped too
         raw = f.read(max_bytes + 1) if info.st_size <= max_bytes else b""
     if info.st_size > max_bytes or len(raw) > max_bytes:
@@ -234,7 +234,8 @@ def _read_bytes(path: Path, shown: str, max_bytes: int = MAX_FILE_BYTES) -> byte
     return raw
 
 
-def _filedescribe_given(mode: int) -> str:
+def describe_file_kind(mode: int) -> str:
+    """What a file that is not a regular one is, for an error line: "a FIFO", "a character device", ..."""
     kinds = ((stat.S_ISDIR, "a directory"), (stat.S_ISFIFO, "a FIFO"), (stat.S_ISCHR, "a character device"),
              (stat.S_ISBLK, "a block device"), (stat.S_ISSOCK, "a socket"))  # fmt: skip
     return next((name for test, name in kinds if test(mode)), "a special file")

@@ -16,13 +16,14 @@ from __future__ import annotations
 
 import contextlib
 import os
+import stat
 import tempfile
 from collections.abc import Iterator
 from pathlib import Path
 from typing import IO, Any
 
-#: The prefix of every file being written (``.<target name>.<random>.part<suffixes>``): a
-#: leftover after a SIGKILL is recognisably ours, and hidden.
+#: Marks a file being written (``.<target name>.<random>.part<suffixes>``): a leftover after a
+#: SIGKILL is recognisably ours, and hidden.
 PART_MARK = ".part"
 
 
@@ -55,41 +56,28 @@ def _create_beside(target: Path) -> tuple[int, Path]:
     return fd, Path(name)
 
 
-class NewFile:
-    """A file being written beside ``target``: :meth:`place` renames it onto ``target``, :meth:`discard` removes it.
-
-    For writers that open a file by name themselves (python-can's log writers, matplotlib):
-    ``path`` is the new file's name, created empty by this process.
-    """
-
-    def __init__(self, target: Path) -> None:
-        self.target = Path(target)
-        fd, self.path = _create_beside(self.target)
-        os.close(fd)
-        self.done = False
-
-    def place(self) -> None:
-        if not self.done:
-            self.done = True
-            self.path.replace(self.target)
-
-    def discard(self) -> None:
-        if not self.done:
-            self.done = True
-            with contextlib.suppress(OSError):
-                self.path.unlink()
+@contextlib.contextmanager
+def _placed(new: Path, target: Path) -> Iterator[None]:
+    """``new`` renamed onto ``target`` when the block ends without error, removed when it raises."""
+    try:
+        yield
+    except BaseException:
+        with contextlib.suppress(OSError):
+            new.unlink()
+        raise
+    new.replace(target)
 
 
 @contextlib.contextmanager
 def replacing(target: Path) -> Iterator[Path]:
-    """The name of a new file to fill in the block: placed onto ``target`` when the block ends, removed if it raises."""
-    new = NewFile(target)
-    try:
-        yield new.path
-    except BaseException:
-        new.discard()
-        raise
-    new.place()
+    """The name of a new, empty file to fill in the block, for writers that open a file by name (matplotlib).
+
+    Placed onto ``target`` when the block ends, removed if it raises.
+    """
+    fd, new = _create_beside(Path(target))
+    os.close(fd)
+    with _placed(new, Path(target)):
+        yield new
 
 
 @contextlib.contextmanager
@@ -98,25 +86,14 @@ def open_replacing(target: Path, mode: str = "w", **options: Any) -> Iterator[IO
 
     The file object is the one :func:`tempfile.mkstemp` opened: no name is opened twice.
     """
-    fd, path = _create_beside(Path(target))
-    try:
-        with os.fdopen(fd, mode, **options) as file:
-            yield file
-    except BaseException:
-        with contextlib.suppress(OSError):
-            path.unlink()
-        raise
-    path.replace(target)
+    fd, new = _create_beside(Path(target))
+    with _placed(new, Path(target)), os.fdopen(fd, mode, **options) as file:
+        yield file
 
 
 def write_text(target: Path, text: str, *, encoding: str = "utf-8") -> None:
     with open_replacing(target, "w", encoding=encoding, newline="") as file:
         file.write(text)
-
-
-def write_bytes(target: Path, data: bytes) -> None:
-    with open_replacing(target, "wb") as file:
-        file.write(data)
 
 
 #: Tries of :func:`open_fresh` when a name keeps reappearing between the unlink and the create.
@@ -165,8 +142,6 @@ def replaceable_problem(target: Path) -> str | None:
         return None
     except OSError as exc:
         return f"cannot look at it ({exc.strerror})"
-    import stat
-
     if stat.S_ISLNK(info.st_mode):
         return None
     if not stat.S_ISREG(info.st_mode):

@@ -24,7 +24,7 @@ from collections.abc import Callable, Sequence
 from pathlib import Path
 
 from etcs_common.files import replacing
-from etcs_common.text import shorten_path
+from etcs_common.text import program_name, shorten_path
 
 #: The environment variable naming the heartbeat file, read by every node and by the check
 #: (the container image sets it once, so the node and its health check agree).
@@ -103,7 +103,7 @@ class Heartbeat:
                 if _HEARTBEAT_TEXT.fullmatch(file.read(16)) and self.path.lstat().st_ino == info.st_ino:
                     return True
         self.refused = "it exists and is not a heartbeat file (only a pid line is taken over)"
-        print(f"{Path(sys.argv[0]).name}: warning: not touching the heartbeat {shorten_path(self.path)}: "
+        print(f"{program_name()}: warning: not touching the heartbeat {shorten_path(self.path)}: "
               f"{self.refused}", file=sys.stderr)  # fmt: skip
         return False
 

@@ -19,11 +19,10 @@ import re
 import sys
 import warnings
 from collections.abc import Callable
-from pathlib import Path
 from typing import Any, TypeVar, cast
 
 from etcs_common.errors import ConfigError
-from etcs_common.text import shorten
+from etcs_common.text import program_name, shorten
 
 F = TypeVar("F", bound=Callable[..., Any])
 
@@ -42,18 +41,8 @@ def usable_cores() -> int:
         return os.cpu_count() or 1
 
 
-def _prog() -> str:
-    """The command's name for a warning line: ``etcs-hil``, also under ``python -m hil``."""
-    argv0 = Path(sys.argv[0]) if sys.argv and sys.argv[0] else Path("etcs")
-    if argv0.name == "__main__.py":
-        return {"hil": "etcs-hil", "emulator": "etcs-emulator", "controller": "etcs-controller"}.get(
-            argv0.parent.name, argv0.parent.name
-        )
-    return argv0.name
-
-
 def _warn(text: str) -> None:
-    print(f"{_prog()}: warning: {text}", file=sys.stderr)
+    print(f"{program_name()}: warning: {text}", file=sys.stderr)
 
 
 def check_numba_environment(environ: Any = os.environ) -> None:

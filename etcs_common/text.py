@@ -6,6 +6,7 @@ heartbeat's health check quotes paths too, and must start in well under 0.1 s.
 
 from __future__ import annotations
 
+import sys
 from pathlib import Path
 
 #: How much of a user value an error line quotes, and of a file path.
@@ -28,3 +29,13 @@ def shorten(text: str, limit: int = QUOTE_CHARS, *, keep_tail: bool = False) -> 
 
 def shorten_path(path: str | Path) -> str:
     return shorten(str(path), PATH_CHARS, keep_tail=True)
+
+
+def program_name() -> str:
+    """The command's name for a warning line: ``etcs-hil``, also under ``python -m hil``."""
+    argv0 = Path(sys.argv[0]) if sys.argv and sys.argv[0] else Path("etcs")
+    if argv0.name == "__main__.py":
+        return {"hil": "etcs-hil", "emulator": "etcs-emulator", "controller": "etcs-controller"}.get(
+            argv0.parent.name, argv0.parent.name
+        )
+    return argv0.name

@@ -47,10 +47,10 @@ if TYPE_CHECKING:
     from hil.logdecode import DecodedLog
     from hil.verdict import Check
 
-#: Checks --fail-on may name for a log (a log has no real-time clock of ours to judge).
 #: The longest stretch without a status that still counts as covered [s]: five times the
 #: emulator's 20 ms command timeout, so a few lost frames or a loaded recorder pass.
 MAX_COVERAGE_HOLE_S = 0.1
+#: Checks --fail-on may name for a log (a log has no real-time clock of ours to judge).
 REPORT_CHECKS = ("command_timeouts", "rejected_frames", "cycle_times", "coverage")
 #: The cycle-time check's tolerances, as shares of the message's GenMsgCycleTime.
 CYCLE_MEAN_SHARE = 0.10
@@ -211,14 +211,15 @@ def with_scenario_reference(trace: Trace, scenario: Scenario | None) -> tuple[Tr
     col = {c: i for i, c in enumerate(COLUMNS)}
     t = data[:, col["t"]]
     known = {part: np.isfinite(data[:, col[columns[0]]]) for part, columns in _REFERENCE_COLUMNS.items()}
+    indices = {part: [col[c] for c in columns] for part, columns in _REFERENCE_COLUMNS.items()}
     fill = (~known["bounds"]) | (~known["target"]) if scenario is not None else np.zeros(len(t), dtype=bool)
     for row in np.flatnonzero(fill):
         ref = scenario.reference(float(t[row]))  # type: ignore[union-attr]
         values = {"bounds": (ref.bound_low_rad, ref.bound_high_rad, ref.envelope_low_rad, ref.envelope_high_rad),
                   "target": (ref.angle_rad, ref.rate_rad_s)}  # fmt: skip
-        for part, columns in _REFERENCE_COLUMNS.items():
+        for part, where in indices.items():
             if not known[part][row]:
-                data[row, [col[c] for c in columns]] = values[part]
+                data[row, where] = values[part]
     data[:, col["z1"]] = data[:, col["theta"]] - data[:, col["theta_ref"]]
     source: dict[str, Any] = {}
     for part in _REFERENCE_COLUMNS:

@@ -424,15 +424,14 @@ def regular_file(path: Path) -> None:
     if stat.S_ISDIR(info.st_mode):
         raise ConfigError([f"{path}: expected a CAN log file, but got a folder"])
     if not stat.S_ISREG(info.st_mode):
-        raise ConfigError([
-            f"{shorten_path(path)}: expected a CAN log as a regular file, but got {_file_kind(info.st_mode)}"
-        ])  # fmt: skip
+        raise _not_a_regular_file(path, info.st_mode)
 
 
-def _file_kind(mode: int) -> str:
-    kinds = ((stat.S_ISFIFO, "a FIFO"), (stat.S_ISCHR, "a character device"), (stat.S_ISBLK, "a block device"),
-             (stat.S_ISSOCK, "a socket"), (stat.S_ISDIR, "a folder"))  # fmt: skip
-    return next((name for test, name in kinds if test(mode)), "a special file")
+def _not_a_regular_file(path: Path, mode: int) -> ConfigError:
+    from etcs_common.config import describe_file_kind, shorten_path
+
+    return ConfigError([f"{shorten_path(path)}: expected a CAN log as a regular file, but got "
+                        f"{describe_file_kind(mode)}"])  # fmt: skip
 
 
 def open_regular(path: Path) -> io.BufferedReader:
@@ -449,9 +448,7 @@ def open_regular(path: Path) -> io.BufferedReader:
     try:
         mode = os.fstat(stream.fileno()).st_mode
         if not stat.S_ISREG(mode):
-            raise ConfigError([
-                f"{shorten_path(path)}: expected a CAN log as a regular file, but got {_file_kind(mode)}"
-            ])  # fmt: skip
+            raise _not_a_regular_file(path, mode)
         os.set_blocking(stream.fileno(), True)
     except BaseException:
         stream.close()

@@ -658,8 +658,11 @@ def _vary(rng: np.random.Generator, base: float, var: Variation) -> float:
             return base * (1.0 + var.spread * z)
 
 
-def _matrix_cases(matrix: Matrix) -> tuple[tuple[Scenario, ControllerParams], ...]:
-    """The checked cases, or the files again for a Matrix built by hand."""
+def base_cases(matrix: Matrix) -> tuple[tuple[Scenario, ControllerParams], ...]:
+    """Each scenario of the matrix (its duration applied) and its controller params, before any trial's values.
+
+    The checked cases, or the files again for a Matrix built by hand.
+    """
     if len(matrix.cases) == len(matrix.scenarios):
         return matrix.cases
     cases = []
@@ -676,7 +679,7 @@ class _Plan:
 
     def __init__(self, matrix: Matrix) -> None:
         self.matrix = matrix
-        self.cases = _matrix_cases(matrix)
+        self.cases = base_cases(matrix)
         self.cells = [
             (i, law)
             for i, (_, controller) in enumerate(self.cases)
@@ -732,11 +735,6 @@ def iter_trial_specs(matrix: Matrix) -> Iterator[TrialSpec]:
     return map(plan.spec, range(plan.count))
 
 
-def base_cases(matrix: Matrix) -> tuple[tuple[Scenario, ControllerParams], ...]:
-    """Each scenario of the matrix (its duration applied) and its controller params, before any trial's values."""
-    return _matrix_cases(matrix)
-
-
 def trial_case(spec: TrialSpec, matrix: Matrix) -> tuple[Scenario, ControllerParams]:
     """The scenario (duration applied, the trial's seed) and controller params (its law, its nominal model) of a trial.
 
@@ -744,7 +742,7 @@ def trial_case(spec: TrialSpec, matrix: Matrix) -> tuple[Scenario, ControllerPar
     varied towards each other) is a ConfigError naming the trial; a value outside its own
     range cannot come out of a loaded matrix and is an AssertionError.
     """
-    cases = _matrix_cases(matrix)
+    cases = base_cases(matrix)
     try:
         scenario, controller = cases[matrix.scenarios.index(spec.scenario)]
     except ValueError:

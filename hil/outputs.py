@@ -144,12 +144,10 @@ def end_of_run(
     if written:
         end += "; everything up to there is written"
     if abort is not None:
-        from etcs_common.cli import MAX_ERROR_LINE_CHARS
+        from etcs_common.cli import MAX_ERROR_LINE_CHARS, fit_error_line
 
         head, tail = f"{prog}: error: ", f" (stopped at {end})"
-        reason = abort.reason
-        if len(head) + len(reason) + len(tail) > MAX_ERROR_LINE_CHARS:  # one line, whatever the reason says
-            reason = reason[: max(MAX_ERROR_LINE_CHARS - len(head) - len(tail) - 1, 40)] + "…"
+        reason = fit_error_line([abort.reason], MAX_ERROR_LINE_CHARS - len(head) - len(tail))  # one line, whatever
         print(head + reason + tail, file=sys.stderr)
         return abort.exit_code
     if foreign_frames:

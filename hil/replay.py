@@ -161,17 +161,16 @@ class ReplayPlan:
         return (passes * self.span_s + (passes - 1) * gap) / speed
 
 
-def plan_replay(
-    messages: Iterable[can.Message], selection: Selection, max_gap_s: float, stop: threading.Event | None = None
-) -> ReplayPlan | None:
-    """The plan of one pass over ``messages``: as :func:`replay` selects and times them; None if stopped."""
+def plan_replay(messages: Iterable[can.Message], selection: Selection, max_gap_s: float) -> ReplayPlan:
+    """The plan of one pass over ``messages``: as :func:`replay` selects and times them.
+
+    Read before the run starts: a signal then unwinds at once (etcs_common.cli's handlers).
+    """
     log_t0: float | None = None
     timeline: Timeline | None = None
     frames = 0
     span = low = first_ts = min_ts = max_ts = 0.0
     for msg in messages:
-        if stop is not None and stop.is_set():
-            return None
         ts = msg.timestamp
         if log_t0 is None:
             log_t0 = ts
@@ -679,8 +678,8 @@ def run(args: argparse.Namespace) -> int:
     # One pass read first (a signal now unwinds at once, nothing sent): the plan is said, or refused, before the bus.
     planning = _LogPasses(args.log, args.skip_bad)
     plan = plan_replay(planning(), selection, pacing.max_gap_s)
-    if plan is None or planning.fatal is not None:
-        raise ConfigError([planning.fatal or f"{shorten_path(args.log)}: the log could not be read"])
+    if planning.fatal is not None:
+        raise ConfigError([planning.fatal])
     planned_s = check_plan(plan, args.log, pacing, args.loop)
     source = _LogPasses(args.log, args.skip_bad)
     bus = open_bus(args)

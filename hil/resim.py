@@ -680,10 +680,9 @@ def run(args: argparse.Namespace) -> int:
     contract = load_contract()
     stop = stop_on_signals()
     decoded, notes = _decode(args, contract, scenario.control_period_s, stop)
-    if stop.is_set():
-        print(f"etcs-hil resim: stopped by {received_signal() or 'a signal'}; nothing written", file=sys.stderr)
-        return 0  # run_cli turns it into 130/143
     try:
+        if stop.is_set():
+            raise _StopRequestedError
         recorded = recorded_run(decoded, scenario, args.time_base, stop=stop)
     except _StopRequestedError:
         print(f"etcs-hil resim: stopped by {received_signal() or 'a signal'}; nothing written", file=sys.stderr)
