@@ -38,8 +38,10 @@ table of :data:`REFERENCE_TABLE_SUBSTEPS` x 7 float64 (229 kB); nothing else gro
 run. Each result's trace is a view into its group's array (no copy), which lives as long as
 any of them.
 
-There is no ``stop``: a sweep looks at its stop event between batches, and a batch always
-returns every trajectory in full.
+``stop``: a group runs in kernel calls of about :data:`SEGMENT_PERIODS` trajectory-periods, and
+``stop`` is asked between them; once it says so, :class:`BatchStopped` is raised (a batch cut
+short is not a result). The state passes between calls in the kernel's own arrays, so the
+segments change no bit. :func:`prepare` compiles (or loads) the kernel without running it.
 """
 
 from __future__ import annotations
@@ -77,34 +79,69 @@ F = TypeVar("F", bound=Callable[..., Any])
 ROW_BYTES = len(KERNEL_COLUMNS) * 8
 #: Sub-steps whose references the kernel holds at once (7 float64 each: 229 kB, inside a core's L2).
 REFERENCE_TABLE_SUBSTEPS = 4096
+#: Trajectory-periods per kernel call: between calls ``stop`` is asked, so a signal waits for one
+#: call at most (some 0.1-0.5 s on this 2-core machine); next to that much work a call costs nothing.
+SEGMENT_PERIODS = 250_000
+
+
+class BatchStopped(Exception):  # noqa: N818 (it is no error: what was asked for)
+    """``stop`` said so before every trajectory of the batch reached its end."""
 
 
 def simulate_batch(
-    cases: Sequence[tuple[Scenario, ControllerParams]], *, reference: bool = False
-) -> list[SimulationResult]:
+    cases: Sequence[tuple[Scenario, ControllerParams]], *, reference: bool = False,
+    stop: Callable[[], bool] | None = None,
+) -> list[SimulationResult]:  # fmt: skip
     """``[simulate(scenario, controller) for scenario, controller in cases]``, computed in parallel.
 
     ``reference=True`` (or no numba) loops over :func:`hil.simulate.simulate_reference` instead.
+    ``stop`` is asked between kernel calls (and between trajectories on the reference path): when it
+    says so, :class:`BatchStopped` is raised.
     """
     if reference:
-        return [simulate_reference(scenario, controller) for scenario, controller in cases]
+        return _reference_batch(cases, stop)
     kernel, note = (None, hil.simulate.NUMBA_MISSING) if hil.simulate.NUMBA_MISSING else _batch_kernel()
     if kernel is not None:
         try:
-            return _simulate_compiled(kernel, cases)
+            return _simulate_compiled(kernel, cases, stop)
         except Exception as error:  # numba's own errors (a compiler that cannot build the kernel here)
             if not hil.simulate._is_numba_error(error):
                 raise
             note = f"the compiled kernel could not be built: {type(error).__name__}: {str(error)[:200]}"
+    return [
+        SimulationResult(r.trace, r.barrier_exits, r.completed, r.abort, engine="reference", engine_note=note)
+        for r in _reference_batch(cases, stop)
+    ]
+
+
+def _reference_batch(
+    cases: Sequence[tuple[Scenario, ControllerParams]], stop: Callable[[], bool] | None
+) -> list[SimulationResult]:
     results = []
     for scenario, controller in cases:
-        result = simulate_reference(scenario, controller)
-        results.append(
-            SimulationResult(
-                result.trace, result.barrier_exits, result.completed, result.abort, engine="reference", engine_note=note
-            )
-        )
+        if stop is not None and stop():
+            raise BatchStopped
+        results.append(simulate_reference(scenario, controller))
     return results
+
+
+def prepare(case: tuple[Scenario, ControllerParams]) -> None:
+    """Compile the batch kernel for the argument types of ``case`` (or load it from numba's cache), running nothing.
+
+    A cold compile takes 10-50 s: a caller that must stay responsive to signals while it runs
+    (a sweep) does it before its run starts, where a signal ends the command at once.
+    """
+    kernel, _ = (None, "") if hil.simulate.NUMBA_MISSING else _batch_kernel()
+    if kernel is None:
+        return
+    import numba
+
+    arguments, _ = _pack_group([case], [0])
+    try:
+        kernel.compile(tuple(numba.typeof(argument) for argument in arguments))
+    except Exception as error:  # a compiler that cannot build it here: simulate_batch says so when it runs
+        if not hil.simulate._is_numba_error(error):
+            raise
 
 
 def group_key(scenario: Scenario, phases: Any) -> tuple[bytes, ...]:
@@ -115,8 +152,54 @@ def group_key(scenario: Scenario, phases: Any) -> tuple[bytes, ...]:
     return timing, phases.starts.tobytes(), phases.kinds.tobytes(), phases.values.tobytes()
 
 
-def _simulate_compiled(kernel: Any, cases: Sequence[tuple[Scenario, ControllerParams]]) -> list[SimulationResult]:
-    """Group the cases, run one kernel call per group, and put the results back in input order."""
+def _pack_group(
+    cases: Sequence[tuple[Scenario, ControllerParams]], members: Sequence[int]
+) -> tuple[tuple[Any, ...], int]:
+    """The kernel's arguments for the cases ``members`` (one group), as one call from tick 0 to the end; ticks."""
+    first = cases[members[0]][0]
+    period, substeps, h = float(first.control_period_s), int(first.substeps), float(first.step_s)
+    ticks = first.ticks
+    n = len(members)
+    plants = np.empty((n, len(plant_kernels.PlantConstants._fields)))
+    law_constants = np.empty((n, len(law_kernels.LawConstants._fields)))
+    law_states = np.empty((n, 3))
+    initial = np.empty((n, 2))
+    plant_rows: dict[tuple[int, int], np.ndarray] = {}  # cases often share a plant or a controller:
+    law_rows: dict[int, tuple[np.ndarray, np.ndarray]] = {}  # each is packed once (the objects outlive this)
+    for row, index in enumerate(members):
+        scenario, controller = cases[index]
+        plant_key = (id(scenario.plant), id(scenario.disturbance))  # all that plant_model() reads
+        if plant_key not in plant_rows:
+            plant_rows[plant_key] = plant_kernels.packed_constants(scenario.plant_model())
+        if id(controller) not in law_rows:
+            law_rows[id(controller)] = (
+                law_kernels.packed_law_constants(controller),
+                law_kernels.packed_law_state(laws.initial_state(controller)),
+            )
+        plants[row] = plant_rows[plant_key]
+        law_constants[row], law_states[row] = law_rows[id(controller)]
+        initial[row] = scenario.initial_state.theta_rad, scenario.initial_state.omega_rad_s
+    chunk = max(1, min(ticks + 1, REFERENCE_TABLE_SUBSTEPS // substeps))
+    rows = np.empty((n, ticks + 1, len(KERNEL_COLUMNS)))  # pages are touched only as rows are written
+    state = np.empty((n, 4))
+    exits = np.empty(n, dtype=np.int64)
+    written = np.empty(n, dtype=np.int64)
+    diverged = np.empty(n, dtype=np.bool_)
+    phases = plant_kernels.phase_table(first)
+    return (
+        plants, law_constants, law_states, initial, phases, period, substeps, h, ticks, chunk, 0, ticks + 1, rows,
+        state, exits, written, diverged,
+    ), ticks  # fmt: skip
+
+
+#: Where the segment's first and end tick stand in the kernel's arguments (see :func:`_pack_group`).
+_FIRST_TICK, _END_TICK = 10, 11
+
+
+def _simulate_compiled(
+    kernel: Any, cases: Sequence[tuple[Scenario, ControllerParams]], stop: Callable[[], bool] | None = None
+) -> list[SimulationResult]:
+    """Group the cases, run each group in kernel calls of SEGMENT_PERIODS, and put the results back in input order."""
     tables: dict[int, Any] = {}  # phase_table reads only scenario.phases: one table per distinct phases tuple
     groups: dict[tuple[bytes, ...], list[int]] = {}
     for index, (scenario, _) in enumerate(cases):
@@ -126,44 +209,24 @@ def _simulate_compiled(kernel: Any, cases: Sequence[tuple[Scenario, ControllerPa
         groups.setdefault(group_key(scenario, table), []).append(index)
     results: list[SimulationResult | None] = [None] * len(cases)
     for members in groups.values():
-        first = cases[members[0]][0]
-        period, substeps, h = float(first.control_period_s), int(first.substeps), float(first.step_s)
-        ticks = first.ticks
+        arguments, ticks = _pack_group(cases, members)
+        period, chunk = arguments[5], arguments[9]
+        rows, state, exits, written, diverged = arguments[12:]
         n = len(members)
-        plants = np.empty((n, len(plant_kernels.PlantConstants._fields)))
-        law_constants = np.empty((n, len(law_kernels.LawConstants._fields)))
-        law_states = np.empty((n, 3))
-        initial = np.empty((n, 2))
-        plant_rows: dict[tuple[int, int], np.ndarray] = {}  # cases often share a plant or a controller:
-        law_rows: dict[int, tuple[np.ndarray, np.ndarray]] = {}  # each is packed once (the objects outlive this)
-        for row, index in enumerate(members):
-            scenario, controller = cases[index]
-            plant_key = (id(scenario.plant), id(scenario.disturbance))  # all that plant_model() reads
-            if plant_key not in plant_rows:
-                plant_rows[plant_key] = plant_kernels.packed_constants(scenario.plant_model())
-            if id(controller) not in law_rows:
-                law_rows[id(controller)] = (
-                    law_kernels.packed_law_constants(controller),
-                    law_kernels.packed_law_state(laws.initial_state(controller)),
-                )
-            plants[row] = plant_rows[plant_key]
-            law_constants[row], law_states[row] = law_rows[id(controller)]
-            initial[row] = scenario.initial_state.theta_rad, scenario.initial_state.omega_rad_s
-        chunk = max(1, min(ticks + 1, REFERENCE_TABLE_SUBSTEPS // substeps))
-        rows = np.empty((n, ticks + 1, len(KERNEL_COLUMNS)))  # pages are touched only as rows are written
-        state = np.empty((n, 4))
-        exits = np.empty(n, dtype=np.int64)
-        written = np.empty(n, dtype=np.int64)
-        diverged = np.empty(n, dtype=np.bool_)
+        ticks_per_call = max(chunk, SEGMENT_PERIODS // n)
         threads = get_num_threads()
         # No more threads than trajectories: a thread with nothing to do still joins every chunk, and on a
         # loaded machine waits for its core (one trajectory on 2 threads took 23 ms a call here, on 1: 1 ms).
         set_num_threads(min(n, threads))
+        stopped = False
         try:
-            kernel(
-                plants, law_constants, law_states, initial, tables[id(first.phases)], period, substeps, h, ticks,
-                chunk, rows, state, exits, written, diverged,
-            )  # fmt: skip
+            segment = list(arguments)
+            for first_tick in range(0, ticks + 1, ticks_per_call):
+                if stop is not None and stop():
+                    stopped = True
+                    break
+                segment[_FIRST_TICK], segment[_END_TICK] = first_tick, min(first_tick + ticks_per_call, ticks + 1)
+                kernel(*segment)
         except Exception as error:
             if hil.simulate._is_numba_error(error):
                 raise
@@ -176,6 +239,8 @@ def _simulate_compiled(kernel: Any, cases: Sequence[tuple[Scenario, ControllerPa
             continue
         finally:
             set_num_threads(threads)
+        if stopped:
+            raise BatchStopped
         for row, index in enumerate(members):
             count, lost = int(written[row]), bool(diverged[row])
             abort = None
@@ -318,23 +383,26 @@ def _build_kernel(sources_digest: str) -> Any:
 
     def run_batch(
         plants: np.ndarray, law_constants: np.ndarray, law_states: np.ndarray, initial: np.ndarray, phases: Any,
-        period: float, substeps: int, h: float, ticks: int, chunk: int, rows: np.ndarray, state: np.ndarray,
-        exits: np.ndarray, written: np.ndarray, diverged: np.ndarray,
+        period: float, substeps: int, h: float, ticks: int, chunk: int, first_tick: int, end_tick: int,
+        rows: np.ndarray, state: np.ndarray, exits: np.ndarray, written: np.ndarray, diverged: np.ndarray,
     ) -> None:  # fmt: skip
-        """Every trajectory from tick 0 to the row of ``ticks`` (or its last finite row), into row i of the outputs.
+        """Every trajectory from ``first_tick`` up to ``end_tick`` (the row of ``ticks`` is the last one, or the
+        last finite row), into row i of the outputs; the state from tick 0 comes from ``initial``, from any
+        other tick from ``state``, ``exits``, ``written`` and ``diverged`` as the call before left them.
 
         ``chunk`` ticks at a time: their references once for all trajectories, then the trajectories in parallel.
         """
         _ = sources_digest  # in the closure, hence in numba's cache key
         n = plants.shape[0]
         requests, impacts = np.empty((n, 1)), np.empty((n, 1))  # each trajectory's period-integrator scratch
-        for i in range(n):
-            state[i, 0], state[i, 1] = initial[i, 0], initial[i, 1]
-            state[i, 2], state[i, 3], exits[i] = law_kernels.unpack_law_state(law_states[i])
-            written[i], diverged[i] = 0, False
+        if first_tick == 0:
+            for i in range(n):
+                state[i, 0], state[i, 1] = initial[i, 0], initial[i, 1]
+                state[i, 2], state[i, 3], exits[i] = law_kernels.unpack_law_state(law_states[i])
+                written[i], diverged[i] = 0, False
         refs = np.empty((chunk, substeps, 7))
-        for start in range(0, ticks + 1, chunk):
-            stop = min(start + chunk, ticks + 1)
+        for start in range(first_tick, end_tick, chunk):
+            stop = min(start + chunk, end_tick)
             # The reference is a function of (phase table, t) alone, the same for every trajectory of the
             # group: evaluated once per sub-step time here, it is the very value each one would compute.
             for k in range(stop - start):

@@ -59,9 +59,10 @@ _SMALLEST_IS_WORST = {"min_margin_to_bounds_rad"}
 #: Trajectories per batch: enough to keep the batched kernel's threads busy, few enough that a
 #: batch's rows (trajectories x periods x 19 float64) stay small and the progress bar moves.
 DEFAULT_BATCH = {"simulate": 64, "run": 4}
-#: The control periods of a default simulate batch, at most: a batch is one numba call that no
-#: signal interrupts, so this bounds how long a SIGTERM waits (some 5 s at the 0.5-1 M periods/s
-#: of this 2-core machine). Short trials never meet it (64 trials of 10 s are 640 000 periods).
+#: The control periods of a default simulate batch, at most: the progress bar and trials.partial.csv
+#: move once a batch, so a batch is a few seconds at the 0.5-1 M periods/s of this 2-core machine (a
+#: signal stops one sooner: hil.batch.SEGMENT_PERIODS). Short trials never meet it (64 trials of 10 s
+#: are 640 000 periods).
 MAX_BATCH_PERIODS = 2_500_000
 #: The memory the batches running at once may take, unless --max-memory says: this share of the memory
 #: available (the machine's, or its cgroup's if less), at most MEMORY_CAP_BYTES. Speed needs no more: the
@@ -122,8 +123,8 @@ def run_batch(cases: Sequence[tuple[Scenario, ControllerParams]], specs: Sequenc
               varied: Sequence[str], *, stop: threading.Event | None = None) -> list[dict[str, Any]]:  # fmt: skip
     """The rows of one batch: each trial's values, metrics and verdict (a pure function of its inputs).
 
-    ``stop``: a run-mode trial ends when it is set, and the batch raises :class:`_BatchStoppedError`
-    (a simulate batch is one numba call, which nothing interrupts: its size is capped instead).
+    ``stop``: once it is set, a run-mode trial ends and a simulate batch stops between two kernel
+    calls (:data:`hil.batch.SEGMENT_PERIODS`), and the batch raises :class:`_BatchStoppedError`.
     """
     return [row for row, _, _ in _trials(cases, specs, mode, varied, stop=stop)]
 
@@ -138,7 +139,7 @@ def _trials(cases: Sequence[tuple[Scenario, ControllerParams]], specs: Sequence[
     """Each trial's row, trace and report."""
     from hil.outputs import build_report
 
-    traces = _simulate(cases) if mode == "simulate" else _run(cases, stop)
+    traces = _simulate(cases, stop) if mode == "simulate" else _run(cases, stop)
     out = []
     for (scenario, controller), spec, (trace, completed, aborted) in zip(cases, specs, traces, strict=True):
         report = build_report(trace, scenario, mode=mode, law=controller.law, completed=completed, aborted=aborted)
@@ -152,10 +153,15 @@ def _trials(cases: Sequence[tuple[Scenario, ControllerParams]], specs: Sequence[
     return out
 
 
-def _simulate(cases: Sequence[tuple[Scenario, ControllerParams]]) -> list[tuple[Any, bool, str | None]]:
-    from hil.batch import simulate_batch
+def _simulate(cases: Sequence[tuple[Scenario, ControllerParams]],
+              stop: threading.Event | None = None) -> list[tuple[Any, bool, str | None]]:  # fmt: skip
+    from hil.batch import BatchStopped, simulate_batch
 
-    return [(r.trace, r.completed, r.abort.reason if r.abort else None) for r in simulate_batch(cases)]
+    try:
+        results = simulate_batch(cases, stop=stop.is_set if stop is not None else None)
+    except BatchStopped:
+        raise _BatchStoppedError from None
+    return [(r.trace, r.completed, r.abort.reason if r.abort else None) for r in results]
 
 
 def _run(cases: Sequence[tuple[Scenario, ControllerParams]],
@@ -325,7 +331,7 @@ def _batch_size(matrix: Matrix, mode: str, requested: int | None, budget: _Budge
             f"budget of {_gib(budget.batch_bytes)} ({budget.why}): shorten duration_s or raise --max-memory"
         ])  # fmt: skip
     size = requested or DEFAULT_BATCH[mode]
-    if requested is None and mode == "simulate":  # a batch no signal interrupts is kept short, in periods
+    if requested is None and mode == "simulate":  # a batch is kept short, in periods: the bar moves
         size = max(1, min(size, MAX_BATCH_PERIODS // rows))
     if size <= fits:
         return size
@@ -529,8 +535,15 @@ def run(args: argparse.Namespace) -> int:
     size = _batch_size(matrix, args.mode, args.batch_size, _memory_budget(args.max_memory, workers or 1))
     suffix = f"-trial{args.trial}" if args.trial is not None else ""
     out_dir = prepare_out_dir(args.out or Path("out") / f"sweep-{matrix.name}{suffix}", files=OUTPUT_FILES)
-    stop = stop_on_signals()
     remote = args.scheduler is not None  # --scheduler "" too: not a reason to run here instead
+    if args.mode == "simulate" and not (workers or remote):
+        # The batch kernel compiled (or loaded) before the run starts: a cold compile takes 10-50 s, and a
+        # signal in it ends the command at once, where from stop_on_signals() on it would wait for the end.
+        from hil.batch import prepare
+        from hil.matrix import base_cases
+
+        prepare(base_cases(matrix)[0])
+    stop = stop_on_signals()
     executor: _Serial | _Dask = _Dask(workers, args.scheduler) if workers or remote else _Serial(stop)
     remote_budget = executor.batch_budget(args.max_memory) if isinstance(executor, _Dask) else None
     if remote_budget is not None:  # the workers' own memory decides, not this machine's

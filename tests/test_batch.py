@@ -62,11 +62,18 @@ def small_reference_table(monkeypatch: pytest.MonkeyPatch) -> None:
     monkeypatch.setattr(hil.batch, "REFERENCE_TABLE_SUBSTEPS", 75)
 
 
+@pytest.fixture
+def small_segments(monkeypatch: pytest.MonkeyPatch) -> None:
+    """Kernel calls of a few chunks (with 14 trajectories of 7-tick chunks: 7 ticks a call; with 3: 33), so that
+    the state crosses many calls, and call edges fall inside chunks as well as on them."""
+    monkeypatch.setattr(hil.batch, "SEGMENT_PERIODS", 100)
+
+
 # ---- shipped scenarios -------------------------------------------------------------------------
 
 
 @pytest.mark.parametrize("path", ALL_SCENARIOS, ids=lambda p: str(p.relative_to(SCENARIOS)))
-@pytest.mark.usefixtures("small_reference_table")
+@pytest.mark.usefixtures("small_reference_table", "small_segments")
 def test_every_shipped_scenario_with_every_law(path: Path) -> None:
     scenario = load_scenario(path, duration_s=0.3)
     params = load_controller_params(path)
@@ -92,7 +99,7 @@ def test_whole_scenarios_in_one_call_with_the_default_table() -> None:
 # ---- divergence, groups, order, edge cases -----------------------------------------------------
 
 
-@pytest.mark.usefixtures("small_reference_table")
+@pytest.mark.usefixtures("small_reference_table", "small_segments")
 def test_diverging_trajectories_among_good_ones() -> None:
     scenario, params = case("case1")
     scenario = replace(scenario, duration_s=0.3)
@@ -161,6 +168,39 @@ def test_mixed_groups_come_back_in_input_order() -> None:
     results = assert_batch_equals_scalar(cases)
     assert [len(r.trace) for r in results] == [201, 751, 101, 101, 201, 751, 101, 201]
     assert same_trace_bits(results[0].trace.data, results[-1].trace.data)
+
+
+@pytest.mark.usefixtures("small_reference_table")  # chunks of 7 ticks
+def test_stop_is_asked_between_kernel_calls_and_a_stopped_batch_is_no_result(monkeypatch: pytest.MonkeyPatch) -> None:
+    scenario, params = case("case1")
+    cases = [(replace(scenario, duration_s=0.5), params), (replace(scenario, duration_s=0.5), params.with_law("pid"))]
+    monkeypatch.setattr(hil.batch, "SEGMENT_PERIODS", 100)  # 50 ticks a call: 11 calls for 501 ticks
+    kernel = hil.batch._batch_kernel()[0]
+    calls: list[int] = []
+    monkeypatch.setattr(hil.batch, "_batch_kernel", lambda: (lambda *a: calls.append(a[10]) or kernel(*a), ""))
+    asked = []
+
+    def stop() -> bool:
+        asked.append(len(calls))
+        return len(calls) == 4
+
+    with pytest.raises(hil.batch.BatchStopped):
+        simulate_batch(cases, stop=stop)
+    assert calls == [0, 50, 100, 150] and asked == [0, 1, 2, 3, 4]
+    calls.clear()
+    assert_batch_equals_scalar(cases)  # not stopped: 11 calls, and the same bits
+    assert calls == list(range(0, 501, 50))
+    with pytest.raises(hil.batch.BatchStopped):  # the reference path asks between trajectories
+        simulate_batch(cases, reference=True, stop=lambda: True)
+
+
+def test_prepare_compiles_the_kernel_for_a_case_without_running_it() -> None:
+    kernel = hil.batch._batch_kernel()[0]
+    hil.batch.prepare(case("case1"))
+    assert len(kernel.signatures) >= 1
+    before = list(kernel.signatures)
+    simulate_batch([case("realistic/case2")])  # another case, the same argument types: no second compile
+    assert list(kernel.signatures) == before
 
 
 def test_an_empty_batch() -> None:

@@ -73,8 +73,8 @@ SECRET_LINE = f"api_key={SECRET} password={SECRET}-token"
 ALLOWED_EXIT = frozenset({0, 1, 2, 130, 143})
 MAX_LINE = 300
 MEM_LIMIT = 4 << 30
-#: How soon after a SIGTERM a command must have exited: a sweep finishes the trial it is in (one
-#: numba call; a 2 000 s trial is 3 s on an idle core, several times that beside a CPU hog).
+#: How soon after a SIGTERM a command must have exited: a sweep stops at its next kernel call (under a
+#: second on an idle core) and writes what finished; several times that beside CPU hogs.
 SIGTERM_GRACE_S = 20.0
 KINDS = ("traceback", "hang", "write_outside", "secret", "false_pass", "long_line", "memory")
 SURFACES = (
@@ -3029,6 +3029,21 @@ def make_fixtures(fx: Path, *, big: bool) -> None:
                 raise SystemExit(f"campaign: cannot make the fixture {name}: {' '.join(argv)}: {proc.stderr[-2000:]}")
             shutil.copyfile(fx / folders[name] / "bus.log", fx / name)
         FIXTURE_TEXT[name] = (fx / name).read_bytes()
+    # numba's kernels compiled (or loaded) once before the inputs: a cold compile takes 10-20 s on an idle core,
+    # a minute beside CPU hogs, and is a cost of the install, not of an input (on a clean clone the campaign
+    # is the first to call them).
+    warm = fx / "warm.yaml"
+    warm.write_text((REPO / "sweeps/example.yaml").read_text()
+                    .replace("../scenarios/", f"{REPO / 'scenarios'}/").replace("trials: 3", "trials: 1")
+                    .replace("duration_s: 0.5", "duration_s: 0.05"))  # fmt: skip
+    for argv in (
+        [_cmd("etcs-hil"), "sweep", str(warm), "--out", str(fx / "warm"), "--no-plot", "--quiet"],
+        [_cmd("etcs-hil"), "simulate", str(REPO / "scenarios/case1.yaml"), "--duration", "0.05", "--no-plot",
+         "--out", str(fx / "warm")],
+    ):  # fmt: skip
+        proc = subprocess.run(argv, env=env, cwd=fx, capture_output=True, text=True, timeout=600, check=False)
+        if proc.returncode != 0:
+            raise SystemExit(f"campaign: cannot warm the kernels: {' '.join(argv)}: {proc.stderr[-2000:]}")
     if big and not (fx / "big.log").exists():
         g_tiled(fx / "big.log.part", str(fx / "bus.log"), 1000)
         (fx / "big.log.part").rename(fx / "big.log")
