@@ -33,11 +33,15 @@ class Node(Protocol):
     def commands_this_period(self) -> int: ...
 
     @property
+    def answers_this_period(self) -> int: ...
+
+    @property
     def awaits_answer(self) -> bool: ...
 
     def publish(self) -> None: ...
 
-    def handle(self, msg: can.Message, offset_s: float = 0.0, *, not_before: float | None = None) -> bool: ...
+    def handle(self, msg: can.Message, offset_s: float = 0.0, *, not_before: float | None = None,
+               latency_s: float | None = None) -> bool: ...
 
     def advance(self) -> None: ...
 
@@ -95,8 +99,11 @@ _DRAIN_LIMIT = 256
 class LockStepClock:
     """The plant advances exactly one period per command received.
 
-    After publishing period k it waits (up to ``wall_timeout_s`` of wall time) for a
-    valid command, then advances. Without a controller it still advances, once per wall
+    After publishing period k it waits (up to ``wall_timeout_s`` of wall time) for an
+    answer, then advances. A command the ETB rejects (CRC, counter, length, range) answers
+    the status too: the period advances on it, the command in force stays, and the ETB's
+    command timeout applies as in real time (a firmware whose commands are all rejected
+    would otherwise cost a wall timeout per period). Without a controller it still advances, once per wall
     timeout, and the node's plant-time command timeout takes over.
 
     With ``commands="answers"`` (the default) only an answer to status k advances period
@@ -133,20 +140,21 @@ class LockStepClock:
         stats = ClockStats(self.kind, self.period_s)
         begin = time.perf_counter()
         status_sent = self._publish(node)
+        published = time.perf_counter()
         while not node.finished and node.abort is None and not (stop is not None and stop.is_set()):
             deadline = time.perf_counter() + self.wall_timeout_s
             # A period whose status never reached the ECU intact (a bus fault dropped, delayed,
             # corrupted or froze it) has no answer to wait for: advance at once, not after the
             # wall timeout (a 150 ms outage would take 150 s).
             answerable = node.awaits_answer or not self.answers_only
-            while answerable and node.commands_this_period == 0 and node.abort is None:
+            while answerable and node.answers_this_period == 0 and node.abort is None:
                 remaining = deadline - time.perf_counter()
                 if remaining <= 0:
                     stats.command_waits_timed_out += 1
                     break
                 msg = receive(remaining)
                 if msg is not None:
-                    node.handle(msg, 0.0, not_before=status_sent)
+                    node.handle(msg, 0.0, not_before=status_sent, latency_s=time.perf_counter() - published)
             node.advance()
             if node.abort is not None:
                 break
@@ -159,6 +167,7 @@ class LockStepClock:
                     node.handle(msg, 0.0, not_before=math.inf)
             if not node.finished:
                 status_sent = self._publish(node)
+                published = time.perf_counter()
         node.finish()
         stats.wall_s = time.perf_counter() - begin
         return stats

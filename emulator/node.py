@@ -57,6 +57,8 @@ from dbc.contract import (
 from dbc.layout import LayoutReceiver, LayoutSender
 from dbc.mapping import BusMapping
 from dbc.messages import (
+    COMMAND_ENABLE,
+    COMMAND_VOLTAGE,
     FaultStatus,
     Sensors,
     Status,
@@ -70,6 +72,7 @@ from dbc.messages import (
     status_signals,
     target_signals,
 )  # fmt: skip
+from emulator.answers import AnswerRecorder
 from emulator.faults import CounterField, FaultInjector
 from emulator.period import PeriodIntegrator, period_requests
 from emulator.plant import motor_current_a, on_end_stop
@@ -195,7 +198,10 @@ class EmulatorNode:
         self.diag_fail_safe = math.nan  # the ECU's fail-safe reason code (0 = normal)
         self.diag_z2 = math.nan
         self.commands_this_period = 0
+        self.rejected_this_period = 0  # commands rejected (CRC, counter, length, range) that answered the status
         self.stale_commands = 0  # valid commands that answered no status (never applied)
+        #: What the ECU answered, period by period (:mod:`emulator.answers`).
+        self.answers = AnswerRecorder()
         self.abort: Abort | None = None
         self._published_tick = -1
         self.recorder = TraceRecorder()
@@ -307,15 +313,23 @@ class EmulatorNode:
         )  # fmt: skip
         self._send_message(STATUS, status_signals(status))
         self.command.rejected_since_status = False
-        self.commands_this_period = 0
+        self.commands_this_period = self.rejected_this_period = 0
         self._published_tick = self.tick
 
-    def handle(self, msg: can.Message, offset_s: float = 0.0, *, not_before: float | None = None) -> bool:
+    @property
+    def answers_this_period(self) -> int:
+        """Commands that answered this period's status, valid or rejected: a rejected one answers it too."""
+        return self.commands_this_period + self.rejected_this_period
+
+    def handle(self, msg: can.Message, offset_s: float = 0.0, *, not_before: float | None = None,
+               latency_s: float | None = None) -> bool:  # fmt: skip
         """Take one received frame; True if it was a valid command, queued for this period.
 
         ``not_before`` (wall time, the clock's business): a valid command sent before it
         answers an earlier status, so it is counted in ``stale_commands`` and dropped;
         ``math.inf`` drops every command (no status is waiting for an answer).
+        ``latency_s``: how long after the status it came (None: ``offset_s``, the status
+        going out at the period's start), for the ECU's answer record.
         """
         stale = not_before is not None and _sent_before(msg.timestamp, not_before)
         if self._plant_timestamps:
@@ -330,15 +344,21 @@ class EmulatorNode:
         if self.abort is None and self.receiver.stats.second_sender:
             self.abort = Abort(self.receiver.stats.second_sender_line("emulator"), EXIT_BAD_INPUT)
         valid = False
+        latency = offset_s if latency_s is None else latency_s
         for received in results:
-            valid = self._take(received, offset_s, stale) or valid
+            valid = self._take(received, offset_s, stale, latency) or valid
         return valid
 
-    def _take(self, received: Received, offset_s: float, stale: bool) -> bool:
+    def _take(self, received: Received, offset_s: float, stale: bool, latency_s: float) -> bool:
         """Act on one received contract message; True if it was a valid command, queued for this period."""
         if not received.accepted:
             if received.outcome == REJECTED and received.message == COMMAND:
                 self.command.rejected_since_status = True
+                if stale:
+                    self.answers.note_early()
+                else:  # it answers the status: lock-step advances on it, the timeout rule does the rest
+                    self.rejected_this_period += 1
+                    self.answers.note_answer(rejected=True, latency_s=latency_s)
             return False
         values = cast(dict[str, float], received.values)
         if received.message == CONTROLLER_DIAG:
@@ -356,7 +376,10 @@ class EmulatorNode:
             return False  # a frame of a mapped layout that completed no contract message yet
         if stale:
             self.stale_commands += 1
+            self.answers.note_early()
             return False
+        self.answers.note_answer(rejected=False, latency_s=latency_s, enable=values[COMMAND_ENABLE],
+                                 request_v=values[COMMAND_VOLTAGE])  # fmt: skip
         voltage = commanded_voltage(values)
         self.command.pending.append((min(max(offset_s, 0.0), self.scenario.control_period_s), voltage))
         self.commands_this_period += 1
@@ -400,6 +423,7 @@ class EmulatorNode:
             impact_speed=max(period.impact_speeds, default=0.0), faults_active=faults.mask,
             ecu_fail_safe=self.diag_fail_safe,
         ))  # fmt: skip
+        self.answers.close(t0, status_fresh=self.awaits_answer)
         self.theta, self.omega = theta, omega
         self.applied_v = period.applied_last_v
         self.saturated = period.saturated

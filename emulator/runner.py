@@ -16,6 +16,7 @@ from can.io.generic import MessageWriter, TextIOMessageWriter
 
 from dbc.contract import Contract
 from dbc.mapping import BusMapping
+from emulator.answers import EcuAnswers
 from emulator.clocks import ClockStats, LockStepClock, RealTimeClock, RealTimeOptions
 from emulator.faults import FaultLogEntry
 from emulator.node import Abort, EmulatorNode
@@ -45,6 +46,7 @@ class EmulatorResult:
     rig_commands: dict[str, Any] = field(default_factory=dict)  # ETC_RigFaultCommand: applied/ignored/refused
     plant_engine: str = "reference"  # the period integrator's: "compiled" (numba) or "reference" (pure Python)
     send: dict[str, Any] = field(default_factory=dict)  # the patient sender's counts: sent, retried, dropped
+    answers: EcuAnswers = field(default_factory=EcuAnswers.empty)  # what the ECU answered, period by period
 
     def summary(self) -> dict[str, Any]:
         """The run's summary (report.json's ``bus``; the fault log goes to its top-level ``faults``)."""
@@ -220,6 +222,7 @@ def run_emulator(
         rig_commands={**node.faults.rig_commands, "refusals": list(node.faults.refusals)},
         plant_engine=node.integrator.engine,
         send=send.as_dict(),
+        answers=node.answers.record(),
     )
 
 

@@ -18,6 +18,7 @@ from dataclasses import dataclass, field, fields, replace
 from pathlib import Path
 from typing import Any, Literal
 
+from emulator.expectations import Expectation, check_expectations
 from emulator.faults import FaultSpec, RigControl
 from emulator.params import PlantParams, PlantProfile, Realism
 from emulator.plant import Disturbance, PlantModel
@@ -152,6 +153,7 @@ class Scenario:
     metrics: MetricsConfig = field(default_factory=MetricsConfig)
     faults: tuple[FaultSpec, ...] = param((), doc="injected faults, see emulator.faults")
     rig_control: RigControl = field(default_factory=RigControl)
+    expect: tuple[Expectation, ...] = param((), doc="checks on the firmware's behaviour, see emulator.expectations")
 
     def __post_init__(self) -> None:
         object.__setattr__(self, "_starts", tuple(p.start_s for p in self.phases))
@@ -214,6 +216,8 @@ class Scenario:
 
     def validate(self, problems: list[str], source: str, key: str) -> None:
         self._validate_faults(problems, source)
+        check_expectations(self.expect, {f.kind for f in self.faults}, self.rig_control.accept_fault_commands,
+                           len(self.phases), problems, source)  # fmt: skip
         if not self.phases:
             problems.append(f"{source}: key 'phases': expected at least one phase, but got none")
             return

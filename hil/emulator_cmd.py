@@ -78,7 +78,8 @@ def _body(args: argparse.Namespace) -> int:
     from hil.outputs import OUTPUT_FILES, build_report, end_of_run, log_path_of, write_outputs
     from hil.progress import Progress
     from hil.report import metrics_table
-    from hil.verdict import clock_check, rejected_check
+    from hil.results.conformance import ecu_checks
+    from hil.verdict import clock_check
 
     scenario = load_scenario(args.scenario, duration_s=args.duration)
     layout = load_layout(args.mapping, "etb")
@@ -105,7 +106,7 @@ def _body(args: argparse.Namespace) -> int:
         bar.close()
         bus.shutdown()
     clock = result.clock.summary()
-    checks = [rejected_check(result.receive["rejected"])]
+    checks = ecu_checks(scenario, result.trace, result.answers, result.receive, clock=args.clock)
     if args.clock == "realtime":
         checks.append(clock_check(clock, args.max_overrun_share))
     report = build_report(

@@ -85,8 +85,9 @@ def add_parser(subparsers: Any) -> argparse.ArgumentParser:
 
 
 def run(args: argparse.Namespace) -> int:
-    from dbc.contract import STATUS, load_contract
+    from dbc.contract import COMMAND, STATUS, load_contract
     from dbc.layout import layout_summary, load_layout
+    from emulator.answers import EcuAnswers
     from emulator.scenario import load_scenario
     from etcs_common.errors import ConfigError
     from hil.logdecode import decode_log
@@ -95,7 +96,8 @@ def run(args: argparse.Namespace) -> int:
     from hil.metrics import DEFAULT_SETTLING_BAND_FRACTION, compute_metrics, metrics_of, whole_window
     from hil.outputs import provenance, write_outputs
     from hil.report import metrics_table
-    from hil.verdict import Check, judge, rejected_check, write_junit
+    from hil.results.conformance import answers_from_log, conformance_checks, ecu_checks
+    from hil.verdict import Check, judge, write_junit
 
     path: Path = args.log
     contract = load_contract(args.dbc)
@@ -140,9 +142,16 @@ def run(args: argparse.Namespace) -> int:
     checks = [
         Check("statuses", statuses > 0, f"{statuses} ETC_Status frames accepted" if statuses else
               "no ETC_Status accepted in the log: nothing to judge the bounds by", gating=True),
-        rejected_check(receive["rejected"]),
         cycle_check(cycles),
     ]  # fmt: skip
+    # The last status of a log is the run's final state, which no ECU is waited for: not in the answer record.
+    answers = answers_from_log(decoded.messages[STATUS], decoded.messages[COMMAND])
+    answers = EcuAnswers(answers.data[:-1]) if len(answers) else answers
+    clock = "lockstep" if lockstep_capture(decoded) else "realtime"
+    if scenario is not None:
+        checks += ecu_checks(scenario, trace, answers, receive, clock=clock, roles_known=False)
+    else:
+        checks += [c for c in conformance_checks(answers, receive, clock=clock) if c.name != "ecu_role"]
     if scenario is not None and statuses:
         checks.append(coverage_check(trace["t"], period, scenario.duration_s))
     verdict = judge(trace, period, extra=checks, fail_on=args.fail_on)

@@ -47,8 +47,9 @@ def run_one(args: argparse.Namespace) -> Outcome:
     from emulator.clocks import RealTimeOptions
     from hil.outputs import build_report, log_path_of
     from hil.progress import Progress
+    from hil.results.conformance import ecu_checks
     from hil.run import RunResult, run_two_processes, run_virtual
-    from hil.verdict import clock_check, rejected_check
+    from hil.verdict import clock_check
 
     case = load_case(args, "run", mapping=args.mapping)
     scenario, controller, layout = case.scenario, case.controller, case.layout
@@ -81,7 +82,7 @@ def run_one(args: argparse.Namespace) -> Outcome:
         bar.close()
     abort = run.emulator.abort
     clock = run.emulator.clock.summary()
-    checks = [rejected_check(run.emulator.receive["rejected"])]
+    checks = ecu_checks(scenario, run.emulator.trace, run.emulator.answers, run.emulator.receive, clock=args.clock)
     if args.clock == "realtime":
         checks.append(clock_check(clock, args.max_overrun_share))
     report = build_report(

@@ -65,6 +65,7 @@ class Check:
     passed: bool
     message: str
     gating: bool = False
+    time_s: float | None = None  # where it failed, when one time says it (an expectation's window)
 
 
 @dataclass(frozen=True)
@@ -96,7 +97,8 @@ class Verdict:
             "violations": [e.as_dict() for e in sorted(listed, key=lambda e: (e.start_s, e.kind))],
             "timeouts": [e.as_dict() for e in self.timeouts[:MAX_EPISODES_LISTED]],
             "episode_counts": dict(self.episode_counts),
-            "checks": {c.name: {"passed": c.passed, "gating": c.gating, "message": c.message} for c in self.checks},
+            "checks": {c.name: {"passed": c.passed, "gating": c.gating, "message": c.message,
+                                **({"time_s": c.time_s} if c.time_s is not None else {})} for c in self.checks},
         }
 
 
@@ -194,7 +196,7 @@ def judge(
     else:
         checks.append(Check("command_timeouts", True, "every period had a command in force"))
     checks += extra
-    checks = [Check(c.name, c.passed, c.message, c.gating or c.name in fail_on) for c in checks]
+    checks = [Check(c.name, c.passed, c.message, c.gating or c.name in fail_on, c.time_s) for c in checks]
     counts = {"angle_bound": len(angle), "error_bound": len(error), "command_timeout": len(timeouts)}
     return Verdict(tuple(checks), tuple(violations), tuple(timeouts), counts)
 
