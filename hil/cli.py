@@ -24,7 +24,7 @@ PROG = "etcs-hil"
 COMMANDS = {
     "run": "hil.run_cmd", "simulate": "hil.simulate_cmd", "report": "hil.logreport", "replay": "hil.replay",
     "resim": "hil.resim", "diff": "hil.diff", "record": "hil.record", "mapping": "hil.mapping_cmd",
-    "sweep": "hil.sweep", "doctor": "hil.doctor",
+    "sweep": "hil.sweep", "test": "hil.commands.test", "doctor": "hil.doctor",
 }  # fmt: skip
 
 
