@@ -78,7 +78,7 @@ def _body(args: argparse.Namespace) -> int:
     from hil.outputs import OUTPUT_FILES, build_report, end_of_run, log_path_of, write_outputs
     from hil.progress import Progress
     from hil.report import metrics_table
-    from hil.results.conformance import ecu_checks
+    from hil.results.conformance import ecu_checks, undriven_rows
     from hil.verdict import clock_check
 
     scenario = load_scenario(args.scenario, duration_s=args.duration)
@@ -118,6 +118,7 @@ def _body(args: argparse.Namespace) -> int:
             "bus": result.summary(),
         },
         checks=checks, fail_on=args.fail_on, source=args.scenario,
+        undriven=undriven_rows(result.answers, result.trace),
     )  # fmt: skip
     if out_dir is not None:
         write_outputs(out_dir, result.trace, report, plot_png=not args.no_plot, bus_log=log_path)

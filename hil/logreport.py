@@ -96,7 +96,7 @@ def run(args: argparse.Namespace) -> int:
     from hil.metrics import DEFAULT_SETTLING_BAND_FRACTION, compute_metrics, metrics_of, whole_window
     from hil.outputs import provenance, write_outputs
     from hil.report import metrics_table
-    from hil.results.conformance import answers_from_log, conformance_checks, ecu_checks
+    from hil.results.conformance import answers_from_log, conformance_checks, ecu_checks, undriven_rows
     from hil.verdict import Check, judge, write_junit
 
     path: Path = args.log
@@ -154,7 +154,7 @@ def run(args: argparse.Namespace) -> int:
         checks += [c for c in conformance_checks(answers, receive, clock=clock) if c.name != "ecu_role"]
     if scenario is not None and statuses:
         checks.append(coverage_check(trace["t"], period, scenario.duration_s))
-    verdict = judge(trace, period, extra=checks, fail_on=args.fail_on)
+    verdict = judge(trace, period, extra=checks, fail_on=args.fail_on, undriven=undriven_rows(answers, trace))
     t = trace["t"]
     report: dict[str, Any] = {
         **verdict.as_dict(),

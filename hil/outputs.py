@@ -36,10 +36,12 @@ def build_report(
     checks: Sequence[Check] = (),
     fail_on: Sequence[str] = (),
     source: Path | None = None,
+    undriven: Any = None,
 ) -> dict[str, Any]:
     """The report; ``completed`` False (a signal, an abort) says so at the top, with where the data ends.
 
     ``source``: the scenario file the run was given, for the report's ``provenance``.
+    ``undriven``: the rows the bound checks leave out (:func:`hil.results.conformance.undriven_rows`).
 
     ``faults``: the emulator's fault log; None where no emulator ran (``simulate`` injects no
     faults, so the scenario's are listed as not applied). The verdict (:mod:`hil.verdict`)
@@ -55,7 +57,7 @@ def build_report(
         ended = Check(
             "completed", False, f"the run stopped at {data_end} of {scenario.duration_s:g} s: {why}", gating=True
         )
-    verdict = judge(trace, scenario.control_period_s, extra=[ended, *checks], fail_on=fail_on)
+    verdict = judge(trace, scenario.control_period_s, extra=[ended, *checks], fail_on=fail_on, undriven=undriven)
     report: dict[str, Any] = {
         **verdict.as_dict(),
         "scenario": scenario.name,

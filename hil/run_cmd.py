@@ -47,7 +47,7 @@ def run_one(args: argparse.Namespace) -> Outcome:
     from emulator.clocks import RealTimeOptions
     from hil.outputs import build_report, log_path_of
     from hil.progress import Progress
-    from hil.results.conformance import ecu_checks
+    from hil.results.conformance import ecu_checks, undriven_rows
     from hil.run import RunResult, run_two_processes, run_virtual
     from hil.verdict import clock_check
 
@@ -99,6 +99,7 @@ def run_one(args: argparse.Namespace) -> Outcome:
             "controller_node": run.controller,
         },
         checks=checks, fail_on=args.fail_on, source=args.scenario,
+        undriven=undriven_rows(run.emulator.answers, run.emulator.trace),
     )  # fmt: skip
     return finish(args, case, run.emulator.trace, report, abort, log_path)
 

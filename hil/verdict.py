@@ -121,10 +121,21 @@ def _episodes(kind: str, t: np.ndarray, depth: np.ndarray, period_s: float) -> l
     ]
 
 
-def bound_episodes(trace: Trace, period_s: float) -> tuple[list[Episode], list[Episode]]:
-    """(violations of both bounds in time order, command-timeout episodes)."""
-    t = trace["t"]
+def judged_depths(trace: Trace, undriven: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray]:
+    """:func:`hil.metrics.bound_depths`, with the rows of ``undriven`` never outside (-inf): not the firmware's."""
     angle_depth, error_depth = bound_depths(trace)
+    if undriven is not None and undriven.any():
+        angle_depth, error_depth = angle_depth.copy(), error_depth.copy()
+        angle_depth[undriven] = error_depth[undriven] = -np.inf
+    return angle_depth, error_depth
+
+
+def bound_episodes(
+    trace: Trace, period_s: float, undriven: np.ndarray | None = None
+) -> tuple[list[Episode], list[Episode]]:
+    """(violations of both bounds in time order, command-timeout episodes); ``undriven`` rows are not judged."""
+    t = trace["t"]
+    angle_depth, error_depth = judged_depths(trace, undriven)
     violations = _episodes("angle_bound", t, angle_depth, period_s) + _episodes("error_bound", t, error_depth, period_s)
     violations.sort(key=lambda e: (e.start_s, e.kind))
     timeouts = [
@@ -138,11 +149,14 @@ def _times(n: int) -> str:
     return "once" if n == 1 else f"{n} times"
 
 
-def _bound_check(name: str, what: str, episodes: Sequence[Episode], t: np.ndarray, depth: np.ndarray) -> Check:
+def _bound_check(name: str, what: str, episodes: Sequence[Episode], t: np.ndarray, depth: np.ndarray,
+                 undriven: int = 0) -> Check:  # fmt: skip
     """Held when no episode and every row judged; a row not judged (NaN depth), or no row, fails it."""
     unjudged = np.flatnonzero(np.isnan(depth))
     if not len(depth):
         return Check(name, False, f"{what} not judged: the trace has no rows", gating=True)
+    if undriven:
+        what += f" ({undriven} periods with the plate not the firmware's to drive left out)"
     not_judged = ""
     if len(unjudged):
         not_judged = (
@@ -167,25 +181,31 @@ def judge(
     *,
     extra: Iterable[Check] = (),
     fail_on: Iterable[str] = (),
+    undriven: np.ndarray | None = None,
 ) -> Verdict:
     """The verdict on a trace: the bound checks, the timeout check, and ``extra`` checks of the caller.
 
     ``fail_on`` names optional checks that gate too (``OPTIONAL_CHECKS``, or an ``extra``
     check's name); an unknown name raises ValueError (the CLI refuses it first).
+    ``undriven``: rows where the plate was not the firmware's to drive (its safe state, the
+    ETB's command timeout: the spring has it), which the bound checks do not judge
+    (:func:`hil.results.conformance.undriven_rows`).
     """
     fail_on, extra = set(fail_on), list(extra)
     known = [*OPTIONAL_CHECKS, *(c.name for c in extra if c.name not in OPTIONAL_CHECKS)]
     unknown = fail_on - set(known)
     if unknown:
         raise ValueError(f"unknown checks {sorted(unknown)}: expected some of {', '.join(known)}")
-    violations, timeouts = bound_episodes(trace, period_s)
+    violations, timeouts = bound_episodes(trace, period_s, undriven)
     angle = [e for e in violations if e.kind == "angle_bound"]
     error = [e for e in violations if e.kind == "error_bound"]
-    angle_depth, error_depth = bound_depths(trace)
+    angle_depth, error_depth = judged_depths(trace, undriven)
+    left_out = int(np.count_nonzero(undriven)) if undriven is not None else 0
     checks = [
-        _bound_check("angle_bound", "angle bound (k_c low < theta < k_c high)", angle, trace["t"], angle_depth),
-        _bound_check("error_bound", "error bound (-k_a1 < z1 < k_b1)", error, trace["t"], error_depth),
-    ]
+        _bound_check("angle_bound", "angle bound (k_c low < theta < k_c high)", angle, trace["t"], angle_depth,
+                     left_out),
+        _bound_check("error_bound", "error bound (-k_a1 < z1 < k_b1)", error, trace["t"], error_depth, left_out),
+    ]  # fmt: skip
     if timeouts:
         total = sum(e.duration_s for e in timeouts)
         checks.append(Check(

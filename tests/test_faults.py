@@ -514,9 +514,10 @@ def test_every_fault_scenario_loads_and_says_what_it_shows() -> None:
     assert len(paths) >= 7
     for path in paths:
         text = path.read_text()
-        assert text.startswith("# ") and ("Expected" in text or path.name == "rig_control.yaml"), path.name
+        assert text.startswith("# ") and "Expected" not in text, path.name  # the prose became expectations
         scenario = load_scenario(path)
         assert scenario.name.startswith("fault-") and (scenario.faults or scenario.rig_control.accept_fault_commands)
+        assert scenario.expect or path.name == "rig_control.yaml", path.name
 
 
 def test_a_simulation_lists_the_faults_it_does_not_apply() -> None:

@@ -47,7 +47,8 @@ def add_parser(subparsers: Any) -> argparse.ArgumentParser:
     parser.add_argument(
         "--ecu", default=None, metavar="CMD",
         help="the firmware's command line, split as a shell would; {interface}, {channel}, {scenario} and {out} "
-        "are filled in (also in ETCS_INTERFACE, ETCS_CHANNEL, ETCS_SCENARIO, ETCS_OUT). Default: the reference ECU",
+        "and {port} (udp_multicast's) are filled in (also in ETCS_INTERFACE, ETCS_CHANNEL, ETCS_SCENARIO, ETCS_OUT, "
+        "ETCS_PORT). Default: the reference ECU",
     )  # fmt: skip
     parser.add_argument("--out", type=Path, default=Path("out/test"), help="the suite's folder (default out/test)")
     parser.add_argument("--clock", choices=CLOCKS, default=None,
@@ -87,7 +88,7 @@ def run(args: argparse.Namespace) -> int:
     if problems:
         raise ConfigError(problems)
     command = args.ecu if args.ecu is not None else _reference_command(args)
-    ecu_argv(command, {"interface": "x", "channel": "x", "scenario": "x", "out": "x"})  # a typo fails now
+    ecu_argv(command, {"interface": "x", "channel": "x", "scenario": "x", "out": "x", "port": "1"})  # a typo: now
     root = prepare_out_dir(args.out, files=SUITE_FILES)
     for test in tests:
         prepare_out_dir(root / folder_name(test.name), files=TEST_FILES)
@@ -121,6 +122,8 @@ def _reference_command(args: argparse.Namespace) -> str:
     from hil.run import LOCKSTEP_SILENCE_TIMEOUT_S
 
     words = [sys.executable, "-m", "controller", "{scenario}", "-i", "{interface}", "-c", "{channel}", "--ready"]
+    if args.interface == "udp_multicast":
+        words += ["--bus-kwargs", "port={port}"]
     if args.clock != "realtime":
         words += ["--silence-timeout", str(LOCKSTEP_SILENCE_TIMEOUT_S)]
     return shlex.join(words)
@@ -144,20 +147,24 @@ def _run_test(test: Any, scenario: Any, args: argparse.Namespace, root: Path, co
     from hil.firmware.ecu_process import EcuError, EcuProcess, ecu_argv, ecu_environment
     from hil.firmware.suite import folder_name
     from hil.outputs import build_report, write_outputs
-    from hil.results.conformance import ecu_checks
+    from hil.results.conformance import ecu_checks, undriven_rows
     from hil.verdict import clock_check
 
     folder = root / folder_name(test.name)
     began = time.monotonic()
     clock = _clock(args, test.clock)
     bus_args = argparse.Namespace(**vars(args))
+    port = str(args.bus_kwargs.get("port", ""))
     if args.interface == "udp_multicast" and args.channel is None:
         from hil.run_cmd import private_multicast_group
 
-        bus_args.channel = private_multicast_group()[0]  # python-can's default port: the firmware knows no other
+        bus_args.channel, private_port = private_multicast_group()
+        if "port" not in args.bus_kwargs:
+            port = str(private_port)
+            bus_args.bus_kwargs = {**args.bus_kwargs, "port": private_port}
     channel = channel_of(bus_args) or ""
     values = {"interface": args.interface, "channel": channel, "scenario": str(test.scenario.resolve()),
-              "out": str(folder.resolve())}  # fmt: skip
+              "out": str(folder.resolve()), "port": port}  # fmt: skip
     entry: dict[str, Any] = {"name": test.name, "scenario": str(test.scenario.resolve()), "folder": folder.name,
                              "clock": clock, "channel": channel, "files": {}}  # fmt: skip
     files = {"ecu_stdout": folder / "ecu.log", "ecu_stderr": folder / "ecu.err.log"}
@@ -189,7 +196,7 @@ def _run_test(test: Any, scenario: Any, args: argparse.Namespace, root: Path, co
         extra={"interface": args.interface, "channel": channel, "clock": clock_summary, "bus": result.summary(),
                "ecu": {"argv": ecu_argv(command, values), "exit": ended.describe(), "early_exit": ended.early,
                        "ready_via": ecu.ready_via}},
-        checks=checks, source=test.scenario,
+        checks=checks, source=test.scenario, undriven=undriven_rows(result.answers, result.trace),
     )  # fmt: skip
     written = write_outputs(folder, result.trace, report, plot_png=not args.no_plot, bus_log=folder / "bus.log")
     entry["files"] = {**_relative(root, {**{k: Path(v) for k, v in written.items()}, **files})}

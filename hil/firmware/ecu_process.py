@@ -44,7 +44,9 @@ from etcs_common.files import open_fresh
 from etcs_common.text import shorten, shorten_path
 
 #: The names ``--ecu`` may use as ``{name}``; ``{{`` and ``}}`` are literal braces.
-PLACEHOLDERS = ("interface", "channel", "scenario", "out")
+#: ``{port}``: udp_multicast's UDP port (python-can's ``port`` bus argument; "" on other interfaces). Linux
+#: hands a socket the datagrams of every group joined on its port, so concurrent tests need a port each.
+PLACEHOLDERS = ("interface", "channel", "scenario", "out", "port")
 #: Each of the ECU's output files stops growing here (the rest is drained and dropped): a
 #: firmware printing in a loop must not fill the disk. Read when the process starts.
 OUTPUT_CAP_BYTES = 64 * 2**20

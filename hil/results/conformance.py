@@ -152,3 +152,27 @@ def ecu_checks(scenario: Any, trace: Any, answers: EcuAnswers, receive: Mapping[
     if not roles_known:
         checks = [c for c in checks if c.name != "ecu_role"]
     return checks + expectation_checks(scenario.expect, trace, answers, scenario)
+
+
+def undriven_rows(answers: EcuAnswers, trace: Any) -> np.ndarray:
+    """The trace's rows where the plate was not the firmware's to drive: the bounds there are not the firmware's.
+
+    A row is undriven when the command in force (the last valid one, held) has Enable = 0, the
+    firmware's safe state, or when the ETB applies its command timeout: the H-bridge is off and
+    the spring has the plate. Whether the firmware was right to let go is judged by the
+    conformance checks and the scenario's expectations, not by the bounds. Rows before the
+    first command, and the final row, follow the rule as well (the final row: as the last period).
+    """
+    n = len(trace)
+    enable = np.full(n, np.nan)
+    rows = min(n, len(answers))
+    enable[:rows] = answers["enable"][:rows]
+    known = np.flatnonzero(np.isfinite(enable))
+    if len(known):  # the command in force: forward fill of the last valid command's Enable
+        held = np.maximum.accumulate(np.where(np.isfinite(enable), np.arange(n), -1))
+        in_force = np.where(held >= 0, enable[np.clip(held, 0, None)], np.nan)
+    else:
+        in_force = enable
+    timeout = np.nan_to_num(trace["command_timeout"]) > 0
+    with np.errstate(invalid="ignore"):
+        return (in_force < 0.5) | timeout
