@@ -11,6 +11,7 @@ import json
 import sys
 from collections.abc import Sequence
 from pathlib import Path
+from typing import Any
 
 from etcs_common.cli import (
     add_bus_arguments,
@@ -77,6 +78,7 @@ def _body(args: argparse.Namespace) -> int:
     sender = PatientSender(bus)
     try:
         if args.ready:
+            _warm_up(params, contract, layout)
             print("READY", flush=True)
         serve(bus, node, stop, idle_timeout_s=args.idle_timeout or None, heartbeat=heartbeat_from(args.heartbeat),
               sender=sender)  # fmt: skip
@@ -94,6 +96,26 @@ def _body(args: argparse.Namespace) -> int:
         file=sys.stderr,
     )
     return 0  # run_cli makes it 130/143 after a signal
+
+
+def _warm_up(params: Any, contract: Any, layout: Any) -> None:
+    """One status through a throwaway node before READY: the first answer then costs what the others cost.
+
+    The first pass through the receiver, the checks and the law imports and builds what they
+    use (1.9 ms against 0.3 ms measured in lock-step): at a 1 ms period in real time that first
+    answer came after the next status. A node of its own, so the real one starts untouched.
+    """
+    from controller.node import ControllerNode
+    from dbc.contract import SENSORS, STATUS
+    from dbc.messages import Sensors, Status, sensors_signals, status_signals
+
+    if layout is not None:  # a mapped layout's frames are the firmware's own: nothing to make here
+        return
+    node = ControllerNode(params, contract)
+    status = Status(0.1, 0.0, 0.0, command_timeout=False, supply_saturated=False, end_stop_contact=False,
+                    command_rejected=False)  # fmt: skip
+    node.on_batch([contract.encoder(SENSORS).encode(sensors_signals(Sensors(1.0, 4.0, 0.0))),
+                   contract.encoder(STATUS).encode(status_signals(status))])  # fmt: skip
 
 
 def main(argv: Sequence[str] | None = None) -> int:

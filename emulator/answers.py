@@ -15,7 +15,11 @@ advanced (the trace's rows but the last):
 * ``latency_s``: from the status to the first answer (real time: its offset in the period;
   lock-step: the wall time the ECU took); NaN without an answer;
 * ``enable`` / ``request_v``: the last valid command's Enable and VoltageRequest (NaN: none);
-* ``enable_off_request``: valid commands with Enable = 0 and a VoltageRequest other than 0.
+* ``enable_off_request``: valid commands with Enable = 0 and a VoltageRequest other than 0;
+* ``rig_fault``: the rig's own doing spoiled the period's answer window: in real time it
+  published the status more than a quarter period after its deadline (a loaded machine), or,
+  in a recorded log, the next status is missing (a gap in its counter: the answers of two
+  statuses fall in one period); such a period, and the next, are not held against the ECU.
 """
 
 from __future__ import annotations
@@ -28,6 +32,7 @@ import numpy as np
 #: The record's columns, in order.
 ANSWER_COLUMNS = (
     "t", "status_fresh", "answers", "rejected", "early", "latency_s", "enable", "request_v", "enable_off_request",
+    "rig_fault",
 )  # fmt: skip
 
 
@@ -77,9 +82,9 @@ class AnswerRecorder:
     def note_early(self) -> None:
         self.early += 1
 
-    def close(self, t: float, *, status_fresh: bool) -> None:
+    def close(self, t: float, *, status_fresh: bool, rig_fault: bool = False) -> None:
         self.rows.append((t, float(status_fresh), self.answers, self.rejected, self.early, self.latency_s,
-                          self.enable, self.request_v, self.enable_off_request))  # fmt: skip
+                          self.enable, self.request_v, self.enable_off_request, float(rig_fault)))  # fmt: skip
         self.answers = self.rejected = self.early = self.enable_off_request = 0
         self.latency_s = self.enable = self.request_v = math.nan
 

@@ -38,7 +38,7 @@ class Node(Protocol):
     @property
     def awaits_answer(self) -> bool: ...
 
-    def publish(self) -> None: ...
+    def publish(self, *, late: bool = False) -> None: ...
 
     def handle(self, msg: can.Message, offset_s: float = 0.0, *, not_before: float | None = None,
                latency_s: float | None = None) -> bool: ...
@@ -271,7 +271,8 @@ class RealTimeClock:
                 break
             stats.periods += 1
             if not node.finished:
-                node.publish()
+                # Later than a quarter period after its deadline, the ECU had too little of its period to answer.
+                node.publish(late=now_ns() - deadline > self.period_ns // 4)
             k += 1
             period_start = deadline
             done = now_ns()

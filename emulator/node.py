@@ -204,6 +204,7 @@ class EmulatorNode:
         self.answers = AnswerRecorder()
         self.abort: Abort | None = None
         self._published_tick = -1
+        self._published_late = False
         self.recorder = TraceRecorder()
         self._reference_tick = -1
         self._reference = scenario.reference(0.0)
@@ -287,8 +288,13 @@ class EmulatorNode:
             self._last_status_counter = counter
             self.awaits_answer = True
 
-    def publish(self) -> None:
-        """Send this period's frames (the status last: it triggers the ECU)."""
+    def publish(self, *, late: bool = False) -> None:
+        """Send this period's frames (the status last: it triggers the ECU).
+
+        ``late``: the clock publishes this period's status late (real time, a loaded machine):
+        noted in the ECU's answer record, where it excuses the ECU.
+        """
+        self._published_late = late
         faults = self._faults_now()
         ref = self._reference_now()
         self.awaits_answer = False
@@ -423,7 +429,7 @@ class EmulatorNode:
             impact_speed=max(period.impact_speeds, default=0.0), faults_active=faults.mask,
             ecu_fail_safe=self.diag_fail_safe,
         ))  # fmt: skip
-        self.answers.close(t0, status_fresh=self.awaits_answer)
+        self.answers.close(t0, status_fresh=self.awaits_answer, rig_fault=self._published_late)
         self.theta, self.omega = theta, omega
         self.applied_v = period.applied_last_v
         self.saturated = period.saturated

@@ -78,7 +78,7 @@ def _body(args: argparse.Namespace) -> int:
     from hil.outputs import OUTPUT_FILES, build_report, end_of_run, log_path_of, write_outputs
     from hil.progress import Progress
     from hil.report import metrics_table
-    from hil.results.conformance import ecu_checks, undriven_rows
+    from hil.results.conformance import answers_summary, ecu_checks, undriven_rows
     from hil.verdict import clock_check
 
     scenario = load_scenario(args.scenario, duration_s=args.duration)
@@ -115,7 +115,7 @@ def _body(args: argparse.Namespace) -> int:
         extra={
             "interface": args.interface, "channel": channel_of(args), "bus_kwargs": args.bus_kwargs,
             **bus_report(args, **bus_options(layout)), "layout": layout_summary(layout), "clock": clock,
-            "bus": result.summary(),
+            "bus": result.summary(), "ecu_answers": answers_summary(result.answers),
         },
         checks=checks, fail_on=args.fail_on, source=args.scenario,
         undriven=undriven_rows(result.answers, result.trace),

@@ -96,7 +96,14 @@ def run(args: argparse.Namespace) -> int:
     from hil.metrics import DEFAULT_SETTLING_BAND_FRACTION, compute_metrics, metrics_of, whole_window
     from hil.outputs import provenance, write_outputs
     from hil.report import metrics_table
-    from hil.results.conformance import answers_from_log, conformance_checks, ecu_checks, undriven_rows
+    from hil.results.conformance import (
+        answers_from_log,
+        answers_summary,
+        conformance_checks,
+        ecu_checks,
+        undriven_rows,
+    )
+    from hil.results.expectations import expectation_checks
     from hil.verdict import Check, judge, write_junit
 
     path: Path = args.log
@@ -145,10 +152,14 @@ def run(args: argparse.Namespace) -> int:
         cycle_check(cycles),
     ]  # fmt: skip
     # The last status of a log is the run's final state, which no ECU is waited for: not in the answer record.
-    answers = answers_from_log(decoded.messages[STATUS], decoded.messages[COMMAND])
-    answers = EcuAnswers(answers.data[:-1]) if len(answers) else answers
     clock = "lockstep" if lockstep_capture(decoded) else "realtime"
-    if scenario is not None:
+    answers = answers_from_log(decoded.messages[STATUS], decoded.messages[COMMAND], realtime=clock == "realtime")
+    answers = EcuAnswers(answers.data[:-1]) if len(answers) else answers
+    if not len(decoded.messages[COMMAND]):  # a capture of the throttle's side only: nothing says what the ECU did
+        checks.append(Check("ecu_answers", False, "no ETC_Command in the log: the ECU's answers are not judged"))
+        if scenario is not None:
+            checks += expectation_checks(scenario.expect, trace, answers, scenario)
+    elif scenario is not None:
         checks += ecu_checks(scenario, trace, answers, receive, clock=clock, roles_known=False)
     else:
         checks += [c for c in conformance_checks(answers, receive, clock=clock) if c.name != "ecu_role"]
@@ -178,6 +189,7 @@ def run(args: argparse.Namespace) -> int:
         "malformed_lines": malformed,
         "cycle_times": cycles,
         "reference_source": reference_source,
+        "ecu_answers": answers_summary(answers),
         "provenance": provenance(path),
     }
     files = write_outputs(out_dir, trace, report, plot_png=not args.no_plot)

@@ -47,7 +47,7 @@ def run_one(args: argparse.Namespace) -> Outcome:
     from emulator.clocks import RealTimeOptions
     from hil.outputs import build_report, log_path_of
     from hil.progress import Progress
-    from hil.results.conformance import ecu_checks, undriven_rows
+    from hil.results.conformance import answers_summary, ecu_checks, undriven_rows
     from hil.run import RunResult, run_two_processes, run_virtual
     from hil.verdict import clock_check
 
@@ -95,7 +95,7 @@ def run_one(args: argparse.Namespace) -> Outcome:
             **bus_report(args, **bus_options(layout)),
             "layout": layout_summary(layout),
             "clock": clock,
-            "bus": run.emulator.summary(),
+            "bus": run.emulator.summary(), "ecu_answers": answers_summary(run.emulator.answers),
             "controller_node": run.controller,
         },
         checks=checks, fail_on=args.fail_on, source=args.scenario,

@@ -9,7 +9,6 @@ what its name says; whether a rig catches them is the rig's tests' business.
 
 from __future__ import annotations
 
-import ast
 import importlib.util
 import json
 import os
@@ -124,13 +123,9 @@ def codec() -> Any:
 
 
 def test_the_firmware_imports_nothing_of_the_repository() -> None:
-    tree = ast.parse(FIRMWARE.read_text(), str(FIRMWARE))
-    names = set()
-    for node in ast.walk(tree):
-        if isinstance(node, ast.Import):
-            names |= {alias.name.split(".")[0] for alias in node.names}
-        elif isinstance(node, ast.ImportFrom) and node.module and node.level == 0:
-            names.add(node.module.split(".")[0])
+    from tests.test_layering import _imports
+
+    names = _imports(FIRMWARE)
     allowed = {"__future__", "can", "cantools", "math", "argparse", "time", "signal", "sys", "os",
                "collections", "dataclasses", "pathlib", "typing"}  # fmt: skip
     assert names <= allowed, f"the firmware imports {sorted(names - allowed)}"

@@ -176,16 +176,18 @@ def test_a_fault_scenarios_expectations_pass_with_the_reference_ecu_and_fail_whe
     assert code == 0 and {k: v["passed"] for k, v in again["checks"].items() if k.startswith("expect.")} == {
         k: v["passed"] for k, v in expected.items()
     }
-    # An expectation the reference ECU cannot meet (safe within 0 s of the end) fails with its time.
+    # An expectation the run does not meet (the plate below 0.05 rad from 0.1 s) fails, with the time it failed.
     scenario = load_scenario(SCENARIOS / "faults/tps_disagreement.yaml")
     from emulator.expectations import Anchor, Expectation
     from hil.logtrace import trace_from_log
 
-    strict = Expectation(name="never_enabled", signal="ETC_Command.Enable", equals=0, after=Anchor(t_s=0.1))
+    strict = Expectation(name="stays_low", signal="angle_rad", at_most=0.05, after=Anchor(t_s=0.1))
     trace = trace_from_log(tmp_path / "run/bus.log", load_contract()).trace
-    record = EcuAnswers(np.zeros((0, len(ANSWER_COLUMNS))))
-    check = expectation_checks([strict], trace, record, scenario)[0]
-    assert not check.passed and "not held" in check.message and check.time_s is not None
+    check = expectation_checks([strict], trace, EcuAnswers.empty(), scenario)[0]
+    assert not check.passed and "not held" in check.message and check.time_s == pytest.approx(0.1)
+    # A bus signal with no answer record (a log with no command) is not held either: no evidence is no pass.
+    enable = Expectation(name="enabled", signal="ETC_Command.Enable", equals=1)
+    assert not expectation_checks([enable], trace, EcuAnswers.empty(), scenario)[0].passed
 
 
 # ---- etcs-hil test ---------------------------------------------------------------------------------
@@ -230,9 +232,10 @@ BUGS = [
     ("bad_crc", "case1.yaml", "rejected_frames"),
     ("enable_with_request", "faults/tps_disagreement.yaml", "enable_off_request"),
     ("talks_in_silence", "faults/status_silence.yaml", "commands_without_status"),
-    ("double_answer", "case1.yaml", "extra_commands"),
+    # lock-step advances on the first; the second is drained as sent before the next status (real time: extra_commands)
+    ("double_answer", "case1.yaml", "commands_without_status"),
     ("sluggish", "conformance/nominal_case1.yaml", "expect.settles"),
-    ("stale_reaction", "faults/tps_disagreement.yaml", "expect.goes_safe"),
+    ("stale_reaction", "conformance/nominal_case1.yaml", "angle_bound"),
     ("wrong_dlc", "case1.yaml", "rejected_frames"),
     ("sends_target", "case1.yaml", "ecu_role"),
 ]

@@ -248,10 +248,12 @@ def test_report_counts_what_the_layouts_checks_reject(tmp_path: Path) -> None:
     (tmp_path / "bad.log").write_text("\n".join(lines) + "\n")
     rep = tmp_path / "rep"
     argv = ["report", str(tmp_path / "bad.log"), "--mapping", mapping, "--out", str(rep), "--quiet", "--no-plot"]
-    assert hil_main(argv) == 0  # rejected frames gate only when asked to
+    assert hil_main(argv) == 0  # the throttle's frame, not the ECU's: said, not held against the ECU
     report = json.loads((rep / "report.json").read_text())
     assert report["receive"]["rejected"] == {"ETB_Position:crc": 1} and report["rows"] == 1000  # that status lost
-    assert hil_main([*argv, "--fail-on", "rejected_frames"]) == 1
+    assert "not the ECU's: 1 (1 ETB_Position:crc)" in report["checks"]["rejected_frames"]["message"]
+    # The answers of the lost status's period fall in the one before it: the gap in the counter excuses it.
+    assert report["checks"]["extra_commands"]["passed"] and report["ecu_answers"]["rig_spoiled_periods"] >= 1
 
 
 def _cli(*argv: str) -> subprocess.CompletedProcess[str]:

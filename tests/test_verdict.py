@@ -90,7 +90,7 @@ def test_a_run_that_leaves_its_bounds_fails_with_the_episode(tmp_path: Path, cap
 
 def test_fail_on_makes_an_optional_check_gate(tmp_path: Path) -> None:
     silence = str(ROOT / "scenarios" / "faults" / "status_silence.yaml")
-    argv = ["run", silence, "--duration", "0.6", "--no-plot", "--quiet"]
+    argv = ["run", silence, "--duration", "0.9", "--no-plot", "--quiet"]  # its expectations' windows end by 0.9 s
     assert hil_main([*argv, "--out", str(tmp_path / "a")]) == 0  # timeouts are reported, not gating
     report = json.loads((tmp_path / "a" / "report.json").read_text())
     assert report["verdict"] == "pass" and report["timeouts"] and report["reasons"][0].startswith("command timeout")

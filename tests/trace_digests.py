@@ -27,7 +27,8 @@ UNCHANGED = ("theta", "omega")
 
 
 def scenario_files() -> list[Path]:
-    return sorted(SCENARIO_DIR.rglob("*.yaml"))
+    """The scenarios recorded before the shared integrator; scenarios/conformance/ came after (its bases are here)."""
+    return sorted(p for p in SCENARIO_DIR.rglob("*.yaml") if p.parent.name != "conformance")
 
 
 def column_digests(trace: object) -> dict[str, str]:

@@ -20,6 +20,7 @@ from __future__ import annotations
 import argparse
 import sys
 import time
+from dataclasses import replace
 from pathlib import Path
 from typing import Any
 
@@ -147,7 +148,7 @@ def _run_test(test: Any, scenario: Any, args: argparse.Namespace, root: Path, co
     from hil.firmware.ecu_process import EcuError, EcuProcess, ecu_argv, ecu_environment
     from hil.firmware.suite import folder_name
     from hil.outputs import build_report, write_outputs
-    from hil.results.conformance import ecu_checks, undriven_rows
+    from hil.results.conformance import answers_summary, ecu_checks, undriven_rows
     from hil.verdict import clock_check
 
     folder = root / folder_name(test.name)
@@ -188,12 +189,14 @@ def _run_test(test: Any, scenario: Any, args: argparse.Namespace, root: Path, co
         bus.shutdown()
     clock_summary = result.clock.summary()
     checks = ecu_checks(scenario, result.trace, result.answers, result.receive, clock=clock)
-    if clock == "realtime":
-        checks.append(clock_check(clock_summary, args.max_overrun_share))
+    if clock == "realtime":  # gating here: a suite whose rig fell behind did not test the firmware at its period
+        held = clock_check(clock_summary, args.max_overrun_share)
+        checks.append(replace(held, gating=True))
     report = build_report(
         result.trace, scenario, mode="test", law="external" if args.ecu is not None else "reference",
         completed=result.completed, aborted=result.abort.reason if result.abort else None, faults=result.faults,
         extra={"interface": args.interface, "channel": channel, "clock": clock_summary, "bus": result.summary(),
+               "ecu_answers": answers_summary(result.answers),
                "ecu": {"argv": ecu_argv(command, values), "exit": ended.describe(), "early_exit": ended.early,
                        "ready_via": ecu.ready_via}},
         checks=checks, source=test.scenario, undriven=undriven_rows(result.answers, result.trace),

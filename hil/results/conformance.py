@@ -64,12 +64,21 @@ def _detail(counts: Mapping[str, int]) -> str:
 
 
 def conformance_checks(answers: EcuAnswers, receive: Mapping[str, Any], *, clock: str) -> list[Check]:
-    """The checks of the module's docstring on one run's answers and its receiver's counts (all gating)."""
+    """The checks of the module's docstring on one run's answers and its receiver's counts (all gating).
+
+    A period the rig spoiled (``rig_fault``: a status published late in real time, a status
+    missing from a log), and the period after it (where a late answer lands), are not held
+    against the ECU; the ``clock`` check says how often a real-time rig fell behind.
+    """
     checks = [rejected_frames_check(receive.get("rejected", {}))]
     t, total = answers["t"], len(answers)
-    fresh = answers["status_fresh"] > 0
-    count = answers["answers"]
+    spoiled = answers["rig_fault"] > 0
+    excused = spoiled | np.concatenate(([False], spoiled[:-1]))
+    fresh = (answers["status_fresh"] > 0) & ~excused
+    count = np.where(excused, 1, answers["answers"])
     within = "before the rig stopped waiting" if clock == "lockstep" else "before the next status"
+    if excused.any():
+        within += f" ({int(np.count_nonzero(excused))} periods the rig spoiled left out: a late or lost status)"
     unanswered = fresh & (count == 0)
     checks.append(Check(
         "unanswered_statuses", not unanswered.any(),
@@ -82,7 +91,7 @@ def conformance_checks(answers: EcuAnswers, receive: Mapping[str, Any], *, clock
         _periods("more than one ETC_Command answered a status", extra, t, total) if extra.any()
         else "at most one ETC_Command per status", gating=True,
     ))  # fmt: skip
-    unsolicited = (~fresh & (count > 0)) | (answers["early"] > 0)
+    unsolicited = (~fresh & ~excused & (count > 0)) | (answers["early"] > 0)
     checks.append(Check(
         "commands_without_status", not unsolicited.any(),
         _periods("ETC_Command sent with no status to answer", unsolicited, t, total) if unsolicited.any()
@@ -103,7 +112,7 @@ def conformance_checks(answers: EcuAnswers, receive: Mapping[str, Any], *, clock
     return checks
 
 
-def answers_from_log(statuses: Any, commands: Any) -> EcuAnswers:
+def answers_from_log(statuses: Any, commands: Any, *, realtime: bool = True) -> EcuAnswers:
     """The answer record of a recorded log: ``statuses`` and ``commands`` are its accepted frames (MessageArrays).
 
     A period is an accepted status up to the next one; the commands logged in it answer it.
@@ -124,6 +133,15 @@ def answers_from_log(statuses: Any, commands: Any) -> EcuAnswers:
     data[:, col["answers"]] = counts
     data[:, col["rejected"]] = 0.0
     data[:, col["early"]] = 0.0
+    # The rig spoiled a period: the next status is missing (a gap in its alive counter), or, on a wall-time
+    # real-time log, this one came over a quarter period late.
+    counter = statuses.signals["Counter"].astype(np.int64) if n else np.zeros(0, dtype=np.int64)
+    lost_next = np.append((np.diff(counter) % 16) != 1, False) if n else np.zeros(0, dtype=bool)
+    late = np.zeros(n, dtype=bool)
+    if realtime and n > 2:
+        gaps = np.diff(statuses.timestamp, prepend=statuses.timestamp[:1])
+        late = gaps > 1.25 * float(np.median(gaps[1:]))
+    data[:, col["rig_fault"]] = lost_next | late
     answered = counts > 0
     if len(commands.timestamp):
         last = np.clip(end - 1, 0, None)
@@ -176,3 +194,22 @@ def undriven_rows(answers: EcuAnswers, trace: Any) -> np.ndarray:
     timeout = np.nan_to_num(trace["command_timeout"]) > 0
     with np.errstate(invalid="ignore"):
         return (in_force < 0.5) | timeout
+
+
+def answers_summary(answers: EcuAnswers) -> dict[str, Any]:
+    """report.json's ``ecu_answers``: statuses, answers, and the ECU's latency from status to answer."""
+    latency = answers["latency_s"]
+    known = latency[np.isfinite(latency)]
+    out: dict[str, Any] = {
+        "periods": len(answers),
+        "statuses": int(np.count_nonzero(answers["status_fresh"] > 0)),
+        "answers": int(np.nansum(answers["answers"])),
+        "rejected": int(np.nansum(answers["rejected"])),
+        "early": int(np.nansum(answers["early"])),
+        "rig_spoiled_periods": int(np.count_nonzero(answers["rig_fault"] > 0)),
+        "safe_periods": int(np.count_nonzero(answers["enable"] < 0.5)),
+    }
+    if len(known):
+        out.update(latency_first_s=float(known[0]), latency_p50_s=float(np.percentile(known, 50)),
+                   latency_p99_s=float(np.percentile(known, 99)), latency_max_s=float(known.max()))  # fmt: skip
+    return out
