@@ -258,13 +258,26 @@ def test_a_misbehaving_firmware_is_a_test_error_and_the_suite_goes_on(tmp_path: 
     stubborn = tmp_path / "stubborn.py"
     stubborn.write_text("import signal, time\nsignal.signal(signal.SIGTERM, signal.SIG_IGN)\nprint('READY', "
                         "flush=True)\ntime.sleep(600)  # stubborn-marker\n")  # fmt: skip
+    case1_short = tmp_path / "short.yaml"  # 50 periods: a firmware that never answers costs 50 lock-step timeouts
+    case1_short.write_text(f"base: {SCENARIOS / 'case1.yaml'}\nduration_s: 0.05\n")
     for script, says in ((crash, "code 3"), (stubborn, "")):
-        proc = _test(tmp_path, str(SCENARIOS / "case1.yaml"), "--ecu", f"{sys.executable} {script}",
+        proc = _test(tmp_path, str(case1_short), "--ecu", f"{sys.executable} {script}",
                      "--ecu-ready-timeout", "5", "--lockstep-timeout", "0.05", "--ecu-grace", "0.5")  # fmt: skip
         assert proc.returncode == 1, proc.stdout + proc.stderr
         test = json.loads((tmp_path / "t/summary.json").read_text())["tests"][0]
         assert test["verdict"] in ("error", "fail") and says in (test.get("error") or "")
-    survivors = [p for p in Path("/proc").iterdir() if p.name.isdigit() and b"stubborn-marker" in _cmdline(p)]
+    flood = tmp_path / "flood.py"  # a firmware that floods the bus with frames of an ID outside the contract
+    flood.write_text("import sys, can\n"
+                     "bus = can.Bus(interface='udp_multicast', channel=sys.argv[1], port=int(sys.argv[2]))"
+                     "\nprint('READY', flush=True)\nmsg = can.Message(arbitration_id=0x7FF, data=bytes(8), "
+                     "is_extended_id=False)\nwhile True:\n    bus.send(msg)  # flood-marker\n")  # fmt: skip
+    proc = _test(tmp_path, str(case1_short), "--ecu", f"{sys.executable} {flood} {{channel}} {{port}}",
+                 "--lockstep-timeout", "0.05", "--ecu-grace", "1")  # fmt: skip
+    test = json.loads((tmp_path / "t/summary.json").read_text())["tests"][0]
+    assert proc.returncode == 1 and test["verdict"] == "fail", proc.stdout + proc.stderr
+    assert "unanswered_statuses" in {c["name"] for c in test["checks"] if not c["passed"]}
+    markers = (b"stubborn-marker", b"flood-marker")
+    survivors = [p for p in Path("/proc").iterdir() if p.name.isdigit() and any(m in _cmdline(p) for m in markers)]
     assert not survivors
     proc = _test(tmp_path, str(SCENARIOS / "case1.yaml"), "--ecu", "no-such-firmware-xyz -c {channel}")
     assert proc.returncode == 2 and proc.stderr.count("\n") == 1 and "no-such-firmware-xyz" in proc.stderr
