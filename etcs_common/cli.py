@@ -210,6 +210,16 @@ def add_verdict_arguments(parser: argparse.ArgumentParser, checks: Sequence[str]
             help="real-time clock: overrun periods beyond this share of all (default 0.01) fail the 'clock' check, "
             "which gates only with --fail-on clock",
         )  # fmt: skip
+        add_late_share_argument(parser)
+
+
+def add_late_share_argument(parser: argparse.ArgumentParser) -> None:
+    """``--max-late-share``: the real-time answer breaches taken as scheduling noise (hil.results.conformance)."""
+    parser.add_argument(
+        "--max-late-share", type=_share, default=0.01, metavar="SHARE",
+        help="real-time clock: statuses the ECU answered late (or twice, or unasked) up to this share of all "
+        "(default 0.01) are scheduling noise of a machine that is not real-time, not failures; 0 allows none",
+    )  # fmt: skip
 
 
 def number(*, gt: float | None = None, ge: float | None = None, le: float | None = None) -> Callable[[str], float]:

@@ -106,7 +106,8 @@ def _body(args: argparse.Namespace) -> int:
         bar.close()
         bus.shutdown()
     clock = result.clock.summary()
-    checks = ecu_checks(scenario, result.trace, result.answers, result.receive, clock=args.clock)
+    checks = ecu_checks(scenario, result.trace, result.answers, result.receive, clock=args.clock,
+                        late_share=args.max_late_share)
     if args.clock == "realtime":
         checks.append(clock_check(clock, args.max_overrun_share))
     report = build_report(

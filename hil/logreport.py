@@ -29,6 +29,7 @@ from pathlib import Path
 from typing import TYPE_CHECKING, Any
 
 from etcs_common.cli import (
+    add_late_share_argument,
     add_log_input_arguments,
     add_mapping_argument,
     add_verdict_arguments,
@@ -79,6 +80,7 @@ def add_parser(subparsers: Any) -> argparse.ArgumentParser:
     )
     p.add_argument("--junit", type=Path, default=None, metavar="FILE", help="also write the checks as JUnit XML")
     add_verdict_arguments(p, REPORT_CHECKS, clock=False)
+    add_late_share_argument(p)
     p.add_argument("--no-plot", action="store_true", help="do not write plot.png")
     p.add_argument("--quiet", action="store_true", help="print only the output folder")
     return p
@@ -160,9 +162,11 @@ def run(args: argparse.Namespace) -> int:
         if scenario is not None:
             checks += expectation_checks(scenario.expect, trace, answers, scenario)
     elif scenario is not None:
-        checks += ecu_checks(scenario, trace, answers, receive, clock=clock, roles_known=False)
+        checks += ecu_checks(scenario, trace, answers, receive, clock=clock, roles_known=False,
+                             late_share=args.max_late_share)
     else:
-        checks += [c for c in conformance_checks(answers, receive, clock=clock) if c.name != "ecu_role"]
+        checks += [c for c in conformance_checks(answers, receive, clock=clock, late_share=args.max_late_share)
+                   if c.name != "ecu_role"]
     if scenario is not None and statuses:
         checks.append(coverage_check(trace["t"], period, scenario.duration_s))
     verdict = judge(trace, period, extra=checks, fail_on=args.fail_on, undriven=undriven_rows(answers, trace))

@@ -82,7 +82,8 @@ def run_one(args: argparse.Namespace) -> Outcome:
         bar.close()
     abort = run.emulator.abort
     clock = run.emulator.clock.summary()
-    checks = ecu_checks(scenario, run.emulator.trace, run.emulator.answers, run.emulator.receive, clock=args.clock)
+    checks = ecu_checks(scenario, run.emulator.trace, run.emulator.answers, run.emulator.receive, clock=args.clock,
+                        late_share=args.max_late_share)
     if args.clock == "realtime":
         checks.append(clock_check(clock, args.max_overrun_share))
     report = build_report(

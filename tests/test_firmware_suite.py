@@ -75,6 +75,23 @@ def test_each_conformance_check_fails_on_its_own_breach(columns: dict, receive: 
     assert "t = " in broken[check] or check in ("rejected_frames", "ecu_role")
 
 
+def test_real_time_excuses_what_the_rig_spoiled_and_allows_a_share_as_scheduling_noise() -> None:
+    late_rig = answers(answers=[1, 0, 2, 1] * 50, rig_fault=[0, 1, 0, 0] * 50)  # the rig late: the ECU is excused
+    assert failing(conformance_checks(late_rig, {}, clock="realtime")) == {}
+    own_fault = answers(answers=[1, 0, 2, 1] * 50)  # the same answers with the rig on time: the ECU's own doing
+    assert set(failing(conformance_checks(own_fault, {}, clock="realtime"))) == {"unanswered_statuses",
+                                                                               "extra_commands"}
+    one_late = answers(answers=[1] * 99 + [0] + [1] * 100)  # 1 of 200: within 1 % as noise, not with 0
+    assert failing(conformance_checks(one_late, {}, clock="realtime", late_share=0.01)) == {}
+    assert list(failing(conformance_checks(one_late, {}, clock="realtime"))) == ["unanswered_statuses"]
+    always_late = answers(answers=[0, 2] * 100)  # a firmware late every time fails whatever the share
+    assert "unanswered_statuses" in failing(conformance_checks(always_late, {}, clock="realtime", late_share=0.01))
+    behind = answers(answers=[0, 1] * 100, rig_fault=[0, 0, 0, 1] * 50)  # the rig itself fell behind: said, no gate
+    checks = {c.name: c for c in conformance_checks(behind, {}, clock="realtime", late_share=0.01)}
+    assert not checks["unanswered_statuses"].passed and not checks["unanswered_statuses"].gating
+    assert "the rig itself fell behind" in checks["unanswered_statuses"].message
+
+
 def test_a_testers_rejected_frame_is_not_held_against_the_ecu() -> None:
     checks = conformance_checks(answers(answers=[1, 1]), {"rejected": {"ETC_RigFaultCommand:crc": 3}}, clock="lockstep")
     rejected = next(c for c in checks if c.name == "rejected_frames")

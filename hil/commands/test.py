@@ -24,7 +24,7 @@ from dataclasses import replace
 from pathlib import Path
 from typing import Any
 
-from etcs_common.cli import add_bus_arguments, number, prepare_out_dir, stop_on_signals
+from etcs_common.cli import add_bus_arguments, add_late_share_argument, number, prepare_out_dir, stop_on_signals
 
 #: What a test folder may hold.
 TEST_FILES = ("trace.csv", "report.json", "plot.png", "bus.log", "ecu.log", "ecu.err.log")
@@ -63,6 +63,7 @@ def add_parser(subparsers: Any) -> argparse.ArgumentParser:
                         help="lock-step: wall seconds to wait for an answer to a status (default 2)")  # fmt: skip
     parser.add_argument("--max-overrun-share", type=number(ge=0, le=1), default=0.01, metavar="SHARE",
                         help="real time: the rig's own overruns allowed (default 0.01)")  # fmt: skip
+    add_late_share_argument(parser)
     parser.add_argument("--no-plot", action="store_true", help="no plot.png per test (matplotlib is slow)")
     parser.add_argument("--quiet", action="store_true", help="print only the summary folder")
     add_bus_arguments(parser)
@@ -188,7 +189,8 @@ def _run_test(test: Any, scenario: Any, args: argparse.Namespace, root: Path, co
         ecu.stop(args.ecu_grace)
         bus.shutdown()
     clock_summary = result.clock.summary()
-    checks = ecu_checks(scenario, result.trace, result.answers, result.receive, clock=clock)
+    checks = ecu_checks(scenario, result.trace, result.answers, result.receive, clock=clock,
+                        late_share=args.max_late_share)
     if clock == "realtime":  # gating here: a suite whose rig fell behind did not test the firmware at its period
         held = clock_check(clock_summary, args.max_overrun_share)
         checks.append(replace(held, gating=True))

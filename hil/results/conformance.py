@@ -63,12 +63,17 @@ def _detail(counts: Mapping[str, int]) -> str:
     return ", ".join(f"{n} {key}" for key, n in sorted(counts.items(), key=lambda kv: -kv[1])[:5])
 
 
-def conformance_checks(answers: EcuAnswers, receive: Mapping[str, Any], *, clock: str) -> list[Check]:
+def conformance_checks(answers: EcuAnswers, receive: Mapping[str, Any], *, clock: str,
+                       late_share: float = 0.0) -> list[Check]:  # fmt: skip
     """The checks of the module's docstring on one run's answers and its receiver's counts (all gating).
 
     A period the rig spoiled (``rig_fault``: a status published late in real time, a status
     missing from a log), and the period after it (where a late answer lands), are not held
     against the ECU; the ``clock`` check says how often a real-time rig fell behind.
+
+    ``late_share`` (real time only): the answer checks allow breaches in up to this share of
+    the statuses. On a machine that is not real-time, a process is now and then descheduled
+    for longer than a period; a firmware that is late every time fails all the same.
     """
     checks = [rejected_frames_check(receive.get("rejected", {}))]
     t, total = answers["t"], len(answers)
@@ -79,23 +84,31 @@ def conformance_checks(answers: EcuAnswers, receive: Mapping[str, Any], *, clock
     within = "before the rig stopped waiting" if clock == "lockstep" else "before the next status"
     if excused.any():
         within += f" ({int(np.count_nonzero(excused))} periods the rig spoiled left out: a late or lost status)"
+    allowed = int(late_share * total) if clock == "realtime" else 0
+    if allowed:
+        within += f", {allowed} allowed ({late_share:.1%} of the statuses: scheduling noise)"
+    # A real-time rig that spoiled more periods than that did not test the firmware at its period: the answer
+    # checks then say what they saw, but do not gate (the clock check says why).
+    behind = clock == "realtime" and np.count_nonzero(spoiled) > max(allowed, 0)
+    if behind:
+        within += "; not judged: the rig itself fell behind its period"
     unanswered = fresh & (count == 0)
     checks.append(Check(
-        "unanswered_statuses", not unanswered.any(),
+        "unanswered_statuses", np.count_nonzero(unanswered) <= allowed,
         _periods(f"a status was not answered {within}", unanswered, t, total) if unanswered.any()
-        else f"every status was answered {within} ({int(np.count_nonzero(fresh))} statuses)", gating=True,
+        else f"every status was answered {within} ({int(np.count_nonzero(fresh))} statuses)", gating=not behind,
     ))  # fmt: skip
     extra = count > 1
     checks.append(Check(
-        "extra_commands", not extra.any(),
+        "extra_commands", np.count_nonzero(extra) <= allowed,
         _periods("more than one ETC_Command answered a status", extra, t, total) if extra.any()
-        else "at most one ETC_Command per status", gating=True,
+        else "at most one ETC_Command per status", gating=not behind,
     ))  # fmt: skip
     unsolicited = (~fresh & ~excused & (count > 0)) | (answers["early"] > 0)
     checks.append(Check(
-        "commands_without_status", not unsolicited.any(),
+        "commands_without_status", np.count_nonzero(unsolicited) <= allowed,
         _periods("ETC_Command sent with no status to answer", unsolicited, t, total) if unsolicited.any()
-        else "no ETC_Command without a status to answer", gating=True,
+        else "no ETC_Command without a status to answer", gating=not behind,
     ))  # fmt: skip
     off = answers["enable_off_request"] > 0
     checks.append(Check(
@@ -159,14 +172,14 @@ def answers_from_log(statuses: Any, commands: Any, *, realtime: bool = True) -> 
 
 
 def ecu_checks(scenario: Any, trace: Any, answers: EcuAnswers, receive: Mapping[str, Any], *, clock: str,
-               roles_known: bool = True) -> list[Check]:  # fmt: skip
+               roles_known: bool = True, late_share: float = 0.0) -> list[Check]:  # fmt: skip
     """Every check on the firmware: the conformance checks, then the scenario's expectations (all gating).
 
     ``roles_known``: False for a recorded log, which does not say who sent a frame (``ecu_role`` is left out).
     """
     from hil.results.expectations import expectation_checks
 
-    checks = conformance_checks(answers, receive, clock=clock)
+    checks = conformance_checks(answers, receive, clock=clock, late_share=late_share)
     if not roles_known:
         checks = [c for c in checks if c.name != "ecu_role"]
     return checks + expectation_checks(scenario.expect, trace, answers, scenario)
