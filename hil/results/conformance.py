@@ -94,19 +94,19 @@ def conformance_checks(answers: EcuAnswers, receive: Mapping[str, Any], *, clock
         within += "; not judged: the rig itself fell behind its period"
     unanswered = fresh & (count == 0)
     checks.append(Check(
-        "unanswered_statuses", np.count_nonzero(unanswered) <= allowed,
+        "unanswered_statuses", bool(np.count_nonzero(unanswered) <= allowed),
         _periods(f"a status was not answered {within}", unanswered, t, total) if unanswered.any()
         else f"every status was answered {within} ({int(np.count_nonzero(fresh))} statuses)", gating=not behind,
     ))  # fmt: skip
     extra = count > 1
     checks.append(Check(
-        "extra_commands", np.count_nonzero(extra) <= allowed,
+        "extra_commands", bool(np.count_nonzero(extra) <= allowed),
         _periods("more than one ETC_Command answered a status", extra, t, total) if extra.any()
         else "at most one ETC_Command per status", gating=not behind,
     ))  # fmt: skip
     unsolicited = (~fresh & ~excused & (count > 0)) | (answers["early"] > 0)
     checks.append(Check(
-        "commands_without_status", np.count_nonzero(unsolicited) <= allowed,
+        "commands_without_status", bool(np.count_nonzero(unsolicited) <= allowed),
         _periods("ETC_Command sent with no status to answer", unsolicited, t, total) if unsolicited.any()
         else "no ETC_Command without a status to answer", gating=not behind,
     ))  # fmt: skip
