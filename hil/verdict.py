@@ -155,8 +155,8 @@ def _bound_check(name: str, what: str, episodes: Sequence[Episode], t: np.ndarra
     unjudged = np.flatnonzero(np.isnan(depth))
     if not len(depth):
         return Check(name, False, f"{what} not judged: the trace has no rows", gating=True)
-    if undriven:
-        what += f" ({undriven} periods with the plate not the firmware's to drive left out)"
+    left_out = (f"; {undriven} periods with the H-bridge off by the firmware's safe state or the ETB's command "
+                "timeout not judged (the spring has the plate)") if undriven else ""  # fmt: skip
     not_judged = ""
     if len(unjudged):
         not_judged = (
@@ -164,7 +164,7 @@ def _bound_check(name: str, what: str, episodes: Sequence[Episode], t: np.ndarra
             "no bound or target known there (no ETC_Limits or ETC_Target before them, and no scenario)"
         )
     if not episodes:
-        return Check(name, not not_judged, not_judged or f"the {what} held", gating=True)
+        return Check(name, not not_judged, (not_judged or f"the {what} held") + left_out, gating=True)
     worst = max(episodes, key=lambda e: e.depth_rad or 0.0)
     total = sum(e.duration_s for e in episodes)
     first = episodes[0]
@@ -172,7 +172,7 @@ def _bound_check(name: str, what: str, episodes: Sequence[Episode], t: np.ndarra
         f"{what} violated {_times(len(episodes))} for {total:.4g} s in all: first at t = {first.start_s:.4f} s "
         f"for {first.duration_s:.4g} s, deepest {worst.depth_rad:.4g} rad past it at t = {worst.start_s:.4f} s"
     )
-    return Check(name, False, f"{violated}; {not_judged}" if not_judged else violated, gating=True)
+    return Check(name, False, (f"{violated}; {not_judged}" if not_judged else violated) + left_out, gating=True)
 
 
 def judge(
