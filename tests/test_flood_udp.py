@@ -178,9 +178,14 @@ def test_a_flood_from_another_process_is_rejected_counted_and_never_applied(cloc
     finally:
         flood_rc, flood_err = _stop(flooder) if flooder is not None else (None, "")
         controller_rc, controller_err = _stop(controller)
-    # In real time a flood on this host takes the CPU the loop needs, and the loop may leave its
-    # bounds (the verdict then fails honestly, exit 1); what is asserted is the frame handling.
-    assert emulator.returncode in ((0,) if clock == "lockstep" else (0, 1)), emulator.stderr
+    # The flood's commands are rejected frames on the ECU's ID: the rig cannot tell them from the ECU's
+    # own, so rejected_frames fails the run (exit 1), honestly; in real time the flood also takes the CPU
+    # the loop needs. What is asserted is the frame handling, and that nothing else failed in lock-step.
+    assert emulator.returncode == 1, emulator.stderr
+    report = json.loads((tmp_path / "report.json").read_text())
+    if clock == "lockstep":
+        assert {k for k, c in report["checks"].items() if c["gating"] and not c["passed"]} <= {
+            "rejected_frames", "commands_without_status", "extra_commands"}, report["reasons"]
     assert flood_rc == 0, flood_err
     assert controller_rc in (0, -signal.SIGTERM, 128 + signal.SIGTERM), controller_err
     report = json.loads((tmp_path / "report.json").read_text())
