@@ -3,7 +3,7 @@
 Why: the issue's promise is testing *ECU firmware* against the emulated throttle, and
 firmware shares none of our Python. This client only shares the bus contract: its frame
 code comes from ``cantools generate_c_source dbc/etcs.dbc``, built with gcc here, and it
-computes counters and CRCs itself (``tests/vm/c_client/etcs_ecu.c``). If the emulator
+computes counters and CRCs itself (``examples/firmware-c/etb_client.c``). If the emulator
 accepts every one of its commands and the throttle goes where the C law sends it, the
 contract is all a firmware needs.
 """
@@ -26,7 +26,7 @@ from emulator.trace import Trace
 
 pytestmark = IN_VM_ONLY
 
-C_SOURCE = ROOT / "tests" / "vm" / "c_client" / "etcs_ecu.c"
+C_SOURCE = ROOT / "examples" / "firmware-c" / "etb_client.c"
 SCENARIO = ROOT / "scenarios" / "case1.yaml"
 DURATION_S = 0.4
 
