@@ -1,52 +1,37 @@
 /*
- * etcs_ecu: a firmware-style throttle ECU in C, on raw SocketCAN.
+ * etb_client: the throttle ECU of etb_logic.c on a raw SocketCAN socket (Linux).
  *
- * Why it exists: it proves that a client sharing none of the project's Python code can
- * drive the emulator. Its only link to the project is the bus contract: frame layouts
- * come from C code that `cantools generate_c_source dbc/etcs.dbc` generates (etcs.h,
- * etcs.c), and it implements the contract's end-to-end protection itself, as firmware
- * would: a CRC-8 SAE J1850 (poly 0x1D, init 0xFF, final XOR 0xFF) over the two
- * identifier bytes (low first) and payload bytes 1..DLC-1, stored in byte 0, and a
- * 4-bit alive counter, +1 per frame. Frames failing either check are counted and
- * ignored, like the emulator does.
+ * It shares none of etcs-hil's code: frame layouts come from the C code that
+ * `cantools generate_c_source dbc/etcs.dbc` generates (etcs.h, etcs.c), the CRC, counters,
+ * fail-safe and law are its own (etb_logic.c). One process, one socket, no threads: it waits
+ * for a frame, hands it to the logic, and writes the logic's answer at once.
  *
- * The law is a PD controller with a spring feedforward, calibrated for the paper's
- * throttle (Table 2) as constants, the way firmware carries its calibration: one
- * ETC_Command answers each valid ETC_Status, which is all a lock-step emulator needs.
- *
- * Usage: etcs_ecu IFACE [IDLE_MS]. Prints READY once its socket is bound; exits after
- * IDLE_MS (default 1000) without a frame once it has seen one, or on SIGTERM/SIGINT,
- * printing its counters.
+ * Usage: etb_client [--period S] [--idle-ms MS] IFACE
+ *   IFACE        a SocketCAN interface (vcan0, can0)
+ *   --period S   the status period the law is tuned for (default 0.001; the rig's control period)
+ *   --idle-ms MS exit 0 after MS ms without a frame, once one has come (default 0: never)
+ * Prints READY on stdout once its socket is bound (no frame sent after that is missed), and its
+ * counters when it exits: 0 on SIGTERM or SIGINT or when idle, 1 on a socket error, 2 on a bad
+ * argument.
  */
-#define _DEFAULT_SOURCE
+#define _GNU_SOURCE
 #include <errno.h>
+#include <getopt.h>
 #include <linux/can.h>
 #include <linux/can/raw.h>
+#include <math.h>
 #include <net/if.h>
 #include <signal.h>
-#include <stdint.h>
 #include <stdio.h>
 #include <stdlib.h>
 #include <string.h>
 #include <sys/select.h>
 #include <sys/socket.h>
+#include <time.h>
 #include <unistd.h>
 
+#include "etb_logic.h"
 #include "etcs.h"
-
-/* Paper Table 2 and eq. (5): plate torque per volt n^2 k_t / R_a, inertia J. */
-#define GEAR_RATIO 16.95
-#define TORQUE_CONSTANT_NM_PER_A 0.016
-#define RESISTANCE_OHM 2.8
-#define INERTIA_KG_M2 1.15e-3
-#define SPRING_NM_PER_RAD 0.0247
-#define LIMP_HOME_RAD 0.0349
-#define PRELOAD_NM 0.107
-#define AIRFLOW_NM 0.02
-#define DAMPING_PER_S 23.57 /* (n^2 k_m + k_f + n^2 k_b k_t / R_a) / J */
-/* Closed loop: natural frequency 40 rad/s, critically damped. */
-#define OMEGA_N_RAD_S 40.0
-#define SUPPLY_V 12.0
 
 static volatile sig_atomic_t stop_requested;
 
@@ -55,163 +40,144 @@ static void on_signal(int signum) {
     stop_requested = 1;
 }
 
-static uint8_t crc8_j1850(uint32_t can_id, const uint8_t *data, size_t length) {
-    uint8_t crc = 0xFF;
-    uint8_t bytes[2] = {(uint8_t)(can_id & 0xFF), (uint8_t)((can_id >> 8) & 0xFF)};
-    size_t i;
-    int bit;
-    for (i = 0; i < 2 + (length - 1); i++) {
-        crc ^= i < 2 ? bytes[i] : data[i - 1];
-        for (bit = 0; bit < 8; bit++)
-            crc = (uint8_t)((crc & 0x80) ? (crc << 1) ^ 0x1D : crc << 1);
-    }
-    return (uint8_t)(crc ^ 0xFF);
+static int usage(const char *why) {
+    fprintf(stderr, "etb_client: error: %s\nusage: etb_client [--period S] [--idle-ms MS] IFACE\n", why);
+    return 2;
 }
 
-struct freshness {
-    int seen;
-    uint8_t last;
-};
-
-struct counters {
-    unsigned long statuses, targets, commands, crc_errors, counter_errors, length_errors, send_errors;
-};
-
-/* 1 if the frame's length, CRC and counter are good; counts why not otherwise. */
-static int check_frame(const struct can_frame *frame, size_t length, struct freshness *fresh,
-                       struct counters *counters) {
-    uint8_t counter;
-    if (frame->can_dlc != length) {
-        counters->length_errors++;
-        return 0;
-    }
-    if (frame->data[0] != crc8_j1850(frame->can_id, frame->data, length)) {
-        counters->crc_errors++;
-        return 0;
-    }
-    counter = frame->data[1] & 0x0F;
-    if (fresh->seen && counter == fresh->last) {
-        counters->counter_errors++;
-        return 0;
-    }
-    fresh->seen = 1;
-    fresh->last = counter;
-    return 1;
-}
-
-int main(int argc, char **argv) {
-    const double gain = GEAR_RATIO * GEAR_RATIO * TORQUE_CONSTANT_NM_PER_A / RESISTANCE_OHM;
-    const double kp = OMEGA_N_RAD_S * OMEGA_N_RAD_S * INERTIA_KG_M2 / gain;
-    const double kd = (2.0 * OMEGA_N_RAD_S - DAMPING_PER_S) * INERTIA_KG_M2 / gain;
-    struct can_filter filters[2] = {
-        {ETCS_ETC_STATUS_FRAME_ID, CAN_SFF_MASK | CAN_EFF_FLAG | CAN_RTR_FLAG},
-        {ETCS_ETC_TARGET_FRAME_ID, CAN_SFF_MASK | CAN_EFF_FLAG | CAN_RTR_FLAG},
+static int open_socket(const char *iface) {
+    const canid_t mask = CAN_SFF_MASK | CAN_EFF_FLAG | CAN_RTR_FLAG;
+    struct can_filter filters[4] = {
+        {ETCS_ETC_STATUS_FRAME_ID, mask},
+        {ETCS_ETC_SENSORS_FRAME_ID, mask},
+        {ETCS_ETC_TARGET_FRAME_ID, mask},
+        {ETCS_ETC_LIMITS_FRAME_ID, mask},
     };
     struct sockaddr_can addr;
-    struct counters counters;
-    struct freshness status_fresh = {0, 0}, target_fresh = {0, 0};
-    double target_rad = 0.0, target_rate = 0.0;
-    int have_target = 0, seen_any = 0;
-    uint8_t command_counter = 0;
-    long idle_ms = argc > 2 ? strtol(argv[2], NULL, 10) : 1000;
-    int sock;
-
-    if (argc < 2) {
-        fprintf(stderr, "usage: %s IFACE [IDLE_MS]\n", argv[0]);
-        return 2;
-    }
-    memset(&counters, 0, sizeof counters);
-    signal(SIGTERM, on_signal);
-    signal(SIGINT, on_signal);
-    sock = socket(PF_CAN, SOCK_RAW, CAN_RAW);
+    int sock = socket(PF_CAN, SOCK_RAW, CAN_RAW);
     if (sock < 0) {
-        perror("socket(PF_CAN)");
-        return 1;
+        perror("etb_client: socket(PF_CAN)");
+        return -1;
     }
     if (setsockopt(sock, SOL_CAN_RAW, CAN_RAW_FILTER, filters, sizeof filters) != 0) {
-        perror("CAN_RAW_FILTER");
-        return 1;
+        perror("etb_client: CAN_RAW_FILTER");
+        close(sock);
+        return -1;
     }
     memset(&addr, 0, sizeof addr);
     addr.can_family = AF_CAN;
-    addr.can_ifindex = (int)if_nametoindex(argv[1]);
-    if (addr.can_ifindex == 0 || bind(sock, (struct sockaddr *)&addr, sizeof addr) != 0) {
-        perror(argv[1]);
-        return 1;
+    addr.can_ifindex = (int)if_nametoindex(iface);
+    if (addr.can_ifindex == 0) {
+        fprintf(stderr, "etb_client: no CAN interface %s\n", iface);
+        close(sock);
+        return -1;
     }
+    if (bind(sock, (struct sockaddr *)&addr, sizeof addr) != 0) {
+        fprintf(stderr, "etb_client: bind %s: %s\n", iface, strerror(errno));
+        close(sock);
+        return -1;
+    }
+    return sock;
+}
+
+int main(int argc, char **argv) {
+    static const struct option options[] = {
+        {"period", required_argument, NULL, 'p'},
+        {"idle-ms", required_argument, NULL, 'i'},
+        {"help", no_argument, NULL, 'h'},
+        {NULL, 0, NULL, 0},
+    };
+    struct etb_state state;
+    struct sigaction action;
+    sigset_t blocked, waiting;
+    double period_s = 0.001;
+    long idle_ms = 0;
+    unsigned long send_errors = 0;
+    int sock, option, seen_any = 0, rc = 0;
+    char *end;
+
+    while ((option = getopt_long(argc, argv, "p:i:h", options, NULL)) != -1) {
+        switch (option) {
+        case 'p':
+            period_s = strtod(optarg, &end);
+            if (*end != '\0' || !(period_s >= 1e-5 && period_s <= 1.0))
+                return usage("--period: expected seconds between 1e-05 and 1");
+            break;
+        case 'i':
+            idle_ms = strtol(optarg, &end, 10);
+            if (*end != '\0' || idle_ms < 0 || idle_ms > 3600000)
+                return usage("--idle-ms: expected milliseconds between 0 and 3600000");
+            break;
+        case 'h':
+            printf("usage: etb_client [--period S] [--idle-ms MS] IFACE\n");
+            return 0;
+        default:
+            return usage("unknown option");
+        }
+    }
+    if (optind != argc - 1)
+        return usage("expected one interface (vcan0, can0)");
+
+    /* SIGTERM and SIGINT are blocked except inside pselect: a signal can never slip in between
+     * the stop check and the wait. */
+    memset(&action, 0, sizeof action);
+    action.sa_handler = on_signal;
+    sigemptyset(&action.sa_mask);
+    sigaction(SIGTERM, &action, NULL);
+    sigaction(SIGINT, &action, NULL);
+    sigemptyset(&blocked);
+    sigaddset(&blocked, SIGTERM);
+    sigaddset(&blocked, SIGINT);
+    sigprocmask(SIG_BLOCK, &blocked, &waiting);
+    sigdelset(&waiting, SIGTERM);
+    sigdelset(&waiting, SIGINT);
+
+    sock = open_socket(argv[optind]);
+    if (sock < 0)
+        return 1;
+    etb_init(&state, period_s);
     printf("READY\n");
     fflush(stdout);
 
     while (!stop_requested) {
         struct can_frame frame;
-        struct timeval wait = {seen_any ? idle_ms / 1000 : 60, seen_any ? (idle_ms % 1000) * 1000 : 0};
+        struct etb_frame out;
+        struct timespec idle = {idle_ms / 1000, (idle_ms % 1000) * 1000000L};
         fd_set readable;
         ssize_t got;
+        int ready;
         FD_ZERO(&readable);
         FD_SET(sock, &readable);
-        got = select(sock + 1, &readable, NULL, NULL, &wait);
-        if (got < 0) {
+        ready = pselect(sock + 1, &readable, NULL, NULL, idle_ms > 0 && seen_any ? &idle : NULL, &waiting);
+        if (ready < 0) {
             if (errno == EINTR)
                 continue;
-            perror("select");
-            return 1;
+            perror("etb_client: pselect");
+            rc = 1;
+            break;
         }
-        if (got == 0)
-            break; /* idle: the emulator is gone */
+        if (ready == 0)
+            break; /* idle: the rig is gone */
         got = read(sock, &frame, sizeof frame);
         if (got != (ssize_t)sizeof frame)
             continue;
         seen_any = 1;
-        if (frame.can_id == ETCS_ETC_TARGET_FRAME_ID) {
-            struct etcs_etc_target_t target;
-            if (!check_frame(&frame, ETCS_ETC_TARGET_LENGTH, &target_fresh, &counters))
-                continue;
-            etcs_etc_target_unpack(&target, frame.data, frame.can_dlc);
-            target_rad = etcs_etc_target_target_angle_decode(target.target_angle);
-            target_rate = etcs_etc_target_target_rate_decode(target.target_rate);
-            have_target = 1;
-            counters.targets++;
-        } else if (frame.can_id == ETCS_ETC_STATUS_FRAME_ID) {
-            struct etcs_etc_status_t status;
-            struct etcs_etc_command_t command;
-            struct can_frame out;
-            double theta, omega, volts = 0.0;
-            if (!check_frame(&frame, ETCS_ETC_STATUS_LENGTH, &status_fresh, &counters))
-                continue;
-            etcs_etc_status_unpack(&status, frame.data, frame.can_dlc);
-            counters.statuses++;
-            theta = etcs_etc_status_throttle_angle_decode(status.throttle_angle);
-            omega = etcs_etc_status_angular_rate_decode(status.angular_rate);
-            memset(&command, 0, sizeof command);
-            if (have_target) {
-                double offset = target_rad - LIMP_HOME_RAD;
-                double feedforward =
-                    (SPRING_NM_PER_RAD * offset + AIRFLOW_NM + (offset > 0 ? PRELOAD_NM : -PRELOAD_NM)) / gain;
-                volts = feedforward + kp * (target_rad - theta) + kd * (target_rate - omega);
-                if (volts > SUPPLY_V)
-                    volts = SUPPLY_V;
-                if (volts < -SUPPLY_V)
-                    volts = -SUPPLY_V;
-                command.enable = 1;
-            }
-            command.voltage_request = etcs_etc_command_voltage_request_encode(volts);
-            command.counter = command_counter;
-            command_counter = (uint8_t)((command_counter + 1) & 0x0F);
-            memset(&out, 0, sizeof out);
-            out.can_id = ETCS_ETC_COMMAND_FRAME_ID;
-            out.can_dlc = ETCS_ETC_COMMAND_LENGTH;
-            etcs_etc_command_pack(out.data, &command, sizeof out.data);
-            out.data[0] = crc8_j1850(out.can_id, out.data, ETCS_ETC_COMMAND_LENGTH);
-            if (write(sock, &out, sizeof out) != (ssize_t)sizeof out)
-                counters.send_errors++;
-            else
-                counters.commands++;
+        if (etb_on_frame(&state, frame.can_id, frame.data, frame.can_dlc, &out)) {
+            struct can_frame reply;
+            memset(&reply, 0, sizeof reply);
+            reply.can_id = out.id;
+            reply.can_dlc = out.dlc;
+            memcpy(reply.data, out.data, out.dlc);
+            if (write(sock, &reply, sizeof reply) != (ssize_t)sizeof reply)
+                send_errors++;
         }
     }
-    printf("etcs_ecu: statuses=%lu targets=%lu commands=%lu crc_errors=%lu counter_errors=%lu "
-           "length_errors=%lu send_errors=%lu kp=%.4f kd=%.5f\n",
-           counters.statuses, counters.targets, counters.commands, counters.crc_errors, counters.counter_errors,
-           counters.length_errors, counters.send_errors, kp, kd);
+    printf("etb_client: statuses=%lu sensors=%lu targets=%lu commands=%lu crc_errors=%lu counter_errors=%lu "
+           "length_errors=%lu send_errors=%lu safe_entries=%lu recoveries=%lu gain=%.1f\n",
+           state.counts.statuses, state.counts.sensors, state.counts.targets, state.counts.commands,
+           state.counts.crc_errors, state.counts.counter_errors, state.counts.length_errors, send_errors,
+           state.counts.safe_entries, state.counts.recoveries, etb_gain(&state));
+    fflush(stdout);
     close(sock);
-    return 0;
+    return rc;
 }

@@ -1,11 +1,12 @@
-"""A firmware-style C client (raw SocketCAN, cantools-generated C) drives the emulator.
+"""The C example firmware (``examples/firmware-c``: raw SocketCAN, cantools-generated C) drives the emulator.
 
 Why: the issue's promise is testing *ECU firmware* against the emulated throttle, and
 firmware shares none of our Python. This client only shares the bus contract: its frame
-code comes from ``cantools generate_c_source dbc/etcs.dbc``, built with gcc here, and it
-computes counters and CRCs itself (``examples/firmware-c/etb_client.c``). If the emulator
-accepts every one of its commands and the throttle goes where the C law sends it, the
-contract is all a firmware needs.
+code comes from ``cantools generate_c_source dbc/etcs.dbc``, built here with its own
+Makefile (``-Werror``), and it computes counters, CRCs, its fail-safe and its law itself
+(``etb_logic.c``). If the emulator accepts every one of its commands and the throttle goes
+where the C law sends it, the contract is all a firmware needs. (``tests/vm/test_vm_conformance.py``
+runs it through the whole conformance suite in real time.)
 """
 
 from __future__ import annotations
@@ -26,27 +27,29 @@ from emulator.trace import Trace
 
 pytestmark = IN_VM_ONLY
 
-C_SOURCE = ROOT / "examples" / "firmware-c" / "etb_client.c"
+FIRMWARE_C = ROOT / "examples" / "firmware-c"
 SCENARIO = ROOT / "scenarios" / "case1.yaml"
 DURATION_S = 0.4
 
 
 def build_client(work: Path, timings: dict[str, float]) -> Path:
-    """Generate the DBC's C code with the cantools CLI and build the client with gcc."""
+    """Generate the DBC's C code with the cantools CLI, then ``make`` the firmware into ``work``.
+
+    The generation runs first, forked without matplotlib (``cantools_cli``): the Makefile's own
+    rule would run the ``cantools`` command, 30 s of matplotlib import in the VM. Files newer
+    than the DBC are kept by make. ``-O0``: gcc runs under software emulation here.
+    """
     generated = work / "generated"
     generated.mkdir(parents=True)
     started = time.monotonic()
     cantools_cli(["generate_c_source", str(dbc_path()), "--output-directory", str(generated)], work / "cantools.out")
     timings["generate_s"] = time.monotonic() - started
     assert (generated / "etcs.h").is_file() and (generated / "etcs.c").is_file()
-    binary = work / "etcs_ecu"
     started = time.monotonic()
-    run_tool(
-        ["gcc", "-std=c99", "-O0", "-Wall", "-Wextra", "-Werror", "-I", str(generated), "-o", str(binary),
-         str(C_SOURCE), str(generated / "etcs.c")],
-        timeout_s=300,
-    )  # fmt: skip
-    timings["gcc_s"] = time.monotonic() - started
+    run_tool(["make", "-C", str(FIRMWARE_C), f"BUILD={work}", "CFLAGS=-O0 -Wall -Wextra -Werror"], timeout_s=300)
+    timings["make_s"] = time.monotonic() - started
+    binary = work / "etb_client"
+    assert binary.is_file()
     return binary
 
 
@@ -55,7 +58,8 @@ def test_a_c_client_closes_the_loop_with_the_emulator(work: Path, figures: dict[
     timings: dict[str, float] = {}
     binary = build_client(out, timings)
     scenario = load_scenario(SCENARIO, duration_s=DURATION_S)
-    ecu = ExecProc("etcs_ecu", [str(binary), CHANNEL, "1000"], out / "etcs_ecu.out")
+    argv = [str(binary), "--idle-ms", "1000", "--period", str(scenario.control_period_s), CHANNEL]
+    ecu = ExecProc("etb_client", argv, out / "etb_client.out")
     try:
         ecu.wait_for_line(r"^READY$")
         emulator = start_node(
@@ -77,7 +81,7 @@ def test_a_c_client_closes_the_loop_with_the_emulator(work: Path, figures: dict[
     assert received["lost_frames"] == 0, received
     assert report["clock"]["command_waits_timed_out"] == 0, report["clock"]
 
-    stats = re.search(r"^etcs_ecu: (.*)$", ecu.output(), re.MULTILINE)
+    stats = re.search(r"^etb_client: (.*)$", ecu.output(), re.MULTILINE)
     assert stats is not None, ecu.details()
     counts = {k: float(v) for k, v in (item.split("=") for item in stats.group(1).split())}
     # It answers the final state's status too (the emulator no longer waits for that one).

@@ -1,0 +1,24 @@
+# Realistic case 2 at 25 Hz (see paper_case1.yaml): a 0.4 s hold at the start angle, 0.1 ->
+# 0.8 rad at the full supply, then the shift to 0.4 rad, later and slower than at 1 kHz
+# (1.4-1.8 s) so each step has 25 periods and the shift 10. The reference ECU's gains k1 = 30,
+# k2 = 30: with case1_rt25's 60 and 30 its plate overshot the 0.9 rad bound on the full-supply
+# step in 3 real-time runs of 3 on the host (lock-step passed); with 30 and 30 it held in real
+# time with its answers delayed by 1 to 20 ms (the VM's latency is 6-13 ms).
+base: ../../../../scenarios/conformance/full_supply_step.yaml
+name: vm-conformance-full-supply-step
+description: "realistic case 2 at 25 Hz after a 0.4 s hold: the supply saturates; settle without wind-up"
+duration_s: 2.8
+control_period_s: 0.04
+command_timeout_s: 0.12
+controller: {period_s: 0.04, k1: 30, k2: 30}
+phases:
+  - {start_s: 0.0, kind: hold, target_rad: 0.1, envelope_rad: [0.1, 0.1], bounds_rad: [0.0, 0.9]}
+  - {start_s: 0.4, kind: hold, target_rad: 0.8, envelope_rad: [0.8, 0.8], bounds_rad: [0.0, 0.9]}
+  - {start_s: 1.4, kind: transition}
+  - {start_s: 1.8, kind: hold, target_rad: 0.4, envelope_rad: [0.4, 0.4], bounds_rad: [0.0, 0.5]}
+expect:
+  - {name: keeps_driving, signal: ETC_Command.Enable, equals: 1}
+  - {name: settles_the_first_step, after: {step: 1}, until: {step: 2}, measure: settling_time_s, band_rad: 0.016,
+     at_most: 0.6}
+  - {name: settles_after_the_transition, after: {step: 3}, measure: settling_time_s, band_rad: 0.008, at_most: 0.6}
+  - {name: holds_the_band, after: {t_s: 2.4}, measure: max_abs_error_rad, at_most: 0.008}

@@ -1,0 +1,23 @@
+# The ETC_Status alive counter frozen for 12 periods at 25 Hz (see paper_case1.yaml): every
+# repeat stale and unanswered, the ETB's command timeout; then the first fresh status answered
+# safe, driving on the 10th (allowed: 11 periods), back within 8 mrad 30 periods after.
+base: ../../../../scenarios/faults/status_counter_freeze.yaml
+name: vm-fault-status-counter-freeze
+description: "ETC_Status alive counter frozen 1.0-1.48 s, at 25 Hz"
+duration_s: 3.0
+control_period_s: 0.04
+command_timeout_s: 0.12
+controller: {period_s: 0.04, k1: 60, k2: 30}
+phases:
+  - {start_s: 0.0, kind: hold, target_rad: 0.1, envelope_rad: [0.1, 0.1], bounds_rad: [0.0, 0.5]}
+  - {start_s: 0.4, kind: hold, target_rad: 0.4, envelope_rad: [0.4, 0.4], bounds_rad: [0.0, 0.5]}
+faults:
+  - {kind: counter_freeze, target: ETC_Status, start_s: 1.0, duration_s: 0.48}
+expect:
+  - {name: etb_times_out, after: {fault_start: counter_freeze}, until: {fault_end: counter_freeze}, within_s: 0.2,
+     signal: ETC_Status.CommandTimeout, equals: 1}
+  - {name: answers_safe_first, after: {fault_end: counter_freeze}, until: {fault_end: counter_freeze, plus_s: 0.34},
+     signal: ETC_Command.Enable, equals: 0}
+  - {name: recovers, after: {fault_end: counter_freeze}, within_s: 0.44, signal: ETC_Command.Enable, equals: 1}
+  - {name: back_on_target, after: {fault_end: counter_freeze, plus_s: 1.2}, measure: max_abs_error_rad,
+     at_most: 0.008}
