@@ -246,6 +246,11 @@ class RealTimeClock:
         stats = ClockStats(self.kind, self.period_s)
         start = begin = now_ns()
         node.publish()
+        # The ECU's time in a period counts from its status on the bus, as from a real throttle
+        # body's sample at the deadline: the rig's own work after the deadline (integrating the
+        # period, encoding its frames; at most a quarter period, or the period is the rig's
+        # fault) is not put in the loop, nor counted in the ECU's latency.
+        status_at = now_ns()
         k = 0
         period_start = start
         while not node.finished and node.abort is None and not (stop is not None and stop.is_set()):
@@ -256,7 +261,7 @@ class RealTimeClock:
                     break
                 msg = receive((remaining - self.spin_ns) / 1e9)
                 if msg is not None:
-                    node.handle(msg, (now_ns() - period_start) / 1e9)
+                    node.handle(msg, (now_ns() - status_at) / 1e9)
             while now_ns() < deadline:
                 # The last fraction of a millisecond is spun (OS timers are too coarse);
                 # sched_yield releases the GIL, handing it to other threads (an in-process controller) meanwhile.
@@ -273,6 +278,7 @@ class RealTimeClock:
             if not node.finished:
                 # Later than a quarter period after its deadline, the ECU had too little of its period to answer.
                 node.publish(late=now_ns() - deadline > self.period_ns // 4)
+                status_at = now_ns()
             k += 1
             period_start = deadline
             done = now_ns()

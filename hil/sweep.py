@@ -25,6 +25,7 @@ bad input, 130/143 when stopped by a signal.
 from __future__ import annotations
 
 import argparse
+import contextlib
 import csv
 import io
 import math
@@ -216,7 +217,6 @@ def _batches(matrix: Matrix, specs: Iterable[TrialSpec], size: int) -> Iterator[
 
 def available_memory_bytes() -> int | None:
     """The memory this process may still take: the machine's MemAvailable, or its cgroup's headroom if less."""
-    import contextlib
     import os
 
     known: list[int] = []
@@ -506,9 +506,25 @@ class _Dask:
     def close(self) -> None:
         client = getattr(self, "client", None)
         if client is not None:
+            if self._cluster is not None:
+                # A local worker whose heartbeat races the scheduler's shutdown logs the closed
+                # stream with a traceback (distributed's Worker.heartbeat): expected now, so the
+                # workers' logs are quietened for the shutdown only, never during the run.
+                with contextlib.suppress(Exception):
+                    client.run(_quiet_for_shutdown)
             client.close()
         if self._cluster is not None:
             self._cluster.close()
+
+
+def _quiet_for_shutdown() -> None:
+    """On a local worker about to be closed: only critical messages from distributed."""
+    import logging
+
+    logging.getLogger("distributed").setLevel(logging.CRITICAL)
+    for name in list(logging.root.manager.loggerDict):
+        if name.startswith("distributed."):
+            logging.getLogger(name).setLevel(logging.CRITICAL)
 
 
 # -- the command -----------------------------------------------------------------------------

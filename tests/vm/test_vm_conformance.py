@@ -128,7 +128,11 @@ def test_the_c_firmware_passes_the_conformance_suite_in_real_time_on_vcan0(
         assert report["ecu"]["ready_via"] == "READY", report["ecu"]
         log = (conformance.out / "c" / test["folder"] / "ecu.log").read_text()
         counts = dict(item.split("=") for item in log.splitlines()[-1].removeprefix("etb_client: ").split())
-        assert counts["crc_errors"] == counts["counter_errors"] == counts["length_errors"] == "0", log
+        assert counts["crc_errors"] == counts["length_errors"] == "0", log
+        if test["name"] == "faults/status-counter-freeze":  # 0.48 s of repeated counters: 12 periods
+            assert 1 <= int(counts["counter_errors"]) <= 12, log  # the firmware saw them (and went safe)
+        else:
+            assert counts["counter_errors"] == "0", log
         assert counts["send_errors"] == "0" and counts["statuses"] == counts["commands"], log
 
 

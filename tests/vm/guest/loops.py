@@ -118,11 +118,15 @@ class LoopRun:
         return self.spec.clock == "lockstep" or not starved
 
 
-def run_loop(spec: LoopSpec, out: Path, *, during: Any = None) -> LoopRun:
+def run_loop(
+    spec: LoopSpec, out: Path, *, during: Any = None, tolerated_failures: frozenset[str] = frozenset()
+) -> LoopRun:
     """candump first, then the controller, then the emulator; wait for both to end.
 
     ``during(emulator, controller)``, if given, runs while the loop runs (the flood
-    test injects traffic with it).
+    test injects traffic with it). A lock-step run may exit 1 only if every gating check
+    that failed is in ``tolerated_failures`` (the flood's bad commands on the ECU's ID fail
+    ``rejected_frames``, as the rig cannot tell them from the ECU's).
     """
     out.mkdir(parents=True, exist_ok=True)
     emu_dir = out / "emulator"
@@ -165,6 +169,13 @@ def run_loop(spec: LoopSpec, out: Path, *, during: Any = None) -> LoopRun:
     # A real-time run the VM starved may complete with its checks failed (exit 1): the
     # tests judge it by LoopRun.held. Anything else is a failed run.
     allowed = (0, 1) if spec.clock == "realtime" else (0,)
+    report_path = emu_dir / "report.json"
+    if emulator_rc == 1 and tolerated_failures and report_path.is_file():
+        report = json.loads(report_path.read_text())
+        failed = {name for name, check in report["checks"].items() if check["gating"] and not check["passed"]}
+        if failed <= tolerated_failures:
+            allowed = (0, 1)
+        logs += f"\nfailed gating checks: {sorted(failed)}"
     assert emulator_rc in allowed, f"etcs-emulator exited {emulator_rc}\n{logs}"
     return LoopRun(
         spec=spec,

@@ -126,7 +126,12 @@ def test_the_loop_holds_under_a_cangen_flood_and_no_bad_command_is_applied(
         SPECS["case1-lockstep"], key="case1-lockstep-flood", controller_head_start_s=0.0,
         controller_idle_timeout_s=FLOOD_CONTROLLER_IDLE_TIMEOUT_S,
     )  # fmt: skip
-    run = run_loop(spec, out / "loop", during=flood)
+    # The flood's bad commands on the ECU's ID are the ECU's rejected frames, sent with no status to
+    # answer (rejected_frames, commands_without_status: exit 1), as the rig cannot tell them from the
+    # ECU's; a random ID that lands on one of the ETB's messages fails ecu_role (about 2 of the 600
+    # do). Nothing else may fail, as on the host (tests/test_flood_udp.py).
+    tolerated = frozenset({"rejected_frames", "commands_without_status", "extra_commands", "ecu_role"})
+    run = run_loop(spec, out / "loop", during=flood, tolerated_failures=tolerated)
     handled_all = read_frames(run.bus_log)
     # What the flood cost, recorded before any check can stop the test.
     names = contract_ids(contract)
@@ -160,6 +165,7 @@ def test_the_loop_holds_under_a_cangen_flood_and_no_bad_command_is_applied(
     received = run.report["bus"]["emulator_receive"]
     assert bad_crc > 0
     assert received["rejected"].get("ETC_Command:crc") == bad_crc, received
+    assert run.emulator_rc == 1 and not run.report["checks"]["rejected_frames"]["passed"], run.report["reasons"]
     asked = {
         _volts(contract, f.data)
         for f in dumped
