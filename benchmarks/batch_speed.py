@@ -53,13 +53,13 @@ loaded machine (another process on one core) the batch drops to about one core's
 from __future__ import annotations
 
 import argparse
-import json
 import sys
 import time
 from dataclasses import fields, replace
 from pathlib import Path
 
 import numpy as np
+from results import Results, add_results_argument, options_of
 
 ROOT = Path(__file__).resolve().parent.parent
 sys.path.insert(0, str(ROOT))
@@ -136,14 +136,17 @@ def main() -> None:
     parser.add_argument("--threads", type=int, default=None, help="numba threads (default: every core)")
     parser.add_argument("--rows-gb", type=float, default=1.0, help="at most this much trace memory per call")
     parser.add_argument("--seed", type=int, default=0)
+    add_results_argument(parser, "batch_speed")
     args = parser.parse_args()
+    results = Results("batch_speed", args.results, options_of(args))
     if args.threads is not None:
         numba.set_num_threads(args.threads)
     path = ROOT / "scenarios" / "case1.yaml"
     warm = load_scenario(path, duration_s=0.01), load_controller_params(path)
     simulate_batch([warm]), simulate(*warm)  # compile or load both kernels outside the timing
     for n in map(int, args.sizes.split(",")):
-        print(json.dumps(bench(n, args.repeats, args.rows_gb * 1e9, args.seed)), flush=True)
+        results.emit(bench(n, args.repeats, args.rows_gb * 1e9, args.seed))
+    results.write()
 
 
 if __name__ == "__main__":

@@ -27,7 +27,6 @@ from __future__ import annotations
 
 import argparse
 import contextlib
-import json
 import subprocess
 import sys
 import time
@@ -39,6 +38,7 @@ from typing import cast
 
 import can
 import numpy as np
+from results import Results, add_results_argument, options_of
 
 ROOT = Path(__file__).resolve().parent.parent
 sys.path.insert(0, str(ROOT))
@@ -361,7 +361,9 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument(
         "--skip-realtime", action="store_true", help="only the lock-step, simulate and cost lines (no real-time runs)"
     )
+    add_results_argument(parser, "closed_loop")
     args = parser.parse_args(argv)
+    results = Results("closed_loop", args.results, options_of(args))
     if not args.skip_realtime:
         priorities = [0] if args.rt_priority <= 0 else [0, args.rt_priority]
         for priority in priorities:
@@ -369,13 +371,14 @@ def main(argv: list[str] | None = None) -> int:
                 bench_realtime(args.seconds, RealTimeOptions(rt_priority=priority)),
                 bench_send_periodic(args.seconds, priority),
             ):
-                print(json.dumps(record), flush=True)
-        print(json.dumps(bench_realtime(args.seconds, RealTimeOptions(busy_wait=True))), flush=True)
+                results.emit(record)
+        results.emit(bench_realtime(args.seconds, RealTimeOptions(busy_wait=True)))
         for options in (RealTimeOptions(), RealTimeOptions(busy_wait=True)):
-            print(json.dumps(bench_realtime(args.seconds, options, loaded=True)), flush=True)
+            results.emit(bench_realtime(args.seconds, options, loaded=True))
     speeds, periods = bench_speeds(max(args.repeats, 1))
     for record in (*speeds, *bench_costs(periods), *bench_emulator_work()):
-        print(json.dumps(record), flush=True)
+        results.emit(record)
+    results.write()
     return 0
 
 

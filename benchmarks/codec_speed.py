@@ -19,12 +19,13 @@ built with ``codec=reference_codec`` (cantools) or the default generated codec.
 from __future__ import annotations
 
 import argparse
-import json
 import sys
 import timeit
 from collections.abc import Callable, Mapping
 from functools import partial
 from pathlib import Path
+
+from results import Results, add_results_argument, options_of
 
 ROOT = Path(__file__).resolve().parent.parent
 sys.path.insert(0, str(ROOT))
@@ -91,10 +92,13 @@ def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     parser.add_argument("--frames", type=int, default=20000, help="frames per round (default 20000)")
     parser.add_argument("--repeat", type=int, default=5, help="rounds; the best counts (default 5)")
+    add_results_argument(parser, "codec_speed")
     args = parser.parse_args()
+    results = Results("codec_speed", args.results, options_of(args))
     for name, values in ((STATUS, STATUS_VALUES), (COMMAND, COMMAND_VALUES)):
         for result in measure(name, values, args.frames, args.repeat):
-            print(json.dumps(result), flush=True)
+            results.emit(result)
+    results.write()
 
 
 if __name__ == "__main__":

@@ -32,7 +32,6 @@ and the medians over the rounds (each round runs the three in a rotated order).
 from __future__ import annotations
 
 import argparse
-import json
 import math
 import subprocess
 import sys
@@ -44,6 +43,7 @@ from pathlib import Path
 
 import can
 import numpy as np
+from results import Results, add_results_argument, options_of
 
 ROOT = Path(__file__).resolve().parent.parent
 sys.path.insert(0, str(ROOT))
@@ -190,7 +190,9 @@ def main() -> None:
         "--rounds", type=int, default=3,
         help="replays of each kind, interleaved (the machine's load changes; the medians are compared)",
     )  # fmt: skip
+    add_results_argument(parser, "replay_speed")
     args = parser.parse_args()
+    results = Results("replay_speed", args.results, options_of(args))
     kinds: dict[str, Callable[[Path], dict[str, object]]] = {
         "ours_spin": lambda log: ours(log, 0.0003, "ours_spin"),
         "ours_sleep": lambda log: ours(log, 0.0, "ours_sleep"),
@@ -204,8 +206,8 @@ def main() -> None:
             for name in names[r % len(names) :] + names[: r % len(names)]:  # each kind goes first once
                 row = {**kinds[name](log), "round": r}
                 rows[name].append(row)
-                print(json.dumps(row), flush=True)
-        print(json.dumps(as_fast_as_possible(log)))
+                results.emit(row)
+        results.emit(as_fast_as_possible(log))
 
     def median(name: str, key: str) -> float:
         return float(np.median([float(row[key]) for row in rows[name]]))  # type: ignore[arg-type]
@@ -217,6 +219,10 @@ def main() -> None:
             f" p50 {median(name, 'late_p50_us'):7.1f}"
             f" µs  p99 {median(name, 'late_p99_us'):7.1f} µs  max {median(name, 'late_max_us'):8.1f} µs"
         )
+        keys = ("wall_over_log", "late_p50_us", "late_p99_us", "late_max_us", "early_share")
+        medians = {key: round(median(name, key), 4) for key in keys if all(key in row for row in rows[name])}
+        results.emit({"name": "median", "kind": name, "rounds": args.rounds, **medians}, show=False)
+    results.write()
 
 
 if __name__ == "__main__":

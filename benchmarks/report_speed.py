@@ -29,6 +29,8 @@ from collections.abc import Callable
 from dataclasses import replace
 from pathlib import Path
 
+from results import Results, add_results_argument, options_of
+
 ROOT = Path(__file__).resolve().parent.parent
 sys.path.insert(0, str(ROOT))
 
@@ -99,6 +101,7 @@ def main() -> None:
         "--repeat", type=int, default=3, help="runs of ours timed; the fastest counts (noise is one-sided)"
     )
     parser.add_argument("--child", type=Path, default=None, help=argparse.SUPPRESS)
+    add_results_argument(parser, "report_speed")
     args = parser.parse_args()
     if args.child is not None:  # the memory measurement's child: its own peak
         report_work(args.child)
@@ -109,6 +112,7 @@ def main() -> None:
     from emulator.scenario import load_scenario
     from hil.run import run_virtual
 
+    results = Results("report_speed", args.results, options_of(args))
     folder = Path(tempfile.mkdtemp(prefix="report-speed-"))
     scenario_path = ROOT / "scenarios" / "case1.yaml"
     scenario = replace(load_scenario(scenario_path), duration_s=1.0)
@@ -160,6 +164,18 @@ def main() -> None:
           "goal < 300 MB)")  # fmt: skip
     work_kib = peak_rss_kib([sys.executable, __file__, "--child", str(big)])
     print(f"                                 {work_kib / 1024:.0f} MB of the report's work alone (no files)")
+    results.emit({
+        "name": "report_speed", "frames": args.frames, "log_mb": round(log.stat().st_size / 1e6, 1),
+        "cantools_frames": cantools_frames, "cantools_frames_per_s": round(cantools_rate),
+        "report_in_process_frames_per_s": round(ours_rate), "report_command_frames_per_s": round(command_rate),
+        "startup_s": round(startup_s, 2), "in_process_over_cantools": round(ours_rate / cantools_rate, 1),
+        "command_over_cantools": round(command_rate / cantools_rate, 1),
+    }, show=False)  # fmt: skip
+    results.emit({
+        "name": "report_memory", "frames": args.memory_frames, "log_mb": round(big.stat().st_size / 1e6),
+        "command_max_rss_mb": round(command_kib / 1024), "work_max_rss_mb": round(work_kib / 1024),
+    }, show=False)  # fmt: skip
+    results.write()
 
 
 def peak_rss_kib(command: list[str]) -> int:

@@ -28,6 +28,7 @@ import time
 from pathlib import Path
 
 import numpy as np
+from results import Results, add_results_argument, options_of
 
 ROOT = Path(__file__).resolve().parent.parent
 sys.path.insert(0, str(ROOT))
@@ -102,12 +103,15 @@ def main() -> None:
     parser.add_argument("--repeats", type=int, default=3, help="runs of each path per case (best kept)")
     parser.add_argument("--cases", default=",".join(CASES), help="scenario names under scenarios/, comma-separated")
     parser.add_argument("--skip-compile", action="store_true", help="skip the fresh-process compile/cache figures")
+    add_results_argument(parser, "simulate_speed")
     args = parser.parse_args()
+    results = Results("simulate_speed", args.results, options_of(args))
     for name in args.cases.split(","):
         for line in bench_case(name, args.repeats):
-            print(json.dumps(line), flush=True)
+            results.emit(line)
     if not args.skip_compile:
-        print(json.dumps(bench_compile()), flush=True)
+        results.emit(bench_compile())
+    results.write()
 
 
 if __name__ == "__main__":

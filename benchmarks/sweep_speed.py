@@ -22,11 +22,12 @@ is (1 worker - no cluster on 1 thread) / trials.
 from __future__ import annotations
 
 import argparse
-import json
 import sys
 import tempfile
 import time
 from pathlib import Path
+
+from results import Results, add_results_argument, options_of
 
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
@@ -59,7 +60,9 @@ def main() -> None:
     parser.add_argument("--trials", type=int, default=400, help="draws per law (default 400)")
     parser.add_argument("--duration", type=float, default=1.0, help="plant seconds per trial (default 1)")
     parser.add_argument("--batch-size", type=int, default=64)
+    add_results_argument(parser, "sweep_speed")
     args = parser.parse_args()
+    results = Results("sweep_speed", args.results, options_of(args))
     with tempfile.TemporaryDirectory() as tmp:
         matrix = load_matrix(_matrix(Path(tmp), args.trials, args.duration))
         batches = list(_batches(matrix, trial_specs(matrix), args.batch_size))
@@ -68,19 +71,8 @@ def main() -> None:
         for threads in (cores, 1):  # no cluster: the batched kernel on every core, then on one (a worker's share)
             numba.set_num_threads(threads)
             serial_s, n = _time(_Serial(), batches, matrix.varied)
-            print(
-                json.dumps(
-                    {
-                        "name": "sweep_dask",
-                        "workers": 0,
-                        "kernel_threads": threads,
-                        "trials": n,
-                        "wall_s": round(serial_s, 3),
-                        "trials_per_s": round(n / serial_s, 1),
-                    }
-                ),
-                flush=True,
-            )
+            results.emit({"name": "sweep_dask", "workers": 0, "kernel_threads": threads, "trials": n,
+                          "wall_s": round(serial_s, 3), "trials_per_s": round(n / serial_s, 1)})  # fmt: skip
         numba.set_num_threads(cores)
         walls = {}
         for workers in (1, 2):
@@ -97,7 +89,8 @@ def main() -> None:
                 line["overhead_per_trial_ms"] = round(1e3 * (wall - serial_s) / n, 3)
             else:
                 line["speedup_over_1"] = round(walls[1] / wall, 2)
-            print(json.dumps(line), flush=True)
+            results.emit(line)
+    results.write()
 
 
 if __name__ == "__main__":
