@@ -66,7 +66,7 @@ def cell(value: Any) -> str:
 def provenance(document: dict[str, Any]) -> str:
     machine = document.get("machine", {})
     return (
-        f"Measured {document.get('date', '?')} on {machine.get('cpu', '?')} "
+        f"Measured {str(document.get('date', '?')).replace('T', ' ')} on {machine.get('cpu', '?')} "
         f"({machine.get('cores', '?')} cores), etcs-hil {document.get('project_version', '?')}, "
         f"Python {document.get('python', '?')}: `{document.get('command', '?')}` "
         f"(`docs/benchmarks/{document.get('benchmark', '?')}.json`)."
@@ -74,16 +74,17 @@ def provenance(document: dict[str, Any]) -> str:
 
 
 def render_benchmark(document: dict[str, Any]) -> str:
-    """One table per record ``name``, its columns the keys those records have, in order of appearance."""
-    groups: dict[str, list[dict[str, Any]]] = {}
+    """One table per kind of record (the same keys); a ``name`` column where a table holds several names."""
+    groups: dict[tuple[str, ...], list[dict[str, Any]]] = {}
     for record in document.get("records", []):
-        groups.setdefault(str(record.get("name", "")), []).append(record)
+        groups.setdefault(tuple(key for key in record if key != "name"), []).append(record)
     parts = [provenance(document), ""]
-    for name, records in groups.items():
-        columns: list[str] = []
-        for record in records:
-            columns += [key for key in record if key != "name" and key not in columns]
-        parts += [f"**{name}**", "", "| " + " | ".join(columns) + " |", "|" + "---|" * len(columns)]
+    for keys, records in groups.items():
+        names = list(dict.fromkeys(str(record.get("name", "")) for record in records))
+        columns = ["name", *keys] if len(names) > 1 else list(keys)
+        if len(names) == 1:
+            parts += [f"**{names[0]}**", ""]
+        parts += ["| " + " | ".join(columns) + " |", "|" + "---|" * len(columns)]
         parts += ["| " + " | ".join(cell(record.get(key)) for key in columns) + " |" for record in records]
         parts.append("")
     return "\n".join(parts)
