@@ -28,6 +28,7 @@ TESTS = ROOT / "tests"
 MARKER = re.compile(r"^<!-- (benchmark|table3): ([\w.-]+) -->$|^<!-- (test-inventory) -->$", re.MULTILINE)
 
 log = logging.getLogger("mkdocs.hooks.generated")
+WIDE = 12  # columns beyond which a table of at most 3 records is drawn turned
 
 
 def on_page_markdown(markdown: str, page: Any, config: Any, files: Any) -> str:
@@ -84,8 +85,13 @@ def render_benchmark(document: dict[str, Any]) -> str:
         columns = ["name", *keys] if len(names) > 1 else list(keys)
         if len(names) == 1:
             parts += [f"**{names[0]}**", ""]
-        parts += ["| " + " | ".join(columns) + " |", "|" + "---|" * len(columns)]
-        parts += ["| " + " | ".join(cell(record.get(key)) for key in columns) + " |" for record in records]
+        if len(columns) > WIDE and len(records) <= 3:  # a wide table of few rows reads better turned
+            heads = [cell(record.get(columns[0])) for record in records]
+            parts += ["| " + " | ".join([columns[0], *heads]) + " |", "|" + "---|" * (len(records) + 1)]
+            parts += ["| " + " | ".join([key, *(cell(r.get(key)) for r in records)]) + " |" for key in columns[1:]]
+        else:
+            parts += ["| " + " | ".join(columns) + " |", "|" + "---|" * len(columns)]
+            parts += ["| " + " | ".join(cell(record.get(key)) for key in columns) + " |" for record in records]
         parts.append("")
     return "\n".join(parts)
 
