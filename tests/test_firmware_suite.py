@@ -25,6 +25,7 @@ from emulator.answers import ANSWER_COLUMNS, EcuAnswers
 from emulator.clocks import LockStepClock
 from emulator.node import EmulatorNode
 from emulator.scenario import load_scenario
+from emulator.trace import COLUMNS, Trace
 from etcs_common.config import ConfigError
 from hil.results.conformance import conformance_checks
 from hil.results.expectations import expectation_checks
@@ -205,6 +206,19 @@ def test_a_fault_scenarios_expectations_pass_with_the_reference_ecu_and_fail_whe
     # A bus signal with no answer record (a log with no command) is not held either: no evidence is no pass.
     enable = Expectation(name="enabled", signal="ETC_Command.Enable", equals=1)
     assert not expectation_checks([enable], trace, EcuAnswers.empty(), scenario)[0].passed
+    # The command in force is judged: an answer missing in one period (a starved machine) leaves the
+    # last command in force, until the ETB's command timeout; then there is none, and it does not hold.
+    rows = len(trace["t"]) - 1
+    healthy = 0.1 - 1e-9  # the run's first tenth, before the disagreement
+    early = Expectation(name="enabled", signal="ETC_Command.Enable", equals=1, until=Anchor(t_s=healthy))
+    gap = np.ones(rows)
+    gap[3] = np.nan
+    assert expectation_checks([early], trace, answers(enable=list(gap), t=list(trace["t"][:rows])), scenario)[0].passed
+    timed_out = trace.data.copy()
+    timed_out[3, COLUMNS.index("command_timeout")] = 1.0
+    check = expectation_checks([early], Trace(timed_out), answers(enable=list(gap), t=list(trace["t"][:rows])),
+                               scenario)[0]  # fmt: skip
+    assert not check.passed and "no command in force" in check.message, check.message
 
 
 # ---- etcs-hil test ---------------------------------------------------------------------------------

@@ -69,8 +69,8 @@ class _Series:
         tr, an = self.trace, self.answers
         with np.errstate(invalid="ignore"):
             values = {
-                "ETC_Command.Enable": lambda: an["enable"],
-                "ETC_Command.VoltageRequest": lambda: an["request_v"],
+                "ETC_Command.Enable": lambda: self.in_force(an["enable"]),
+                "ETC_Command.VoltageRequest": lambda: self.in_force(an["request_v"]),
                 "ETC_Status.ThrottleAngle": lambda: tr["theta"],
                 "ETC_Status.AngularRate": lambda: tr["omega"],
                 "ETC_Status.AppliedVoltage": lambda: tr["u_applied"],
@@ -88,6 +88,20 @@ class _Series:
                 "latency_s": lambda: an["latency_s"],
             }[name]()
         return np.asarray(values, dtype=np.float64)
+
+    def in_force(self, answered: np.ndarray) -> np.ndarray:
+        """A command field as the ETB holds it: the last valid command's value, carried over the
+        periods without a new one, until the ETB's command timeout (then no value).
+
+        A missing answer is the business of ``unanswered_statuses`` (with its allowance for
+        scheduling noise in real time); an expectation judges what the firmware asked the
+        throttle to do, and one late answer on a starved machine does not change that.
+        """
+        known = np.isfinite(answered)
+        last = np.maximum.accumulate(np.where(known, np.arange(len(answered)), -1))
+        held = np.where(last >= 0, answered[np.maximum(last, 0)], np.nan)
+        timed_out = np.nan_to_num(self.trace["command_timeout"][: len(held)]) > 0
+        return np.where(timed_out & ~known, np.nan, held)
 
     def time_of(self, anchor: Anchor, *, end: bool) -> float:
         """The anchor's plant time; raises _NotJudged when its event never happened."""
@@ -203,4 +217,4 @@ def _judge_measure(item: Expectation, series: _Series, rows: np.ndarray, start: 
 
 
 def _value(x: float) -> str:
-    return "no value: no answer in that period" if math.isnan(x) else f"value {x:g}"
+    return "no value: no command in force" if math.isnan(x) else f"value {x:g}"
