@@ -32,7 +32,7 @@ the N = 1000 line in full, then every line's figures (the last with --threads 1)
 N = 10000 runs 0.656 s (its line's note: the rows stay within 1 GB, 999 MB).
 
 What bounds it. A sub-step of case 1 (paper plant, ABLF, a hold phase) is about 154
-floating-point operations, counted from emulator/compiled.py and controller/compiled.py: RK4 101
+floating-point operations, counted from emulator/model/compiled.py and controller/compiled.py: RK4 101
 (4 derivative evaluations of 18 each, plus 29 for the stages and the sum), the law 49, the time
 and the period integrator 4; 4 of them divisions (h / 6, z1 / gap, f / J, u / g), plus 4 libm cos
 calls (3 distinct arguments: LLVM merges the two at t + h/2) and about 30 comparisons; the
@@ -68,8 +68,8 @@ import numba  # noqa: E402
 
 from controller.params import ControllerParams, load_controller_params  # noqa: E402
 from emulator.scenario import Scenario, load_scenario  # noqa: E402
-from hil.batch import ROW_BYTES, simulate_batch  # noqa: E402
-from hil.simulate import simulate  # noqa: E402
+from hil.offline.batch import ROW_BYTES, simulate_batch  # noqa: E402
+from hil.offline.simulate import simulate  # noqa: E402
 
 SIZES = (1, 100, 1000, 10000)
 

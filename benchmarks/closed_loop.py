@@ -47,9 +47,9 @@ from controller.params import ControllerParams, load_controller_params  # noqa: 
 from dbc.contract import STATUS, Contract, load_contract  # noqa: E402
 from emulator.clocks import RealTimeOptions, raise_priority  # noqa: E402
 from emulator.scenario import Scenario, load_scenario  # noqa: E402
-from hil.localbus import INTERFACE as LOCAL_INTERFACE  # noqa: E402
-from hil.run import RunResult, run_virtual  # noqa: E402
-from hil.simulate import simulate  # noqa: E402
+from hil.offline.simulate import simulate  # noqa: E402
+from hil.rig.closed_loop import RunResult, run_virtual  # noqa: E402
+from hil.rig.localbus import INTERFACE as LOCAL_INTERFACE  # noqa: E402
 
 CASES = ("case1", "case2", "case3")
 PERIOD_S = 0.001
@@ -167,7 +167,7 @@ def _send_periodic(seconds: float) -> dict[str, object]:
     return summary("send_periodic_1ms", errors, overruns)
 
 
-#: The in-process buses lock-step is timed on: python-can's, and the project's (hil/localbus.py).
+#: The in-process buses lock-step is timed on: python-can's, and the project's (hil/rig/localbus.py).
 BUSES = ("virtual", LOCAL_INTERFACE)
 
 

@@ -10,7 +10,7 @@ Both replays run in this process, each reading the candump file lazily and sendi
 frame onto a python-can ``virtual`` bus that has one listener (so each send copies the frame,
 and the listener takes it from its queue before the next send):
 
-* ours: :func:`hil.replay.replay` with the project's log reader and sender, spinning the last
+* ours: :func:`hil.logs.replay.replay` with the project's log reader and sender, spinning the last
   0.3 ms before each deadline, and again sleeping only (``--no-spin``);
 * python-can: ``can.MessageSync(can.LogReader(log))`` and ``bus.send`` for each frame, which is
   what ``python -m can.player`` does (minus its argument parsing and bus set-up).
@@ -48,7 +48,7 @@ from results import Results, add_results_argument, options_of
 ROOT = Path(__file__).resolve().parent.parent
 sys.path.insert(0, str(ROOT))
 
-from hil.replay import Pacing, Selection, bus_sender, replay  # noqa: E402
+from hil.logs.replay import Pacing, Selection, bus_sender, replay  # noqa: E402
 
 PERIOD_S = 0.001
 FRAME_SPACING_S = 100e-6
@@ -118,7 +118,7 @@ def with_receiver(body: Callable[[can.BusABC], dict[str, object]]) -> dict[str, 
 
 
 def ours(log: Path, spin_s: float, name: str) -> dict[str, object]:
-    from hil.replay import _LogPasses
+    from hil.logs.replay import _LogPasses
 
     def body(bus: can.BusABC) -> dict[str, object]:
         late: list[float] = []
@@ -164,7 +164,7 @@ def python_can_player(log: Path) -> dict[str, object]:
 
 
 def as_fast_as_possible(log: Path) -> dict[str, object]:
-    from hil.replay import _LogPasses
+    from hil.logs.replay import _LogPasses
 
     def count(frames: Iterable[can.Message]) -> int:
         return sum(1 for _ in frames)

@@ -71,9 +71,9 @@ def make_log(path: Path, frames: int, tile: Path) -> None:
 def report_work(path: Path) -> int:
     """What `etcs-hil report` computes, without the files: decode, trace, metrics. Returns the rows."""
     from dbc.contract import load_contract
-    from hil.logdecode import decode_log
-    from hil.logtrace import log_trace
-    from hil.metrics import metrics_of, whole_window
+    from hil.logs.decode import decode_log
+    from hil.logs.trace import log_trace
+    from hil.results.metrics import metrics_of, whole_window
 
     decoded = decode_log(path, load_contract())
     trace = log_trace(decoded).trace
@@ -110,7 +110,7 @@ def main() -> None:
     from controller.params import load_controller_params
     from dbc.contract import dbc_path, load_contract
     from emulator.scenario import load_scenario
-    from hil.run import run_virtual
+    from hil.rig.closed_loop import run_virtual
 
     results = Results("report_speed", args.results, options_of(args))
     folder = Path(tempfile.mkdtemp(prefix="report-speed-"))

@@ -35,7 +35,7 @@ sys.path.insert(0, str(ROOT))
 
 from controller.params import load_controller_params  # noqa: E402
 from emulator.scenario import load_scenario  # noqa: E402
-from hil.simulate import SimulationResult, simulate  # noqa: E402
+from hil.offline.simulate import SimulationResult, simulate  # noqa: E402
 
 CASES = ("case1", "case2", "case3")
 
@@ -44,7 +44,7 @@ _FIRST_CALL = """
 import json, time
 start = time.perf_counter()
 from tests.conftest import case
-from hil.simulate import simulate
+from hil.offline.simulate import simulate
 imported = time.perf_counter()
 scenario, params = case("case1")
 result = simulate(scenario, params)

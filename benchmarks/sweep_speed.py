@@ -34,8 +34,8 @@ sys.path.insert(0, str(ROOT))
 
 import numba  # noqa: E402
 
-from hil.matrix import load_matrix, trial_specs  # noqa: E402
-from hil.sweep import _Batch, _batches, _Dask, _Serial  # noqa: E402
+from hil.sweep.matrix import load_matrix, trial_specs  # noqa: E402
+from hil.sweep.runner import _Batch, _batches, _Dask, _Serial  # noqa: E402
 
 
 def _matrix(folder: Path, trials: int, duration_s: float) -> Path:

@@ -23,11 +23,11 @@ sys.path.insert(0, str(ROOT))
 
 from controller.params import NominalModel, load_controller_params  # noqa: E402
 from dbc.contract import load_contract  # noqa: E402
-from emulator.params import PlantParams  # noqa: E402
+from emulator.model.params import PlantParams  # noqa: E402
 from emulator.scenario import load_scenario  # noqa: E402
-from hil.metrics import compute_metrics  # noqa: E402
-from hil.run import run_virtual  # noqa: E402
-from hil.simulate import simulate  # noqa: E402
+from hil.offline.simulate import simulate  # noqa: E402
+from hil.results.metrics import compute_metrics  # noqa: E402
+from hil.rig.closed_loop import run_virtual  # noqa: E402
 
 # Table 3 of the paper: adjustment time [s], over-adjustment [%], adjustment error [rad].
 PAPER = {

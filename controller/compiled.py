@@ -175,7 +175,7 @@ def law_step(
     return _backstepping(c, x1, x2, ref, state, dt)
 
 
-# ---- packed forms, for a kernel that runs many laws at once (hil.batch) --------------------------
+# ---- packed forms, for a kernel that runs many laws at once (hil.offline.batch) --------------------------
 
 
 def packed_law_constants(params: ControllerParams) -> np.ndarray:

@@ -1,5 +1,6 @@
 """The bus contract: ``etcs.dbc`` and the code every node uses to speak it."""
 
+from dbc.codec import crc8_j1850
 from dbc.contract import (
     COMMAND,
     CONTROLLER_DIAG,
@@ -11,7 +12,6 @@ from dbc.contract import (
     FrameEncoder,
     FrameReceiver,
     ReceiveStats,
-    crc8_j1850,
     dbc_path,
     load_contract,
 )

@@ -20,7 +20,7 @@ import math
 import struct
 from collections.abc import Callable, Iterable, Mapping
 from dataclasses import dataclass
-from typing import Any, cast
+from typing import Any, NamedTuple, cast
 
 from cantools.database.can import Message, Signal
 from cantools.database.conversion import (
@@ -36,30 +36,32 @@ CRC_SIGNAL = "CRC"
 COUNTER_SIGNAL = "Counter"
 
 
-def _crc_table() -> tuple[int, ...]:
+def crc8_table(poly: int) -> tuple[int, ...]:
+    """The MSB-first lookup table of an 8-bit CRC polynomial: ``table[c ^ byte]`` advances the CRC by one byte."""
     table = []
     for byte in range(256):
         crc = byte
         for _ in range(8):
-            crc = ((crc << 1) ^ 0x1D) & 0xFF if crc & 0x80 else (crc << 1) & 0xFF
+            crc = ((crc << 1) ^ poly) & 0xFF if crc & 0x80 else (crc << 1) & 0xFF
         table.append(crc)
     return tuple(table)
 
 
-_CRC_TABLE = _crc_table()
+#: CRC-8 SAE J1850 (poly 0x1D), the contract's CRC: the one table every module and the log decoder use.
+CRC8_TABLE = crc8_table(0x1D)
 
 
 def crc8_j1850(data: Iterable[int]) -> int:
     """CRC-8 SAE J1850 (poly 0x1D, init 0xFF, final XOR 0xFF), as AUTOSAR's Crc_CalculateCRC8."""
     crc = 0xFF
     for byte in data:
-        crc = _CRC_TABLE[crc ^ byte]
+        crc = CRC8_TABLE[crc ^ byte]
     return crc ^ 0xFF
 
 
 def frame_crc(arbitration_id: int, payload: bytes | bytearray) -> int:
     """The contract's CRC: identifier (2 bytes, little endian), then payload bytes 1.. (byte 0 is the CRC)."""
-    table = _CRC_TABLE
+    table = CRC8_TABLE
     crc = table[table[0xFF ^ (arbitration_id & 0xFF)] ^ ((arbitration_id >> 8) & 0xFF)]
     for byte in payload[1:]:
         crc = table[crc ^ byte]
@@ -88,6 +90,23 @@ def signal_range(signal: Signal) -> tuple[float, float]:
     low = signal.minimum if signal.minimum is not None else ends[0]
     high = signal.maximum if signal.maximum is not None else ends[1]
     return float(low), float(high)
+
+
+class BitPlacement(NamedTuple):
+    """Where a signal's raw bits sit in a payload read as one integer: its LSB's shift, and the byte order read."""
+
+    shift: int
+    big_endian: bool
+
+
+def bit_placement(signal: Signal, payload_bytes: int) -> BitPlacement:
+    """The placement of ``signal`` in a payload of ``payload_bytes`` bytes, read little endian for an Intel signal and
+    big endian for a Motorola one, so that either is one shift and mask (negative: it runs past the payload's end)."""
+    if signal.byte_order == "big_endian":
+        # cantools' start bit of a Motorola signal is its MSB (sawtooth numbering): count it from the top.
+        msb = 8 * (signal.start // 8) + (7 - signal.start % 8)
+        return BitPlacement(8 * payload_bytes - msb - signal.length, True)
+    return BitPlacement(signal.start, False)
 
 
 def narrow_ranges(message: Message) -> list[tuple[str, float, float]]:
@@ -200,12 +219,7 @@ class _Field:
 
     @classmethod
     def of(cls, signal: Signal, message_length: int) -> _Field:
-        if signal.byte_order == "big_endian":
-            # cantools' start bit of a Motorola signal is its MSB (sawtooth numbering).
-            msb = 8 * (signal.start // 8) + (7 - signal.start % 8)
-            shift, big = 8 * message_length - msb - signal.length, True
-        else:
-            shift, big = signal.start, False
+        shift, big = bit_placement(signal, message_length)
         return cls(shift, big, signal.length, signal.is_signed, signal.is_float)
 
     @property
@@ -307,7 +321,7 @@ def _generate(message: Message, *, contract_crc: bool = True) -> tuple[str, dict
     clip = _Clipper(message)
     src.namespace["_refuse"] = lambda values, exc: _refuse(message.name, clip, values, exc)
     src.namespace["_from_bytes"] = int.from_bytes
-    src.namespace["_crc"] = _CRC_TABLE
+    src.namespace["_crc"] = CRC8_TABLE
     add = src.add
 
     add("def encode(values, counter):")
@@ -371,7 +385,7 @@ def _generate(message: Message, *, contract_crc: bool = True) -> tuple[str, dict
         add(f"    word |= _from_bytes(big.to_bytes({length}, 'big'), 'little')")
     add(f"    payload = bytearray(word.to_bytes({length}, 'little'))")
     frame_id = message.frame_id
-    seed = _CRC_TABLE[_CRC_TABLE[0xFF ^ (frame_id & 0xFF)] ^ ((frame_id >> 8) & 0xFF)]
+    seed = CRC8_TABLE[CRC8_TABLE[0xFF ^ (frame_id & 0xFF)] ^ ((frame_id >> 8) & 0xFF)]
 
     def add_crc() -> None:
         """``crc`` := the contract's CRC over the identifier (``seed``) and bytes 1.. of ``payload``, unrolled."""

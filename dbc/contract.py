@@ -3,7 +3,8 @@
 Every byte layout, scale and range comes from ``etcs.dbc`` through cantools' signal objects,
 compiled per message into a codec at load time (:mod:`dbc.codec`, byte for byte what cantools
 encodes and decodes); this module adds the end-to-end protection the DBC comment specifies
-(counter + CRC) and the receiver-side bookkeeping (what was rejected, and why).
+(counter + CRC) and the receiver-side bookkeeping (what was rejected, and why). It names the
+messages and signals the code uses (:data:`SIGNALS`) and refuses a DBC that lacks one.
 """
 
 from __future__ import annotations
@@ -23,14 +24,8 @@ import cantools
 from can.typechecking import CanFilter
 from cantools.database.can import Database, Message, Signal
 
-from dbc import codec as _codec
 from dbc.codec import COUNTER_SIGNAL, CRC_SIGNAL, MessageCodec, frame_crc, message_codec
 from etcs_common.errors import ContractError
-
-# The CRC lives with the codec; these names stay importable from the contract (hil.logdecode vectorises the table).
-crc8_j1850 = _codec.crc8_j1850
-_CRC_TABLE = _codec._CRC_TABLE
-_narrow_ranges = _codec.narrow_ranges
 
 COMMAND = "ETC_Command"
 STATUS = "ETC_Status"
@@ -41,6 +36,61 @@ CONTROLLER_DIAG = "ETC_ControllerDiag"
 #: Rig control (IDs 0x100-0x10F): fault injection switched at run time, and what is injected now.
 RIG_FAULT_COMMAND = "ETC_RigFaultCommand"
 FAULT_STATUS = "ETC_FaultStatus"
+
+# The signals the code builds and parses (dbc.messages gives them domain meaning), named here so
+# that the contract checks them against the DBC without importing the layer above it.
+#: ETC_Status
+STATUS_ANGLE = "ThrottleAngle"
+STATUS_RATE = "AngularRate"
+STATUS_APPLIED_VOLTAGE = "AppliedVoltage"
+STATUS_TIMEOUT = "CommandTimeout"
+STATUS_SATURATED = "SupplySaturated"
+STATUS_END_STOP = "EndStopContact"
+STATUS_REJECTED = "CommandRejected"
+#: ETC_Command
+COMMAND_ENABLE = "Enable"
+COMMAND_VOLTAGE = "VoltageRequest"
+#: ETC_Sensors
+SENSORS_TPS1 = "Tps1Voltage"
+SENSORS_TPS2 = "Tps2Voltage"
+SENSORS_CURRENT = "MotorCurrent"
+#: ETC_Target
+TARGET_ANGLE = "TargetAngle"
+TARGET_RATE = "TargetRate"
+TARGET_ACCEL = "TargetAccel"
+#: ETC_Limits, in the order of etcs_common.signals.Reference's last four fields
+LIMITS_SIGNALS = ("EnvelopeLow", "EnvelopeHigh", "BoundLow", "BoundHigh")
+#: ETC_ControllerDiag
+DIAG_LAW = "Law"
+DIAG_FAIL_SAFE = "FailSafe"
+DIAG_ETA_HAT = "EtaHat"
+DIAG_TRACKING_ERROR = "TrackingError"
+DIAG_VIRTUAL_ERROR = "VirtualError"
+#: ETC_FaultStatus
+FAULT_STATUS_RIG_CONTROL = "RigControl"
+FAULT_STATUS_LAST_COMMAND = "LastRigCommand"
+FAULT_STATUS_ACTIVE = "ActiveFaults"
+FAULT_STATUS_COUNT = "ActiveCount"
+#: ETC_RigFaultCommand
+RIG_ACTIVATE = "Activate"
+RIG_VALUE_GIVEN = "ValueGiven"
+RIG_KIND = "FaultKind"
+RIG_TARGET = "FaultTarget"
+RIG_VALUE = "Value"
+RIG_DURATION = "Duration"
+
+#: Every message, its builder's signal names: checked against the DBC when the contract loads.
+SIGNALS: dict[str, tuple[str, ...]] = {
+    STATUS: (STATUS_TIMEOUT, STATUS_SATURATED, STATUS_END_STOP, STATUS_REJECTED, STATUS_ANGLE, STATUS_RATE,
+             STATUS_APPLIED_VOLTAGE),
+    COMMAND: (COMMAND_ENABLE, COMMAND_VOLTAGE),
+    SENSORS: (SENSORS_TPS1, SENSORS_TPS2, SENSORS_CURRENT),
+    TARGET: (TARGET_ANGLE, TARGET_RATE, TARGET_ACCEL),
+    LIMITS: LIMITS_SIGNALS,
+    CONTROLLER_DIAG: (DIAG_LAW, DIAG_FAIL_SAFE, DIAG_ETA_HAT, DIAG_TRACKING_ERROR, DIAG_VIRTUAL_ERROR),
+    FAULT_STATUS: (FAULT_STATUS_RIG_CONTROL, FAULT_STATUS_LAST_COMMAND, FAULT_STATUS_ACTIVE, FAULT_STATUS_COUNT),
+    RIG_FAULT_COMMAND: (RIG_ACTIVATE, RIG_VALUE_GIVEN, RIG_KIND, RIG_TARGET, RIG_VALUE, RIG_DURATION),
+}  # fmt: skip
 
 COUNTER_MODULO = 16
 #: Foreign frames of one own ID that continue each other's alive counter before a node stops
@@ -476,8 +526,6 @@ class Contract:
     """
 
     def __init__(self, database: Database, codec: Callable[[Message], MessageCodec] = message_codec) -> None:
-        from dbc.messages import SIGNALS  # the message layer builds on this module
-
         self.database = database
         self._build_codec = codec
         self._codecs: dict[str, MessageCodec] = {}

@@ -1,9 +1,11 @@
-"""The contract's messages as domain values: the one place that names their signals.
+"""The contract's messages as domain values.
 
 Per message, a builder (domain values → the signal dict an encoder takes) and a parser
 (a receiver's decoded signals → domain values), in the style of opendbc's per-message
 builders. The emulator, the reference ECU, the log readers and every command over a log
-use these; nothing else spells a signal name. Layout, scale and range stay in the DBC.
+use these. The signal names are :mod:`dbc.contract`'s, which checks them against the DBC
+when it loads (importable from here too); nothing else spells a signal name. Layout, scale
+and range stay in the DBC.
 """
 
 from __future__ import annotations
@@ -14,59 +16,43 @@ from typing import NamedTuple
 import numpy as np
 
 from dbc.contract import (
-    COMMAND,
-    CONTROLLER_DIAG,
-    FAULT_STATUS,
+    COMMAND_ENABLE,
+    COMMAND_VOLTAGE,
+    DIAG_ETA_HAT,
+    DIAG_FAIL_SAFE,
+    DIAG_LAW,
+    DIAG_TRACKING_ERROR,
+    DIAG_VIRTUAL_ERROR,
+    FAULT_STATUS_ACTIVE,
+    FAULT_STATUS_COUNT,
+    FAULT_STATUS_LAST_COMMAND,
+    FAULT_STATUS_RIG_CONTROL,
     LIMITS,
-    RIG_FAULT_COMMAND,
-    SENSORS,
-    STATUS,
-    TARGET,
+    LIMITS_SIGNALS,
+    RIG_ACTIVATE,
+    RIG_DURATION,
+    RIG_KIND,
+    RIG_TARGET,
+    RIG_VALUE,
+    RIG_VALUE_GIVEN,
+    SENSORS_CURRENT,
+    SENSORS_TPS1,
+    SENSORS_TPS2,
+    STATUS_ANGLE,
+    STATUS_APPLIED_VOLTAGE,
+    STATUS_END_STOP,
+    STATUS_RATE,
+    STATUS_REJECTED,
+    STATUS_SATURATED,
+    STATUS_TIMEOUT,
+    TARGET_ACCEL,
+    TARGET_ANGLE,
+    TARGET_RATE,
     Contract,
 )
 from etcs_common.signals import Measurement, Reference
 
 Signals = Mapping[str, float]
-
-#: ETC_Status
-STATUS_ANGLE = "ThrottleAngle"
-STATUS_RATE = "AngularRate"
-STATUS_APPLIED_VOLTAGE = "AppliedVoltage"
-STATUS_TIMEOUT = "CommandTimeout"
-STATUS_SATURATED = "SupplySaturated"
-STATUS_END_STOP = "EndStopContact"
-STATUS_REJECTED = "CommandRejected"
-#: ETC_Command
-COMMAND_ENABLE = "Enable"
-COMMAND_VOLTAGE = "VoltageRequest"
-#: ETC_Sensors
-SENSORS_TPS1 = "Tps1Voltage"
-SENSORS_TPS2 = "Tps2Voltage"
-SENSORS_CURRENT = "MotorCurrent"
-#: ETC_Target
-TARGET_ANGLE = "TargetAngle"
-TARGET_RATE = "TargetRate"
-TARGET_ACCEL = "TargetAccel"
-#: ETC_Limits, in the order of :class:`Reference`'s last four fields
-LIMITS_SIGNALS = ("EnvelopeLow", "EnvelopeHigh", "BoundLow", "BoundHigh")
-#: ETC_ControllerDiag
-DIAG_LAW = "Law"
-DIAG_FAIL_SAFE = "FailSafe"
-DIAG_ETA_HAT = "EtaHat"
-DIAG_TRACKING_ERROR = "TrackingError"
-DIAG_VIRTUAL_ERROR = "VirtualError"
-#: ETC_FaultStatus
-FAULT_STATUS_RIG_CONTROL = "RigControl"
-FAULT_STATUS_LAST_COMMAND = "LastRigCommand"
-FAULT_STATUS_ACTIVE = "ActiveFaults"
-FAULT_STATUS_COUNT = "ActiveCount"
-#: ETC_RigFaultCommand
-RIG_ACTIVATE = "Activate"
-RIG_VALUE_GIVEN = "ValueGiven"
-RIG_KIND = "FaultKind"
-RIG_TARGET = "FaultTarget"
-RIG_VALUE = "Value"
-RIG_DURATION = "Duration"
 
 #: A 1-bit flag reads as set from half its scale up (decoded flags are 0.0 or 1.0).
 _SET = 0.5
@@ -269,17 +255,3 @@ def limits_raw(contract: Contract) -> Callable[[Reference], tuple[int, ...]]:
         return tuple(round((value - offset) / scale) for value, (offset, scale) in zip(ref[3:], layout, strict=True))
 
     return raw
-
-
-#: Every message, its builder's signal names: checked against the DBC when the contract loads.
-SIGNALS: dict[str, tuple[str, ...]] = {
-    STATUS: (STATUS_TIMEOUT, STATUS_SATURATED, STATUS_END_STOP, STATUS_REJECTED, STATUS_ANGLE, STATUS_RATE,
-             STATUS_APPLIED_VOLTAGE),
-    COMMAND: (COMMAND_ENABLE, COMMAND_VOLTAGE),
-    SENSORS: (SENSORS_TPS1, SENSORS_TPS2, SENSORS_CURRENT),
-    TARGET: (TARGET_ANGLE, TARGET_RATE, TARGET_ACCEL),
-    LIMITS: LIMITS_SIGNALS,
-    CONTROLLER_DIAG: (DIAG_LAW, DIAG_FAIL_SAFE, DIAG_ETA_HAT, DIAG_TRACKING_ERROR, DIAG_VIRTUAL_ERROR),
-    FAULT_STATUS: (FAULT_STATUS_RIG_CONTROL, FAULT_STATUS_LAST_COMMAND, FAULT_STATUS_ACTIVE, FAULT_STATUS_COUNT),
-    RIG_FAULT_COMMAND: (RIG_ACTIVATE, RIG_VALUE_GIVEN, RIG_KIND, RIG_TARGET, RIG_VALUE, RIG_DURATION),
-}  # fmt: skip

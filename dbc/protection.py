@@ -25,7 +25,7 @@ from dataclasses import dataclass
 from functools import cache
 from typing import ClassVar, NamedTuple, Protocol, cast
 
-from dbc.codec import _CRC_TABLE as _J1850_TABLE  # poly 0x1D: the contract CRC; Crc8J1850 and AutosarP1 share it
+from dbc.codec import CRC8_TABLE, crc8_table  # CRC8_TABLE: the contract CRC; Crc8J1850 and AutosarP1 share it
 from etcs_common.config import describe_given, shorten
 from etcs_common.errors import ConfigError
 
@@ -48,19 +48,8 @@ P01_DATA_ID_MODES = ("both", "alt", "low", "nibble")
 P02_DATA_ID_COUNT = 16
 
 
-def _crc8_table(poly: int) -> tuple[int, ...]:
-    """The MSB-first lookup table of an 8-bit CRC polynomial: ``table[c ^ byte]`` advances the CRC by one byte."""
-    table = []
-    for byte in range(256):
-        crc = byte
-        for _ in range(8):
-            crc = ((crc << 1) ^ poly) & 0xFF if crc & 0x80 else (crc << 1) & 0xFF
-        table.append(crc)
-    return tuple(table)
-
-
 #: CRC-8H2F (poly 0x2F), AUTOSAR's Crc_CalculateCRC8H2F, used by E2E Profile 2.
-_H2F_TABLE = _crc8_table(0x2F)
+_H2F_TABLE = crc8_table(0x2F)
 
 
 def _crc8(table: tuple[int, ...], crc: int, data: Iterable[int]) -> int:
@@ -293,8 +282,8 @@ class Crc8J1850(_CheckByteAndCounter):
         """The CRC the payload should carry, from its other bytes as they are."""
         crc = 0xFF
         if self.include_id:
-            crc = _crc8(_J1850_TABLE, crc, _id_bytes(frame_id))
-        return _crc8(_J1850_TABLE, crc, _except_byte(payload, self.crc_byte)) ^ 0xFF
+            crc = _crc8(CRC8_TABLE, crc, _id_bytes(frame_id))
+        return _crc8(CRC8_TABLE, crc, _except_byte(payload, self.crc_byte)) ^ 0xFF
 
 
 @dataclass(frozen=True)
@@ -337,7 +326,7 @@ class AutosarP1:
             id_bytes = (low,)
         else:  # nibble: the high byte goes in the payload, a zero byte in its place here
             id_bytes = (low, 0x00)
-        return _crc8(_J1850_TABLE, _crc8(_J1850_TABLE, 0x00, id_bytes), _except_byte(payload, self.crc_byte))
+        return _crc8(CRC8_TABLE, _crc8(CRC8_TABLE, 0x00, id_bytes), _except_byte(payload, self.crc_byte))
 
     def protect(self, payload: bytearray, frame_id: int, counter: int) -> None:
         """Counter (``counter % 15``: 15 is never written), the data ID nibble in ``nibble`` mode, then the CRC."""

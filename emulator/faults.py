@@ -39,9 +39,9 @@ from cantools.database.can import Message
 
 from dbc.contract import COUNTER_SIGNAL, LIMITS, RIG_FAULT_COMMAND, SENSORS, STATUS, TARGET, frame_crc
 from dbc.messages import RIG_KIND, RIG_VALUE, RigFaultCommand
-from emulator.params import SensorConfig
-from emulator.plant import PlantModel
-from emulator.sensors import TpsReading, Track, tps_analog, track_slope_v_per_rad
+from emulator.model.params import SensorConfig
+from emulator.model.plant import PlantModel
+from emulator.model.sensors import TpsReading, Track, tps_analog, track_slope_v_per_rad
 from etcs_common.config import ConfigError, build, check, param
 
 FaultKind = Literal[

@@ -74,10 +74,10 @@ from dbc.messages import (
 )  # fmt: skip
 from emulator.answers import AnswerRecorder
 from emulator.faults import CounterField, FaultInjector
-from emulator.period import PeriodIntegrator, period_requests
-from emulator.plant import motor_current_a, on_end_stop
+from emulator.model.period import PeriodIntegrator, period_requests
+from emulator.model.plant import motor_current_a, on_end_stop
+from emulator.model.sensors import tps_adc, tps_analog
 from emulator.scenario import Scenario
-from emulator.sensors import tps_adc, tps_analog
 from emulator.trace import TraceRecorder, TraceRow
 from etcs_common.errors import EXIT_BAD_INPUT, EXIT_FAILED, ConfigError
 from etcs_common.sending import BusSendError
@@ -421,7 +421,7 @@ class EmulatorNode:
             # Keep the last finite state (it is what the trace and the bus end with).
             self.abort = Abort.plant_diverged(t0, sc.control_period_s, theta, omega)
             return  # finish() records the row of this tick, with the last finite state
-        # The row: the state at t_k and what was in force at the period's last sub-step (emulator.period).
+        # The row: the state at t_k and what was in force at the period's last sub-step (emulator.model.period).
         self.recorder.append(TraceRow.at(
             t0, theta0, omega0, ref, u_request=asked.request_v[-1], u_applied=period.applied_last_v,
             z1=theta0 - ref.angle_rad, z2=self.diag_z2, eta_hat=self.diag_eta_hat, command_timeout=self.timeout_active,

@@ -19,8 +19,8 @@ from dbc.mapping import BusMapping
 from emulator.answers import EcuAnswers
 from emulator.clocks import ClockStats, LockStepClock, RealTimeClock, RealTimeOptions
 from emulator.faults import FaultLogEntry
+from emulator.model.period import integrator_for
 from emulator.node import Abort, EmulatorNode
-from emulator.period import integrator_for
 from emulator.scenario import Scenario
 from emulator.trace import Trace
 from etcs_common.heartbeat import Heartbeat

@@ -20,8 +20,8 @@ from typing import Any, Literal
 
 from emulator.expectations import Expectation, check_expectations
 from emulator.faults import FaultSpec, RigControl
-from emulator.params import PlantParams, PlantProfile, Realism
-from emulator.plant import Disturbance, PlantModel
+from emulator.model.params import PlantParams, PlantProfile, Realism
+from emulator.model.plant import Disturbance, PlantModel
 from etcs_common.config import ConfigError, build, check, param, read_yaml
 from etcs_common.signals import Reference
 

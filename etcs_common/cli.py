@@ -775,3 +775,16 @@ def _parse_and_run(
     except BrokenPipeError:  # e.g. piped into `head`: not an error of ours
         sys.stderr.close()
         return 0
+
+
+def private_multicast_group() -> tuple[str, int]:
+    """A multicast group and UDP port for one run's two processes, so concurrent runs never meet.
+
+    Both are needed: on Linux a socket bound to a port receives the datagrams of every group
+    joined on that port (IP_MULTICAST_ALL), so two groups on python-can's one default port
+    cross-talk (measured: a frame sent to 239.74.1.1 arrived at a bus on 239.74.1.2).
+    """
+    import secrets
+
+    group = f"239.74.{secrets.randbelow(254) + 1}.{secrets.randbelow(254) + 1}"
+    return group, 43200 + secrets.randbelow(20000)

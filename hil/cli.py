@@ -14,18 +14,25 @@ import importlib
 from collections.abc import Sequence
 
 from etcs_common.cli import run_cli
-from hil.run_cmd import private_multicast_group  # importable from here, as the tests and the docs use it
 
-__all__ = ["COMMANDS", "main", "private_multicast_group"]
+__all__ = ["COMMANDS", "main"]
 
 PROG = "etcs-hil"
 
 #: The subcommands, in the order ``--help`` lists them, and the module of each.
 COMMANDS = {
-    "run": "hil.run_cmd", "simulate": "hil.simulate_cmd", "report": "hil.logreport", "replay": "hil.replay",
-    "resim": "hil.resim", "diff": "hil.diff", "record": "hil.record", "mapping": "hil.mapping_cmd",
-    "sweep": "hil.sweep", "test": "hil.commands.test", "doctor": "hil.doctor",
-}  # fmt: skip
+    "run": "hil.commands.run",
+    "simulate": "hil.commands.simulate",
+    "report": "hil.commands.report",
+    "replay": "hil.logs.replay",
+    "resim": "hil.logs.resim",
+    "diff": "hil.logs.diff",
+    "record": "hil.logs.record",
+    "mapping": "hil.commands.mapping",
+    "sweep": "hil.sweep.runner",
+    "test": "hil.commands.test",
+    "doctor": "hil.commands.doctor",
+}
 
 
 def _parser() -> argparse.ArgumentParser:

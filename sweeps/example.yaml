@@ -1,4 +1,4 @@
-# A small robustness sweep (see hil/matrix.py for the format): the paper's case 1 on the
+# A small robustness sweep (see hil/sweep/matrix.py for the format): the paper's case 1 on the
 # idealised and the realistic plant, ABLF against PID, with the true plate 30 % heavier
 # than the ECU's nominal model on half the grid, and seeded spring and friction spread.
 # 2 scenarios x 2 laws x 2 grid points x 3 draws = 24 trials.

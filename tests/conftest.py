@@ -42,7 +42,7 @@ def no_leaked_virtual_buses():
 
 def lonely_bus() -> list[str]:
     """Bus flags of a private udp_multicast group: a node alone on it, across processes, meeting no other test."""
-    from hil.cli import private_multicast_group
+    from etcs_common.cli import private_multicast_group
 
     group, port = private_multicast_group()
     return ["-i", "udp_multicast", "-c", group, "--bus-kwargs", f"port={port}"]

@@ -18,16 +18,16 @@ import pytest
 from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
-import hil.batch
-import hil.simulate
+import hil.offline.batch
+import hil.offline.simulate
 from controller import compiled as law_kernels
 from controller import laws
 from controller.params import LAWS, ControllerParams, PidGains, load_controller_params
-from emulator import compiled as plant_kernels
+from emulator.model import compiled as plant_kernels
 from emulator.scenario import Scenario, load_scenario
 from etcs_common.throttle import PlantParams
-from hil.batch import simulate_batch
-from hil.simulate import SimulationResult, simulate
+from hil.offline.batch import simulate_batch
+from hil.offline.simulate import SimulationResult, simulate
 from tests.conftest import ROOT, SCENARIOS, case
 from tests.test_compiled import controller_params
 
@@ -59,14 +59,14 @@ def with_plant(scenario: Scenario, **changes: float) -> Scenario:
 @pytest.fixture
 def small_reference_table(monkeypatch: pytest.MonkeyPatch) -> None:
     """A few ticks per kernel chunk (7 at 10 sub-steps), so that runs cross many chunk edges."""
-    monkeypatch.setattr(hil.batch, "REFERENCE_TABLE_SUBSTEPS", 75)
+    monkeypatch.setattr(hil.offline.batch, "REFERENCE_TABLE_SUBSTEPS", 75)
 
 
 @pytest.fixture
 def small_segments(monkeypatch: pytest.MonkeyPatch) -> None:
     """Kernel calls of a few chunks (with 14 trajectories of 7-tick chunks: 7 ticks a call; with 3: 33), so that
     the state crosses many calls, and call edges fall inside chunks as well as on them."""
-    monkeypatch.setattr(hil.batch, "SEGMENT_PERIODS", 100)
+    monkeypatch.setattr(hil.offline.batch, "SEGMENT_PERIODS", 100)
 
 
 # ---- shipped scenarios -------------------------------------------------------------------------
@@ -92,7 +92,7 @@ def test_whole_scenarios_in_one_call_with_the_default_table() -> None:
     for name in ("case2", "case3", "realistic/case2", "realistic/case3"):
         path = SCENARIOS / f"{name}.yaml"
         cases.append((load_scenario(path, duration_s=1.5), load_controller_params(path)))
-    assert cases[0][0].ticks + 1 > 3 * (hil.batch.REFERENCE_TABLE_SUBSTEPS // cases[0][0].substeps)
+    assert cases[0][0].ticks + 1 > 3 * (hil.offline.batch.REFERENCE_TABLE_SUBSTEPS // cases[0][0].substeps)
     assert_batch_equals_scalar(cases)
 
 
@@ -139,7 +139,7 @@ def test_a_zero_divisor_raises_as_in_the_scalar_path(monkeypatch: pytest.MonkeyP
         fallen.append((s, p))
         return simulate(s, p)
 
-    monkeypatch.setattr(hil.batch, "simulate", recorded)
+    monkeypatch.setattr(hil.offline.batch, "simulate", recorded)
     for bad in bad_cases:
         with pytest.raises(ZeroDivisionError):
             simulate(*bad)
@@ -163,7 +163,7 @@ def test_mixed_groups_come_back_in_input_order() -> None:
         (with_plant(one, inertia_kg_m2=2e-3), one_params.with_law("qlf")), (two, two_params.with_law("pid")),
         (coarse, one_params.with_law("pid")), (one, one_params),
     ]  # fmt: skip
-    groups = {hil.batch.group_key(s, plant_kernels.phase_table(s)) for s, _ in cases}
+    groups = {hil.offline.batch.group_key(s, plant_kernels.phase_table(s)) for s, _ in cases}
     assert len(groups) == 4
     results = assert_batch_equals_scalar(cases)
     assert [len(r.trace) for r in results] == [201, 751, 101, 101, 201, 751, 101, 201]
@@ -174,29 +174,29 @@ def test_mixed_groups_come_back_in_input_order() -> None:
 def test_stop_is_asked_between_kernel_calls_and_a_stopped_batch_is_no_result(monkeypatch: pytest.MonkeyPatch) -> None:
     scenario, params = case("case1")
     cases = [(replace(scenario, duration_s=0.5), params), (replace(scenario, duration_s=0.5), params.with_law("pid"))]
-    monkeypatch.setattr(hil.batch, "SEGMENT_PERIODS", 100)  # 50 ticks a call: 11 calls for 501 ticks
-    kernel = hil.batch._batch_kernel()[0]
+    monkeypatch.setattr(hil.offline.batch, "SEGMENT_PERIODS", 100)  # 50 ticks a call: 11 calls for 501 ticks
+    kernel = hil.offline.batch._batch_kernel()[0]
     calls: list[int] = []
-    monkeypatch.setattr(hil.batch, "_batch_kernel", lambda: (lambda *a: calls.append(a[10]) or kernel(*a), ""))
+    monkeypatch.setattr(hil.offline.batch, "_batch_kernel", lambda: (lambda *a: calls.append(a[10]) or kernel(*a), ""))
     asked = []
 
     def stop() -> bool:
         asked.append(len(calls))
         return len(calls) == 4
 
-    with pytest.raises(hil.batch.BatchStopped):
+    with pytest.raises(hil.offline.batch.BatchStopped):
         simulate_batch(cases, stop=stop)
     assert calls == [0, 50, 100, 150] and asked == [0, 1, 2, 3, 4]
     calls.clear()
     assert_batch_equals_scalar(cases)  # not stopped: 11 calls, and the same bits
     assert calls == list(range(0, 501, 50))
-    with pytest.raises(hil.batch.BatchStopped):  # the reference path asks between trajectories
+    with pytest.raises(hil.offline.batch.BatchStopped):  # the reference path asks between trajectories
         simulate_batch(cases, reference=True, stop=lambda: True)
 
 
 def test_prepare_compiles_the_kernel_for_a_case_without_running_it() -> None:
-    kernel = hil.batch._batch_kernel()[0]
-    hil.batch.prepare(case("case1"))
+    kernel = hil.offline.batch._batch_kernel()[0]
+    hil.offline.batch.prepare(case("case1"))
     assert len(kernel.signatures) >= 1
     before = list(kernel.signatures)
     simulate_batch([case("realistic/case2")])  # another case, the same argument types: no second compile
@@ -223,13 +223,13 @@ def test_without_numba_the_reference_path_runs_and_says_so(monkeypatch: pytest.M
     compiled = simulate_batch(cases)
     try:
         with monkeypatch.context() as patch:
-            patch.setattr(hil.simulate, "NUMBA_MISSING", "numba is not available (No module named 'numba')")
-            hil.simulate._compiled_kernel.cache_clear()
+            patch.setattr(hil.offline.simulate, "NUMBA_MISSING", "numba is not available (No module named 'numba')")
+            hil.offline.simulate._compiled_kernel.cache_clear()
             results = simulate_batch(cases)
             for result, (s, p) in zip(results, cases, strict=True):
                 assert_same(result, simulate(s, p))  # the scalar path's own fallback, its note included
     finally:
-        hil.simulate._compiled_kernel.cache_clear()  # not to leave the patched answer cached
+        hil.offline.simulate._compiled_kernel.cache_clear()  # not to leave the patched answer cached
     assert all(r.engine == "reference" and r.engine_note.startswith("numba is not available") for r in results)
     for result, fast in zip(results, compiled, strict=True):
         assert fast.engine == "compiled" and same_trace_bits(result.trace.data, fast.trace.data)
@@ -295,11 +295,11 @@ def drawn_cases(draw: st.DrawFn) -> tuple[Scenario, ControllerParams]:
 @settings(max_examples=40, deadline=None, suppress_health_check=[HealthCheck.too_slow])
 @given(cases=st.lists(drawn_cases(), min_size=1, max_size=12), table=st.integers(1, 5000))
 def test_drawn_variations_mixed_in_one_batch(cases: list[tuple[Scenario, ControllerParams]], table: int) -> None:
-    hil.batch.REFERENCE_TABLE_SUBSTEPS, saved = table, hil.batch.REFERENCE_TABLE_SUBSTEPS
+    hil.offline.batch.REFERENCE_TABLE_SUBSTEPS, saved = table, hil.offline.batch.REFERENCE_TABLE_SUBSTEPS
     try:
         assert_batch_equals_scalar(cases)
     finally:
-        hil.batch.REFERENCE_TABLE_SUBSTEPS = saved
+        hil.offline.batch.REFERENCE_TABLE_SUBSTEPS = saved
 
 
 @settings(max_examples=100, deadline=None)
@@ -321,13 +321,13 @@ def test_the_packed_law_constants_and_state_unpack_to_the_same_values(
 
 
 def test_the_cache_key_holds_the_digest_of_the_kernels_it_inlines() -> None:
-    """numba keys the cached batch kernel on hil/batch.py and on its closure: the digest of the other two files."""
-    kernel, note = hil.batch._batch_kernel()
+    """numba keys the cached batch kernel on hil/offline/batch.py and its closure: the digest of the other two files."""
+    kernel, note = hil.offline.batch._batch_kernel()
     assert note == "" and kernel is not None
-    sources = [Path(m.__file__).read_bytes() for m in (plant_kernels, hil.batch.law_kernels)]
+    sources = [Path(m.__file__).read_bytes() for m in (plant_kernels, hil.offline.batch.law_kernels)]
     digest = hashlib.sha256(b"\0".join(sources)).hexdigest()
     assert [cell.cell_contents for cell in kernel.py_func.__closure__] == [digest]
-    assert kernel.py_func.__code__.co_filename == hil.batch.__file__
+    assert kernel.py_func.__code__.co_filename == hil.offline.batch.__file__
 
 
 def test_a_fresh_process_loads_the_batch_kernel_from_the_disk_cache() -> None:
@@ -335,9 +335,9 @@ def test_a_fresh_process_loads_the_batch_kernel_from_the_disk_cache() -> None:
     scenario, params = case("case1")
     simulate_batch([(replace(scenario, duration_s=0.01), params)])
     code = (
-        "from dataclasses import replace\nfrom tests.conftest import case\nimport hil.batch\n"
-        "s, p = case('case1'); r = hil.batch.simulate_batch([(replace(s, duration_s=0.01), p)])\n"
-        "stats = hil.batch._batch_kernel()[0].stats\n"
+        "from dataclasses import replace\nfrom tests.conftest import case\nimport hil.offline.batch\n"
+        "s, p = case('case1'); r = hil.offline.batch.simulate_batch([(replace(s, duration_s=0.01), p)])\n"
+        "stats = hil.offline.batch._batch_kernel()[0].stats\n"
         "print(r[0].engine, sum(stats.cache_hits.values()), sum(stats.cache_misses.values()))\n"
     )
     run = subprocess.run(

@@ -17,11 +17,10 @@ import can.cli
 import pytest
 
 from controller.cli import main as controller_main
-from etcs_common.cli import add_bus_arguments, bus_argv, bus_report, open_bus, run_cli
+from etcs_common.cli import add_bus_arguments, bus_argv, bus_report, open_bus, private_multicast_group, run_cli
 from etcs_common.errors import BusSetupError
 from hil.cli import main as hil_main
-from hil.cli import private_multicast_group
-from hil.emulator_cmd import main as emulator_main
+from hil.commands.emulator import main as emulator_main
 from tests.conftest import SCENARIOS, lonely_bus
 
 CASE1 = str(SCENARIOS / "case1.yaml")
@@ -61,7 +60,7 @@ def _refused(main: Callable[[list[str]], int], argv: list[str], capsys: pytest.C
 def _commands_with_bus_flags() -> dict[str, argparse.ArgumentParser]:
     from controller.cli import _parser as controller_parser
     from hil.cli import _parser as hil_parser
-    from hil.emulator_cmd import _parser as emulator_parser
+    from hil.commands.emulator import _parser as emulator_parser
 
     parsers = {"etcs-emulator": emulator_parser(), "etcs-controller": controller_parser()}
     sub = next(a for a in hil_parser()._actions if isinstance(a, argparse._SubParsersAction))

@@ -15,7 +15,7 @@ from hypothesis import strategies as st
 from controller.cli import main as controller_main
 from emulator.trace import COLUMNS, Trace
 from hil.cli import main as hil_main
-from hil.emulator_cmd import main as emulator_main
+from hil.commands.emulator import main as emulator_main
 from tests.conftest import ROOT, SCENARIOS, lonely_bus
 
 CASE1 = str(SCENARIOS / "case1.yaml")
@@ -239,7 +239,7 @@ def test_report_json_is_strict_json_whatever_the_values(tmp_path: Path) -> None:
 
     import numpy as np
 
-    from hil.report import write_json
+    from hil.results.tables import write_json
 
     path = tmp_path / "r.json"
     write_json(
@@ -275,8 +275,8 @@ def test_a_simulation_that_goes_non_finite_stops_at_the_last_finite_row(tmp_path
 
 
 def test_metrics_windows_end_where_the_data_ends() -> None:
-    from hil.metrics import compute_metrics
-    from hil.simulate import simulate
+    from hil.offline.simulate import simulate
+    from hil.results.metrics import compute_metrics
     from tests.conftest import case
 
     scenario, params = case("case2")  # windows 0-0.6 s and 0.6-5 s
@@ -346,7 +346,8 @@ def test_an_emulator_that_no_ecu_answered_says_so(tmp_path: Path) -> None:
     assert "warning: no ETC_Command arrived in the whole run: no ECU answered on udp_multicast" in result.stderr
 
 
-@pytest.mark.parametrize(("module", "prog"), [("hil", "etcs-hil"), ("emulator", "etcs-emulator"),
+# ``python -m emulator`` is gone: the emulator's command line lives above the package (no arrow up).
+@pytest.mark.parametrize(("module", "prog"), [("hil", "etcs-hil"), ("hil.commands.emulator", "etcs-emulator"),
                                               ("controller", "etcs-controller")])  # fmt: skip
 def test_python_dash_m_runs_each_command(module: str, prog: str) -> None:
     result = subprocess.run([sys.executable, "-m", module, "--version"], capture_output=True, text=True,
@@ -359,7 +360,7 @@ def test_python_cans_warnings_reach_the_user_only_with_debug() -> None:
     script = (
         "import argparse, sys, can\n"
         "from etcs_common.cli import run_cli\n"
-        "from hil.cli import private_multicast_group\n"
+        "from etcs_common.cli import private_multicast_group\n"
         "group, port = private_multicast_group()\n"
         "buses = []\n"
         "def body(args):\n"

@@ -13,10 +13,10 @@ from controller.node import ControllerNode
 from dbc.contract import COMMAND, Contract
 from emulator.node import EmulatorNode
 from emulator.runner import run_emulator
-from hil.logtrace import trace_from_log
-from hil.metrics import compute_metrics
-from hil.run import run_virtual
-from hil.simulate import simulate
+from hil.logs.trace import trace_from_log
+from hil.offline.simulate import simulate
+from hil.results.metrics import compute_metrics
+from hil.rig.closed_loop import run_virtual
 from tests.conftest import CASES, SCENARIOS, case
 
 # Real time runs are shortened (the suite must stay quick); case 2 keeps its shift.

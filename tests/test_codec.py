@@ -24,7 +24,7 @@ from hypothesis import strategies as st
 
 from dbc.codec import MessageCodec, message_codec, reference_codec
 from dbc.contract import Contract, FrameEncoder, FrameReceiver, frame_crc, load_contract
-from hil.run import run_virtual
+from hil.rig.closed_loop import run_virtual
 from tests.conftest import REALDATA, case
 
 EXAMPLES = settings(max_examples=150, deadline=None, suppress_health_check=[HealthCheck.too_slow])

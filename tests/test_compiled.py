@@ -19,18 +19,18 @@ import pytest
 from hypothesis import example, given, settings
 from hypothesis import strategies as st
 
-import hil.simulate
+import hil.offline.simulate
 from controller import compiled as law_kernels
 from controller import laws
 from controller.params import LAWS, ControllerParams, NominalModel, PidGains, load_controller_params
-from emulator import compiled as plant_kernels
-from emulator import plant
-from emulator.params import PlantParams, Realism
-from emulator.period import PeriodIntegrator, integrate_period
+from emulator.model import compiled as plant_kernels
+from emulator.model import plant
+from emulator.model.params import PlantParams, Realism
+from emulator.model.period import PeriodIntegrator, integrate_period
 from emulator.scenario import Scenario, load_scenario
 from emulator.trace import COLUMNS
 from etcs_common.signals import Measurement, Reference
-from hil.simulate import CHUNK_TICKS, KERNEL_COLUMNS, simulate
+from hil.offline.simulate import CHUNK_TICKS, KERNEL_COLUMNS, simulate
 from tests.conftest import ROOT, SCENARIOS, case
 
 ALL_SCENARIOS = sorted(SCENARIOS.rglob("*.yaml"))
@@ -116,12 +116,12 @@ def test_without_numba_the_reference_path_runs_and_says_so(monkeypatch: pytest.M
     compiled = simulate(scenario, params)
     assert compiled.engine == "compiled"
     with monkeypatch.context() as patch:
-        patch.setattr(hil.simulate, "NUMBA_MISSING", "numba is not available (No module named 'numba')")
-        hil.simulate._compiled_kernel.cache_clear()
+        patch.setattr(hil.offline.simulate, "NUMBA_MISSING", "numba is not available (No module named 'numba')")
+        hil.offline.simulate._compiled_kernel.cache_clear()
         try:
             result = simulate(scenario, params)
         finally:
-            hil.simulate._compiled_kernel.cache_clear()  # no later test may find "numba missing" cached
+            hil.offline.simulate._compiled_kernel.cache_clear()  # no later test may find "numba missing" cached
     assert result.engine == "reference" and result.engine_note.startswith("numba is not available")
     assert same_trace_bits(result.trace.data, compiled.trace.data)
     assert simulate(scenario, params).engine == "compiled"
@@ -131,7 +131,7 @@ def test_the_compiled_kernels_are_cached_on_disk(tmp_path: Path) -> None:
     """First process compiles and writes the cache, the second loads it (NUMBA_CACHE_DIR: a fresh place)."""
     code = (
         "import time; t = time.perf_counter()\n"
-        "from tests.conftest import case\nfrom hil.simulate import simulate\n"
+        "from tests.conftest import case\nfrom hil.offline.simulate import simulate\n"
         "s, p = case('case1'); r = simulate(s, p)\n"
         "print(r.engine, round(time.perf_counter() - t, 3))\n"
     )

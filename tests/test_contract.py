@@ -11,6 +11,7 @@ import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
+from dbc.codec import crc8_j1850, narrow_ranges
 from dbc.contract import (
     COMMAND,
     LIMITS,
@@ -19,13 +20,11 @@ from dbc.contract import (
     TARGET,
     Contract,
     Received,
-    _narrow_ranges,
-    crc8_j1850,
     dbc_path,
     frame_crc,
     load_contract,
 )
-from emulator.params import Realism, SensorConfig
+from emulator.model.params import Realism, SensorConfig
 from etcs_common.errors import ContractError, FrameError
 from etcs_common.throttle import PlantParams
 from tests.conftest import REALDATA
@@ -198,7 +197,7 @@ def _raw_limits(signal) -> tuple[int, int]:
 def test_physical_signals_have_ranges_narrower_than_their_bits(contract: Contract) -> None:
     for name, signals in PHYSICAL.items():
         message = contract.message(name)
-        assert {s for s, _, _ in _narrow_ranges(message)} >= signals, name
+        assert {s for s, _, _ in narrow_ranges(message)} >= signals, name
         for signal in map(message.get_signal_by_name, signals):
             low, high = _raw_limits(signal)
             assert low * signal.scale < signal.minimum or signal.maximum < high * signal.scale, signal.name

@@ -17,7 +17,8 @@ from hypothesis import strategies as st
 from dbc.contract import STATUS, Contract
 from etcs_common.errors import ConfigError
 from hil import cli
-from hil.diff import (
+from hil.logs.decode import DecodedLog, MessageArrays, decode_log
+from hil.logs.diff import (
     DiffResult,
     Tolerance,
     Tolerances,
@@ -27,7 +28,6 @@ from hil.diff import (
     parse_tolerances,
     partner_windows,
 )
-from hil.logdecode import DecodedLog, MessageArrays, decode_log
 from tests.conftest import ROOT
 
 #: The ETC_Status frame the perturbation tests rewrite, and by how much.

@@ -1,4 +1,4 @@
-"""``etcs-hil doctor`` (hil/doctor.py) on this host and on machines played by a fake /sys, /proc.
+"""``etcs-hil doctor`` (hil/commands/doctor.py) on this host and on machines played by a fake /sys, /proc.
 
 Why: the doctor is what a user runs when SocketCAN does not work, so each broken layer
 must be named and its exact fix printed. This host really has no CAN, which is checked
@@ -17,7 +17,7 @@ from pathlib import Path
 
 import pytest
 
-from hil import doctor
+from hil.commands import doctor
 
 #: In a container the module line reads "fix: on the host: sudo modprobe vcan".
 FIX_LINES = (

@@ -25,7 +25,7 @@ import cantools
 import pytest
 
 from dbc.codec import frame_crc
-from hil.cli import private_multicast_group
+from etcs_common.cli import private_multicast_group
 
 ROOT = Path(__file__).resolve().parents[1]
 FIRMWARE = ROOT / "examples" / "firmware-py" / "etb_firmware.py"
@@ -472,7 +472,7 @@ def _closed_loop(scenario: str, tmp_path: Path) -> dict[str, Any]:
     try:
         _wait_ready(firmware)
         emulator = subprocess.run(  # noqa: PLW1510 (the return code is asserted, with the emulator's stderr)
-            [sys.executable, "-m", "hil.emulator_cmd", str(ROOT / scenario), *bus, "--clock", "lockstep",
+            [sys.executable, "-m", "hil.commands.emulator", str(ROOT / scenario), *bus, "--clock", "lockstep",
              "--out", str(tmp_path), "--quiet", "--no-plot", "--lockstep-timeout", "5"],
             cwd=ROOT, capture_output=True, text=True, timeout=120,
         )  # fmt: skip

@@ -25,12 +25,12 @@ from controller.params import ControllerParams, FailSafeParams, load_controller_
 from controller.plausibility import REASONS, TpsVoltages, check_status, track_angles
 from dbc.contract import COMMAND, CONTROLLER_DIAG, LIMITS, SENSORS, STATUS, TARGET, Contract
 from dbc.messages import DIAG_FAIL_SAFE as FAIL_SAFE_SIGNAL
-from emulator.params import SensorConfig
+from emulator.model.params import SensorConfig
+from emulator.model.sensors import tps_voltages
 from emulator.scenario import load_scenario
-from emulator.sensors import tps_voltages
 from etcs_common.signals import Measurement
-from hil.logtrace import trace_from_log
-from hil.run import run_virtual
+from hil.logs.trace import trace_from_log
+from hil.rig.closed_loop import run_virtual
 from tests.conftest import SCENARIOS
 
 FAIL_SAFE = FailSafeParams()

@@ -31,14 +31,14 @@ from emulator.faults import (
     is_active,
     release,
 )
+from emulator.model.params import SensorConfig
+from emulator.model.sensors import TpsReading, angle_from_tps, tps_adc, tps_analog
 from emulator.node import PLANT_TIME_EPOCH_S, EmulatorNode
-from emulator.params import SensorConfig
 from emulator.scenario import Scenario, load_scenario, scenario_from_mapping
-from emulator.sensors import TpsReading, angle_from_tps, tps_adc, tps_analog
 from etcs_common.config import ConfigError, read_yaml
-from hil.logtrace import trace_from_log
-from hil.outputs import build_report
-from hil.run import RunResult, run_virtual
+from hil.logs.trace import trace_from_log
+from hil.results.outputs import build_report
+from hil.rig.closed_loop import RunResult, run_virtual
 from tests.conftest import SCENARIOS
 
 FAULTS = SCENARIOS / "faults"
@@ -528,13 +528,13 @@ def test_a_simulation_lists_the_faults_it_does_not_apply() -> None:
 
 
 def _sim_trace(scenario: Scenario) -> Any:
-    from hil.simulate import simulate
+    from hil.offline.simulate import simulate
 
     return simulate(replace(scenario, duration_s=0.01), load_controller_params(FAULTS / "hbridge_disabled.yaml")).trace
 
 
 def test_sensors_split_into_analog_and_adc_is_the_old_reading() -> None:
-    from emulator.sensors import tps_voltages
+    from emulator.model.sensors import tps_voltages
 
     rng_a, rng_b = np.random.default_rng(3), np.random.default_rng(3)
     noisy = replace(SENSOR, noise_v_rms=0.01)

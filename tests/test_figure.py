@@ -15,7 +15,7 @@ from matplotlib.colors import to_rgba
 
 from emulator.trace import Trace
 from hil.cli import main as hil_main
-from hil.figure import PlottedRun, draw_runs, log_floor, settling_instants, spans
+from hil.results.figure import PlottedRun, draw_runs, log_floor, settling_instants, spans
 from tests.conftest import SCENARIOS
 
 REALISTIC_CASE2 = SCENARIOS / "realistic" / "case2.yaml"

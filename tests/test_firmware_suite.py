@@ -197,7 +197,7 @@ def test_a_fault_scenarios_expectations_pass_with_the_reference_ecu_and_fail_whe
     # An expectation the run does not meet (the plate below 0.05 rad from 0.1 s) fails, with the time it failed.
     scenario = load_scenario(SCENARIOS / "faults/tps_disagreement.yaml")
     from emulator.expectations import Anchor, Expectation
-    from hil.logtrace import trace_from_log
+    from hil.logs.trace import trace_from_log
 
     strict = Expectation(name="stays_low", signal="angle_rad", at_most=0.05, after=Anchor(t_s=0.1))
     trace = trace_from_log(tmp_path / "run/bus.log", load_contract()).trace

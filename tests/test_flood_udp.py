@@ -170,7 +170,7 @@ def test_a_flood_from_another_process_is_rejected_counted_and_never_applied(cloc
                           f"flood({group!r}, {port}, {str(tmp_path / 'flooder.json')!r}, 6, 600)"], env)  # fmt: skip
         _wait_ready(flooder)
         emulator = subprocess.run(
-            [sys.executable, "-m", "hil.emulator_cmd", CASE1, *bus_args, "--clock", clock,
+            [sys.executable, "-m", "hil.commands.emulator", CASE1, *bus_args, "--clock", clock,
              "--duration", "0.3" if clock == "lockstep" else "1.0",
              "--lockstep-timeout", "0.2", "--out", str(tmp_path), "--no-plot", "--quiet"],
             capture_output=True, text=True, env=env, cwd=ROOT, timeout=600, check=False,

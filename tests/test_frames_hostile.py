@@ -20,7 +20,8 @@ from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
 from controller.node import ControllerNode
-from dbc.contract import COMMAND, CONTROLLER_DIAG, LIMITS, SENSORS, STATUS, TARGET, Contract, crc8_j1850, load_contract
+from dbc.codec import crc8_j1850
+from dbc.contract import COMMAND, CONTROLLER_DIAG, LIMITS, SENSORS, STATUS, TARGET, Contract, load_contract
 from emulator.node import EmulatorNode
 from etcs_common.errors import BusConflictError
 from tests.conftest import case

@@ -22,6 +22,7 @@ from pathlib import Path
 
 import pytest
 
+from etcs_common.cli import private_multicast_group
 from etcs_common.heartbeat import (
     BEAT_INTERVAL_S,
     DEFAULT_MAX_AGE_S,
@@ -31,7 +32,6 @@ from etcs_common.heartbeat import (
     heartbeat_from,
     main,
 )
-from hil.cli import private_multicast_group
 from tests.conftest import ROOT, SCENARIOS
 from tests.test_signals import console
 

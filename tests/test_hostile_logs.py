@@ -24,7 +24,8 @@ import numpy as np
 import pytest
 
 from dbc.contract import STATUS, Contract, load_contract
-from hil.diff import (
+from hil.logs.decode import decode_log
+from hil.logs.diff import (
     MAX_PARTNERS,
     Tolerances,
     _StopRequestedError,
@@ -32,12 +33,11 @@ from hil.diff import (
     compare_logs,
     partner_windows,
 )
-from hil.logdecode import decode_log
-from hil.logtrace import _LogFrames
-from hil.replay import Timeline
-from hil.resim import MAX_RESIM_SUBSTEPS, request_schedule
-from hil.resim import _StopRequestedError as ResimStopped
-from hil.run import run_virtual
+from hil.logs.reader import LogFrames
+from hil.logs.replay import Timeline
+from hil.logs.resim import MAX_RESIM_SUBSTEPS, request_schedule
+from hil.logs.resim import _StopRequestedError as ResimStopped
+from hil.rig.closed_loop import run_virtual
 from tests.conftest import ROOT, case
 
 SCENARIO = ROOT / "scenarios" / "case1.yaml"
@@ -122,7 +122,7 @@ def test_a_link_to_a_regular_log_is_read(command: str, bus_log: Path, tmp_path: 
 
 def test_a_fifo_put_in_place_after_the_check_is_never_opened_blocking(tmp_path: Path) -> None:
     from etcs_common.errors import ConfigError
-    from hil.logtrace import open_regular
+    from hil.logs.reader import open_regular
 
     pipe = tmp_path / "swapped.log"
     os.mkfifo(pipe)
@@ -218,7 +218,7 @@ def test_a_stop_request_ends_python_cans_readers_within_a_block_of_lines(suffix:
         asked.append(True)
         return True
 
-    frames = _LogFrames(log, stop=stop)
+    frames = LogFrames(log, stop=stop)
     try:
         read = sum(1 for _ in frames)
     finally:

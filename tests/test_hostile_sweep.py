@@ -21,10 +21,10 @@ from pathlib import Path
 
 import pytest
 
-import hil.sweep
+import hil.sweep.runner
 from etcs_common.jit import usable_cores
 from hil.cli import main as hil_main
-from hil.matrix import load_matrix, trial_spec
+from hil.sweep.matrix import load_matrix, trial_spec
 
 ROOT = Path(__file__).resolve().parents[1]
 CASE1 = ROOT / "scenarios" / "case1.yaml"
@@ -116,13 +116,14 @@ def test_a_sweep_of_a_million_streams_its_trials_and_stops_on_sigterm(tmp_path: 
 def _rows_bytes(duration_s: float) -> tuple[int, int]:
     """(kept, working) bytes of one simulate-mode trial of case 1 (1 ms period) lasting ``duration_s``."""
     rows = round(duration_s / 1e-3) + 1
-    return rows * hil.sweep.KEPT_BYTES_PER_ROW["simulate"], rows * hil.sweep.WORKING_BYTES_PER_ROW["simulate"]
+    runner = hil.sweep.runner
+    return rows * runner.KEPT_BYTES_PER_ROW["simulate"], rows * runner.WORKING_BYTES_PER_ROW["simulate"]
 
 
 @pytest.fixture
 def available_200_mib(monkeypatch: pytest.MonkeyPatch) -> int:
     """A machine with 200 MiB available: the default budget is half of it."""
-    monkeypatch.setattr(hil.sweep, "available_memory_bytes", lambda: 200 * MiB)
+    monkeypatch.setattr(hil.sweep.runner, "available_memory_bytes", lambda: 200 * MiB)
     return 100 * MiB
 
 
@@ -304,7 +305,7 @@ def test_the_budget_counts_an_address_space_limit(tmp_path: Path) -> None:
     code = (
         "import resource\n"
         "resource.setrlimit(resource.RLIMIT_AS, (3 * 2**30, resource.RLIM_INFINITY))\n"
-        "from hil.sweep import available_memory_bytes\n"
+        "from hil.sweep.runner import available_memory_bytes\n"
         "print(available_memory_bytes())\n"
     )
     done = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=HANG_GUARD_S,
@@ -321,7 +322,7 @@ def test_sigterm_stops_a_sweep_of_long_trials_within_seconds(mode: str, tmp_path
     The run-mode trial now takes the stop event; a default simulate batch holds at most
     MAX_BATCH_PERIODS periods (one trial here). What finished is written, and no cut trial is a row.
     """
-    from hil.sweep import MAX_BATCH_PERIODS
+    from hil.sweep.runner import MAX_BATCH_PERIODS
 
     matrix = _matrix(tmp_path, trials=4, duration_s=2000)
     out = tmp_path / "long"

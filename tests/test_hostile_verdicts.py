@@ -26,8 +26,8 @@ from dbc.messages import Status, status_signals
 from emulator.node import PLANT_TIME_EPOCH_S
 from emulator.trace import COLUMNS, Trace
 from hil.cli import main
-from hil.metrics import whole_window, window_metrics
-from hil.verdict import judge
+from hil.results.metrics import whole_window, window_metrics
+from hil.results.verdict import judge
 from tests.conftest import ROOT, SCENARIOS
 
 CASE1 = SCENARIOS / "case1.yaml"  # bounds (0, 0.5) rad, target 0.4, envelope [0.4, 0.4]

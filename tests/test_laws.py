@@ -12,9 +12,9 @@ from hypothesis import strategies as st
 
 from controller import laws
 from controller.params import ControllerParams, NominalModel
-from emulator.params import PlantParams
+from emulator.model.params import PlantParams
 from etcs_common.signals import Measurement, Reference
-from hil.simulate import simulate
+from hil.offline.simulate import simulate
 from tests.conftest import CASES, SCENARIOS, case
 
 

@@ -29,8 +29,8 @@ from dbc.layout import ECU_REQUIRES, LayoutReceiver, LayoutSender, load_layout
 from dbc.mapping import QUANTITIES, load_mapping
 from dbc.messages import Sensors, Status, sensors_signals, status_signals
 from hil.cli import main as hil_main
-from hil.metrics import compute_metrics
-from hil.run import run_virtual
+from hil.results.metrics import compute_metrics
+from hil.rig.closed_loop import run_virtual
 from tests.conftest import case
 
 ROOT = Path(__file__).resolve().parents[1]

@@ -20,9 +20,9 @@ from hypothesis import strategies as st
 from controller.params import load_controller_params
 from dbc.contract import Contract
 from emulator.scenario import load_scenario
-from hil import localbus
-from hil.localbus import INTERFACE, LocalBus
-from hil.run import run_virtual
+from hil.rig import localbus
+from hil.rig.closed_loop import run_virtual
+from hil.rig.localbus import INTERFACE, LocalBus
 from tests.conftest import SCENARIOS
 
 #: Fields of a received frame that are the sender's (the bus sets timestamp, channel and is_rx).
@@ -76,7 +76,7 @@ def content(msg: can.Message) -> tuple[object, ...]:
 
 def test_python_can_opens_it_through_its_entry_point() -> None:
     points = {ep.name: ep.value for ep in importlib.metadata.entry_points(group="can.interface")}
-    assert points.get(INTERFACE) == "hil.localbus:LocalBus", "reinstall the project: pip install -e ."
+    assert points.get(INTERFACE) == "hil.rig.localbus:LocalBus", "reinstall the project: pip install -e ."
     bus = can.Bus(interface=INTERFACE, channel="entry-point", ignore_config=True)
     try:
         assert isinstance(bus, LocalBus)
@@ -356,6 +356,6 @@ def test_run_virtual_refuses_an_interface_that_leaves_the_process(contract: Cont
 def test_the_local_bus_is_one_of_the_buses_that_stay_inside_a_process() -> None:
     """The CLI refuses a lone node on these and runs `run` in one process on them: the list must name it."""
     from etcs_common.cli import IN_PROCESS_INTERFACES
-    from hil.localbus import INTERFACE
+    from hil.rig.localbus import INTERFACE
 
     assert INTERFACE in IN_PROCESS_INTERFACES

@@ -175,7 +175,7 @@ def test_a_second_emulator_on_the_bus_stops_the_run(contract: Contract) -> None:
 def test_an_abort_line_stays_one_line_within_300_characters(capsys) -> None:
     from emulator.node import Abort
     from emulator.trace import COLUMNS, Trace
-    from hil.outputs import end_of_run
+    from hil.results.outputs import end_of_run
 
     trace = Trace(np.zeros((3, len(COLUMNS))))
     assert end_of_run("etcs-emulator", trace, 1.0, Abort("x" * 1000, 2), written=True) == 2
@@ -245,7 +245,7 @@ pytest.importorskip("msgpack", reason="python-can's udp_multicast needs msgpack:
 
 def _group() -> tuple[str, int]:
     """A group and port of this test's own (two groups on one port cross-talk on Linux)."""
-    from hil.cli import private_multicast_group
+    from etcs_common.cli import private_multicast_group
 
     return private_multicast_group()
 
@@ -271,9 +271,9 @@ def test_a_burst_from_a_separate_process_is_dropped(contract: Contract, tmp_path
     ecu_bus = can.Bus(interface="udp_multicast", channel=group, port=port, ignore_config=True)
     node = ControllerNode(params, contract)
     emulator = subprocess.Popen(
-        _etcs("hil.emulator_cmd", str(SCENARIOS / "case1.yaml"), "-i", "udp_multicast", "-c", group, "--bus-kwargs",
-              f"port={port}", "--clock", "lockstep", "--duration", "0.3", "--out", str(tmp_path), "--quiet",
-              "--no-plot", "--lockstep-timeout", "5"),
+        _etcs("hil.commands.emulator", str(SCENARIOS / "case1.yaml"), "-i", "udp_multicast", "-c", group,
+              "--bus-kwargs", f"port={port}", "--clock", "lockstep", "--duration", "0.3", "--out", str(tmp_path),
+              "--quiet", "--no-plot", "--lockstep-timeout", "5"),
         cwd=ROOT, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, env=os.environ.copy(),
     )  # fmt: skip
     command_id = contract.message(COMMAND).frame_id

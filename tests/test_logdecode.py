@@ -20,10 +20,10 @@ from cantools.database.can import Database
 from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
+import hil.logs.decode as logdecode
 from dbc.contract import COMMAND, COUNTER_SIGNAL, STATUS, TARGET, Contract, frame_crc, load_contract
 from etcs_common.errors import ConfigError
-from hil import logdecode
-from hil.logdecode import (
+from hil.logs.decode import (
     LOG_MESSAGES,
     DecodedLog,
     DecodedSignals,

@@ -22,8 +22,8 @@ from hypothesis import strategies as st
 
 from dbc.contract import Contract, load_contract
 from etcs_common.errors import ConfigError
-from hil.logtrace import LogTrace, trace_from_log
-from hil.run import run_virtual
+from hil.logs.trace import LogTrace, trace_from_log
+from hil.rig.closed_loop import run_virtual
 from tests.conftest import REALDATA, case
 
 TEXT = (".log", ".asc", ".trc", ".csv")

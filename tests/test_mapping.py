@@ -21,7 +21,7 @@ from hypothesis import strategies as st
 from dbc.contract import COMMAND, LIMITS, SENSORS, STATUS, TARGET, load_contract
 from dbc.mapping import QUANTITIES, DutyCycle, Linear, PercentOpen, builtin_mapping_path, decode, encode, load_mapping
 from etcs_common.errors import ConfigError
-from hil.mapping_cmd import layout_table
+from hil.commands.mapping import layout_table
 from tests.conftest import ROOT
 
 BUILTIN = builtin_mapping_path()

@@ -24,12 +24,12 @@ import pytest
 from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
-import hil.matrix
+import hil.sweep.matrix
 from controller.params import ControllerParams, load_controller_params
 from emulator.scenario import Scenario, load_scenario
 from etcs_common.config import MAX_FILE_BYTES
 from etcs_common.errors import ConfigError
-from hil.matrix import (
+from hil.sweep.matrix import (
     DISTRIBUTIONS,
     PARAMETERS,
     FrozenValues,
@@ -89,8 +89,8 @@ def problems_of(path: Path, **overrides: int) -> list[str]:
 
 
 def docstring_example() -> str:
-    """The example in hil/matrix.py's docstring, as a file (so the documentation cannot rot)."""
-    doc = hil.matrix.__doc__
+    """The example in hil/sweep/matrix.py's docstring, as a file (so the documentation cannot rot)."""
+    doc = hil.sweep.matrix.__doc__
     assert doc is not None
     block = doc.split("::\n\n", 1)[1].split("\n\n", 1)[0]
     return "\n".join(line.removeprefix("    ") for line in block.splitlines()) + "\n"

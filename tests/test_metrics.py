@@ -9,8 +9,8 @@ import numpy as np
 import pytest
 
 from emulator.trace import COLUMNS, Trace
-from hil.logtrace import trace_from_log
-from hil.metrics import compute_metrics, windows_of
+from hil.logs.trace import trace_from_log
+from hil.results.metrics import compute_metrics, windows_of
 from tests.conftest import REALDATA, case
 
 
@@ -92,7 +92,7 @@ def test_malformed_logs_are_reported_not_raised(log: str, contract) -> None:
 
 
 def test_a_log_of_our_own_run_with_a_corrupted_line(contract, tmp_path: Path) -> None:
-    from hil.run import run_virtual
+    from hil.rig.closed_loop import run_virtual
 
     scenario, params = case("case1")
     scenario = replace(scenario, duration_s=0.2)

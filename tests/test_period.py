@@ -1,4 +1,4 @@
-"""One period integrator (``emulator.period``): the same results as before it, on every path.
+"""One period integrator (``emulator.model.period``): the same results as before it, on every path.
 
 * The angle and the rate of every scenario, offline and in lock-step, equal the digests
   recorded before the node, ``simulate`` and ``resim`` shared the integrator
@@ -25,12 +25,12 @@ from hypothesis import strategies as st
 import emulator.node
 from dbc.contract import COMMAND, SENSORS, STATUS, Contract
 from dbc.messages import parse_sensors, parse_status
+from emulator.model.period import PeriodIntegrator, period_requests
+from emulator.model.plant import motor_current_a
 from emulator.node import EmulatorNode
-from emulator.period import PeriodIntegrator, period_requests
-from emulator.plant import motor_current_a
 from emulator.runner import channel_free, open_log_writer
 from emulator.scenario import load_scenario
-from hil.run import run_virtual
+from hil.rig.closed_loop import run_virtual
 from tests.conftest import ROOT, SCENARIOS, case
 from tests.trace_digests import DIGESTED, UNCHANGED, digests, scenario_files
 

@@ -10,8 +10,8 @@ import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from emulator.params import IDEAL, PlantParams, Realism, SensorConfig
-from emulator.plant import (
+from emulator.model.params import IDEAL, PlantParams, Realism, SensorConfig
+from emulator.model.plant import (
     Disturbance,
     PlantModel,
     applied_voltage,
@@ -21,7 +21,7 @@ from emulator.plant import (
     stored_energy_j,
     substep,
 )
-from emulator.sensors import angle_from_tps, tps_voltages
+from emulator.model.sensors import angle_from_tps, tps_voltages
 
 PARAMS = PlantParams()
 THETA0 = PARAMS.limp_home_angle_rad

@@ -7,7 +7,7 @@ from hypothesis import given, settings
 from hypothesis import strategies as st
 from hypothesis.extra.numpy import arrays
 
-from hil.report import envelope
+from hil.results.tables import envelope
 
 values = st.one_of(st.floats(-1e6, 1e6), st.just(float("nan")))
 

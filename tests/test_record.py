@@ -1,6 +1,6 @@
 """``etcs-hil record``: every frame on the bus to a log, until silence, a start timeout or a signal.
 
-The pure :func:`hil.record.record` on python-can ``virtual`` buses (how each of its three
+The pure :func:`hil.logs.record.record` on python-can ``virtual`` buses (how each of its three
 endings comes about, and its heartbeat), then the command as a real process on a private
 ``udp_multicast`` group and port, fed by a python-can bus in this test process: the exact
 frames in order in a candump ``-L`` log naming the group, a SIGTERM mid-recording (exit 143,
@@ -27,9 +27,9 @@ from typing import Any
 import can
 import pytest
 
+from etcs_common.cli import private_multicast_group
 from etcs_common.heartbeat import HEARTBEAT_ENV, Heartbeat
-from hil.cli import private_multicast_group
-from hil.record import Recording, record
+from hil.logs.record import Recording, record
 from tests.conftest import ROOT
 from tests.test_signals import console
 

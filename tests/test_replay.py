@@ -19,7 +19,7 @@ from hypothesis import given, settings
 from hypothesis import strategies as st
 
 from hil.cli import main as hil_main
-from hil.replay import (
+from hil.logs.replay import (
     MAX_REFUSED_IN_A_ROW,
     IdFilter,
     LatenessHistogram,

@@ -19,8 +19,8 @@ from emulator.node import EmulatorNode
 from emulator.runner import open_log_writer
 from emulator.scenario import Scenario, load_scenario
 from emulator.trace import Trace
-from hil import resim
 from hil.cli import main
+from hil.logs import resim
 from tests.conftest import ROOT, SCENARIOS
 
 LSB = 1e-4  # ThrottleAngle's resolution [rad]

@@ -9,7 +9,7 @@ import time
 import pytest
 
 from etcs_common.errors import BusSetupError
-from hil.run import _wait_ready
+from hil.rig.closed_loop import _wait_ready
 
 
 def _child(code: str) -> subprocess.Popen[str]:

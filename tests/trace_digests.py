@@ -1,7 +1,7 @@
 """Digests of the traces every scenario gives, to tell a refactoring from a change of results.
 
 ``tests/data/trace_digests.json`` was recorded with this module before the period
-integrator became one function (``emulator.period``), and every digest in it is also what
+integrator became one function (``emulator.model.period``), and every digest in it is also what
 the code gave before any of the speed work (the compiled kernels, the generated codec, the
 zero-copy bus: checked at commit 5c87bef); ``tests/test_period.py`` checks the code of
 today against it. The angle and the rate must not change; a column whose meaning
@@ -43,8 +43,8 @@ def digests(path: Path) -> dict[str, dict[str, str]]:
     from controller.params import load_controller_params
     from dbc.contract import load_contract
     from emulator.scenario import load_scenario
-    from hil.run import run_virtual
-    from hil.simulate import simulate
+    from hil.offline.simulate import simulate
+    from hil.rig.closed_loop import run_virtual
 
     scenario, params = load_scenario(path), load_controller_params(path)
     run = run_virtual(scenario, params, load_contract(), "lockstep")

@@ -15,7 +15,7 @@ Three layers, so that the logic can be tested without a bus:
   send out (:class:`Outgoing`); the time comes in as an argument.
 * :func:`main`: the bus, the signals, the loop.
 
-``--bug NAME`` seeds a realistic firmware mistake (see :data:`BUGS` and the README), so
+``--bug NAME`` seeds a realistic firmware mistake (see :data:`BUGS` and docs/firmware.md), so
 that a test rig can show it catches it.
 
 The plant. The rig's throttle comes in two profiles with the same mechanics (inertia,
@@ -54,7 +54,7 @@ TARGET = "ETC_Target"
 LIMITS = "ETC_Limits"
 RECEIVED = (STATUS, SENSORS, TARGET, LIMITS)
 
-#: name -> what the seeded mistake does (the README's table says what a rig should catch).
+#: name -> what the seeded mistake does (docs/firmware.md's table says what a rig should catch).
 BUGS: dict[str, str] = {
     "no_tps_check": "never checks the TPS tracks: keeps driving through a disagreement",
     "slow_safe": "goes to the safe state only after 30 consecutive implausible statuses",

@@ -121,7 +121,7 @@ def _reference_command(args: argparse.Namespace) -> str:
     """The reference ECU as the firmware (lock-step: it may wait for the rig as long as a loaded machine makes it)."""
     import shlex
 
-    from hil.run import LOCKSTEP_SILENCE_TIMEOUT_S
+    from hil.rig.closed_loop import LOCKSTEP_SILENCE_TIMEOUT_S
 
     words = [sys.executable, "-m", "controller", "{scenario}", "-i", "{interface}", "-c", "{channel}", "--ready"]
     if args.interface == "udp_multicast":
@@ -148,9 +148,9 @@ def _run_test(test: Any, scenario: Any, args: argparse.Namespace, root: Path, co
     from etcs_common.cli import channel_of, open_bus
     from hil.firmware.ecu_process import EcuError, EcuProcess, ecu_argv, ecu_environment
     from hil.firmware.suite import folder_name
-    from hil.outputs import build_report, write_outputs
     from hil.results.conformance import answers_summary, ecu_checks, undriven_rows
-    from hil.verdict import clock_check
+    from hil.results.outputs import build_report, write_outputs
+    from hil.results.verdict import clock_check
 
     folder = root / folder_name(test.name)
     began = time.monotonic()
@@ -158,7 +158,7 @@ def _run_test(test: Any, scenario: Any, args: argparse.Namespace, root: Path, co
     bus_args = argparse.Namespace(**vars(args))
     port = str(args.bus_kwargs.get("port", ""))
     if args.interface == "udp_multicast" and args.channel is None:
-        from hil.run_cmd import private_multicast_group
+        from etcs_common.cli import private_multicast_group
 
         bus_args.channel, private_port = private_multicast_group()
         if "port" not in args.bus_kwargs:
@@ -249,7 +249,7 @@ def _summary(name: str, args: argparse.Namespace, started: str, wall_s: float, r
 def _write_suite(root: Path, summary: dict[str, Any]) -> None:
     from hil.firmware.html import write_html_report
     from hil.firmware.junit import write_suite_junit
-    from hil.report import write_json
+    from hil.results.tables import write_json
 
     write_json(root / "summary.json", summary)
     write_suite_junit(root / "junit.xml", summary)

@@ -164,7 +164,7 @@ def _reference_command(rig: EtbRig) -> str:
     """The reference ECU as a firmware process (as ``etcs-hil test`` runs it without ``--ecu``)."""
     import shlex
 
-    from hil.run import LOCKSTEP_SILENCE_TIMEOUT_S
+    from hil.rig.closed_loop import LOCKSTEP_SILENCE_TIMEOUT_S
 
     words = [sys.executable, "-m", "controller", "{scenario}", "-i", "{interface}", "-c", "{channel}", "--ready"]
     if rig.interface == "udp_multicast":
@@ -457,7 +457,7 @@ class EtbRun:
         kwargs: dict[str, Any] = {}
         if rig.interface == "udp_multicast":
             if channel is None:
-                from hil.run_cmd import private_multicast_group
+                from etcs_common.cli import private_multicast_group
 
                 channel, number = private_multicast_group()
             else:
@@ -796,9 +796,9 @@ class EtbRun:
             raise
 
     def _judge(self, note: str) -> EtbResult:
-        from hil.outputs import build_report, write_outputs
         from hil.results.conformance import ecu_checks, undriven_rows
-        from hil.verdict import clock_check
+        from hil.results.outputs import build_report, write_outputs
+        from hil.results.verdict import clock_check
 
         ended = self._close_resources()
         result = self._emulator

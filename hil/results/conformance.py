@@ -31,7 +31,7 @@ import numpy as np
 
 from dbc.contract import COMMAND, CONTROLLER_DIAG
 from emulator.answers import ANSWER_COLUMNS, EcuAnswers
-from hil.verdict import Check
+from hil.results.verdict import Check
 
 #: The contract's messages that the ECU sends (the DBC's transmitter ECU).
 ECU_MESSAGES = (COMMAND, CONTROLLER_DIAG)

@@ -19,8 +19,8 @@ from emulator.expectations import Anchor, Expectation
 from emulator.faults import KINDS
 from emulator.scenario import Scenario
 from emulator.trace import Trace
-from hil.metrics import settling_time
-from hil.verdict import Check
+from hil.results.metrics import settling_time
+from hil.results.verdict import Check
 
 #: The signals of the ECU's answers (none in the run's last row, its final state).
 ANSWER_SIGNALS = ("ETC_Command.Enable", "ETC_Command.VoltageRequest", "ETC_Status.CommandRejected", "answers",

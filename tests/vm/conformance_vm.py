@@ -232,7 +232,7 @@ def main(argv: Sequence[str] | None = None) -> int:
         sys.path.insert(0, str(HERE))
         import importlib
 
-        for module in ("hil.cli", "hil.commands.test", "controller.cli", "emulator.runner", "hil.outputs",
+        for module in ("hil.cli", "hil.commands.test", "controller.cli", "emulator.runner", "hil.results.outputs",
                        "hil.results.conformance", "cantools", "can"):  # fmt: skip
             importlib.import_module(module)  # once, here: every fork has it
     record["imports_s"] = round(time.monotonic() - began, 2)

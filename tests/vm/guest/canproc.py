@@ -299,20 +299,20 @@ def _skip_plot() -> None:
     more than the whole closed-loop run; nothing here looks at the picture. (Patched here
     rather than passing ``--no-plot``, so that no test can forget it.)
     """
-    import hil.figure
+    import hil.results.figure
 
-    if not hasattr(hil.figure, "plot_runs"):
-        raise RuntimeError("hil.figure.plot_runs is gone: update tests/vm/guest/canproc.py:_skip_plot")
+    if not hasattr(hil.results.figure, "plot_runs"):
+        raise RuntimeError("hil.results.figure.plot_runs is gone: update tests/vm/guest/canproc.py:_skip_plot")
 
     def no_plot(*_args: object, **_kwargs: object) -> None:
         return None
 
-    hil.figure.plot_runs = no_plot  # type: ignore[assignment]
+    hil.results.figure.plot_runs = no_plot  # type: ignore[assignment]
 
 
 def _node_main(tool: Tool) -> Callable[[list[str]], int]:
     if tool == "emulator":
-        from hil.emulator_cmd import main as emulator_main
+        from hil.commands.emulator import main as emulator_main
 
         return emulator_main
     from controller.cli import main as controller_main

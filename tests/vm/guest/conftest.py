@@ -23,11 +23,11 @@ from loops import LoopRuns, Resolution
 # Imported here, once, before any test forks a node from this process: a child then
 # runs exactly the code the session started with (see canproc.ForkedNode).
 import controller.cli
-import hil.emulator_cmd
-import hil.outputs
+import hil.commands.emulator
+import hil.results.outputs
 from dbc.contract import Contract
 
-_PREWARMED = (controller.cli, hil.emulator_cmd, hil.outputs)
+_PREWARMED = (controller.cli, hil.commands.emulator, hil.results.outputs)
 
 
 @pytest.fixture(scope="session")

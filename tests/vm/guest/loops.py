@@ -25,7 +25,7 @@ from canproc import BUS_ARGS, Candump, Proc, start_node, wait_until
 from dbc.contract import COMMAND, CONTROLLER_DIAG, Contract, load_contract
 from emulator.scenario import Scenario, load_scenario
 from emulator.trace import COLUMNS, Trace
-from hil.metrics import settling_time
+from hil.results.metrics import settling_time
 
 ROOT = Path(__file__).resolve().parents[3]
 VM_SCENARIOS = ROOT / "tests" / "vm" / "scenarios"

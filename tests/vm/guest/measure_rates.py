@@ -30,8 +30,8 @@ from canproc import BUS_ARGS, start_node
 from loops import FRAME_LINE, VM_SCENARIOS
 
 import controller.cli  # noqa: F401  (imported before forking: see canproc.ForkedNode)
-import hil.emulator_cmd
-import hil.outputs  # noqa: F401
+import hil.commands.emulator
+import hil.results.outputs  # noqa: F401
 from dbc.contract import COMMAND, STATUS, load_contract
 
 BASE = VM_SCENARIOS / "case1_rt25.yaml"

@@ -36,8 +36,8 @@ from loops import (
 )
 
 from dbc.contract import COMMAND, Contract, dbc_path
-from hil.logtrace import trace_from_log
-from hil.metrics import compute_metrics
+from hil.logs.trace import trace_from_log
+from hil.results.metrics import compute_metrics
 
 pytestmark = IN_VM_ONLY
 

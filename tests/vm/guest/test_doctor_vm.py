@@ -16,14 +16,15 @@ from collections.abc import Iterator
 import pytest
 from canproc import IN_VM_ONLY, run_tool
 
-from hil import doctor
+from hil.commands import doctor
 
 pytestmark = IN_VM_ONLY
 
 
 def test_doctor_says_ready_on_the_vms_vcan0() -> None:
     done = subprocess.run(
-        [sys.executable, "-m", "hil.doctor", "-c", "vcan0"], capture_output=True, text=True, timeout=120, check=False
+        [sys.executable, "-m", "hil.commands.doctor", "-c", "vcan0"],
+        capture_output=True, text=True, timeout=120, check=False,
     )
     out = done.stdout
     assert done.returncode == 0, out + done.stderr

@@ -22,7 +22,7 @@ from rig import StatusWatcher
 from dbc.contract import Contract
 from emulator.scenario import load_scenario
 from emulator.trace import Trace
-from hil.verdict import true_runs
+from hil.results.verdict import true_runs
 
 pytestmark = IN_VM_ONLY
 
@@ -92,7 +92,7 @@ def test_killed_controller_gives_limp_home_and_a_new_one_recovers(
     assert len(stretches) - 1 <= len(starving), f"CommandTimeout at rows {stretches}, controller silences {starving} s"
     start, end = max(stretches, key=lambda ab: ab[1] - ab[0])
     end -= 1  # the stretch's last row
-    # A row's flag and its u_applied are both its period's last sub-step's (emulator.period).
+    # A row's flag and its u_applied are both its period's last sub-step's (emulator.model.period).
     outage = slice(start, end + 1)
     assert np.all(trace["u_applied"][outage] == 0.0), "a voltage was applied during the timeout"
     settled = trace["theta"][end - 4 : end + 1]

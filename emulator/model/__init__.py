@@ -1,0 +1,1 @@
+"""The throttle body's physics and its parameters: pure functions of state, input, parameters and time."""

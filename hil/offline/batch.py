@@ -1,0 +1,442 @@
+"""Many offline simulations at once: one parallel numba kernel per group of trajectories.
+
+A parameter sweep or a Monte-Carlo study runs one drive cycle on thousands of plants and
+controllers. :func:`simulate_batch` gives, for each case, exactly what
+:func:`hil.offline.simulate.simulate` gives (the same trace bit for bit, barrier exits, completion and
+abort), with the trajectories side by side over the cores (``numba.prange``, one trajectory
+per iteration).
+
+Bit for bit, because each iteration makes the scalar kernel's calls (``run_periods`` in
+:func:`hil.offline.simulate._build_kernel`) in the same order, on the same kernels of
+:mod:`emulator.model.compiled` and :mod:`controller.compiled`: no fast-math, no reduction across
+trajectories. Two things differ, neither in the arithmetic:
+
+* the kernels are the same Python functions compiled again with numba's ``inline="always"``
+  (:func:`inlined`): called as separate functions, passing their constants cost as much as
+  the sums themselves;
+* the reference is a function of the phase table and t alone, so a group evaluates it once
+  per sub-step time (for ``chunk`` ticks at a time) and every trajectory reads that value, the
+  one its own call would return;
+* the trajectory's loop is a function of its own (:func:`_advance`) with numba's Python error
+  model stated: a zero divisor raises, as in the scalar kernel, where a ``prange`` body would
+  give inf. numba turns the exception into a SystemError; that group then runs through
+  ``simulate``, which raises it as the scalar loop would.
+
+Speed: about 40 ns per trajectory and sub-step on this 2-core machine when it is quiet (~2 400
+plant-seconds per second, 3.4 times ``simulate`` in a loop); ``benchmarks/batch_speed.py``
+measures it and says what bounds it.
+
+The scalar kernel's chunking only passes the state through Python floats between calls,
+which changes no bit, so one call per group does the same arithmetic.
+
+Groups: trajectories share a kernel call when their timing and drive cycle agree (ticks,
+sub-steps, step, period, phase table); plant, realism, disturbance, initial state, law and
+gains may differ within one. Memory: a group holds one row array of (trajectories, ticks + 1,
+19) float64, :data:`ROW_BYTES` = 152 bytes a row: 1 000 trajectories of 1 s at 1 ms are
+152 MB, 10 000 are 1.52 GB. Besides it, a few numbers per trajectory and one reference
+table of :data:`REFERENCE_TABLE_SUBSTEPS` x 7 float64 (229 kB); nothing else grows with the
+run. Each result's trace is a view into its group's array (no copy), which lives as long as
+any of them.
+
+``stop``: a group runs in kernel calls of about :data:`SEGMENT_PERIODS` trajectory-periods, and
+``stop`` is asked between them; once it says so, :class:`BatchStopped` is raised (a batch cut
+short is not a result). The state passes between calls in the kernel's own arrays, so the
+segments change no bit. :func:`prepare` compiles (or loads) the kernel without running it.
+"""
+
+from __future__ import annotations
+
+import functools
+import hashlib
+import math
+import struct
+import types
+from collections.abc import Callable, Sequence
+from pathlib import Path
+from typing import Any, TypeVar, cast
+
+import numpy as np
+
+import hil.offline.simulate
+from controller import laws
+from controller.params import ControllerParams
+from emulator.node import Abort
+from emulator.scenario import Scenario
+from emulator.trace import COLUMNS, Trace
+from hil.offline.simulate import KERNEL_COLUMNS, SimulationResult, simulate, simulate_reference
+
+try:
+    from numba import get_num_threads, prange, set_num_threads
+
+    from controller import compiled as law_kernels
+    from emulator.model import compiled as plant_kernels
+except ImportError:  # no numba: hil.offline.simulate.NUMBA_MISSING says so, and the batch loops over the reference path
+    pass
+
+F = TypeVar("F", bound=Callable[..., Any])
+
+#: Bytes of one trace row (19 float64 columns): a group needs trajectories x (ticks + 1) x this.
+ROW_BYTES = len(KERNEL_COLUMNS) * 8
+#: Sub-steps whose references the kernel holds at once (7 float64 each: 229 kB, inside a core's L2).
+REFERENCE_TABLE_SUBSTEPS = 4096
+#: Trajectory-periods per kernel call: between calls ``stop`` is asked, so a signal waits for one
+#: call at most (some 0.1-0.5 s on this 2-core machine); next to that much work a call costs nothing.
+SEGMENT_PERIODS = 250_000
+
+
+class BatchStopped(Exception):  # noqa: N818 (it is no error: what was asked for)
+    """``stop`` said so before every trajectory of the batch reached its end."""
+
+
+def simulate_batch(
+    cases: Sequence[tuple[Scenario, ControllerParams]], *, reference: bool = False,
+    stop: Callable[[], bool] | None = None,
+) -> list[SimulationResult]:  # fmt: skip
+    """``[simulate(scenario, controller) for scenario, controller in cases]``, computed in parallel.
+
+    ``reference=True`` (or no numba) loops over :func:`hil.offline.simulate.simulate_reference` instead.
+    ``stop`` is asked between kernel calls (and between trajectories on the reference path): when it
+    says so, :class:`BatchStopped` is raised.
+    """
+    if reference:
+        return _reference_batch(cases, stop)
+    kernel, note = (None, hil.offline.simulate.NUMBA_MISSING) if hil.offline.simulate.NUMBA_MISSING else _batch_kernel()
+    if kernel is not None:
+        try:
+            return _simulate_compiled(kernel, cases, stop)
+        except Exception as error:  # numba's own errors (a compiler that cannot build the kernel here)
+            if not hil.offline.simulate._is_numba_error(error):
+                raise
+            note = f"the compiled kernel could not be built: {type(error).__name__}: {str(error)[:200]}"
+    return [
+        SimulationResult(r.trace, r.barrier_exits, r.completed, r.abort, engine="reference", engine_note=note)
+        for r in _reference_batch(cases, stop)
+    ]
+
+
+def _reference_batch(
+    cases: Sequence[tuple[Scenario, ControllerParams]], stop: Callable[[], bool] | None
+) -> list[SimulationResult]:
+    results = []
+    for scenario, controller in cases:
+        if stop is not None and stop():
+            raise BatchStopped
+        results.append(simulate_reference(scenario, controller))
+    return results
+
+
+def prepare(case: tuple[Scenario, ControllerParams]) -> None:
+    """Compile the batch kernel for the argument types of ``case`` (or load it from numba's cache), running nothing.
+
+    A cold compile takes 10-50 s: a caller that must stay responsive to signals while it runs
+    (a sweep) does it before its run starts, where a signal ends the command at once.
+    """
+    kernel, _ = (None, "") if hil.offline.simulate.NUMBA_MISSING else _batch_kernel()
+    if kernel is None:
+        return
+    import numba
+
+    arguments, _ = _pack_group([case], [0])
+    try:
+        kernel.compile(tuple(numba.typeof(argument) for argument in arguments))
+    except Exception as error:  # a compiler that cannot build it here: simulate_batch says so when it runs
+        if not hil.offline.simulate._is_numba_error(error):
+            raise
+
+
+def group_key(scenario: Scenario, phases: Any) -> tuple[bytes, ...]:
+    """What trajectories of one kernel call must share: timing and drive cycle, by their exact bits."""
+    timing = struct.pack(
+        "<dqdq", scenario.control_period_s, scenario.substeps, scenario.step_s, scenario.ticks
+    )  # the kernel's own numbers, as _simulate_compiled passes them
+    return timing, phases.starts.tobytes(), phases.kinds.tobytes(), phases.values.tobytes()
+
+
+def _pack_group(
+    cases: Sequence[tuple[Scenario, ControllerParams]], members: Sequence[int]
+) -> tuple[tuple[Any, ...], int]:
+    """The kernel's arguments for the cases ``members`` (one group), as one call from tick 0 to the end; ticks."""
+    first = cases[members[0]][0]
+    period, substeps, h = float(first.control_period_s), int(first.substeps), float(first.step_s)
+    ticks = first.ticks
+    n = len(members)
+    plants = np.empty((n, len(plant_kernels.PlantConstants._fields)))
+    law_constants = np.empty((n, len(law_kernels.LawConstants._fields)))
+    law_states = np.empty((n, 3))
+    initial = np.empty((n, 2))
+    plant_rows: dict[tuple[int, int], np.ndarray] = {}  # cases often share a plant or a controller:
+    law_rows: dict[int, tuple[np.ndarray, np.ndarray]] = {}  # each is packed once (the objects outlive this)
+    for row, index in enumerate(members):
+        scenario, controller = cases[index]
+        plant_key = (id(scenario.plant), id(scenario.disturbance))  # all that plant_model() reads
+        if plant_key not in plant_rows:
+            plant_rows[plant_key] = plant_kernels.packed_constants(scenario.plant_model())
+        if id(controller) not in law_rows:
+            law_rows[id(controller)] = (
+                law_kernels.packed_law_constants(controller),
+                law_kernels.packed_law_state(laws.initial_state(controller)),
+            )
+        plants[row] = plant_rows[plant_key]
+        law_constants[row], law_states[row] = law_rows[id(controller)]
+        initial[row] = scenario.initial_state.theta_rad, scenario.initial_state.omega_rad_s
+    chunk = max(1, min(ticks + 1, REFERENCE_TABLE_SUBSTEPS // substeps))
+    rows = np.empty((n, ticks + 1, len(KERNEL_COLUMNS)))  # pages are touched only as rows are written
+    state = np.empty((n, 4))
+    exits = np.empty(n, dtype=np.int64)
+    written = np.empty(n, dtype=np.int64)
+    diverged = np.empty(n, dtype=np.bool_)
+    phases = plant_kernels.phase_table(first)
+    return (
+        plants, law_constants, law_states, initial, phases, period, substeps, h, ticks, chunk, 0, ticks + 1, rows,
+        state, exits, written, diverged,
+    ), ticks  # fmt: skip
+
+
+#: Where the segment's first and end tick stand in the kernel's arguments (see :func:`_pack_group`).
+_FIRST_TICK, _END_TICK = 10, 11
+
+
+def _simulate_compiled(
+    kernel: Any, cases: Sequence[tuple[Scenario, ControllerParams]], stop: Callable[[], bool] | None = None
+) -> list[SimulationResult]:
+    """Group the cases, run each group in kernel calls of SEGMENT_PERIODS, and put the results back in input order."""
+    tables: dict[int, Any] = {}  # phase_table reads only scenario.phases: one table per distinct phases tuple
+    groups: dict[tuple[bytes, ...], list[int]] = {}
+    for index, (scenario, _) in enumerate(cases):
+        table = tables.get(id(scenario.phases))
+        if table is None:
+            table = tables[id(scenario.phases)] = plant_kernels.phase_table(scenario)
+        groups.setdefault(group_key(scenario, table), []).append(index)
+    results: list[SimulationResult | None] = [None] * len(cases)
+    for members in groups.values():
+        arguments, ticks = _pack_group(cases, members)
+        period, chunk = arguments[5], arguments[9]
+        rows, state, exits, written, diverged = arguments[12:]
+        n = len(members)
+        ticks_per_call = max(chunk, SEGMENT_PERIODS // n)
+        threads = get_num_threads()
+        # No more threads than trajectories: a thread with nothing to do still joins every chunk, and on a
+        # loaded machine waits for its core (one trajectory on 2 threads took 23 ms a call here, on 1: 1 ms).
+        set_num_threads(min(n, threads))
+        stopped = False
+        try:
+            segment = list(arguments)
+            for first_tick in range(0, ticks + 1, ticks_per_call):
+                if stop is not None and stop():
+                    stopped = True
+                    break
+                segment[_FIRST_TICK], segment[_END_TICK] = first_tick, min(first_tick + ticks_per_call, ticks + 1)
+                kernel(*segment)
+        except Exception as error:
+            if hil.offline.simulate._is_numba_error(error):
+                raise
+            # Something raised in the kernel: a zero divisor (g = 0 built past the loader, or a barrier margin
+            # so small that 1 - margin is 1, with z1 held on the barrier's edge). numba reports it from a
+            # prange loop as a SystemError, the group's rows incomplete: the scalar path runs the group and
+            # raises where it raises.
+            for index in members:
+                results[index] = simulate(*cases[index])
+            continue
+        finally:
+            set_num_threads(threads)
+        if stopped:
+            raise BatchStopped
+        for row, index in enumerate(members):
+            count, lost = int(written[row]), bool(diverged[row])
+            abort = None
+            if lost:
+                theta, omega = float(state[row, 0]), float(state[row, 1])
+                abort = Abort.plant_diverged((count - 1) * period, period, theta, omega)
+            completed = not lost and count == ticks + 1
+            results[index] = SimulationResult(
+                Trace(rows[row, :count]), int(exits[row]), completed, abort, engine="compiled"
+            )
+    return cast(list[SimulationResult], results)
+
+
+def _parallel(function: F) -> F:
+    """``numba.njit(cache=True, parallel=True)``, as :func:`etcs_common.jit.compiled` does the serial kernels."""
+    import numba
+
+    try:
+        return cast(F, numba.njit(cache=True, parallel=True)(function))
+    except RuntimeError:  # numba found no writable place for its cache (read-only install and home)
+        return cast(F, numba.njit(parallel=True)(function))
+
+
+@functools.cache
+def _batch_kernel() -> tuple[Any, str]:
+    """(the kernel, "") or (None, why the compiled path cannot run here)."""
+    if COLUMNS != KERNEL_COLUMNS:
+        return None, f"the trace's columns changed ({len(COLUMNS)}); the compiled kernel writes {len(KERNEL_COLUMNS)}"
+    # numba keys a cached kernel on its own source file only (this one): the kernels it calls from
+    # the other two files enter its cache key through this digest, so editing them cannot leave a
+    # stale batch kernel behind (as hil.offline.simulate._compiled_kernel does for the scalar one).
+    # Their module names too: a cached kernel refers to its callees by module, so one cached before
+    # a module moved would fail to load.
+    sources = tuple(part for module in (plant_kernels, law_kernels)
+                    for part in (module.__name__.encode(), Path(module.__file__).read_bytes()))  # fmt: skip
+    return _build_kernel(hashlib.sha256(b"\0".join(sources)).hexdigest()), ""
+
+
+#: The kernels :func:`inlined` copies (the hot path of a sub-step); the small ones they call stay
+#: calls, which LLVM inlines itself. Inlining every kernel was no faster and took 2.4 times as long
+#: to compile; as it is, the first call in a fresh checkout compiles for 10-16 s, later ones load it.
+INLINED: dict[str, tuple[str, ...]] = {
+    "emulator.model.compiled": (
+        "reference", "integrate_period", "substep", "rk4_step", "derivatives", "applied_voltage", "on_end_stop",
+        "unpack_constants",
+    ),
+    "controller.compiled": ("law_step", "_backstepping", "_pid", "unpack_law_constants", "unpack_law_state"),
+}  # fmt: skip
+
+
+def inlined(module: types.ModuleType, names: Sequence[str]) -> types.ModuleType:
+    """The module's kernels ``names`` compiled again from the very same functions, with ``inline="always"``.
+
+    numba otherwise calls each kernel as a function of its own, passing the 24 plant constants
+    and the law's 19 on every call: that marshalling, not the arithmetic, was half of a
+    sub-step's time (137 ns against 70 ns, measured). Inlined at numba's IR level, the same
+    operations run in the same order, in one function. The copies call one another (their
+    globals are a copy of the module's, with the copies in it); the other kernels stay the
+    module's own. Nothing of them is cached on its own: they exist only inside the batch kernel.
+    """
+    import numba
+
+    namespace = dict(vars(module))
+    copy = types.ModuleType(f"{module.__name__}.inlined", module.__doc__)
+    for name, kernel in vars(module).items():
+        if name in names:
+            kernel = namespace[name] = numba.njit(inline="always")(_clone(kernel.py_func, namespace))  # noqa: PLW2901
+        setattr(copy, name, kernel)
+    missing = set(names) - set(vars(copy))
+    if missing:
+        raise AttributeError(f"{module.__name__} has no kernel {sorted(missing)}")
+    return copy
+
+
+def _advance(
+    i: int, start: int, stop: int, plants: np.ndarray, law_constants: np.ndarray, refs: np.ndarray, period: float,
+    substeps: int, h: float, ticks: int, rows: np.ndarray, requests: np.ndarray, impacts: np.ndarray,
+    state: np.ndarray, law_state_exits: np.ndarray, written: np.ndarray, diverged: np.ndarray,
+) -> None:  # fmt: skip
+    """Trajectory i from tick ``start`` to ``stop`` (or its last finite row): ``run_periods`` of hil.offline.simulate.
+
+    Compiled only inside the batch kernel, with the :func:`inlined` kernels as its ``plant_kernels``
+    and ``law_kernels``, and called from its ``prange`` loop rather than written in it: numba compiles
+    a ``prange`` body (and what it calls, unless told otherwise) with numpy's error model, where x / 0
+    is inf; here a zero divisor raises, as in the scalar kernel. ``state`` row i is (theta, omega,
+    eta_hat, PID integral) and ``law_state_exits`` the barrier exits: the state between chunks, exactly.
+    """
+    plant = plant_kernels.unpack_constants(plants[i])
+    law = law_kernels.unpack_law_constants(law_constants[i])
+    law_state = (state[i, 2], state[i, 3], law_state_exits[i])
+    theta, omega = state[i, 0], state[i, 1]
+    one_request, impact_speeds, trace = requests[i], impacts[i], rows[i]
+    lost = False
+    tick = start
+    while tick < stop:  # run_periods with end = ticks and final = True, statement for statement
+        last = tick == ticks
+        t_tick = tick * period
+        theta0, omega0 = theta, omega
+        r = refs[tick - start, 0]
+        ref = (r[0], r[1], r[2], r[3], r[4], r[5], r[6])  # plant_kernels.reference(phases, t_tick)
+        out, law_state = law_kernels.law_step(law, theta, omega, ref, law_state, h)
+        period_impact = 0.0
+        if not last:
+            voltage = out[0]
+            for sub in range(substeps):
+                t = t_tick + sub * h
+                if sub > 0:
+                    r = refs[tick - start, sub]
+                    sub_ref = (r[0], r[1], r[2], r[3], r[4], r[5], r[6])  # plant_kernels.reference(phases, t)
+                    sub_out, law_state = law_kernels.law_step(law, theta, omega, sub_ref, law_state, h)
+                    voltage = sub_out[0]
+                one_request[0] = voltage
+                theta, omega, _, _, _, hits = plant_kernels.integrate_period(
+                    plant, t, h, theta, omega, one_request, False, 0.0, impact_speeds
+                )
+                if hits:
+                    hit = impact_speeds[0]
+                    period_impact = hit if hit > period_impact else period_impact  # max(period_impact, hit)
+        row = trace[tick]
+        row[0], row[1], row[2], row[3], row[4] = t_tick, theta0, omega0, ref[0], ref[1]
+        row[5], row[6] = out[0], plant_kernels.applied_voltage(plant, out[0])
+        row[7], row[8], row[9] = out[1], out[2], out[3]
+        row[10], row[11], row[12], row[13] = ref[5], ref[6], ref[3], ref[4]
+        row[14], row[15] = 0.0, 1.0 if plant_kernels.on_end_stop(plant, theta0) else 0.0
+        row[16], row[17], row[18] = period_impact, 0.0, math.nan
+        tick += 1
+        if last:
+            break
+        if not (math.isfinite(theta) and math.isfinite(omega)):  # a non-finite row ends the run
+            lost = True
+            break
+    state[i, 0], state[i, 1], state[i, 2], state[i, 3] = theta, omega, law_state[0], law_state[1]
+    law_state_exits[i], written[i], diverged[i] = law_state[2], tick, lost
+
+
+def _build_kernel(sources_digest: str) -> Any:
+    """The scalar kernel's loop, one trajectory per ``prange`` iteration; its closure is only the digest.
+
+    Its globals are this module's, but ``plant_kernels``, ``law_kernels`` and ``_advance`` there are
+    the :func:`inlined` copies and :func:`_advance` compiled with them (a closure holding them would not
+    do: numba keys its cache on the pickled closure, and a pickled kernel carries a per-process id).
+    """
+
+    def run_batch(
+        plants: np.ndarray, law_constants: np.ndarray, law_states: np.ndarray, initial: np.ndarray, phases: Any,
+        period: float, substeps: int, h: float, ticks: int, chunk: int, first_tick: int, end_tick: int,
+        rows: np.ndarray, state: np.ndarray, exits: np.ndarray, written: np.ndarray, diverged: np.ndarray,
+    ) -> None:  # fmt: skip
+        """Every trajectory from ``first_tick`` up to ``end_tick`` (the row of ``ticks`` is the last one, or the
+        last finite row), into row i of the outputs; the state from tick 0 comes from ``initial``, from any
+        other tick from ``state``, ``exits``, ``written`` and ``diverged`` as the call before left them.
+
+        ``chunk`` ticks at a time: their references once for all trajectories, then the trajectories in parallel.
+        """
+        _ = sources_digest  # in the closure, hence in numba's cache key
+        n = plants.shape[0]
+        requests, impacts = np.empty((n, 1)), np.empty((n, 1))  # each trajectory's period-integrator scratch
+        if first_tick == 0:
+            for i in range(n):
+                state[i, 0], state[i, 1] = initial[i, 0], initial[i, 1]
+                state[i, 2], state[i, 3], exits[i] = law_kernels.unpack_law_state(law_states[i])
+                written[i], diverged[i] = 0, False
+        refs = np.empty((chunk, substeps, 7))
+        for start in range(first_tick, end_tick, chunk):
+            stop = min(start + chunk, end_tick)
+            # The reference is a function of (phase table, t) alone, the same for every trajectory of the
+            # group: evaluated once per sub-step time here, it is the very value each one would compute.
+            for k in range(stop - start):
+                t_tick = (start + k) * period
+                for sub in range(substeps):
+                    value = plant_kernels.reference(phases, t_tick if sub == 0 else t_tick + sub * h)
+                    for j in range(7):
+                        refs[k, sub, j] = value[j]
+            for i in prange(n):
+                if not diverged[i]:
+                    _advance(
+                        i, start, stop, plants, law_constants, refs, period, substeps, h, ticks, rows, requests,
+                        impacts, state, exits, written, diverged,
+                    )  # fmt: skip
+
+    import numba
+
+    kernel_globals = {
+        **globals(),
+        "plant_kernels": inlined(plant_kernels, INLINED[plant_kernels.__name__]),
+        "law_kernels": inlined(law_kernels, INLINED[law_kernels.__name__]),
+    }
+    # Stated, not left to the default: a kernel first compiled from a prange body takes numpy's error model.
+    kernel_globals["_advance"] = numba.njit(error_model="python")(_clone(_advance, kernel_globals))
+    return _parallel(_clone(run_batch, kernel_globals))
+
+
+def _clone(function: Callable[..., Any], namespace: dict[str, Any]) -> Any:
+    """``function`` with ``namespace`` as its globals (same code, closure, name and qualified name)."""
+    clone = types.FunctionType(
+        function.__code__, namespace, function.__name__, function.__defaults__, function.__closure__
+    )
+    clone.__qualname__ = function.__qualname__
+    return clone
