@@ -3,6 +3,8 @@
 from __future__ import annotations
 
 import os
+import shutil
+import sys
 from pathlib import Path
 
 import pytest
@@ -19,6 +21,14 @@ SCENARIOS = ROOT / "scenarios"
 #: read them skip, saying so, on a machine that has neither.
 REALDATA = Path(os.environ.get("ETCS_REALDATA") or ROOT.parent / "shared" / "realdata")
 CASES = ("case1", "case2", "case3")
+
+
+def console(name: str) -> str:
+    """The installed console script ``name`` (beside this interpreter if it is not on PATH)."""
+    path = shutil.which(name) or str(Path(sys.executable).parent / name)
+    if not Path(path).exists():
+        pytest.fail(f"console script {name} is not installed: pip install -e . first")
+    return path
 
 
 @pytest.fixture(scope="session")

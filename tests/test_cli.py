@@ -3,7 +3,6 @@
 from __future__ import annotations
 
 import json
-import shutil
 import subprocess
 import sys
 from pathlib import Path
@@ -16,7 +15,7 @@ from controller.cli import main as controller_main
 from emulator.trace import COLUMNS, Trace
 from hil.cli import main as hil_main
 from hil.commands.emulator import main as emulator_main
-from tests.conftest import ROOT, SCENARIOS, lonely_bus
+from tests.conftest import ROOT, SCENARIOS, console, lonely_bus
 
 CASE1 = str(SCENARIOS / "case1.yaml")
 
@@ -100,13 +99,6 @@ def test_unknown_interface_is_one_line(capsys) -> None:
 def test_bad_flag_value_exits_2(capsys) -> None:
     assert hil_main(["run", CASE1, "--clock", "sundial"]) == 2
     assert "invalid choice: 'sundial'" in capsys.readouterr().err
-
-
-def console(name: str) -> str:
-    path = shutil.which(name) or str(Path(sys.executable).parent / name)
-    if not Path(path).exists():
-        pytest.fail(f"console script {name} is not installed: pip install -e . first")
-    return path
 
 
 def test_console_scripts_are_installed_and_run() -> None:

@@ -12,7 +12,8 @@ from pathlib import Path
 
 import pytest
 
-ROOT = Path(__file__).resolve().parent.parent
+from tests.conftest import ROOT
+
 README = ROOT / "README.md"
 DOCS = ROOT / "docs"
 INSTALL = "python3 -m venv .venv && . .venv/bin/activate && pip install -e . && etcs-hil run scenarios/case1.yaml"

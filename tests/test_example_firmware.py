@@ -26,8 +26,8 @@ import pytest
 
 from dbc.codec import frame_crc
 from etcs_common.cli import private_multicast_group
+from tests.conftest import ROOT
 
-ROOT = Path(__file__).resolve().parents[1]
 FIRMWARE = ROOT / "examples" / "firmware-py" / "etb_firmware.py"
 PERIOD = 0.001
 #: The repository's packages: the firmware must do without them.

@@ -24,8 +24,7 @@ from typing import Any
 import pytest
 
 from hil.firmware.html import render_html, safe_relative, write_html_report
-
-ROOT = Path(__file__).resolve().parents[1]
+from tests.conftest import ROOT
 
 
 def _test(name: str = "faults/tps_disagreement", verdict: str = "pass", **extra: Any) -> dict[str, Any]:

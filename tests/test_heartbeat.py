@@ -32,8 +32,7 @@ from etcs_common.heartbeat import (
     heartbeat_from,
     main,
 )
-from tests.conftest import ROOT, SCENARIOS
-from tests.test_signals import console
+from tests.conftest import ROOT, SCENARIOS, console
 
 CASE1 = str(SCENARIOS / "case1.yaml")
 #: Long enough for any start-up on a loaded machine; only a hang reaches it.

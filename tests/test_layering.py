@@ -16,7 +16,8 @@ from pathlib import Path
 
 import pytest
 
-ROOT = Path(__file__).resolve().parents[1]
+from tests.conftest import ROOT
+
 PURE = (
     "emulator/model/plant.py", "emulator/model/period.py", "emulator/model/sensors.py", "emulator/model/compiled.py",
     "controller/laws.py", "controller/compiled.py", "controller/plausibility.py",

@@ -31,9 +31,8 @@ from dbc.messages import Sensors, Status, sensors_signals, status_signals
 from hil.cli import main as hil_main
 from hil.results.metrics import compute_metrics
 from hil.rig.closed_loop import run_virtual
-from tests.conftest import case
+from tests.conftest import ROOT, case
 
-ROOT = Path(__file__).resolve().parents[1]
 MAPPINGS = ROOT / "mappings"
 SHIPPED = ("firmware_a", "fd_b")
 #: The rig's own messages (ETC_FaultStatus, ETC_ControllerDiag): not quantities, carried by no layout.

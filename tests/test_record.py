@@ -30,8 +30,7 @@ import pytest
 from etcs_common.cli import private_multicast_group
 from etcs_common.heartbeat import HEARTBEAT_ENV, Heartbeat
 from hil.logs.record import Recording, record
-from tests.conftest import ROOT
-from tests.test_signals import console
+from tests.conftest import ROOT, console
 
 #: Long enough for any start-up on a loaded machine; only a hang reaches it.
 DEADLINE_S = 60.0

@@ -16,8 +16,8 @@ from emulator.node import PLANT_TIME_EPOCH_S
 from emulator.trace import COLUMNS, Trace
 from hil.cli import main as hil_main
 from hil.results.verdict import Check, bound_episodes, judge, write_junit
+from tests.conftest import ROOT
 
-ROOT = Path(__file__).resolve().parents[1]
 CASE1 = str(ROOT / "scenarios" / "case1.yaml")
 PERIOD = 0.001
 

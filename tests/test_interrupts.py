@@ -10,7 +10,6 @@ from __future__ import annotations
 
 import json
 import re
-import shutil
 import signal
 import subprocess
 import sys
@@ -20,18 +19,12 @@ from pathlib import Path
 import pytest
 
 from emulator.trace import Trace
-from tests.conftest import ROOT, SCENARIOS, lonely_bus
+from tests.conftest import ROOT, SCENARIOS, console, lonely_bus
 
 CASE2 = str(SCENARIOS / "case2.yaml")
 CODES = {"SIGINT": 130, "SIGTERM": 143}
 #: candump -L lines as python-can's CanutilsLogWriter writes them.
 LOG_LINE = re.compile(r"^\(\d+\.\d{6}\) \S+ [0-9A-F]{3}#[0-9A-F]{0,16}( [RT])?$")
-
-
-def console(name: str) -> str:
-    path = shutil.which(name) or str(Path(sys.executable).parent / name)
-    assert Path(path).exists(), f"console script {name} is not installed: pip install -e . first"
-    return path
 
 
 def handlers_installed(pid: int) -> bool:
