@@ -74,7 +74,7 @@ from dbc.messages import (
 )  # fmt: skip
 from emulator.answers import AnswerRecorder
 from emulator.faults import CounterField, FaultInjector
-from emulator.model.period import PeriodIntegrator, period_requests
+from emulator.model.period import PeriodIntegrator, period_requests, period_switches
 from emulator.model.plant import motor_current_a, on_end_stop
 from emulator.model.sensors import tps_adc, tps_analog
 from emulator.scenario import Scenario
@@ -401,10 +401,7 @@ class EmulatorNode:
         ref = self._reference_now()
         theta0, omega0 = self.theta, self.omega
         command = self.command
-        # Each command takes over at the first sub-step that starts at or after its arrival;
-        # of two in the same sub-step the later one wins (the sort is stable: arrival order).
-        switches = sorted(((math.ceil(offset / h - 1e-9), volts) for offset, volts in command.pending),
-                          key=lambda switch: switch[0])  # fmt: skip
+        switches = period_switches(command.pending, h)
         command.pending = []
         asked = period_requests(
             switches, command.voltage_v, command.last_valid_substep, first_substep=self.tick * n, substeps=n,

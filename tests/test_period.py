@@ -25,7 +25,7 @@ from hypothesis import strategies as st
 import emulator.node
 from dbc.contract import COMMAND, SENSORS, STATUS, Contract
 from dbc.messages import parse_sensors, parse_status
-from emulator.model.period import PeriodIntegrator, period_requests
+from emulator.model.period import PeriodIntegrator, arrival_substep, period_requests, period_switches
 from emulator.model.plant import motor_current_a
 from emulator.node import EmulatorNode
 from emulator.runner import channel_free, open_log_writer
@@ -143,6 +143,14 @@ def test_the_command_rule_equals_an_oracle(
     want_request, want_held, want_v, want_valid = _oracle(switches, voltage, last_valid, first, n, limit)
     assert asked.request_v == want_request.tolist() and asked.timed_out == want_held.tolist()
     assert (asked.voltage_v, asked.last_valid_substep) == (want_v, want_valid)
+
+
+def test_a_command_takes_over_at_the_first_substep_starting_at_or_after_its_arrival() -> None:
+    h = 0.04 / 40  # the VM scenarios' grid: 1 ms sub-steps of a 25 Hz period
+    assert [arrival_substep(offset, h) for offset in (0.0, 0.5 * h, 3 * h, 0.04)] == [0, 1, 3, 40]
+    assert arrival_substep(0.1 * 3 / 100, 0.1 / 100) == 3  # 3 h computed with a rounding error above it
+    # the later of two in one sub-step stays after it (and wins), whatever their order in time
+    assert period_switches([(2.5 * h, 1.0), (0.0, 2.0), (2.2 * h, 3.0)], h) == [(0, 2.0), (3, 1.0), (3, 3.0)]
 
 
 # -- a row and the next status agree -------------------------------------------------------------

@@ -4,7 +4,7 @@ The emulator node (:meth:`emulator.node.EmulatorNode.advance`), the offline simu
 (:mod:`hil.offline.simulate`, one sub-step at a time since its controller runs at every sub-step)
 and the re-simulation of a log (:mod:`hil.logs.resim`) all advance the plant through
 :func:`integrate_period`, and the node and ``resim`` turn received commands into sub-step
-requests through :func:`period_requests`. Both are pure functions.
+requests through :func:`period_switches` and :func:`period_requests`. All are pure functions.
 
 What a trace row carries (a decision, see docs/model-decisions.md): row k is the state at
 t_k and the voltages in force at the *end* of period k, at its last sub-step. That is
@@ -21,10 +21,32 @@ which a run should take.
 from __future__ import annotations
 
 import math
-from collections.abc import Sequence
+from collections.abc import Iterable, Sequence
 from typing import Any, NamedTuple
 
 from emulator.model.plant import PlantModel, applied_voltage, substep
+
+#: A fraction of a sub-step: an arrival computed as k h, give or take the rounding of offset / h,
+#: takes over at sub-step k, not k + 1 (lock-step's arrival at 0 is sub-step 0).
+_ARRIVAL_TOLERANCE = 1e-9
+
+
+def arrival_substep(offset_s: float, step_s: float) -> int:
+    """The sub-step a command arriving ``offset_s`` into its period takes over at: the first that starts at or after it.
+
+    ``substeps`` or more: it came after the period's last sub-step began (:func:`period_requests`
+    puts it in force from the next period).
+    """
+    return math.ceil(offset_s / step_s - _ARRIVAL_TOLERANCE)
+
+
+def period_switches(arrivals: Iterable[tuple[float, float]], step_s: float) -> list[tuple[int, float]]:
+    """:func:`period_requests`' ``switches`` from one period's commands, (offset_s, volts) in arrival order.
+
+    Sorted by sub-step, stably: of two in one sub-step the later arrival stays after, and wins.
+    """
+    return sorted(((arrival_substep(offset, step_s), volts) for offset, volts in arrivals),
+                  key=lambda switch: switch[0])  # fmt: skip
 
 
 class PeriodRequests(NamedTuple):
@@ -47,7 +69,8 @@ def period_requests(
 ) -> PeriodRequests:
     """The zero-order hold of the commands of one period.
 
-    ``switches`` are (sub-step, volts), sorted by sub-step with arrival order kept: each
+    ``switches`` are (sub-step, volts), sorted by sub-step with arrival order kept (as
+    :func:`period_switches` makes them from arrival offsets): each
     command takes over at its sub-step, of two in one sub-step the later wins, and one
     at or beyond ``substeps`` (it arrived after the last sub-step began) is in force from
     the next period. More than ``timeout_substeps`` since the last valid command (none

@@ -212,13 +212,14 @@ def request_schedule(
     """The voltage requested at each of ``periods x substeps`` sub-steps, and where the timeout held.
 
     The node's rule (:func:`emulator.model.period.period_requests`), period by period: a command
-    takes over at sub-step ceil(offset / h - 1e-9); the later of two in one sub-step wins;
+    takes over at the first sub-step that starts at or after its arrival
+    (:func:`emulator.model.period.arrival_substep`); the later of two in one sub-step wins;
     one arriving after the last sub-step began is in force from the next period; more than
     ``timeout_s`` of plant time since the last valid command means 0 V.
     """
     import numpy as np
 
-    from emulator.model.period import period_requests
+    from emulator.model.period import period_requests, period_switches
 
     order = np.argsort(command_ticks, kind="stable")  # arrival order within a period
     ticks, offsets, volts = command_ticks[order], command_offsets[order], command_v[order]
@@ -231,8 +232,7 @@ def request_schedule(
         if stop is not None and tick % _PERIODS_PER_STOP_CHECK == 0 and stop.is_set():
             raise _StopRequestedError
         lo, hi = bounds[tick], bounds[tick + 1]
-        switches = sorted(((math.ceil(float(offsets[i]) / step_s - 1e-9), float(volts[i])) for i in range(lo, hi)),
-                          key=lambda switch: switch[0])  # fmt: skip
+        switches = period_switches(((float(offsets[i]), float(volts[i])) for i in range(lo, hi)), step_s)
         asked = period_requests(switches, voltage, last_valid, first_substep=tick * substeps, substeps=substeps,
                                 timeout_substeps=timeout_subs)  # fmt: skip
         request[tick * substeps : (tick + 1) * substeps] = asked.request_v
