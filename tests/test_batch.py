@@ -10,6 +10,7 @@ from __future__ import annotations
 import hashlib
 import subprocess
 import sys
+import typing
 from dataclasses import fields, replace
 from pathlib import Path
 
@@ -25,7 +26,9 @@ from controller import laws
 from controller.params import LAWS, ControllerParams, PidGains, load_controller_params
 from emulator.model import compiled as plant_kernels
 from emulator.scenario import Scenario, load_scenario
+from emulator.trace import COLUMNS
 from etcs_common.throttle import PlantParams
+from hil.offline import kernel_row
 from hil.offline.batch import simulate_batch
 from hil.offline.simulate import SimulationResult, simulate
 from tests.conftest import ROOT, SCENARIOS, case
@@ -320,14 +323,18 @@ def test_the_packed_law_constants_and_state_unpack_to_the_same_values(
 # ---- the kernel's cache --------------------------------------------------------------------------
 
 
-def test_the_cache_key_holds_the_digest_of_the_kernels_it_inlines() -> None:
-    """numba keys the cached batch kernel on hil/offline/batch.py and its closure: the digest of the other two files."""
-    kernel, note = hil.offline.batch._batch_kernel()
+@pytest.mark.parametrize("build", [hil.offline.batch._batch_kernel, hil.offline.simulate._compiled_kernel])
+def test_the_cache_key_holds_the_digest_of_the_kernels_it_calls(build: typing.Any) -> None:
+    """numba keys a cached kernel on its own file and its closure: the digest of the column order and of its callees'
+    module names and files (the plant's, the law's and the row writer's)."""
+    kernel, note = build()
     assert note == "" and kernel is not None
-    sources = [Path(m.__file__).read_bytes() for m in (plant_kernels, hil.offline.batch.law_kernels)]
-    digest = hashlib.sha256(b"\0".join(sources)).hexdigest()
+    parts = [",".join(COLUMNS).encode()]
+    for module in (plant_kernels, law_kernels, kernel_row):
+        parts += [module.__name__.encode(), Path(module.__file__).read_bytes()]
+    digest = hashlib.sha256(b"\0".join(parts)).hexdigest()
     assert [cell.cell_contents for cell in kernel.py_func.__closure__] == [digest]
-    assert kernel.py_func.__code__.co_filename == hil.offline.batch.__file__
+    assert kernel.py_func.__code__.co_filename == build.__wrapped__.__code__.co_filename
 
 
 def test_a_fresh_process_loads_the_batch_kernel_from_the_disk_cache() -> None:

@@ -28,9 +28,10 @@ from emulator.model import plant
 from emulator.model.params import PlantParams, Realism
 from emulator.model.period import PeriodIntegrator, integrate_period
 from emulator.scenario import Scenario, load_scenario
-from emulator.trace import COLUMNS
+from emulator.trace import COLUMNS, TraceRow
 from etcs_common.signals import Measurement, Reference
-from hil.offline.simulate import CHUNK_TICKS, KERNEL_COLUMNS, simulate
+from hil.offline import kernel_row
+from hil.offline.simulate import CHUNK_TICKS, simulate
 from tests.conftest import ROOT, SCENARIOS, case
 
 ALL_SCENARIOS = sorted(SCENARIOS.rglob("*.yaml"))
@@ -69,8 +70,18 @@ def test_transitions_sines_and_chunk_edges_over_whole_scenarios() -> None:
         assert same_trace_bits(fast.trace.data, slow.trace.data) and fast.barrier_exits == slow.barrier_exits
 
 
-def test_the_kernel_writes_the_trace_columns() -> None:
-    assert KERNEL_COLUMNS == COLUMNS  # else simulate falls back to the reference path (and says so)
+def test_the_kernels_row_writer_puts_each_value_at_its_trace_column() -> None:
+    """Both kernels' one writer; a column it left out would make simulate take the reference path (and say so)."""
+    assert kernel_row.unwritten_columns() == []
+    row = np.full(len(COLUMNS), 99.0)
+    ref = (1.0, 2.0, 3.0, 4.0, 5.0, 6.0, 7.0)  # angle, rate, accel, envelope low/high, bound low/high
+    kernel_row.write_row(row, 0.5, 0.25, -1.0, ref, (9.0, 10.0, 11.0, 12.0), 8.0, True, 0.125)
+    want = TraceRow(
+        t=0.5, theta=0.25, omega=-1.0, theta_ref=1.0, theta_ref_dot=2.0, u_request=9.0, u_applied=8.0, z1=10.0,
+        z2=11.0, eta_hat=12.0, bound_low=6.0, bound_high=7.0, envelope_low=4.0, envelope_high=5.0,
+        command_timeout=0.0, end_stop_contact=1.0, impact_speed=0.125, faults_active=0.0, ecu_fail_safe=np.nan,
+    )  # fmt: skip
+    assert bits(*row) == bits(*want)
 
 
 def test_a_diverging_plant_aborts_the_same_way() -> None:

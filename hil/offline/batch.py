@@ -47,12 +47,10 @@ segments change no bit. :func:`prepare` compiles (or loads) the kernel without r
 from __future__ import annotations
 
 import functools
-import hashlib
 import math
 import struct
 import types
 from collections.abc import Callable, Sequence
-from pathlib import Path
 from typing import Any, TypeVar, cast
 
 import numpy as np
@@ -63,20 +61,21 @@ from controller.params import ControllerParams
 from emulator.node import Abort
 from emulator.scenario import Scenario
 from emulator.trace import COLUMNS, Trace
-from hil.offline.simulate import KERNEL_COLUMNS, SimulationResult, simulate, simulate_reference
+from hil.offline.simulate import SimulationResult, simulate, simulate_reference
 
 try:
     from numba import get_num_threads, prange, set_num_threads
 
     from controller import compiled as law_kernels
     from emulator.model import compiled as plant_kernels
+    from hil.offline import kernel_row
 except ImportError:  # no numba: hil.offline.simulate.NUMBA_MISSING says so, and the batch loops over the reference path
     pass
 
 F = TypeVar("F", bound=Callable[..., Any])
 
 #: Bytes of one trace row (19 float64 columns): a group needs trajectories x (ticks + 1) x this.
-ROW_BYTES = len(KERNEL_COLUMNS) * 8
+ROW_BYTES = len(COLUMNS) * 8
 #: Sub-steps whose references the kernel holds at once (7 float64 each: 229 kB, inside a core's L2).
 REFERENCE_TABLE_SUBSTEPS = 4096
 #: Trajectory-periods per kernel call: between calls ``stop`` is asked, so a signal waits for one
@@ -180,7 +179,7 @@ def _pack_group(
         law_constants[row], law_states[row] = law_rows[id(controller)]
         initial[row] = scenario.initial_state.theta_rad, scenario.initial_state.omega_rad_s
     chunk = max(1, min(ticks + 1, REFERENCE_TABLE_SUBSTEPS // substeps))
-    rows = np.empty((n, ticks + 1, len(KERNEL_COLUMNS)))  # pages are touched only as rows are written
+    rows = np.empty((n, ticks + 1, len(COLUMNS)))  # pages are touched only as rows are written
     state = np.empty((n, 4))
     exits = np.empty(n, dtype=np.int64)
     written = np.empty(n, dtype=np.int64)
@@ -267,16 +266,12 @@ def _parallel(function: F) -> F:
 @functools.cache
 def _batch_kernel() -> tuple[Any, str]:
     """(the kernel, "") or (None, why the compiled path cannot run here)."""
-    if COLUMNS != KERNEL_COLUMNS:
-        return None, f"the trace's columns changed ({len(COLUMNS)}); the compiled kernel writes {len(KERNEL_COLUMNS)}"
-    # numba keys a cached kernel on its own source file only (this one): the kernels it calls from
-    # the other two files enter its cache key through this digest, so editing them cannot leave a
-    # stale batch kernel behind (as hil.offline.simulate._compiled_kernel does for the scalar one).
-    # Their module names too: a cached kernel refers to its callees by module, so one cached before
-    # a module moved would fail to load.
-    sources = tuple(part for module in (plant_kernels, law_kernels)
-                    for part in (module.__name__.encode(), Path(module.__file__).read_bytes()))  # fmt: skip
-    return _build_kernel(hashlib.sha256(b"\0".join(sources)).hexdigest()), ""
+    unwritten = kernel_row.unwritten_columns()
+    if unwritten:
+        return None, f"the compiled kernel writes no value for the trace's column(s) {', '.join(unwritten)}"
+    # numba keys the cached batch kernel on this file only: what it calls enters the key through this
+    # digest (as for the scalar kernel of hil.offline.simulate).
+    return _build_kernel(kernel_row.callees_digest((plant_kernels, law_kernels))), ""
 
 
 #: The kernels :func:`inlined` copies (the hot path of a sub-step); the small ones they call stay
@@ -359,13 +354,10 @@ def _advance(
                 if hits:
                     hit = impact_speeds[0]
                     period_impact = hit if hit > period_impact else period_impact  # max(period_impact, hit)
-        row = trace[tick]
-        row[0], row[1], row[2], row[3], row[4] = t_tick, theta0, omega0, ref[0], ref[1]
-        row[5], row[6] = out[0], plant_kernels.applied_voltage(plant, out[0])
-        row[7], row[8], row[9] = out[1], out[2], out[3]
-        row[10], row[11], row[12], row[13] = ref[5], ref[6], ref[3], ref[4]
-        row[14], row[15] = 0.0, 1.0 if plant_kernels.on_end_stop(plant, theta0) else 0.0
-        row[16], row[17], row[18] = period_impact, 0.0, math.nan
+        kernel_row.write_row(
+            trace[tick], t_tick, theta0, omega0, ref, out, plant_kernels.applied_voltage(plant, out[0]),
+            plant_kernels.on_end_stop(plant, theta0), period_impact,
+        )  # fmt: skip
         tick += 1
         if last:
             break

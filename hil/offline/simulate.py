@@ -14,12 +14,10 @@ default) and the reference one, the pure-Python functions of :mod:`emulator.mode
 from __future__ import annotations
 
 import functools
-import hashlib
 import math
 import threading
 from collections.abc import Callable
 from dataclasses import dataclass
-from pathlib import Path
 from typing import Any, Literal
 
 import numpy as np
@@ -36,6 +34,7 @@ from etcs_common.signals import Measurement
 try:
     from controller import compiled as law_kernels
     from emulator.model import compiled as plant_kernels
+    from hil.offline import kernel_row
 
     NUMBA_MISSING = ""
 except ImportError as error:  # no numba: the reference path runs, and the result says so
@@ -43,12 +42,6 @@ except ImportError as error:  # no numba: the reference path runs, and the resul
 
 Engine = Literal["compiled", "reference"]
 
-#: The columns the compiled kernel writes, in its order (the reference path uses TraceRow itself).
-KERNEL_COLUMNS: tuple[str, ...] = (
-    "t", "theta", "omega", "theta_ref", "theta_ref_dot", "u_request", "u_applied", "z1", "z2", "eta_hat",
-    "bound_low", "bound_high", "envelope_low", "envelope_high", "command_timeout", "end_stop_contact",
-    "impact_speed", "faults_active", "ecu_fail_safe",
-)  # fmt: skip
 #: Control periods per kernel call: between calls ``stop`` is looked at (1 000 periods take about 1 ms).
 CHUNK_TICKS = 1000
 
@@ -148,7 +141,7 @@ def _simulate_compiled(
     law_state = law_kernels.state_tuple(laws.initial_state(controller))
     period, substeps, h = float(scenario.control_period_s), int(scenario.substeps), float(scenario.step_s)
     theta, omega = float(scenario.initial_state.theta_rad), float(scenario.initial_state.omega_rad_s)
-    rows = np.empty((scenario.ticks + 1, len(KERNEL_COLUMNS)))  # pages are touched only as rows are written
+    rows = np.empty((scenario.ticks + 1, len(COLUMNS)))  # pages are touched only as rows are written
     tick = 0
     while True:
         stopping = stop is not None and stop.is_set()
@@ -178,15 +171,10 @@ def _compiled_kernel() -> tuple[Any, str]:
     """(the kernel, "") or (None, why the compiled path cannot run here)."""
     if NUMBA_MISSING:
         return None, NUMBA_MISSING
-    if COLUMNS != KERNEL_COLUMNS:
-        return None, f"the trace's columns changed ({len(COLUMNS)}); the compiled kernel writes {len(KERNEL_COLUMNS)}"
-    # numba keys a cached kernel on its own source file only: the kernels it calls from the other two
-    # files enter its cache key through this digest, so editing them cannot leave a stale kernel behind.
-    # Their module names too: a cached kernel refers to its callees by module, so one cached before
-    # a module moved would fail to load.
-    sources = tuple(part for module in (plant_kernels, law_kernels)
-                    for part in (module.__name__.encode(), Path(module.__file__).read_bytes()))  # fmt: skip
-    return _build_kernel(hashlib.sha256(b"\0".join(sources)).hexdigest()), ""
+    unwritten = kernel_row.unwritten_columns()
+    if unwritten:
+        return None, f"the compiled kernel writes no value for the trace's column(s) {', '.join(unwritten)}"
+    return _build_kernel(kernel_row.callees_digest((plant_kernels, law_kernels))), ""
 
 
 def _build_kernel(sources_digest: str) -> Any:
@@ -224,13 +212,10 @@ def _build_kernel(sources_digest: str) -> Any:
                     if hits:
                         hit = impact_speeds[0]
                         period_impact = hit if hit > period_impact else period_impact  # max(period_impact, hit)
-            row = rows[tick]
-            row[0], row[1], row[2], row[3], row[4] = t_tick, theta0, omega0, ref[0], ref[1]
-            row[5], row[6] = out[0], plant_kernels.applied_voltage(plant, out[0])
-            row[7], row[8], row[9] = out[1], out[2], out[3]
-            row[10], row[11], row[12], row[13] = ref[5], ref[6], ref[3], ref[4]
-            row[14], row[15] = 0.0, 1.0 if plant_kernels.on_end_stop(plant, theta0) else 0.0
-            row[16], row[17], row[18] = period_impact, 0.0, math.nan
+            kernel_row.write_row(
+                rows[tick], t_tick, theta0, omega0, ref, out, plant_kernels.applied_voltage(plant, out[0]),
+                plant_kernels.on_end_stop(plant, theta0), period_impact,
+            )  # fmt: skip
             tick += 1
             if last or not (math.isfinite(theta) and math.isfinite(omega)):  # a non-finite row ends the run
                 return theta, omega, law_state, tick, not last
