@@ -118,7 +118,7 @@ def with_receiver(body: Callable[[can.BusABC], dict[str, object]]) -> dict[str, 
 
 
 def ours(log: Path, spin_s: float, name: str) -> dict[str, object]:
-    from hil.logs.replay import _LogPasses
+    from hil.logs.replay import LogPasses
 
     def body(bus: can.BusABC) -> dict[str, object]:
         late: list[float] = []
@@ -127,7 +127,7 @@ def ours(log: Path, spin_s: float, name: str) -> dict[str, object]:
             del msg
             late.append(sent_at - deadline)
 
-        source = _LogPasses(log, skip_bad=False)
+        source = LogPasses(log, skip_bad=False)
         result = replay(source, bus_sender(bus), Selection(), Pacing(1.0, spin_s), observe=observe)
         own = result.lateness.summary() or {}
         return {
@@ -164,7 +164,7 @@ def python_can_player(log: Path) -> dict[str, object]:
 
 
 def as_fast_as_possible(log: Path) -> dict[str, object]:
-    from hil.logs.replay import _LogPasses
+    from hil.logs.replay import LogPasses
 
     def count(frames: Iterable[can.Message]) -> int:
         return sum(1 for _ in frames)
@@ -174,7 +174,7 @@ def as_fast_as_possible(log: Path) -> dict[str, object]:
     reader_s = time.perf_counter() - started
 
     def body(bus: can.BusABC) -> dict[str, object]:
-        result = replay(_LogPasses(log, skip_bad=False), bus_sender(bus), Selection(), Pacing(None))
+        result = replay(LogPasses(log, skip_bad=False), bus_sender(bus), Selection(), Pacing(None))
         return {
             "name": "as_fast_as_possible", "ours_frames_per_s": round(result.sent / result.wall_s),
             "logreader_frames_per_s": round(n_reader / reader_s),

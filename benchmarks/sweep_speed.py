@@ -35,7 +35,7 @@ sys.path.insert(0, str(ROOT))
 import numba  # noqa: E402
 
 from hil.sweep.matrix import load_matrix, trial_specs  # noqa: E402
-from hil.sweep.runner import _Batch, _batches, _Dask, _Serial  # noqa: E402
+from hil.sweep.runner import Batch, DaskExecutor, SerialExecutor, iter_batches  # noqa: E402
 
 
 def _matrix(folder: Path, trials: int, duration_s: float) -> Path:
@@ -49,7 +49,7 @@ def _matrix(folder: Path, trials: int, duration_s: float) -> Path:
     return path
 
 
-def _time(executor: _Serial | _Dask, batches: list[_Batch], varied: tuple[str, ...]) -> tuple[float, int]:
+def _time(executor: SerialExecutor | DaskExecutor, batches: list[Batch], varied: tuple[str, ...]) -> tuple[float, int]:
     started = time.perf_counter()
     rows = sum(len(rows) for rows in executor.results(iter(batches), "simulate", varied, lambda: False))
     return time.perf_counter() - started, rows
@@ -65,18 +65,18 @@ def main() -> None:
     results = Results("sweep_speed", args.results, options_of(args))
     with tempfile.TemporaryDirectory() as tmp:
         matrix = load_matrix(_matrix(Path(tmp), args.trials, args.duration))
-        batches = list(_batches(matrix, trial_specs(matrix), args.batch_size))
-        _time(_Serial(), batches[:1], matrix.varied)  # the kernels' compile or cache load, not timed
+        batches = list(iter_batches(matrix, trial_specs(matrix), args.batch_size))
+        _time(SerialExecutor(), batches[:1], matrix.varied)  # the kernels' compile or cache load, not timed
         cores = numba.get_num_threads()
         for threads in (cores, 1):  # no cluster: the batched kernel on every core, then on one (a worker's share)
             numba.set_num_threads(threads)
-            serial_s, n = _time(_Serial(), batches, matrix.varied)
+            serial_s, n = _time(SerialExecutor(), batches, matrix.varied)
             results.emit({"name": "sweep_dask", "workers": 0, "kernel_threads": threads, "trials": n,
                           "wall_s": round(serial_s, 3), "trials_per_s": round(n / serial_s, 1)})  # fmt: skip
         numba.set_num_threads(cores)
         walls = {}
         for workers in (1, 2):
-            executor = _Dask(workers, None)
+            executor = DaskExecutor(workers, None)
             try:
                 _time(executor, batches[: 2 * workers], matrix.varied)  # each worker's compile or cache load
                 wall, n = _time(executor, batches, matrix.varied)

@@ -17,12 +17,12 @@ from hypothesis import strategies as st
 from dbc.contract import STATUS, Contract
 from etcs_common.errors import ConfigError
 from hil import cli
+from hil.commands.diff import _decoder_options
 from hil.logs.decode import DecodedLog, MessageArrays, decode_log
 from hil.logs.diff import (
     DiffResult,
     Tolerance,
     Tolerances,
-    _decoder_options,
     closest_partner,
     compare_logs,
     parse_tolerances,

@@ -27,8 +27,8 @@ from dbc.contract import STATUS, Contract, load_contract
 from hil.logs.decode import decode_log
 from hil.logs.diff import (
     MAX_PARTNERS,
+    StopRequestedError,
     Tolerances,
-    _StopRequestedError,
     closest_partner,
     compare_logs,
     partner_windows,
@@ -36,7 +36,7 @@ from hil.logs.diff import (
 from hil.logs.reader import LogFrames
 from hil.logs.replay import Timeline
 from hil.logs.resim import MAX_RESIM_SUBSTEPS, request_schedule
-from hil.logs.resim import _StopRequestedError as ResimStopped
+from hil.logs.resim import StopRequestedError as ResimStopped
 from hil.rig.closed_loop import run_virtual
 from tests.conftest import ROOT, case
 
@@ -246,7 +246,7 @@ def test_a_stop_request_ends_the_resim_schedule() -> None:
 def test_a_stop_request_ends_the_diff_alignment() -> None:
     t = np.arange(1000) * 1e-3
     lo, hi = partner_windows(t, t, 0.0005)
-    with pytest.raises(_StopRequestedError):
+    with pytest.raises(StopRequestedError):
         closest_partner(t, t, lo, hi, stop=lambda: True)
 
 

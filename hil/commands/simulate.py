@@ -7,7 +7,7 @@ import sys
 from typing import Any
 
 from etcs_common.cli import stop_on_signals
-from hil.commands.scenario_args import PROG, Outcome, add_case_outputs, add_case_parser, finish, load_case, run_laws
+from hil.commands.run import PROG, Outcome, add_case_outputs, add_case_parser, finish, load_case, run_laws
 
 
 def add_parser(subparsers: Any) -> argparse.ArgumentParser:

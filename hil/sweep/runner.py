@@ -1,4 +1,4 @@
-"""``etcs-hil sweep MATRIX.yaml``: test matrices and Monte-Carlo sweeps, on one machine or a Dask cluster.
+"""Test matrices and Monte-Carlo sweeps, on one machine or a Dask cluster (``etcs-hil sweep``).
 
 A matrix file (:mod:`hil.sweep.matrix`) names base scenarios, laws, a grid of parameter values
 and seeded random variations of the true plant and of the controller's nominal model. Every
@@ -31,13 +31,11 @@ import io
 import math
 import shlex
 import sys
-import time
 from collections.abc import Callable, Iterable, Iterator, Sequence
 from dataclasses import dataclass
 from pathlib import Path
 from typing import TYPE_CHECKING, Any
 
-from etcs_common.cli import integer, number, prepare_out_dir, stop_on_signals
 from etcs_common.files import open_fresh, open_replacing, replacing
 
 if TYPE_CHECKING:
@@ -83,39 +81,6 @@ TABLE_BYTES_PER_TRIAL = 2500
 WORKER_MEMORY_SHARE = 0.5
 #: Schemes a remote scheduler's address may have, and what the others need.
 SCHEDULER_SCHEMES = ("tcp", "tls", "ws", "wss", "ucx")
-
-
-def add_parser(subparsers: Any) -> argparse.ArgumentParser:
-    help_text = "run a test matrix / Monte-Carlo sweep of scenarios x laws x plant variations, optionally on Dask"
-    p: argparse.ArgumentParser = subparsers.add_parser("sweep", help=help_text, description=help_text)
-    p.add_argument("matrix", type=Path, help="the matrix YAML, e.g. sweeps/robustness.yaml")
-    where = p.add_mutually_exclusive_group()
-    where.add_argument("--workers", type=integer(ge=1, le=1024), default=None, metavar="N",
-                       help="start a Dask LocalCluster of N worker processes (at most one per usable core)",
-                       )  # fmt: skip
-    where.add_argument("--scheduler", default=None, metavar="ADDRESS",
-                       help="use a running Dask cluster, e.g. tcp://10.0.0.5:8786")  # fmt: skip
-    p.add_argument("--out", type=Path, default=None, help="output folder (default: out/sweep-<matrix name>)")
-    p.add_argument("--trials", type=integer(ge=1, le=10**7), default=None,
-                   help="random draws per scenario, law and grid point (default: the matrix's)")  # fmt: skip
-    p.add_argument("--seed", type=integer(ge=0, le=2**63 - 1), default=None,
-                   help="the sweep's seed (default: the matrix's)")  # fmt: skip
-    p.add_argument("--mode", choices=MODES, default="simulate",
-                   help="simulate (default: the batched kernel, no bus) or run (each trial over a private bus)",
-                   )  # fmt: skip
-    p.add_argument("--trial", type=integer(ge=0), default=None, metavar="INDEX",
-                   help="run this one trial alone (as summary.json's rerun commands do)")  # fmt: skip
-    p.add_argument("--batch-size", type=integer(ge=1, le=100_000), default=None, metavar="N",
-                   help="trials per batch (default: 64 in simulate mode, 4 in run mode; fewer when the memory "
-                   "budget holds fewer)")  # fmt: skip
-    p.add_argument("--max-memory", type=number(gt=0.0, le=1024.0), default=None, metavar="GIB",
-                   help=f"memory in GiB the batches running at once may take on this machine (default: "
-                   f"{MEMORY_SHARE:g} of the available memory, at most {MEMORY_CAP_BYTES / 2**30:g})")  # fmt: skip
-    p.add_argument("--min-pass-rate", type=number(ge=0.0, le=1.0), default=1.0, metavar="X",
-                   help="exit 0 when at least this share of the trials passed (default 1: all of them)")  # fmt: skip
-    p.add_argument("--no-plot", action="store_true", help="do not write the plots")
-    p.add_argument("--quiet", action="store_true", help="print only the output folder")
-    return p
 
 
 # -- one batch, where it runs (here or on a worker) ------------------------------------------
@@ -197,12 +162,14 @@ def _flat(metrics: dict[str, Any], prefix: str = "") -> dict[str, Any]:
 
 
 @dataclass(frozen=True)
-class _Batch:
+class Batch:
+    """Trials run together: their specs and their (scenario, controller) cases."""
+
     specs: tuple[TrialSpec, ...]
     cases: tuple[tuple[Scenario, ControllerParams], ...]
 
 
-def _batches(matrix: Matrix, specs: Iterable[TrialSpec], size: int) -> Iterator[_Batch]:
+def iter_batches(matrix: Matrix, specs: Iterable[TrialSpec], size: int) -> Iterator[Batch]:
     """The trials ``size`` at a time, each batch made when it is asked for (a sweep of 10**7 holds no list)."""
     import itertools
 
@@ -210,7 +177,7 @@ def _batches(matrix: Matrix, specs: Iterable[TrialSpec], size: int) -> Iterator[
 
     remaining = iter(specs)
     while chunk := tuple(itertools.islice(remaining, size)):
-        yield _Batch(chunk, tuple(trial_case(spec, matrix) for spec in chunk))
+        yield Batch(chunk, tuple(trial_case(spec, matrix) for spec in chunk))
 
 
 # -- how many trials a batch holds, and how many workers ---------------------------------------
@@ -265,14 +232,14 @@ def _gib(n_bytes: float) -> str:
 
 
 @dataclass(frozen=True)
-class _Budget:
+class Budget:
     """The bytes one batch may take, and how that was decided (for the messages)."""
 
     batch_bytes: int
     why: str
 
 
-def _memory_budget(max_memory_gib: float | None, batches_at_once: int) -> _Budget:
+def memory_budget(max_memory_gib: float | None, batches_at_once: int) -> Budget:
     """This machine's budget (--max-memory, else MEMORY_SHARE of the available memory, capped), split between
     the batches that run on it at once (one per local worker)."""
     available = available_memory_bytes()
@@ -289,10 +256,10 @@ def _memory_budget(max_memory_gib: float | None, batches_at_once: int) -> _Budge
         why = f"{MEMORY_SHARE:g} of the {_gib(available)} available, at most {_gib(MEMORY_CAP_BYTES)}"
     if batches_at_once > 1:
         why += f", shared by {batches_at_once} workers"
-    return _Budget(total // batches_at_once, why)
+    return Budget(total // batches_at_once, why)
 
 
-def _check_table_fits(planned: int) -> None:
+def check_table_fits(planned: int) -> None:
     """Refuse, before anything runs, a sweep whose rows alone would outgrow the memory (10**7 trials: 23 GiB)."""
     from etcs_common.errors import ConfigError
 
@@ -307,7 +274,7 @@ def _check_table_fits(planned: int) -> None:
         ])  # fmt: skip
 
 
-def _batch_size(matrix: Matrix, mode: str, requested: int | None, budget: _Budget) -> int:
+def trials_per_batch(matrix: Matrix, mode: str, requested: int | None, budget: Budget) -> int:
     """Trials per batch: ``requested`` (or the default), fewer if that many of the longest trial would not fit.
 
     The longest scenario decides: a batch may hold trials of any scenario, each keeping (ticks + 1) rows until
@@ -343,7 +310,7 @@ def _batch_size(matrix: Matrix, mode: str, requested: int | None, budget: _Budge
     return int(fits)
 
 
-def _local_workers(requested: int) -> int:
+def local_workers(requested: int) -> int:
     """``--workers``, at most one per usable core: each is a process, and more would only share the cores."""
     from etcs_common.jit import usable_cores
 
@@ -355,7 +322,7 @@ def _local_workers(requested: int) -> int:
     return cores
 
 
-def _check_scheduler_address(address: str) -> str:
+def check_scheduler_address(address: str) -> str:
     """The address, or a BusSetupError saying why it cannot name a running scheduler (before Dask tries it)."""
     from etcs_common.errors import BusSetupError
     from etcs_common.text import shorten
@@ -387,7 +354,7 @@ def _scheduler_hint(address: str, error: Exception) -> str:
     return f"{type(error).__name__}: {shorten(' '.join(str(error).split()), 120)}"
 
 
-class _Serial:
+class SerialExecutor:
     """The batches here, one after another (no cluster); ``stop`` also cuts a run-mode trial short."""
 
     workers = 1
@@ -395,7 +362,7 @@ class _Serial:
     def __init__(self, stop: threading.Event | None = None) -> None:
         self.stop = stop
 
-    def results(self, batches: Iterator[_Batch], mode: str, varied: Sequence[str],
+    def results(self, batches: Iterator[Batch], mode: str, varied: Sequence[str],
                 stop: Callable[[], bool]) -> Iterator[list[dict[str, Any]]]:  # fmt: skip
         for batch in batches:
             if stop():
@@ -425,7 +392,7 @@ def _on_worker(cases: Sequence[tuple[Scenario, ControllerParams]], specs: Sequen
     return run_batch(cases, specs, mode, varied)
 
 
-class _Dask:
+class DaskExecutor:
     """Batches on a Dask cluster, a few per worker in flight, results as they complete."""
 
     def __init__(self, workers: int | None, scheduler: str | None) -> None:
@@ -433,7 +400,7 @@ class _Dask:
         from etcs_common.text import shorten
 
         if scheduler is not None:
-            _check_scheduler_address(scheduler)
+            check_scheduler_address(scheduler)
         try:
             from dask.distributed import Client, LocalCluster
         except ImportError as exc:
@@ -458,7 +425,7 @@ class _Dask:
         self.remote = scheduler is not None
         self.workers = max(1, len(self._workers_info))
 
-    def batch_budget(self, max_memory_gib: float | None) -> _Budget | None:
+    def batch_budget(self, max_memory_gib: float | None) -> Budget | None:
         """A remote cluster's budget per batch: its smallest worker's memory limit per thread, times
         WORKER_MEMORY_SHARE (capped as on this machine); None for a local cluster, or workers that state none."""
         limits = [info.get("memory_limit") or 0 for info in self._workers_info.values()]
@@ -469,9 +436,9 @@ class _Dask:
         cap = int(max_memory_gib * 2**30) if max_memory_gib is not None else MEMORY_CAP_BYTES
         share = int(WORKER_MEMORY_SHARE * min(per_thread))
         why = f"{WORKER_MEMORY_SHARE:g} of a worker's {_gib(min(per_thread))} per thread, at most {_gib(cap)}"
-        return _Budget(min(cap, share), why)
+        return Budget(min(cap, share), why)
 
-    def results(self, batches: Iterator[_Batch], mode: str, varied: Sequence[str],
+    def results(self, batches: Iterator[Batch], mode: str, varied: Sequence[str],
                 stop: Callable[[], bool]) -> Iterator[list[dict[str, Any]]]:  # fmt: skip
         from dask.distributed import as_completed
 
@@ -528,84 +495,11 @@ def _quiet_for_shutdown() -> None:
             logging.getLogger(name).setLevel(logging.CRITICAL)
 
 
-# -- the command -----------------------------------------------------------------------------
+# -- the outputs -----------------------------------------------------------------------------
 
 
-def run(args: argparse.Namespace) -> int:
-    from etcs_common.errors import ConfigError
-    from hil.progress import Progress
-    from hil.results.tables import write_json
-    from hil.sweep.matrix import iter_trial_specs, load_matrix, trial_count, trial_spec
-
-    matrix = load_matrix(args.matrix, trials=args.trials, seed=args.seed)
-    planned = trial_count(matrix)
-    specs: Iterable[TrialSpec] = iter_trial_specs(matrix)  # made one batch at a time: 10**7 of them fit nowhere
-    if args.trial is not None:
-        if args.trial >= planned:
-            raise ConfigError([f"--trial: expected a trial index in [0, {planned - 1}], but got {args.trial}"])
-        specs, planned = [trial_spec(matrix, args.trial)], 1
-    _check_table_fits(planned)
-    workers = _local_workers(args.workers) if args.workers else None
-    if args.scheduler is not None:
-        _check_scheduler_address(args.scheduler)  # before any folder is made
-    # Sized before the output folder or a cluster exists: a trial too long for any batch is refused at once.
-    size = _batch_size(matrix, args.mode, args.batch_size, _memory_budget(args.max_memory, workers or 1))
-    suffix = f"-trial{args.trial}" if args.trial is not None else ""
-    out_dir = prepare_out_dir(args.out or Path("out") / f"sweep-{matrix.name}{suffix}", files=OUTPUT_FILES)
-    remote = args.scheduler is not None  # --scheduler "" too: not a reason to run here instead
-    if args.mode == "simulate" and not (workers or remote):
-        # The batch kernel compiled (or loaded) before the run starts: a cold compile takes 10-50 s, and a
-        # signal in it ends the command at once, where from stop_on_signals() on it would wait for the end.
-        from hil.offline.batch import prepare
-        from hil.sweep.matrix import base_cases
-
-        prepare(base_cases(matrix)[0])
-    stop = stop_on_signals()
-    executor: _Serial | _Dask = _Dask(workers, args.scheduler) if workers or remote else _Serial(stop)
-    remote_budget = executor.batch_budget(args.max_memory) if isinstance(executor, _Dask) else None
-    if remote_budget is not None:  # the workers' own memory decides, not this machine's
-        try:
-            size = _batch_size(matrix, args.mode, args.batch_size, remote_budget)
-        except BaseException:
-            executor.close()
-            raise
-    rows: list[dict[str, Any]] = []
-    started = time.monotonic()
-    progress = Progress(planned, unit="trial", desc=matrix.name, enabled=not args.quiet)
-    partial = out_dir / "trials.partial.csv"
-    try:
-        with _PartialCsv(partial) as keep:
-            for batch_rows in executor.results(_batches(matrix, specs, size), args.mode, matrix.varied, stop.is_set):
-                rows.extend(batch_rows)
-                keep.write(batch_rows)
-                progress.add(len(batch_rows))
-    except MemoryError:  # the budget is an estimate: a machine that has less than it said still gets one line
-        raise ConfigError([f"out of memory running batches of {size} trials (the {len(rows)} finished are in "
-                           f"{partial.name}): give a smaller --max-memory or --batch-size"]) from None  # fmt: skip
-    finally:
-        progress.close()
-        executor.close()
-    rows.sort(key=lambda row: row["trial"])
-    elapsed = time.monotonic() - started
-    summary = _summary(matrix, args, rows, planned=planned, elapsed_s=elapsed, workers=executor.workers,
-                       batch_size=size)  # fmt: skip
-    _write_table(out_dir, rows)
-    partial.unlink(missing_ok=True)
-    write_json(out_dir / "summary.json", summary)
-    if args.trial is not None and rows:  # one trial alone: its own files too, as simulate or run writes them
-        _write_trial(out_dir, matrix, trial_spec(matrix, args.trial), args, plot=not args.no_plot)
-    elif not args.no_plot and rows:
-        _plots(out_dir, rows, matrix.varied)
-    if args.quiet:
-        print(out_dir)
-    else:
-        print(_summary_text(summary, out_dir))
-    if not summary["completed"]:
-        return 0  # run_cli turns a signal into 130/143; what finished is written
-    return 0 if rows and summary["pass_rate"] >= args.min_pass_rate else 1
-
-
-def _write_trial(out_dir: Path, matrix: Matrix, spec: TrialSpec, args: argparse.Namespace, *, plot: bool) -> None:
+def write_trial(out_dir: Path, matrix: Matrix, spec: TrialSpec, args: argparse.Namespace, *, plot: bool) -> None:
+    """One trial run again alone, with the files ``simulate`` or ``run`` writes (``--trial``)."""
     from hil.results.outputs import write_outputs
     from hil.sweep.matrix import trial_case
 
@@ -615,7 +509,7 @@ def _write_trial(out_dir: Path, matrix: Matrix, spec: TrialSpec, args: argparse.
     write_outputs(out_dir, trace, report, plot_png=plot)
 
 
-class _PartialCsv:
+class PartialCsv:
     """Rows as they finish, in completion order: what an interrupted or crashed sweep leaves behind."""
 
     def __init__(self, path: Path) -> None:
@@ -623,7 +517,7 @@ class _PartialCsv:
         self._file: Any = None
         self._writer: csv.DictWriter[str] | None = None
 
-    def __enter__(self) -> _PartialCsv:
+    def __enter__(self) -> PartialCsv:
         self._file = io.TextIOWrapper(open_fresh(self.path), newline="", encoding="utf-8")
         return self
 
@@ -640,7 +534,8 @@ class _PartialCsv:
         self._file.close()
 
 
-def _write_table(out_dir: Path, rows: list[dict[str, Any]]) -> None:
+def write_table(out_dir: Path, rows: list[dict[str, Any]]) -> None:
+    """``trials.csv`` (floats exactly, by repr) and, with pyarrow, ``trials.parquet``."""
     columns = list(rows[0]) if rows else ["trial", "scenario", "law", "seed", "verdict", "reasons"]
     with open_replacing(out_dir / "trials.csv", "w", newline="", encoding="utf-8") as f:
         writer = csv.DictWriter(f, fieldnames=columns)
@@ -663,8 +558,9 @@ def _csv_value(value: Any) -> Any:
     return repr(value) if isinstance(value, float) else value  # repr: the float back exactly
 
 
-def _summary(matrix: Matrix, args: argparse.Namespace, rows: list[dict[str, Any]], *, planned: int,
+def sweep_summary(matrix: Matrix, args: argparse.Namespace, rows: list[dict[str, Any]], *, planned: int,
              elapsed_s: float, workers: int, batch_size: int) -> dict[str, Any]:  # fmt: skip
+    """``summary.json``: counts, pass rates per scenario and law, the worst trial per metric, bound violations."""
     passed = sum(row["verdict"] == "pass" for row in rows)
     groups: dict[str, dict[str, int]] = {}
     for row in rows:
@@ -698,17 +594,7 @@ def _summary(matrix: Matrix, args: argparse.Namespace, rows: list[dict[str, Any]
     }  # fmt: skip
 
 
-def _summary_text(summary: dict[str, Any], out_dir: Path) -> str:
-    lines = [f"{summary['name']}: {summary['trials']} of {summary['planned']} trials, {summary['passed']} passed "
-             f"({100 * summary['pass_rate']:.1f} %), {len(summary['bound_violations'])} left a bound"]  # fmt: skip
-    for group, counts in summary["by_scenario_and_law"].items():
-        lines.append(f"  {group:32s} {counts['passed']:6d} / {counts['trials']:<6d} {100 * counts['pass_rate']:6.1f} %")
-    written = [name for name in OUTPUT_FILES if (out_dir / name).exists()]
-    lines.append(f"wrote {out_dir}/" + ", ".join(written))
-    return "\n".join(lines)
-
-
-def _plots(out_dir: Path, rows: list[dict[str, Any]], varied: Sequence[str]) -> None:
+def write_plots(out_dir: Path, rows: list[dict[str, Any]], varied: Sequence[str]) -> None:
     """Histograms of the metrics, and each metric against each varied parameter, coloured by law."""
     import numpy as np
 
