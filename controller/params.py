@@ -12,10 +12,18 @@ from pathlib import Path
 from typing import Any, Literal
 
 from etcs_common.config import build, check, param, read_yaml
+from etcs_common.errors import ConfigError
+from etcs_common.text import shorten_path
 from etcs_common.throttle import PlantParams, PlantProfile
 
 LawName = Literal["ablf", "qlf", "pid"]
 LAWS: tuple[str, ...] = ("ablf", "qlf", "pid")
+#: The ECU task's period where no scenario states one: the scenario's default ``control_period_s``
+#: (emulator.scenario, which the controller may not import: a test holds the two equal) and the
+#: nominal period of the contract (ETC_Status's GenMsgCycleTime in dbc/etcs.dbc).
+DEFAULT_PERIOD_S = 0.001
+#: The shortest ECU task period: no ECU task runs faster, and one CAN frame alone takes ~0.1 ms at 1 Mbit/s.
+_MIN_PERIOD_S = 1e-5
 
 
 @dataclass(frozen=True)
@@ -124,8 +132,12 @@ class ControllerParams:
     output_limit_v: float = param(
         math.inf, gt=0, le=1000, unit="V", infinite="no limit", doc="the ECU's supply: |u| is clipped to this"
     )
-    # 10 us: no ECU task runs faster, and one CAN frame alone takes ~0.1 ms at 1 Mbit/s
-    period_s: float = param(0.001, ge=1e-5, le=1, unit="s", doc="ECU task period, integrates eta_hat and PID")
+    # Read from a scenario file, it is the scenario's control_period_s (load_controller_params):
+    # a controller-only file states it here.
+    period_s: float = param(
+        DEFAULT_PERIOD_S, ge=_MIN_PERIOD_S, le=1, unit="s",
+        doc="ECU task period, integrates eta_hat and PID (in a scenario file: its control_period_s)",
+    )  # fmt: skip
     barrier_margin: float = param(
         1e-3, gt=0, lt=1, doc="if z1 leaves the barrier set, the law uses z1 held this fraction inside it"
     )
@@ -167,13 +179,33 @@ def controller_file_keys() -> tuple[str, ...]:
     return (*SCENARIO_KEYS, *(f.name for f in fields(ControllerParams) if f.init))
 
 
+@dataclass(frozen=True)
+class _ScenarioPeriod:
+    """A scenario file's control period, checked as the ECU's task period (the scenario loader has its own rules)."""
+
+    control_period_s: float = param(DEFAULT_PERIOD_S, ge=_MIN_PERIOD_S, le=1, unit="s")
+
+
 def load_controller_params(path: str | Path) -> ControllerParams:
     """The ``controller`` section of a scenario file, or a file holding only that section.
 
     A scenario (it has ``phases``) without the section gets the defaults; any other file
     is the section itself, so a mistyped key in it is reported, not ignored.
+
+    A scenario's period is its ``control_period_s``, stated once: the ECU runs at it. The
+    section may repeat it as ``period_s``; another value is one ConfigError naming the file
+    and the key.
     """
     data = read_yaml(path, kind="scenario or controller", known=controller_file_keys())
-    if "controller" in data:
-        return controller_params_from_mapping(data["controller"], source=str(path))
-    return controller_params_from_mapping({} if "phases" in data else data, source=str(path), key="")
+    if "controller" not in data and "phases" not in data:
+        return controller_params_from_mapping(data, source=str(path), key="")
+    section = data.get("controller")
+    params = controller_params_from_mapping(section, source=str(path))
+    given = {"control_period_s": data["control_period_s"]} if "control_period_s" in data else {}
+    period = build(_ScenarioPeriod, given, source=str(path)).control_period_s
+    if isinstance(section, dict) and "period_s" in section and params.period_s != period:
+        raise ConfigError([
+            f"{shorten_path(path)}: key 'controller.period_s': expected the scenario's control_period_s "
+            f"({period:g} s), or no key (the ECU runs at the scenario's period), but got {params.period_s:g}"
+        ])  # fmt: skip
+    return replace(params, period_s=period)

@@ -450,6 +450,22 @@ class EmulatorNode:
         ))  # fmt: skip
 
 
+def status_cycle_note(scenario: Scenario, contract: Contract) -> str:
+    """"" when the scenario's control period is ETC_Status's GenMsgCycleTime in the DBC, else the one line saying not.
+
+    The control period is the scenario's ``control_period_s``, stated once (the ECU takes it
+    too: :func:`controller.params.load_controller_params`). The DBC's cycle time is the
+    contract's nominal period, 1 ms: a scenario may run at another (the VM's at 25 Hz), and
+    ETC_Status then goes out once a control period, not at the DBC's cycle. So a mismatch is
+    a note, not an error (docs/contract.md); a DBC without the cycle time states none.
+    """
+    cycle_s, period_s = contract.cycle_time_s(STATUS), scenario.control_period_s
+    if cycle_s <= 0 or math.isclose(cycle_s, period_s, rel_tol=1e-9):
+        return ""
+    return (f"scenario '{scenario.name}' runs at a control period of {period_s * 1e3:g} ms, the DBC's nominal "
+            f"{STATUS} cycle is {cycle_s * 1e3:g} ms (GenMsgCycleTime): {STATUS} goes out every {period_s * 1e3:g} ms")
+
+
 def check_layout_fits(scenario: Scenario, layout: BusMapping) -> None:
     """Refuse what a mapped layout cannot carry: faults on the built-in messages' frames, rig fault commands."""
     problems = [

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import gzip
 import io
+import sys
 import threading
 import time
 from collections.abc import Callable
@@ -20,11 +21,12 @@ from emulator.answers import EcuAnswers
 from emulator.clocks import ClockStats, LockStepClock, RealTimeClock, RealTimeOptions
 from emulator.faults import FaultLogEntry
 from emulator.model.period import integrator_for
-from emulator.node import Abort, EmulatorNode
+from emulator.node import Abort, EmulatorNode, status_cycle_note
 from emulator.scenario import Scenario
 from emulator.trace import Trace
 from etcs_common.heartbeat import Heartbeat
 from etcs_common.sending import PatientSender
+from etcs_common.text import program_name
 
 Receive = Callable[[float], can.Message | None]
 ClockKind = Literal["lockstep", "realtime"]
@@ -179,6 +181,7 @@ def run_emulator(
     ``on_ready`` is called once everything is set up, just before the clock starts.
     ``heartbeat`` is touched while the clock runs (every receive; it rate-limits itself).
     """
+    _note_once(status_cycle_note(scenario, contract))
     writer = open_log_writer(log_path, channel_name) if log_path is not None else None
     listeners = [channel_free(writer.on_message_received)] if writer is not None else []
     integrator = integrator_for(clock_kind, scenario.ticks)
@@ -224,6 +227,16 @@ def run_emulator(
         send=send.as_dict(),
         answers=node.answers.record(),
     )
+
+
+#: The notes already said by this process: a sweep's thousand runs at one period say it once.
+_NOTES_SAID: set[str] = set()
+
+
+def _note_once(note: str) -> None:
+    if note and note not in _NOTES_SAID:
+        _NOTES_SAID.add(note)
+        print(f"{program_name()}: note: {note}", file=sys.stderr)
 
 
 def _reporting(receive: Receive, node: EmulatorNode, progress: Callable[[int], None]) -> Receive:

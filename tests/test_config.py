@@ -247,3 +247,77 @@ def test_a_nominal_model_the_motor_cannot_move_is_refused(tmp_path: Path, key: s
         f"{path}: key 'controller.model.params.torque_constant_nm_per_a': expected a nominal model that the motor "
         "can move (g = torque per volt / J > 0), but got g = 0"
     ]
+
+
+# -- the control period, stated once ---------------------------------------------------------
+
+
+def test_the_controller_runs_at_the_scenarios_period(tmp_path: Path) -> None:
+    at_2ms = BASE.replace("control_period_s: 0.001", "control_period_s: 0.002")
+    assert load_controller_params(write(tmp_path, at_2ms)).period_s == 0.002
+    repeated = at_2ms.replace("gamma: 1", "gamma: 1\n  period_s: 0.002")
+    assert load_controller_params(write(tmp_path, repeated)).period_s == 0.002  # repeating it is allowed
+    path = write(tmp_path, at_2ms.replace("gamma: 1", "gamma: 1\n  period_s: 0.001"))
+    assert problems_of(path, load_controller_params) == [
+        f"{path}: key 'controller.period_s': expected the scenario's control_period_s (0.002 s), or no key "
+        "(the ECU runs at the scenario's period), but got 0.001"
+    ]
+    # A scenario without control_period_s runs at the default; the section cannot say otherwise.
+    unstated = BASE.replace("control_period_s: 0.001\n", "")
+    path = write(tmp_path, unstated.replace("gamma: 1", "gamma: 1\n  period_s: 0.04"))
+    (problem,) = problems_of(path, load_controller_params)
+    assert problem.startswith(f"{path}: key 'controller.period_s': expected the scenario's control_period_s (0.001 s)")
+
+
+def test_a_controller_file_states_its_own_period(tmp_path: Path) -> None:
+    path = tmp_path / "ecu.yaml"
+    path.write_text("k1: 60\nk2: 30\nperiod_s: 0.04\n")
+    assert load_controller_params(path).period_s == 0.04
+
+
+def test_a_control_period_the_ecu_cannot_run_at_is_named_by_the_scenarios_key(tmp_path: Path) -> None:
+    path = write(tmp_path, BASE.replace("control_period_s: 0.001", "control_period_s: 2.0e-6"))
+    assert load_scenario(path).control_period_s == 2e-6  # a scenario may ask for it ...
+    (problem,) = problems_of(path, load_controller_params)  # ... an ECU task cannot run that fast
+    assert problem == f"{path}: key 'control_period_s': expected a number in [1e-05, 1] s, but got the number 2e-06"
+
+
+def test_a_disagreeing_controller_period_is_one_line_and_exit_2(tmp_path: Path) -> None:
+    import subprocess
+    import sys
+
+    path = write(tmp_path, BASE.replace("gamma: 1", "gamma: 1\n  period_s: 0.04"))
+    done = subprocess.run([sys.executable, "-m", "controller", str(path)], capture_output=True, text=True,
+                          timeout=120, check=False)  # fmt: skip
+    assert done.returncode == 2 and done.stdout == ""
+    assert done.stderr.count("\n") == 1 and "key 'controller.period_s'" in done.stderr, done.stderr
+
+
+def test_the_default_period_is_the_scenarios_and_the_contracts_nominal() -> None:
+    """Three statements of one default, held equal: the controller may not import the emulator to share it."""
+    from controller.params import DEFAULT_PERIOD_S
+    from dbc.contract import STATUS, load_contract
+    from emulator.scenario import Scenario
+
+    scenario_default = Scenario.__dataclass_fields__["control_period_s"].default
+    assert scenario_default == DEFAULT_PERIOD_S == load_contract().cycle_time_s(STATUS)
+
+
+def test_a_scenario_off_the_dbcs_nominal_period_is_one_note_said_once(capsys: pytest.CaptureFixture[str]) -> None:
+    from dataclasses import replace
+
+    import emulator.runner
+    from dbc.contract import load_contract
+    from emulator.node import status_cycle_note
+
+    contract = load_contract()
+    scenario = load_scenario(SCENARIOS / "case1.yaml")
+    assert status_cycle_note(scenario, contract) == ""
+    note = status_cycle_note(replace(scenario, control_period_s=0.04), contract)
+    assert note == ("scenario 'case1' runs at a control period of 40 ms, the DBC's nominal ETC_Status cycle is 1 ms "
+                    "(GenMsgCycleTime): ETC_Status goes out every 40 ms")  # fmt: skip
+    emulator.runner._NOTES_SAID.discard(note)
+    for _ in range(3):  # a sweep's runs at one period
+        emulator.runner._note_once(note)
+    err = capsys.readouterr().err
+    assert err.count("\n") == 1 and err.endswith(f": note: {note}\n"), err

@@ -60,8 +60,7 @@ def measure(rate_hz: float, duration_s: float, work: Path) -> dict[str, Any]:
     scenario = work / f"rate-{rate_hz:g}.yaml"
     scenario.write_text(
         f"base: {BASE}\ncontrol_period_s: {period!r}\ncommand_timeout_s: {3 * period!r}\n"
-        f"controller: {{period_s: {period!r}}}\n"
-    )
+    )  # the controller runs at the scenario's period
     out = work / f"rate-{rate_hz:g}"
     ctl = start_node("controller", [str(scenario), *BUS_ARGS], work / f"controller-{rate_hz:g}.out")
     try:

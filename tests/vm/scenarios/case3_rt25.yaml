@@ -23,6 +23,5 @@ phases:
     envelope_rad: [0.3, 0.5]
     bounds_rad: [0.0, 0.65]
 controller:
-  period_s: 0.04
   k1: 60
   k2: 30

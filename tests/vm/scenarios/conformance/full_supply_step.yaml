@@ -10,7 +10,7 @@ description: "realistic case 2 at 25 Hz after a 0.4 s hold: the supply saturates
 duration_s: 2.8
 control_period_s: 0.04
 command_timeout_s: 0.12
-controller: {period_s: 0.04, k1: 30, k2: 30}
+controller: {k1: 30, k2: 30}
 phases:
   - {start_s: 0.0, kind: hold, target_rad: 0.1, envelope_rad: [0.1, 0.1], bounds_rad: [0.0, 0.9]}
   - {start_s: 0.4, kind: hold, target_rad: 0.8, envelope_rad: [0.8, 0.8], bounds_rad: [0.0, 0.9]}

@@ -6,7 +6,7 @@ description: "realistic case1 at 25 Hz after a 0.4 s hold: settle and hold the b
 duration_s: 1.6
 control_period_s: 0.04
 command_timeout_s: 0.12
-controller: {period_s: 0.04, k1: 60, k2: 30}
+controller: {k1: 60, k2: 30}
 phases:
   - {start_s: 0.0, kind: hold, target_rad: 0.1, envelope_rad: [0.1, 0.1], bounds_rad: [0.0, 0.5]}
   - {start_s: 0.4, kind: hold, target_rad: 0.4, envelope_rad: [0.4, 0.4], bounds_rad: [0.0, 0.5]}

@@ -10,7 +10,7 @@ description: "realistic case1 at 10 Hz after a 0.4 s hold, for a late answer in 
 duration_s: 2.0
 control_period_s: 0.1
 command_timeout_s: 0.3
-controller: {period_s: 0.1, k1: 20, k2: 10}
+controller: {k1: 20, k2: 10}
 # Judged: the bounds, the conformance checks and that the ECU drives. No settling time (at
 # 10 Hz neither law here settles a step as fast as the suite asks) and no answer latency (in
 # lock-step it is the ECU's wall time): so in lock-step the late firmware passes, as it must

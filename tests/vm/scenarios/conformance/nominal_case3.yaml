@@ -13,7 +13,7 @@ initial_state: {theta_rad: 0.3, omega_rad_s: 0.0}
 duration_s: 2.4
 control_period_s: 0.04
 command_timeout_s: 0.12
-controller: {period_s: 0.04, k1: 60, k2: 30}
+controller: {k1: 60, k2: 30}
 phases:
   - {start_s: 0.0, kind: hold, target_rad: 0.3, envelope_rad: [0.3, 0.3], bounds_rad: [0.0, 0.65]}
   - {start_s: 0.4, kind: sine, sine_offset_rad: 0.4, sine_amplitude_rad: 0.1, sine_angular_frequency_rad_s: 2.0,
