@@ -52,9 +52,8 @@ from dbc.contract import (
     Contract,
     FrameReceiver,
     Received,
-    frame_crc,
 )  # fmt: skip
-from dbc.layout import LayoutReceiver, LayoutSender
+from dbc.layout import LayoutReceiver
 from dbc.mapping import BusMapping
 from dbc.messages import (
     COMMAND_ENABLE,
@@ -64,7 +63,6 @@ from dbc.messages import (
     Status,
     commanded_voltage,
     fault_status_signals,
-    limits_raw,
     limits_signals,
     parse_diag,
     parse_rig_fault_command,
@@ -73,23 +71,16 @@ from dbc.messages import (
     target_signals,
 )  # fmt: skip
 from emulator.answers import AnswerRecorder
+from emulator.bus_port import PLANT_TIME_EPOCH_S, BusPort, Send
 from emulator.faults import CounterField, FaultInjector
+from emulator.model.params import SensorConfig
 from emulator.model.period import PeriodIntegrator, period_requests, period_switches
 from emulator.model.plant import motor_current_a, on_end_stop
 from emulator.model.sensors import tps_adc, tps_analog
 from emulator.scenario import Scenario
 from emulator.trace import TraceRecorder, TraceRow
 from etcs_common.errors import EXIT_BAD_INPUT, EXIT_FAILED, ConfigError
-from etcs_common.sending import BusSendError
 from etcs_common.signals import Reference
-
-#: Sends one frame: False when it was dropped (:class:`etcs_common.sending.PatientSender`), else None or True.
-Send = Callable[[can.Message], bool | None]
-
-#: Lock-step frames are stamped with plant time from this epoch (2000-01-01 00:00:00 UTC):
-#: the same in every run (logs stay byte-identical), and never the zero seconds that
-#: can-utils' log2asc takes for "no timestamp".
-PLANT_TIME_EPOCH_S = 946_684_800.0
 
 #: A command's timestamp is compared with the status time only when the two clocks agree
 #: this closely (a hardware adapter may stamp frames on a clock of its own).
@@ -134,8 +125,55 @@ class CommandState:
     rejected_since_status: bool = False
 
 
+@dataclass
+class EcuDiagnostics:
+    """What the ECU last said of itself in ETC_ControllerDiag; NaN until it says anything (the trace's columns)."""
+
+    eta_hat: float = math.nan
+    fail_safe_code: float = math.nan  # the ECU's fail-safe reason code (0 = normal)
+    z2_rad_s: float = math.nan  # the ECU's virtual error
+
+    def take(self, values: dict[str, float]) -> None:
+        """Keep one ETC_ControllerDiag's values."""
+        diag = parse_diag(values)
+        self.eta_hat, self.fail_safe_code, self.z2_rad_s = diag.eta_hat, diag.fail_safe_code, diag.virtual_error_rad_s
+
+
+class FaultSwitch:
+    """The run's injected faults (:mod:`emulator.faults`) in time: switched once per period, commanded by the rig."""
+
+    def __init__(self, injector: FaultInjector, period_s: float, accepts_commands: bool) -> None:
+        self.injector = injector
+        self._period_s = period_s
+        self._accepts_commands = accepts_commands
+        self._tick = -1
+
+    def at(self, tick: int, t_s: float, theta_rad: float, sensors: SensorConfig) -> FaultInjector:
+        """The faults in force in period ``tick`` (starting at ``t_s``), switched on its first call."""
+        if self._tick != tick:
+            self.injector.update(t_s, theta_rad, sensors)
+            self._tick = tick
+        return self.injector
+
+    def rig_status(self) -> FaultStatus:
+        """ETC_FaultStatus: what the rig accepts, its last command's result, the faults active."""
+        faults = self.injector
+        return FaultStatus(self._accepts_commands, faults.last_rig_command, faults.mask, len(faults.active))
+
+    def command(self, values: dict[str, float], tick: int) -> None:
+        """An ETC_RigFaultCommand received in period ``tick``: in force from the next (this one went out already)."""
+        self.injector.command(parse_rig_fault_command(values), (tick + 1) * self._period_s)
+
+
 class EmulatorNode:
-    """Plant + scenario player; frames in through :meth:`handle`, out through ``send``."""
+    """Plant + scenario player; frames in through :meth:`handle`, out through ``send``.
+
+    The façade the clocks drive. Its collaborators, one job each: :class:`BusPort` (frames
+    out and in), :class:`FaultSwitch` (the injected faults in time), :class:`EcuDiagnostics`
+    (what ETC_ControllerDiag said), :class:`TraceRecorder` and :class:`AnswerRecorder`
+    (the trace and the ECU's answers). The node itself holds the plant state, the commands
+    and the scenario's reference.
+    """
 
     def __init__(
         self,
@@ -154,38 +192,18 @@ class EmulatorNode:
         #: Advances the plant one period (compiled when numba runs; ``PeriodIntegrator(reference=True)``: pure Python).
         self.integrator = integrator if integrator is not None else PeriodIntegrator()
         self.model = scenario.plant_model()
-        self._send = send
-        self._listeners = tuple(listeners)
-        self._plant_timestamps = plant_timestamps
-        self._wall_time = wall_time
-        published = (STATUS, SENSORS, TARGET, LIMITS, FAULT_STATUS)
-        self._encoders = {name: contract.encoder(name) for name in published}
-        self.receiver: FrameReceiver | LayoutReceiver
-        self._layout: LayoutSender | None = None
-        if layout is None:
-            self.receiver = contract.receiver((COMMAND, CONTROLLER_DIAG, RIG_FAULT_COMMAND), own=published)
-        else:
+        if layout is not None:
             check_layout_fits(scenario, layout)
-            self.receiver = LayoutReceiver(layout, "etb")
-            self._layout = LayoutSender(layout, "etb", scenario.control_period_s)
-        self._limits_raw = limits_raw(contract)
         self._rng = np.random.default_rng(scenario.seed)
-        # Messages sent every N periods and whenever a value changed: N, and the raw values last sent.
-        self._every = {
-            name: max(1, round(contract.cycle_time_s(name) / scenario.control_period_s))
-            for name in (LIMITS, FAULT_STATUS)
-        }
-        self._last_sent: dict[str, tuple[int, ...]] = {}
         counters = {name: CounterField.of(contract.message(name)) for name in (STATUS, SENSORS, TARGET, LIMITS)}
-        self.faults = FaultInjector(
-            scenario.faults, seed=scenario.seed, rig_control=scenario.rig_control, counters=counters
-        )
-        self._faults_tick = -1
-        self._status_id = contract.message(STATUS).frame_id
-        self._status_counter = counters[STATUS]
-        self._last_status_counter: int | None = None
-        #: Whether a status the ECU can accept (right CRC, fresh counter) went out this period.
-        self.awaits_answer = False
+        injector = FaultInjector(scenario.faults, seed=scenario.seed, rig_control=scenario.rig_control,
+                                 counters=counters)  # fmt: skip
+        self._faults = FaultSwitch(injector, scenario.control_period_s, scenario.rig_control.accept_fault_commands)
+        self.bus = BusPort(
+            contract, scenario.control_period_s, send, injector, counters, refused=self._refused,
+            second_sender=self._second_sender, listeners=listeners, plant_timestamps=plant_timestamps,
+            wall_time=wall_time, layout=layout,
+        )  # fmt: skip
         self.tick = 0
         self.theta = scenario.initial_state.theta_rad
         self.omega = scenario.initial_state.omega_rad_s
@@ -194,9 +212,7 @@ class EmulatorNode:
         self.saturated = False
         self.applied_v = 0.0
         self.impacts = ImpactStats()
-        self.diag_eta_hat = math.nan
-        self.diag_fail_safe = math.nan  # the ECU's fail-safe reason code (0 = normal)
-        self.diag_z2 = math.nan
+        self.diag = EcuDiagnostics()
         self.commands_this_period = 0
         self.rejected_this_period = 0  # commands rejected (CRC, counter, length, range) that answered the status
         self.stale_commands = 0  # valid commands that answered no status (never applied)
@@ -208,8 +224,24 @@ class EmulatorNode:
         self.recorder = TraceRecorder()
         self._reference_tick = -1
         self._reference = scenario.reference(0.0)
-        self.frames_sent = 0
-        self.frames_dropped = 0  # the sender gave up on them (see etcs_common.sending)
+
+    # -- what the runner and the tests read of the collaborators -----------------------
+    @property
+    def faults(self) -> FaultInjector:
+        return self._faults.injector
+
+    @property
+    def receiver(self) -> FrameReceiver | LayoutReceiver:
+        return self.bus.receiver
+
+    @property
+    def frames_sent(self) -> int:
+        return self.bus.frames_sent
+
+    @property
+    def awaits_answer(self) -> bool:
+        """Whether a status the ECU can accept (right CRC, fresh counter) went out this period."""
+        return self.bus.awaits_answer
 
     # -- time ---------------------------------------------------------------------------
     @property
@@ -222,10 +254,7 @@ class EmulatorNode:
 
     def _faults_now(self) -> FaultInjector:
         """The faults in force in this tick's period, switched once per tick."""
-        if self._faults_tick != self.tick:
-            self.faults.update(self.t, self.theta, self.model.realism.sensors)
-            self._faults_tick = self.tick
-        return self.faults
+        return self._faults.at(self.tick, self.t, self.theta, self.model.realism.sensors)
 
     def _reference_now(self) -> Reference:
         """The scenario's reference at this tick, evaluated once per tick."""
@@ -235,58 +264,12 @@ class EmulatorNode:
         return self._reference
 
     # -- bus side -----------------------------------------------------------------------
-    def _emit(self, msg: can.Message) -> None:
-        msg.is_rx = False  # the bus log marks our own frames T, received ones R
-        msg.timestamp = (
-            PLANT_TIME_EPOCH_S + self.t if self._plant_timestamps or self._wall_time is None else self._wall_time()
-        )
-        try:
-            went_out = self._send(msg)
-        except BusSendError as exc:  # the bus refuses everything: stop here, with what was recorded
-            self.abort = Abort(str(exc), EXIT_BAD_INPUT)
-            went_out = False
-        if went_out is False:  # a patient sender dropped it (a full transmit queue): it was never on the bus
-            self.frames_dropped += 1
-            return
-        self.receiver.note_sent(msg)
-        self.frames_sent += 1
-        for listener in self._listeners:
-            listener(msg)
+    def _refused(self, reason: str) -> None:
+        self.abort = Abort(reason, EXIT_BAD_INPUT)
 
-    def _due(self, name: str, raw: tuple[int, ...]) -> bool:
-        """Whether a message sent every N periods and on change goes out this period."""
-        if raw != self._last_sent.get(name) or self.tick % self._every[name] == 0:
-            self._last_sent[name] = raw
-            return True
-        return False
-
-    def _frames(self, name: str, values: dict[str, float]) -> list[can.Message]:
-        """One contract message's frames: itself, or on a mapped layout the layout's frames due now."""
-        if self._layout is None:
-            return [self._encoders[name].encode(values)]
-        return self._layout.frames(name, values)
-
-    def _send_message(self, name: str, values: dict[str, float]) -> None:
-        """Encode one message and put it on the bus, through the bus faults in force on it."""
-        frames = self._frames(name, values)
-        if self.faults.declared:
-            frames = self.faults.frames(name, frames, self.tick)
-        for frame in frames:
-            self._emit(frame)
-            if name == STATUS:
-                self._note_status(frame)
-
-    def _note_status(self, frame: can.Message) -> None:
-        """Track whether the ECU got a status it can answer (as its receiver will judge it)."""
-        if self._layout is not None:
-            self.awaits_answer = True  # the layout's frames, the angle's last (no bus faults on a mapped layout)
-            return
-        if self.faults.declared and frame.data[0] != frame_crc(self._status_id, frame.data):
-            return  # a bus fault corrupted it (without faults, the encoder's own CRC is right)
-        counter = self._status_counter.read(frame.data)
-        if counter != self._last_status_counter:
-            self._last_status_counter = counter
-            self.awaits_answer = True
+    def _second_sender(self, line: str) -> None:
+        if self.abort is None:
+            self.abort = Abort(line, EXIT_BAD_INPUT)
 
     def publish(self, *, late: bool = False) -> None:
         """Send this period's frames (the status last: it triggers the ECU).
@@ -297,27 +280,26 @@ class EmulatorNode:
         self._published_late = late
         faults = self._faults_now()
         ref = self._reference_now()
-        self.awaits_answer = False
-        rig = FaultStatus(
-            self.scenario.rig_control.accept_fault_commands, faults.last_rig_command, faults.mask, len(faults.active)
-        )
-        if self._due(FAULT_STATUS, tuple(map(int, rig))):
-            for frame in self._frames(FAULT_STATUS, fault_status_signals(rig)):  # never faulted: the rig's own
-                self._emit(frame)
-        if self._due(LIMITS, self._limits_raw(ref)):
-            self._send_message(LIMITS, limits_signals(ref))
-        self._send_message(TARGET, target_signals(ref))
+        bus, tick = self.bus, self.tick
+        bus.new_period()
+        rig = self._faults.rig_status()
+        if bus.due(FAULT_STATUS, tuple(map(int, rig)), tick):
+            for frame in bus.frames(FAULT_STATUS, fault_status_signals(rig)):  # never faulted: the rig's own
+                bus.emit(frame, tick)
+        if bus.due(LIMITS, bus.limits_raw(ref), tick):
+            bus.send(LIMITS, limits_signals(ref), tick)
+        bus.send(TARGET, target_signals(ref), tick)
         sensors = self.model.realism.sensors
         analog = tps_analog(self.theta, sensors, self._rng)
         tps = tps_adc(faults.sensors(analog, self.t, sensors) if faults.declared else analog, sensors)
         current = 0.0 if faults.open_load else motor_current_a(self.applied_v, self.omega, self.model.params)
-        self._send_message(SENSORS, sensors_signals(Sensors(tps.tps1_v, tps.tps2_v, current)))
+        bus.send(SENSORS, sensors_signals(Sensors(tps.tps1_v, tps.tps2_v, current)), tick)
         status = Status(
             self.theta, self.omega, self.applied_v, command_timeout=self.timeout_active,
             supply_saturated=self.saturated, end_stop_contact=on_end_stop(self.theta, self.model.realism),
             command_rejected=self.command.rejected_since_status,
         )  # fmt: skip
-        self._send_message(STATUS, status_signals(status))
+        bus.send(STATUS, status_signals(status), tick)
         self.command.rejected_since_status = False
         self.commands_this_period = self.rejected_this_period = 0
         self._published_tick = self.tick
@@ -338,17 +320,7 @@ class EmulatorNode:
         going out at the period's start), for the ECU's answer record.
         """
         stale = not_before is not None and _sent_before(msg.timestamp, not_before)
-        if self._plant_timestamps:
-            msg.timestamp = PLANT_TIME_EPOCH_S + self.t + min(max(offset_s, 0.0), self.scenario.control_period_s)
-        results = self.receiver.receive_all(msg)
-        if results[-1].reason != "own_echo":  # our own frame come back (udp_multicast loops it): logged when sent
-            # Received, whoever sent it: SocketCAN flags every frame made on this host (the
-            # ECU on vcan0 too) as not received (MSG_DONTROUTE), and python-can passes that on.
-            msg.is_rx = True
-            for listener in self._listeners:
-                listener(msg)
-        if self.abort is None and self.receiver.stats.second_sender:
-            self.abort = Abort(self.receiver.stats.second_sender_line("emulator"), EXIT_BAD_INPUT)
+        results = self.bus.receive(msg, self.tick, offset_s)
         valid = False
         latency = offset_s if latency_s is None else latency_s
         for received in results:
@@ -368,15 +340,10 @@ class EmulatorNode:
             return False
         values = cast(dict[str, float], received.values)
         if received.message == CONTROLLER_DIAG:
-            diag = parse_diag(values)
-            self.diag_eta_hat, self.diag_fail_safe, self.diag_z2 = (
-                diag.eta_hat,
-                diag.fail_safe_code,
-                diag.virtual_error_rad_s,
-            )
+            self.diag.take(values)
             return False
-        if received.message == RIG_FAULT_COMMAND:  # in force from the next period (this one is published already)
-            self.faults.command(parse_rig_fault_command(values), (self.tick + 1) * self.scenario.control_period_s)
+        if received.message == RIG_FAULT_COMMAND:
+            self._faults.command(values, self.tick)
             return False
         if received.message != COMMAND:
             return False  # a frame of a mapped layout that completed no contract message yet
@@ -421,12 +388,13 @@ class EmulatorNode:
         # The row: the state at t_k and what was in force at the period's last sub-step (emulator.model.period).
         self.recorder.append(TraceRow.at(
             t0, theta0, omega0, ref, u_request=asked.request_v[-1], u_applied=period.applied_last_v,
-            z1=theta0 - ref.angle_rad, z2=self.diag_z2, eta_hat=self.diag_eta_hat, command_timeout=self.timeout_active,
+            z1=theta0 - ref.angle_rad, z2=self.diag.z2_rad_s, eta_hat=self.diag.eta_hat,
+            command_timeout=self.timeout_active,
             end_stop_contact=on_end_stop(theta0, self.model.realism),
             impact_speed=max(period.impact_speeds, default=0.0), faults_active=faults.mask,
-            ecu_fail_safe=self.diag_fail_safe,
+            ecu_fail_safe=self.diag.fail_safe_code,
         ))  # fmt: skip
-        self.answers.close(t0, status_fresh=self.awaits_answer, rig_fault=self._published_late)
+        self.answers.close(t0, status_fresh=self.bus.awaits_answer, rig_fault=self._published_late)
         self.theta, self.omega = theta, omega
         self.applied_v = period.applied_last_v
         self.saturated = period.saturated
@@ -444,9 +412,9 @@ class EmulatorNode:
         ref = self.scenario.reference(self.t)
         self.recorder.append(TraceRow.at(
             self.t, self.theta, self.omega, ref, u_request=self.command.voltage_v, u_applied=self.applied_v,
-            z1=self.theta - ref.angle_rad, z2=self.diag_z2, eta_hat=self.diag_eta_hat,
+            z1=self.theta - ref.angle_rad, z2=self.diag.z2_rad_s, eta_hat=self.diag.eta_hat,
             command_timeout=self.timeout_active, end_stop_contact=on_end_stop(self.theta, self.model.realism),
-            impact_speed=0.0, faults_active=faults.mask, ecu_fail_safe=self.diag_fail_safe,
+            impact_speed=0.0, faults_active=faults.mask, ecu_fail_safe=self.diag.fail_safe_code,
         ))  # fmt: skip
 
 
@@ -485,3 +453,7 @@ def _sent_before(timestamp: float, not_before: float) -> bool:
     if math.isinf(not_before):
         return True
     return 0.0 < timestamp < not_before and not_before - timestamp < TIMESTAMP_TRUST_S
+
+
+# PLANT_TIME_EPOCH_S and Send live with the bus port; readers import them from here too.
+__all__ = ["PLANT_TIME_EPOCH_S", "Abort", "EmulatorNode", "Send", "check_layout_fits", "status_cycle_note"]

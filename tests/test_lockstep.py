@@ -157,9 +157,8 @@ def test_a_command_sent_before_the_status_is_stale(contract: Contract) -> None:
 
 def test_a_second_emulator_on_the_bus_stops_the_run(contract: Contract) -> None:
     scenario, _ = case("case1")
-    other = EmulatorNode(scenario, contract, lambda m: None)
     frames: list[can.Message] = []
-    other._send = frames.append  # the other rig's frames, as they would reach us
+    other = EmulatorNode(scenario, contract, frames.append)  # the other rig's frames, as they would reach us
     for _ in range(6):  # a rig that started earlier: its counters differ from ours
         other.publish()
         other.advance()
