@@ -30,6 +30,20 @@ EXAMPLE_ECU = f"{sys.executable} {FIRMWARE} -i {{interface}} -c {{channel}} --bu
 QUIET = ("-p", "no:hypothesispytest")
 
 
+@pytest.fixture(scope="module", autouse=True)
+def numba_loaded_before_the_inner_runs() -> None:
+    """pytester's in-process runs drop, afterwards, every module first imported during them.
+
+    numba imports parts of itself on its first compile: first done inside an inner run, they
+    were imported again after it, and a later compile in this process (a sweep's batch kernel)
+    met two ``numba.core.types`` classes of one name ("AssertionError: <class
+    '...Dispatcher'>"). Compiled once here, numba is whole in the snapshot pytester restores.
+    """
+    import numba
+
+    assert numba.njit(lambda x: 2.0 * x)(1.0) == 2.0
+
+
 def rig_threads() -> list[str]:
     return [t.name for t in threading.enumerate() if t.name.startswith("etb-")]
 
