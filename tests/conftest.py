@@ -7,6 +7,7 @@ import shutil
 import sys
 from pathlib import Path
 
+import numpy as np
 import pytest
 from can.interfaces import virtual
 
@@ -21,6 +22,11 @@ SCENARIOS = ROOT / "scenarios"
 #: read them skip, saying so, on a machine that has neither.
 REALDATA = Path(os.environ.get("ETCS_REALDATA") or ROOT.parent / "shared" / "realdata")
 CASES = ("case1", "case2", "case3")
+
+
+def same_trace_bits(a: np.ndarray, b: np.ndarray) -> bool:
+    """Two traces equal bit for bit (NaN payloads and signed zeros included), as the golden digests judge."""
+    return a.shape == b.shape and bool(np.array_equal(a.view(np.uint64), b.view(np.uint64)))
 
 
 def console(name: str) -> str:

@@ -14,7 +14,6 @@ import typing
 from dataclasses import fields, replace
 from pathlib import Path
 
-import numpy as np
 import pytest
 from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
@@ -31,14 +30,10 @@ from etcs_common.throttle import PlantParams
 from hil.offline import kernel_row
 from hil.offline.batch import simulate_batch
 from hil.offline.simulate import SimulationResult, simulate
-from tests.conftest import ROOT, SCENARIOS, case
+from tests.conftest import ROOT, SCENARIOS, case, same_trace_bits
 from tests.test_compiled import controller_params
 
 ALL_SCENARIOS = sorted(SCENARIOS.rglob("*.yaml"))
-
-
-def same_trace_bits(a: np.ndarray, b: np.ndarray) -> bool:
-    return a.shape == b.shape and bool(np.array_equal(a.view(np.uint64), b.view(np.uint64)))
 
 
 def assert_same(batch: SimulationResult, scalar: SimulationResult) -> None:

@@ -32,17 +32,13 @@ from emulator.trace import COLUMNS, TraceRow
 from etcs_common.signals import Measurement, Reference
 from hil.offline import kernel_row
 from hil.offline.simulate import CHUNK_TICKS, simulate
-from tests.conftest import ROOT, SCENARIOS, case
+from tests.conftest import ROOT, SCENARIOS, case, same_trace_bits
 
 ALL_SCENARIOS = sorted(SCENARIOS.rglob("*.yaml"))
 
 
 def bits(*values: float) -> tuple[bytes, ...]:
     return tuple(struct.pack("<d", float(v)) for v in values)
-
-
-def same_trace_bits(a: np.ndarray, b: np.ndarray) -> bool:
-    return a.shape == b.shape and bool(np.array_equal(a.view(np.uint64), b.view(np.uint64)))
 
 
 # ---- whole runs ----------------------------------------------------------------------------------
