@@ -59,10 +59,15 @@ def crc8_j1850(data: Iterable[int]) -> int:
     return crc ^ 0xFF
 
 
+def crc_seed(arbitration_id: int) -> int:
+    """The contract's CRC register after the identifier's two bytes (little endian): where every frame's CRC starts."""
+    return CRC8_TABLE[CRC8_TABLE[0xFF ^ (arbitration_id & 0xFF)] ^ ((arbitration_id >> 8) & 0xFF)]
+
+
 def frame_crc(arbitration_id: int, payload: bytes | bytearray) -> int:
     """The contract's CRC: identifier (2 bytes, little endian), then payload bytes 1.. (byte 0 is the CRC)."""
     table = CRC8_TABLE
-    crc = table[table[0xFF ^ (arbitration_id & 0xFF)] ^ ((arbitration_id >> 8) & 0xFF)]
+    crc = crc_seed(arbitration_id)
     for byte in payload[1:]:
         crc = table[crc ^ byte]
     return crc ^ 0xFF
@@ -385,7 +390,7 @@ def _generate(message: Message, *, contract_crc: bool = True) -> tuple[str, dict
         add(f"    word |= _from_bytes(big.to_bytes({length}, 'big'), 'little')")
     add(f"    payload = bytearray(word.to_bytes({length}, 'little'))")
     frame_id = message.frame_id
-    seed = CRC8_TABLE[CRC8_TABLE[0xFF ^ (frame_id & 0xFF)] ^ ((frame_id >> 8) & 0xFF)]
+    seed = crc_seed(frame_id)
 
     def add_crc() -> None:
         """``crc`` := the contract's CRC over the identifier (``seed``) and bytes 1.. of ``payload``, unrolled."""

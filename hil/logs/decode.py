@@ -84,7 +84,7 @@ from typing import IO, Any, Literal, cast
 import numpy as np
 
 from dbc.codec import CRC8_TABLE as _CRC_TABLE
-from dbc.codec import bit_placement
+from dbc.codec import bit_placement, crc_seed
 from dbc.codec import narrow_ranges as _narrow_ranges
 from dbc.contract import (
     COMMAND,
@@ -886,7 +886,7 @@ class _Layout:
         checked = (by_name[COUNTER_SIGNAL], *(by_name[name] for name, _, _ in narrow))
         ranges = tuple((1 + k, low, high) for k, (_, low, high) in enumerate(narrow))
         frame_id = message.frame_id
-        seed = _CRC_TABLE[_CRC_TABLE[0xFF ^ (frame_id & 0xFF)] ^ ((frame_id >> 8) & 0xFF)]
+        seed = crc_seed(frame_id)
         return cls(message.name, frame_id, message.length, signals, checked, ranges, seed)
 
 
