@@ -32,6 +32,7 @@ _HERE = str(Path(__file__).resolve().parent)
 if _HERE not in sys.path:
     sys.path.insert(0, _HERE)
 
+import provision  # noqa: E402
 import vmrun  # noqa: E402
 
 #: The tests in ``guest/`` need the VM's vcan0: inside the VM (``ETCS_IN_VM=1``, set
@@ -41,17 +42,17 @@ collect_ignore = [] if os.environ.get("ETCS_IN_VM") == "1" else ["guest"]
 
 
 @pytest.fixture(scope="session")
-def vm() -> vmrun.VmAssets:
+def vm() -> provision.VmAssets:
     """The prepared VM assets, to pass as ``assets=`` to :func:`vmrun.run_in_vm`.
 
     Skips only when this host truly cannot run QEMU (not Linux, QEMU missing
     and not installable, no TCG). Any other problem, such as a failed kernel
     download, is raised, so a broken harness never passes as skipped.
     """
-    can_run, reason = vmrun.host_can_run_vm()
+    can_run, reason = provision.host_can_run_vm()
     if not can_run:
         pytest.skip(f"the CAN VM cannot run on this host: {reason}")
-    return vmrun.ensure_vm_assets()
+    return provision.ensure_vm_assets()
 
 
 # -- the in-VM suite: one boot for every test in guest/ ---------------------------------
@@ -116,7 +117,7 @@ def _read_junit(path: Path) -> tuple[list[GuestCase], float]:
 
 @pytest.fixture(scope="session")
 def guest_session(
-    vm: vmrun.VmAssets, tmp_path_factory: pytest.TempPathFactory, request: pytest.FixtureRequest
+    vm: provision.VmAssets, tmp_path_factory: pytest.TempPathFactory, request: pytest.FixtureRequest
 ) -> GuestSession:
     """Boot once and run ``pytest tests/vm/guest`` inside; raise if the harness failed."""
     out = tmp_path_factory.mktemp("guest")

@@ -24,6 +24,7 @@ import sys
 from pathlib import Path
 from typing import Any
 
+import provision
 import pytest
 import vmrun
 import yaml
@@ -63,7 +64,7 @@ class ConformanceBoot:
 
 
 @pytest.fixture(scope="module")
-def conformance(vm: vmrun.VmAssets, tmp_path_factory: pytest.TempPathFactory) -> ConformanceBoot:
+def conformance(vm: provision.VmAssets, tmp_path_factory: pytest.TempPathFactory) -> ConformanceBoot:
     out = tmp_path_factory.mktemp("conformance")
     command = shlex.join([sys.executable, "tests/vm/conformance_vm.py", "--out", str(out)])
     result = vmrun.run_in_vm(command, timeout_s=TIMEOUT_S, rwdir=out, cwd=ROOT, assets=vm)

@@ -16,6 +16,7 @@ import sys
 import time
 from pathlib import Path
 
+import provision
 import pytest
 import vmrun
 
@@ -100,7 +101,7 @@ def _vcan_script(out: Path) -> str:
 
 
 @pytest.fixture(scope="module")
-def vcan_boot(vm: vmrun.VmAssets, tmp_path_factory: pytest.TempPathFactory) -> VcanBoot:
+def vcan_boot(vm: provision.VmAssets, tmp_path_factory: pytest.TempPathFactory) -> VcanBoot:
     """One VM boot running all SocketCAN checks; the tests read its files."""
     out = tmp_path_factory.mktemp("vcan")
     (out / "receiver.py").write_text(RECEIVER_PY)
@@ -137,7 +138,7 @@ def test_python_can_socketcan_receives_a_cansend_frame(vcan_boot: VcanBoot) -> N
     assert received.splitlines() == ["READY", "RECV 321#CAFE"], received
 
 
-def test_exit_code_and_both_streams_reach_the_host(vm: vmrun.VmAssets) -> None:
+def test_exit_code_and_both_streams_reach_the_host(vm: provision.VmAssets) -> None:
     """The guest command's exit code and its stdout and stderr come back."""
     result = vmrun.run_in_vm(
         "echo to-stdout; echo to-stderr >&2; exit 7",
@@ -151,7 +152,7 @@ def test_exit_code_and_both_streams_reach_the_host(vm: vmrun.VmAssets) -> None:
     assert 0 < result.boot_s < result.elapsed_s
 
 
-def test_a_hung_vm_is_killed_and_reported(vm: vmrun.VmAssets) -> None:
+def test_a_hung_vm_is_killed_and_reported(vm: provision.VmAssets) -> None:
     """A run past its deadline raises instead of hanging or passing silently."""
     started = time.perf_counter()
     with pytest.raises(vmrun.VmTimeoutError, match="did not finish within 3 s"):
