@@ -64,6 +64,11 @@ BUS = ["-i", "socketcan", "-c", "vcan0"]
 #: The rig's own overruns allowed: a busy host stalls the VM's vCPUs for 10-70 ms now and then
 #: (tests/vm/README.md). An overrun is the machine's, not the firmware's; the count is reported.
 MAX_OVERRUN_SHARE = "0.1"
+#: The firmware's late, doubled or unasked answers taken as scheduling noise (the default is 1 %):
+#: the same stalls delay a Python firmware's answer past the next status now and then (1 of 75
+#: periods in a CI run, the reference ECU's latency p50 there 8.6 ms). A firmware late every
+#: period (``late_answer``) still fails by far.
+MAX_LATE_SHARE = "0.03"
 #: A fresh Python firmware (late_answer) imports python-can and cantools: up to 40 s here.
 READY_TIMEOUT_S = "180"
 
@@ -204,8 +209,8 @@ def etcs_hil(argv: list[str], log: Path, warm_up: list[str] | None = None) -> in
 def run_test(name: str, argv: list[str], out: Path, record: dict[str, Any], *, warm_up: bool = False,
              clock: str = "realtime") -> None:  # fmt: skip
     folder = out / name
-    options = [*BUS, "--clock", clock, "--no-plot", "--max-overrun-share", MAX_OVERRUN_SHARE, "--ecu-ready-timeout",
-               READY_TIMEOUT_S]  # fmt: skip
+    options = [*BUS, "--clock", clock, "--no-plot", "--max-overrun-share", MAX_OVERRUN_SHARE, "--max-late-share",
+               MAX_LATE_SHARE, "--ecu-ready-timeout", READY_TIMEOUT_S]  # fmt: skip
     ecu = argv[argv.index("--ecu") :] if "--ecu" in argv else []
     warm = ["test", str(WARM_UP), *ecu, *options, "--out", str(WORK / f"{name}-warm-up"), "--quiet"]
     started = time.monotonic()

@@ -20,5 +20,10 @@ expect:
   - {name: keeps_driving, signal: ETC_Command.Enable, equals: 1}
   - {name: settles_the_first_step, after: {step: 1}, until: {step: 2}, measure: settling_time_s, band_rad: 0.016,
      at_most: 0.6}
-  - {name: settles_after_the_transition, after: {step: 3}, measure: settling_time_s, band_rad: 0.008, at_most: 0.6}
-  - {name: holds_the_band, after: {t_s: 2.4}, measure: max_abs_error_rad, at_most: 0.008}
+  # 25 mrad, not 8, after the transition: at 25 Hz the plate can come to rest short of 0.4 rad and
+  # static friction holds it there against a firmware without strong integral action. In one CI run
+  # in the VM both the reference ECU and the C firmware stopped 17 and 21 mrad below the target, each
+  # asking a constant 1.44 V, having passed every other test; on the host in real time it ends 1.9 mrad
+  # off. The 8 mrad band is the contract's at 1 kHz (suites/conformance.yaml).
+  - {name: settles_after_the_transition, after: {step: 3}, measure: settling_time_s, band_rad: 0.025, at_most: 0.6}
+  - {name: holds_the_band, after: {t_s: 2.4}, measure: max_abs_error_rad, at_most: 0.025}
