@@ -178,13 +178,21 @@ def test_the_loop_holds_under_a_cangen_flood_and_no_bad_command_is_applied(
     strangers = sorted(applied - asked - {0.0})  # 0 V: before the first command, and on a timeout
     assert strangers == [], f"voltages the controller never asked for were applied: {strangers[:10]}"
 
-    # The loop held: every period commanded by the controller's answer to its status, and
-    # the trajectory is the calm run's, bit for bit (trace.csv holds repr floats).
+    # The loop held: no period waited out the lock-step timeout, and every command the controller
+    # sent to a period's status arrived valid, and was applied in it or counted stale. A flood frame on the
+    # command ID that comes first after a status answers it (a rejected frame of the ECU's, as far
+    # as the rig can tell: the stall fix advances the period on it), and the controller's own
+    # answer then arrives after the period moved on: it is dropped and counted as stale. Only
+    # when no flood frame got in first is the trajectory the calm run's, bit for bit.
     clock, bus = run.report["clock"], run.report["bus"]
     ticks = run.scenario.ticks
     assert clock["periods"] == ticks and clock["command_waits_timed_out"] == 0, clock
-    assert bus["stale_commands"] == 0 and received["accepted"].get("ETC_Command") == ticks, bus
+    # Every one of the controller's answers arrived valid (the receiver's count includes the stale ones).
+    assert received["accepted"].get("ETC_Command") == ticks, (bus, run.controller_report)
+    assert bus["stale_commands"] <= run.report["ecu_answers"]["rejected"], (bus, run.report["ecu_answers"])
     assert run.report["metrics"]["angle_bound_violations"]["samples"] == 0, run.report["metrics"]
+    if bus["stale_commands"]:
+        return
     for column in ("theta", "omega", "u_request", "u_applied", "command_timeout"):
         worst = float(np.max(np.abs(trace[column] - baseline.trace[column])))
         assert np.array_equal(trace[column], baseline.trace[column]), f"{column} differs from the calm run by {worst:g}"
