@@ -946,6 +946,13 @@ class _Accepted:
         self.timestamp, self.index, self.payload = [], [], []
         return whole[0], whole[1], whole[2]
 
+    def joined(self) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """(timestamps, indices, payloads), each one array; kept, as one chunk, for the chunks to come."""
+        if len(self.timestamp) > 1:
+            self.timestamp, self.index, self.payload = ([np.concatenate(c)] for c in
+                                                        (self.timestamp, self.index, self.payload))  # fmt: skip
+        return self.timestamp[0], self.index[0], self.payload[0]
+
 
 @dataclass
 class _ChannelState:
@@ -1194,6 +1201,96 @@ def _assemble(
 # -- the two implementations -----------------------------------------------------------------
 
 
+class LogDecoder:
+    """The decoding of a log as a stream: chunks of frames in, a :class:`DecodedLog` of all so far out.
+
+    :func:`decode_log` feeds it a file's chunks; a live bus feeds it python-can messages
+    (:meth:`feed_messages`). :meth:`snapshot` leaves what was fed in place, so it can be
+    asked again as more frames come; each call costs a pass over the accepted frames kept
+    (their chunks are joined into one array on the way, so a second call joins only the new).
+    Not thread-safe: one thread feeds and snapshots.
+    """
+
+    def __init__(
+        self,
+        contract: Contract,
+        *,
+        path: str | Path = "<bus>",
+        channel: str | None = None,
+        time_base: TimeBase = "auto",
+        cycle_s: float | None = None,
+    ) -> None:
+        self.contract = contract
+        self.path = Path(path)
+        self.channel = channel
+        self.time_base: TimeBase = time_base
+        self.cycle_s = cycle_s
+        self.channels = _Channels()
+        self._checker = _Checker(contract)
+
+    @property
+    def frames(self) -> int:
+        """Frames fed so far (of every channel and kind)."""
+        return self._checker.position
+
+    def feed(self, frames: _Frames) -> None:
+        """A chunk of frames in file order (codes of :attr:`channels`)."""
+        self._checker.feed(frames)
+
+    def feed_messages(self, messages: list[Any]) -> None:
+        """python-can messages in the order they came (a chunk of them; an empty list is nothing)."""
+        if messages:
+            self._checker.feed(_frames_of_messages(messages, self.channels))
+
+    def snapshot(self) -> DecodedLog:
+        """Everything fed so far, decoded; the decoder keeps it all and goes on."""
+        return self._decoded(release=False)
+
+    def _decoded(
+        self, *, release: bool, frames: int | None = None, unreadable: str | None = None, malformed: int = 0
+    ) -> DecodedLog:
+        """The log so far; ``release``: hand the accepted frames over and let the other channels' go (the end)."""
+        checker, channels, path, contract = self._checker, self.channels, self.path, self.contract
+        states = {channels.names[code]: state for code, state in checker.channels.items()}
+        summaries = [
+            ChannelSummary(name, s.frames, s.accepted.get(STATUS, 0), sum(s.accepted.values()), s.first_seen)
+            for name, s in states.items()
+        ]
+        chosen = _pick(path, summaries, self.channel)
+        state = states.get(chosen.name) if chosen is not None else None
+        if release:
+            for other in states.values():
+                if other is not state:
+                    other.messages.clear()  # another channel's frames are not reported: let them go now
+        per_message: dict[str, tuple[np.ndarray, np.ndarray, Mapping[str, np.ndarray]]] = {}
+        for name, layout in checker.layouts.items():
+            acc = state.messages.get(name) if state is not None else None
+            if acc is None or not acc.timestamp:
+                ts, index, payload = np.zeros(0), np.zeros(0, dtype=np.int64), np.zeros((0, 8), dtype=np.uint8)
+            else:
+                ts, index, payload = acc.take() if release else acc.joined()
+            per_message[name] = (ts, index, DecodedSignals(layout.signals, payload))
+        status_counter = per_message[STATUS][2][COUNTER_SIGNAL]
+        messages, base, period = _assemble(
+            path, contract, per_message, status_counter, time_base=self.time_base, cycle_s=self.cycle_s
+        )
+        foreign = dict.fromkeys(FOREIGN_KINDS, 0)
+        if state is not None:
+            foreign.update({k: v for k, v in state.foreign.items() if k != "other_channel"})
+        foreign["error"] = checker.errors
+        foreign["other_channel"] = sum(s.frames for name, s in states.items() if chosen is None or name != chosen.name)
+        receive = {
+            "accepted": dict(sorted(state.accepted.items())) if state else {},
+            "rejected": dict(sorted(state.rejected.items())) if state else {},
+            "lost_frames": state.lost_frames if state else 0,
+        }
+        return DecodedLog(
+            path, messages, checker.position if frames is None else frames, receive, foreign=foreign,
+            channel=chosen.name if chosen else self.channel, time_base=base, unreadable=unreadable,
+            malformed_lines=malformed, cycle_s=period, channels={str(name): s.frames for name, s in states.items()},
+        )  # fmt: skip
+
+
 def decode_log(
     path: str | Path,
     contract: Contract,
@@ -1215,57 +1312,21 @@ def decode_log(
 
     path = Path(path)
     suffix, compressed = log_format(path)
-    channels = _Channels()
+    decoder = LogDecoder(contract, path=path, channel=channel, time_base=time_base, cycle_s=cycle_s)
     reader: _CandumpChunks | _ReaderChunks
     if suffix == ".log":
-        reader = _CandumpChunks(path, compressed, channels, skip_bad=skip_bad, stop=stop)
+        reader = _CandumpChunks(path, compressed, decoder.channels, skip_bad=skip_bad, stop=stop)
     else:
-        reader = _ReaderChunks(path, channels, skip_bad=skip_bad, stop=stop)
-    checker = _Checker(contract)
+        reader = _ReaderChunks(path, decoder.channels, skip_bad=skip_bad, stop=stop)
     try:
         for frames in reader:
-            checker.feed(frames)
+            decoder.feed(frames)
             if stop is not None and stop():
                 break
     finally:
         reader.close()
-    states = {channels.names[code]: state for code, state in checker.channels.items()}
-    summaries = [
-        ChannelSummary(name, s.frames, s.accepted.get(STATUS, 0), sum(s.accepted.values()), s.first_seen)
-        for name, s in states.items()
-    ]
-    chosen = _pick(path, summaries, channel)
-    state = states.get(chosen.name) if chosen is not None else None
-    for other in states.values():
-        if other is not state:
-            other.messages.clear()  # another channel's frames are not reported: let them go now
-    per_message: dict[str, tuple[np.ndarray, np.ndarray, Mapping[str, np.ndarray]]] = {}
-    for name, layout in checker.layouts.items():
-        acc = state.messages.get(name) if state is not None else None
-        if acc is None or not acc.timestamp:
-            ts, index, payload = np.zeros(0), np.zeros(0, dtype=np.int64), np.zeros((0, 8), dtype=np.uint8)
-        else:
-            ts, index, payload = acc.take()
-        per_message[name] = (ts, index, DecodedSignals(layout.signals, payload))
-    status_counter = per_message[STATUS][2][COUNTER_SIGNAL]
-    messages, base, period = _assemble(
-        path, contract, per_message, status_counter, time_base=time_base, cycle_s=cycle_s
-    )
-    foreign = dict.fromkeys(FOREIGN_KINDS, 0)
-    if state is not None:
-        foreign.update({k: v for k, v in state.foreign.items() if k != "other_channel"})
-    foreign["error"] = checker.errors
-    foreign["other_channel"] = sum(s.frames for name, s in states.items() if chosen is None or name != chosen.name)
-    receive = {
-        "accepted": dict(sorted(state.accepted.items())) if state else {},
-        "rejected": dict(sorted(state.rejected.items())) if state else {},
-        "lost_frames": state.lost_frames if state else 0,
-    }
-    return DecodedLog(
-        path, messages, reader.frames, receive, foreign=foreign, channel=chosen.name if chosen else channel,
-        time_base=base, unreadable=reader.summary(), malformed_lines=reader.malformed, cycle_s=period,
-        channels={str(name): s.frames for name, s in states.items()},
-    )  # fmt: skip
+    return decoder._decoded(release=True, frames=reader.frames, unreadable=reader.summary(),
+                            malformed=reader.malformed)  # fmt: skip
 
 
 def _pick(path: Path, summaries: list[ChannelSummary], channel: str | None) -> ChannelSummary | None:
