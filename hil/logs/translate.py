@@ -64,27 +64,48 @@ def translate_log(
     """
     from etcs_common.errors import ConfigError
 
-    receiver = LayoutReceiver(layout, "monitor")
-    encoders = {name: FrameEncoder(contract.message(name)) for name in _CARRIED}
+    translator = LayoutTranslator(layout, contract)
     log = LogFrames(source, stop=stop)
     writer: MessageWriter = can.Logger(str(target))
     try:
         for msg in log:
-            _translate(msg, receiver, encoders, writer)
+            for frame in translator.translate(msg):
+                writer.on_message_received(frame)
     finally:
         writer.stop()
         log.close()
     problem = log.summary()
     if problem is not None and not skip_bad and not log.stopped_by_request:
         raise ConfigError([f"{source}: {problem} (--skip-bad keeps what could be read)"])
-    stats = receiver.stats
-    receive = {"accepted": dict(sorted(stats.accepted.items())), "rejected": dict(sorted(stats.rejected.items())),
-               "lost_frames": stats.lost_frames}  # fmt: skip
-    return TranslatedLog(target, log.frames, receive, stats.unknown_id, log.malformed, problem)
+    return TranslatedLog(target, log.frames, translator.receive(), translator.unknown_frames, log.malformed, problem)
+
+
+class LayoutTranslator:
+    """A mapped layout's frames as the contract's, one frame at a time: :func:`translate_log` and the live monitor."""
+
+    def __init__(self, layout: BusMapping, contract: Contract) -> None:
+        self.receiver = LayoutReceiver(layout, "monitor")
+        self.encoders = {name: FrameEncoder(contract.message(name)) for name in _CARRIED}
+
+    def translate(self, msg: can.Message) -> list[can.Message]:
+        """The contract frames ``msg`` completes (none, one or several), stamped with its time and channel."""
+        out: list[can.Message] = []
+        _translate(msg, self.receiver, self.encoders, out.append)
+        return out
+
+    def receive(self) -> dict[str, Any]:
+        """The layout receiver's counts, by its message names."""
+        stats = self.receiver.stats
+        return {"accepted": dict(sorted(stats.accepted.items())), "rejected": dict(sorted(stats.rejected.items())),
+                "lost_frames": stats.lost_frames}  # fmt: skip
+
+    @property
+    def unknown_frames(self) -> int:
+        return self.receiver.stats.unknown_id
 
 
 def _translate(
-    msg: can.Message, receiver: LayoutReceiver, encoders: dict[str, FrameEncoder], writer: MessageWriter
+    msg: can.Message, receiver: LayoutReceiver, encoders: dict[str, FrameEncoder], write: Callable[[can.Message], None]
 ) -> None:
     lost_before = receiver.stats.lost_frames
     results = receiver.receive_all(msg)
@@ -102,4 +123,4 @@ def _translate(
             frame.data[0] ^= 0xFF  # rejected by the layout's checks: rejected by the contract's CRC too
         frame.channel = msg.channel
         frame.is_rx = msg.is_rx
-        writer.on_message_received(frame)
+        write(frame)
