@@ -290,6 +290,91 @@ def add_realtime_arguments(parser: argparse.ArgumentParser) -> None:
     )  # fmt: skip
 
 
+#: The control API (``--control``): where it listens unless told, and the token's environment variable.
+DEFAULT_CONTROL_HOST = "127.0.0.1"
+CONTROL_TOKEN_ENV = "ETCS_CONTROL_TOKEN"
+#: Shortest token accepted: a bearer token is the only lock on a non-loopback bind.
+MIN_CONTROL_TOKEN_CHARS = 16
+
+
+@dataclass(frozen=True)
+class ControlAddress:
+    """Where the control API listens (``--control [HOST:]PORT``; port 0: any free port)."""
+
+    host: str
+    port: int
+
+    def __str__(self) -> str:
+        return f"[{self.host}]:{self.port}" if ":" in self.host else f"{self.host}:{self.port}"
+
+
+def control_address(text: str) -> ControlAddress:
+    """An argparse ``type``: ``PORT``, ``HOST:PORT`` or ``[IPV6]:PORT`` (one line naming what is wrong)."""
+    host, port_text = DEFAULT_CONTROL_HOST, text
+    if text.startswith("["):
+        inside, bracket, rest = text[1:].partition("]")
+        if not bracket or not rest.startswith(":"):
+            raise argparse.ArgumentTypeError(f"expected [HOST:]PORT, e.g. 8765 or [::1]:8765, but got {text[:60]!r}")
+        host, port_text = inside, rest[1:]
+    elif ":" in text:
+        host, _, port_text = text.rpartition(":")
+    if not port_text.isascii() or not port_text.isdigit() or not 0 <= int(port_text) <= 65535:
+        raise argparse.ArgumentTypeError(f"expected [HOST:]PORT with a port in 0..65535 (0: any free one), but got "
+                                         f"{text[:60]!r}")  # fmt: skip
+    if not host or not re.fullmatch(r"[A-Za-z0-9.:%_-]{1,253}", host):
+        raise argparse.ArgumentTypeError(f"expected [HOST:]PORT with a host name or address, but got {text[:60]!r}")
+    return ControlAddress(host, int(port_text))
+
+
+def add_control_arguments(parser: argparse.ArgumentParser) -> None:
+    """``--control [HOST:]PORT`` and ``--control-token TOKEN``: the live control API of an emulator run."""
+    group = parser.add_argument_group("control API", "watch and steer the run over HTTP (docs/live.md)")
+    group.add_argument(
+        "--control", type=control_address, default=None, metavar="[HOST:]PORT",
+        help=f"serve the live page and the control API here (host default {DEFAULT_CONTROL_HOST}; port 0: any free "
+        "port, printed on stderr); another host than the loopback needs --control-token",
+    )  # fmt: skip
+    add_control_token_argument(group)
+
+
+def add_control_token_argument(parser: argparse.ArgumentParser | argparse._ArgumentGroup) -> None:
+    parser.add_argument(
+        "--control-token", default=None, metavar="TOKEN",
+        help=f"bearer token every API request must carry (default: ${CONTROL_TOKEN_ENV}; at least "
+        f"{MIN_CONTROL_TOKEN_CHARS} characters, e.g. from python -c 'import secrets; print(secrets.token_urlsafe())')",
+    )  # fmt: skip
+
+
+def control_token(args: argparse.Namespace) -> str | None:
+    """The token of ``--control-token``, else of the environment variable; None: no token."""
+    return getattr(args, "control_token", None) or os.environ.get(CONTROL_TOKEN_ENV) or None
+
+
+def is_loopback(host: str) -> bool:
+    """Whether ``host`` is the loopback (localhost, 127.0.0.0/8, ::1); any other name may resolve anywhere."""
+    import ipaddress
+
+    bare = host.strip("[]")
+    if bare.lower() == "localhost":
+        return True
+    try:
+        return ipaddress.ip_address(bare).is_loopback
+    except ValueError:
+        return False
+
+
+def check_control_bind(host: str, token: str | None, *, flag: str = "--control") -> None:
+    """A non-loopback bind needs a token, and a token must be long and header-safe (one-line ConfigError)."""
+    if token is not None:
+        if len(token) < MIN_CONTROL_TOKEN_CHARS or not token.isascii() or not token.isprintable() or " " in token:
+            raise ConfigError([f"--control-token: expected at least {MIN_CONTROL_TOKEN_CHARS} printable ASCII "
+                               "characters without spaces (e.g. python -c 'import secrets; "
+                               f"print(secrets.token_urlsafe())'), but got {len(token)} characters"])  # fmt: skip
+    elif not is_loopback(host):
+        raise ConfigError([f"{flag} {host}: binding beyond the loopback needs a bearer token (--control-token, or "
+                           f"${CONTROL_TOKEN_ENV})"])  # fmt: skip
+
+
 #: The channel each interface takes when -c is not given; any other interface gets python-can's
 #: own default, or, where its backend has none (kvaser, slcan, serial, ...), must be given -c.
 DEFAULT_CHANNELS = {

@@ -19,7 +19,7 @@ Endpoints (every error is ``{"error": "one line"}`` with its status; the loop go
   ``POST /api/simulation/{pause,resume,step}``, ``POST /api/events``, ``POST /api/captures``,
   ``DELETE /api/captures/{name}``, ``GET /api/steering``.
 
-Safety. Loopback by default; any other address needs a token (:func:`check_bind`). With a token,
+Safety. Loopback by default; any other address needs a token (:func:`etcs_common.cli.check_control_bind`). With a token,
 every ``/api`` request needs ``Authorization: Bearer TOKEN`` (compared with hmac.compare_digest),
 or the page's cookie: the page is opened once as ``http://HOST:PORT/?token=TOKEN``, which sets an
 HttpOnly, SameSite=Strict cookie and redirects to ``/`` (the token leaves the address bar and the
@@ -37,7 +37,6 @@ from __future__ import annotations
 import asyncio
 import contextlib
 import hmac
-import ipaddress
 import json
 import math
 import mimetypes
@@ -53,14 +52,13 @@ from urllib.parse import urlsplit
 
 from aiohttp import ClientSession, ClientTimeout, WSCloseCode, WSMsgType, web
 
+from etcs_common.cli import check_control_bind, is_loopback
 from etcs_common.errors import ConfigError
 
 STATIC_DIR = Path(__file__).with_name("static")
 DEFAULT_HOST = "127.0.0.1"
 #: The cookie the page carries the token in (set by ``GET /?token=``).
 TOKEN_COOKIE = "etcs_control_token"
-#: Shortest token accepted: a bearer token is the only lock on a non-loopback bind.
-MIN_TOKEN_CHARS = 16
 MAX_ERROR_CHARS = 300
 MAX_STREAM_HZ = 30.0
 LOOPBACK_NAMES = ("localhost", "127.0.0.1", "::1")
@@ -108,28 +106,6 @@ class Limits:
     stream_queue: int = 8  # messages waiting for one client
     stream_buffer_bytes: int = 256 * 1024  # bytes its socket may hold unsent, past which it is dropped
     proxy_timeout_s: float = 5.0
-
-
-def is_loopback(host: str) -> bool:
-    if host.strip("[]").lower() == "localhost":
-        return True
-    try:
-        return ipaddress.ip_address(host.strip("[]")).is_loopback
-    except ValueError:
-        return False  # a host name other than localhost: it may resolve anywhere
-
-
-def check_bind(host: str, token: str | None, *, flag: str = "--control") -> None:
-    """A non-loopback bind needs a token, and a token must be long and header-safe (one-line ConfigError)."""
-    where = f"{flag} {host}"
-    if token is not None:
-        if len(token) < MIN_TOKEN_CHARS or not token.isascii() or not token.isprintable() or " " in token:
-            raise ConfigError([f"--control-token: expected at least {MIN_TOKEN_CHARS} printable ASCII characters "
-                               "without spaces (e.g. python -c 'import secrets; print(secrets.token_urlsafe())'), "
-                               f"but got {len(token)} characters"])  # fmt: skip
-    elif not is_loopback(host):
-        raise ConfigError([f"{where}: binding beyond the loopback needs a bearer token (--control-token, or the "
-                           "ETCS_CONTROL_TOKEN environment variable)"])  # fmt: skip
 
 
 def fault_kinds() -> dict[str, dict[str, Any]]:
@@ -349,7 +325,7 @@ def serve(
     ConfigError (one line, exit 2) for a non-loopback ``host`` without ``token``, a bad
     ``proxy_control`` URL, or an address that cannot be listened on.
     """
-    check_bind(host, token)
+    check_control_bind(host, token)
     if steering is not None and proxy_control is not None:
         raise ValueError("serve: a steering or a proxied control URL, not both")
     if proxy_control is not None:
