@@ -515,7 +515,7 @@ class _App:
         if offered is not None and self.token is not None:
             if not hmac.compare_digest(offered.encode(), self.token):
                 raise RequestError(401, "token: not this server's --control-token")
-            response = web.HTTPSeeOther("/")
+            response = web.Response(status=303, headers={"Location": "/"})
             response.set_cookie(TOKEN_COOKIE, offered, httponly=True, samesite="Strict", path="/")
             return response
         return self.file(STATIC_DIR / "index.html", page=True)
