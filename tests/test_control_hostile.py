@@ -21,7 +21,7 @@ import pytest
 
 from etcs_common.errors import ConfigError
 from hil.live.client import ControlClient, ControlError
-from hil.live.server import LiveServer, Limits, serve
+from hil.live.server import Limits, LiveServer, serve
 
 TOKEN = "a-test-token-of-enough-characters"
 #: Generous wall bounds for things that happen "soon" (never asserted as durations).
@@ -254,7 +254,7 @@ def test_wrong_types_and_values_of_a_stimulus(steering: FakeSteering, body: dict
 
 
 def test_wrong_fault_and_step_bodies(steering: FakeSteering) -> None:
-    client_calls = [
+    client_calls: list[tuple[str, str, dict[str, Any] | None, int, str]] = [
         ("POST", "/api/faults", {"kind": 3}, 400, "key 'kind': expected a string"),
         ("POST", "/api/faults", {"kind": "tps_offset", "offset_v": "big"}, 400, "key 'offset_v': expected a number"),
         ("POST", "/api/faults", {"kind": "tps_offset", "start_s": 1.0}, 400, "unknown key 'start_s'"),
@@ -403,7 +403,7 @@ def test_too_many_requests_get_429_and_the_others_go_on(steering: FakeSteering) 
     limits = Limits(rate_per_s=0.5, burst=5)
     with running(steering, limits=limits) as server:
         client = ControlClient(server.url)
-        answers = []
+        answers: list[int | None] = []
         for _ in range(20):
             try:
                 client.mark("flood")
@@ -445,12 +445,13 @@ def _handshake(port: int, path: str = "/api/stream?hz=30") -> socket.socket:
     sock.setsockopt(socket.SOL_SOCKET, socket.SO_RCVBUF, 4096)
     sock.settimeout(PATIENCE_S)
     sock.connect(("127.0.0.1", port))
-    sock.sendall((f"GET {path} HTTP/1.1\r\nHost: 127.0.0.1:{port}\r\nUpgrade: websocket\r\nConnection: Upgrade\r\n"
-                  "Sec-WebSocket-Key: dGhlIHNhbXBsZSBub25jZQ==\r\nSec-WebSocket-Version: 13\r\n\r\n").encode())  # fmt: skip
-    head = b""
-    while b"\r\n\r\n" not in head:
-        head += sock.recv(1)
-    assert head.startswith(b"HTTP/1.1 101"), head
+    head = (f"GET {path} HTTP/1.1\r\nHost: 127.0.0.1:{port}\r\nUpgrade: websocket\r\nConnection: Upgrade\r\n"
+            "Sec-WebSocket-Key: dGhlIHNhbXBsZSBub25jZQ==\r\nSec-WebSocket-Version: 13\r\n\r\n")  # fmt: skip
+    sock.sendall(head.encode())
+    answer = b""
+    while b"\r\n\r\n" not in answer:
+        answer += sock.recv(1)
+    assert answer.startswith(b"HTTP/1.1 101"), answer
     return sock
 
 
