@@ -104,7 +104,7 @@ def _band(trace: Trace, report: dict[str, Any]) -> np.ndarray:
     band = np.full(len(t), np.nan)
     for window in report.get("metrics", {}).get("windows", []):
         inside = (t >= window["from_s"] - 1e-12) & (t <= window["to_s"] + 1e-12)
-        band[inside] = window["settling_band_rad"]
+        band[inside] = window.get("settling_band_rad", np.nan)  # a window with no rows has no band
     return band
 
 
