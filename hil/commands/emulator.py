@@ -8,17 +8,22 @@ from __future__ import annotations
 
 import argparse
 import sys
+import threading
 from collections.abc import Sequence
 from pathlib import Path
+from typing import TYPE_CHECKING
 
 from etcs_common.cli import (
     add_bus_arguments,
+    add_control_arguments,
     add_log_argument,
     add_mapping_argument,
     add_realtime_arguments,
     add_verdict_arguments,
     bus_report,
     channel_of,
+    check_control_bind,
+    control_token,
     log_channel,
     number,
     open_bus,
@@ -29,7 +34,15 @@ from etcs_common.cli import (
 )
 from etcs_common.heartbeat import add_heartbeat_argument, heartbeat_from
 
+if TYPE_CHECKING:
+    from dbc.contract import Contract
+    from dbc.mapping import BusMapping
+    from emulator.scenario import Scenario
+    from hil.live.session import LiveSession
+
 PROG = "etcs-emulator"
+#: The steered run's replay (``--control`` with ``--out``).
+STEERING_FILE = "steering.yaml"
 
 
 def _parser() -> argparse.ArgumentParser:
@@ -62,6 +75,7 @@ def _parser() -> argparse.ArgumentParser:
     add_verdict_arguments(parser, OPTIONAL_CHECKS)
     parser.add_argument("--ready", action="store_true", help="print READY on stdout when the clock is about to start")
     add_heartbeat_argument(parser)
+    add_control_arguments(parser)
     parser.add_argument("--quiet", action="store_true", help="do not print the metrics table")
     parser.add_argument("--no-plot", action="store_true", help="do not write plot.png (matplotlib is slow to start)")
     add_bus_arguments(parser)
@@ -69,31 +83,55 @@ def _parser() -> argparse.ArgumentParser:
 
 
 def _body(args: argparse.Namespace) -> int:
-    from dbc.contract import COMMAND, load_contract
-    from dbc.layout import bus_options, layout_summary, load_layout, message_carrying
-    from emulator.clocks import RealTimeOptions
+    from dbc.contract import load_contract
+    from dbc.layout import load_layout
     from emulator.node import check_layout_fits
-    from emulator.runner import run_emulator
     from emulator.scenario import load_scenario
-    from hil.progress import Progress
-    from hil.results.conformance import answers_summary, ecu_checks, undriven_rows
-    from hil.results.outputs import OUTPUT_FILES, build_report, end_of_run, log_path_of, write_outputs
-    from hil.results.tables import metrics_table
-    from hil.results.verdict import clock_check
+    from hil.results.outputs import OUTPUT_FILES, log_path_of
 
     scenario = load_scenario(args.scenario, duration_s=args.duration)
     layout = load_layout(args.mapping, "etb")
     if layout is not None:
         check_layout_fits(scenario, layout)
     refuse_in_process_bus(args, PROG)
+    token = control_token(args)
+    if args.control is not None:
+        check_control_bind(args.control.host, token)
     out_dir = args.out
     if out_dir is not None:
-        prepare_out_dir(out_dir, files=OUTPUT_FILES)
+        prepare_out_dir(out_dir, files=(*OUTPUT_FILES, *((STEERING_FILE,) if args.control is not None else ())))
     log_path = log_path_of(args, out_dir)
     contract = load_contract()
     stop = stop_on_signals()
+    session = None
+    if args.control is not None:
+        from hil.live.session import start_session
+
+        session = start_session(args.control.host, args.control.port, token, scenario, contract, args.clock,
+                                layout=layout, late_share=args.max_late_share, prog=PROG)  # fmt: skip
+    try:
+        return _run(args, scenario, contract, layout, out_dir, log_path, stop, session)
+    finally:
+        if session is not None:
+            session.close()
+
+
+def _run(args: argparse.Namespace, scenario: Scenario, contract: Contract, layout: BusMapping | None,
+         out_dir: Path | None, log_path: Path | None, stop: threading.Event,
+         session: LiveSession | None) -> int:  # fmt: skip
+    from dbc.contract import COMMAND
+    from dbc.layout import bus_options, layout_summary, message_carrying
+    from emulator.clocks import RealTimeOptions
+    from emulator.runner import run_emulator
+    from hil.progress import Progress
+    from hil.results.conformance import answers_summary, ecu_checks, undriven_rows
+    from hil.results.outputs import build_report, end_of_run, write_outputs
+    from hil.results.tables import metrics_table
+    from hil.results.verdict import clock_check
+
     bus = open_bus(args, **bus_options(layout))
     bar = Progress(scenario.ticks, unit="period", desc=scenario.name, enabled=not args.quiet)
+    steered = session.emulator_options(out_dir / "captures" if out_dir is not None else None) if session else {}
     try:
         result = run_emulator(
             bus, scenario, contract, args.clock, log_path=log_path,
@@ -101,6 +139,7 @@ def _body(args: argparse.Namespace) -> int:
             lockstep_commands=args.lockstep_commands, realtime=RealTimeOptions(args.rt_priority, args.busy_wait),
             on_ready=(lambda: print("READY", flush=True)) if args.ready else None,
             heartbeat=heartbeat_from(args.heartbeat), layout=layout, progress=bar.to if bar.shown else None,
+            **steered,
         )  # fmt: skip
     finally:
         bar.close()
@@ -117,12 +156,15 @@ def _body(args: argparse.Namespace) -> int:
             "interface": args.interface, "channel": channel_of(args), "bus_kwargs": args.bus_kwargs,
             **bus_report(args, **bus_options(layout)), "layout": layout_summary(layout), "clock": clock,
             "bus": result.summary(), "ecu_answers": answers_summary(result.answers),
+            **(session.report_part() if session is not None else {}),
         },
         checks=checks, fail_on=args.fail_on, source=args.scenario,
         undriven=undriven_rows(result.answers, result.trace),
     )  # fmt: skip
     if out_dir is not None:
         write_outputs(out_dir, result.trace, report, plot_png=not args.no_plot, bus_log=log_path)
+        if session is not None:
+            session.write_replay(out_dir, args.scenario)
     if not args.quiet:
         print(metrics_table(report))
     command = message_carrying(layout, "voltage_request_v", COMMAND)

@@ -16,6 +16,7 @@ from typing import TYPE_CHECKING, Any
 from etcs_common.cli import (
     IN_PROCESS_INTERFACES,
     add_bus_arguments,
+    add_control_arguments,
     add_log_argument,
     add_mapping_argument,
     add_realtime_arguments,
@@ -23,6 +24,8 @@ from etcs_common.cli import (
     bus_argv,
     bus_report,
     channel_of,
+    check_control_bind,
+    control_token,
     log_channel,
     open_bus,
     prepare_out_dir,
@@ -32,11 +35,16 @@ from etcs_common.cli import (
 from etcs_common.heartbeat import add_heartbeat_argument, heartbeat_from
 
 if TYPE_CHECKING:
+    import threading
+
     from controller.params import ControllerParams
+    from dbc.contract import Contract
     from dbc.mapping import BusMapping
+    from emulator.clocks import RealTimeOptions
     from emulator.node import Abort
     from emulator.scenario import Scenario
     from emulator.trace import Trace
+    from hil.live.session import LiveSession
 
 
 def add_parser(subparsers: Any) -> argparse.ArgumentParser:
@@ -49,31 +57,63 @@ def add_parser(subparsers: Any) -> argparse.ArgumentParser:
     add_realtime_arguments(p)
     add_heartbeat_argument(p)
     add_bus_arguments(p)
+    add_control_arguments(p)
     add_case_outputs(p, clock=True)
     return p
 
 
 def run(args: argparse.Namespace) -> int:
+    if args.control is not None:
+        from etcs_common.errors import ConfigError
+
+        check_control_bind(args.control.host, control_token(args))
+        if args.controller is not None and len(args.controller) > 1:
+            raise ConfigError(["--control: steers one run, but several laws would run (give --controller one law)"])
     return run_laws(args, "run", run_one)
 
 
 def run_one(args: argparse.Namespace) -> Outcome:
-    """One law's run (``args.controller`` names one law, or None for the scenario's)."""
+    """One law's run (``args.controller`` names one law, or None for the scenario's); steered with ``--control``."""
     from dbc.contract import load_contract
-    from dbc.layout import bus_options, layout_summary
     from emulator.clocks import RealTimeOptions
-    from hil.progress import Progress
-    from hil.results.conformance import answers_summary, ecu_checks, undriven_rows
-    from hil.results.outputs import build_report, log_path_of
-    from hil.results.verdict import clock_check
-    from hil.rig.closed_loop import RunResult, run_two_processes, run_virtual
+    from hil.results.outputs import log_path_of
 
     case = load_case(args, "run", mapping=args.mapping)
-    scenario, controller, layout = case.scenario, case.controller, case.layout
+    scenario, layout = case.scenario, case.layout
     contract = load_contract()
     stop = stop_on_signals()
     log_path = log_path_of(args, case.out_dir)
     realtime = RealTimeOptions(args.rt_priority, args.busy_wait)
+    session = None
+    if args.control is not None:
+        from hil.live.session import start_session
+
+        session = start_session(args.control.host, args.control.port, control_token(args), scenario, contract,
+                                args.clock, layout=layout, late_share=args.max_late_share, prog=PROG,
+                                mode="run")  # fmt: skip
+    try:
+        outcome = _run_one(args, case, contract, stop, log_path, realtime, session)
+        if session is not None:
+            session.write_replay(case.out_dir, args.scenario)
+        return outcome
+    finally:
+        if session is not None:
+            session.close()
+
+
+def _run_one(args: argparse.Namespace, case: Case, contract: Contract, stop: threading.Event,
+             log_path: Path | None, realtime: RealTimeOptions, session: LiveSession | None) -> Outcome:  # fmt: skip
+    from dbc.layout import bus_options, layout_summary
+    from hil.progress import Progress
+    from hil.results.conformance import answers_summary, ecu_checks, undriven_rows
+    from hil.results.outputs import build_report
+    from hil.results.verdict import clock_check
+    from hil.rig.closed_loop import RunResult, run_two_processes, run_virtual
+
+    scenario, controller, layout = case.scenario, case.controller, case.layout
+    steered: dict[str, Any] = {}
+    if session is not None:  # the monitor's frames come through run_emulator's listeners, where it takes them
+        steered = {"steering": session.steering, "captures_dir": case.out_dir / "captures"}
     bar = Progress(scenario.ticks, unit="period", desc=scenario.name, enabled=not args.quiet)
     progress = bar.to if bar.shown else None
     try:
@@ -81,7 +121,7 @@ def run_one(args: argparse.Namespace) -> Outcome:
             run: RunResult = run_virtual(
                 scenario, controller, contract, args.clock, log_path=log_path,
                 channel=args.channel, stop=stop, realtime=realtime, interface=args.interface,
-                heartbeat=heartbeat_from(args.heartbeat), layout=layout, progress=progress,
+                heartbeat=heartbeat_from(args.heartbeat), layout=layout, progress=progress, **steered,
             )  # fmt: skip
         else:
             if args.interface == "udp_multicast" and args.channel is None and "port" not in args.bus_kwargs:
@@ -93,7 +133,7 @@ def run_one(args: argparse.Namespace) -> Outcome:
                 run = run_two_processes(
                     args.scenario, scenario, contract, args.clock, bus, bus_argv(args), law=controller.law,
                     log_path=log_path, channel_name=log_channel(args), stop=stop, realtime=realtime,
-                    heartbeat=heartbeat_from(args.heartbeat), layout=layout, progress=progress,
+                    heartbeat=heartbeat_from(args.heartbeat), layout=layout, progress=progress, **steered,
                 )  # fmt: skip
             finally:
                 bus.shutdown()
@@ -117,6 +157,7 @@ def run_one(args: argparse.Namespace) -> Outcome:
             "clock": clock,
             "bus": run.emulator.summary(), "ecu_answers": answers_summary(run.emulator.answers),
             "controller_node": run.controller,
+            **(session.report_part() if session is not None else {}),
         },
         checks=checks, fail_on=args.fail_on, source=args.scenario,
         undriven=undriven_rows(run.emulator.answers, run.emulator.trace),

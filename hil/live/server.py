@@ -62,6 +62,8 @@ TOKEN_COOKIE = "etcs_control_token"
 MAX_ERROR_CHARS = 300
 MAX_STREAM_HZ = 30.0
 LOOPBACK_NAMES = ("localhost", "127.0.0.1", "::1")
+#: A Steering's kinds of refusal (SteeringError.refusal) as HTTP statuses.
+REFUSAL_STATUS = {"invalid": 400, "not_found": 404, "conflict": 409, "busy": 429}
 Handler = Callable[[web.Request], Awaitable[web.StreamResponse]]
 
 
@@ -440,8 +442,9 @@ class _App:
             return await handler(request)
         except RequestError as exc:
             return error_response(exc.status, str(exc), exc.headers)
-        except ConfigError as exc:  # a Steering's validation: the scenario file's one-line problems
-            return error_response(getattr(exc, "http_status", 400), "; ".join(exc.problems) or str(exc))
+        except ConfigError as exc:  # a Steering's refusal: the scenario file's one-line problems, and its kind
+            status = REFUSAL_STATUS.get(getattr(exc, "refusal", "invalid"), 400)
+            return error_response(status, "; ".join(exc.problems) or str(exc))
         except web.HTTPException as exc:
             if exc.status < 400:
                 raise
