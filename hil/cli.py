@@ -28,6 +28,7 @@ COMMANDS = {
     "resim": "hil.commands.resim",
     "diff": "hil.commands.diff",
     "record": "hil.commands.record",
+    "monitor": "hil.commands.monitor",
     "mapping": "hil.commands.mapping",
     "sweep": "hil.commands.sweep",
     "test": "hil.commands.test",
