@@ -171,7 +171,7 @@ def controller_params_from_mapping(data: Any, *, source: str, key: str = "contro
 #: files but may not import the emulator; a test holds the two equal).
 SCENARIO_KEYS = ("name", "description", "duration_s", "control_period_s", "substeps", "seed", "command_timeout_s",
                  "initial_state", "plant", "disturbance", "phases", "metrics", "faults", "rig_control", "expect",
-                 "controller")
+                 "stimulus", "events", "controller")
 
 
 def controller_file_keys() -> tuple[str, ...]:

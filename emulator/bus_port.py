@@ -107,11 +107,7 @@ class BusPort:
     def emit(self, msg: can.Message, tick: int) -> None:
         """Stamp one frame (plant time of period ``tick``, or wall time), send it, log it if it went out."""
         msg.is_rx = False  # the bus log marks our own frames T, received ones R
-        msg.timestamp = (
-            PLANT_TIME_EPOCH_S + tick * self._period_s
-            if self._plant_timestamps or self._wall_time is None
-            else self._wall_time()
-        )
+        msg.timestamp = self.stamp(tick)
         try:
             went_out = self._send(msg)
         except BusSendError as exc:  # the bus refuses everything: stop here, with what was recorded
@@ -124,6 +120,12 @@ class BusPort:
         self.frames_sent += 1
         for listener in self._listeners:
             listener(msg)
+
+    def stamp(self, tick: int) -> float:
+        """The time a frame sent in period ``tick`` is stamped with: plant time (lock-step), or wall time."""
+        if self._plant_timestamps or self._wall_time is None:
+            return PLANT_TIME_EPOCH_S + tick * self._period_s
+        return self._wall_time()
 
     def due(self, name: str, raw: tuple[int, ...], tick: int) -> bool:
         """Whether a message sent every N periods and on change goes out in period ``tick``."""

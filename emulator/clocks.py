@@ -20,6 +20,8 @@ import can
 import numpy as np
 
 Receive = Callable[[float], "can.Message | None"]
+#: Called by the lock-step clock before each period starts: blocks while the run is paused (emulator.steering).
+Gate = Callable[["threading.Event | None"], None]
 
 
 class Node(Protocol):
@@ -116,6 +118,9 @@ class LockStepClock:
     across processes it advances period k; an ECU that answers only its newest status
     is back in step at its next answer. With ``commands="stream"`` every valid command
     advances one period in the order it arrives.
+
+    ``gate`` (the control API's pause and step) is called before each period starts; it may
+    block, and returns when the period may go (or ``stop`` is set).
     """
 
     kind = "lockstep"
@@ -127,6 +132,7 @@ class LockStepClock:
         *,
         commands: str = "answers",
         wall_time: Callable[[], float] = time.time,
+        gate: Gate | None = None,
     ) -> None:
         if commands not in LOCKSTEP_COMMANDS:
             raise ValueError(f"commands: expected one of {LOCKSTEP_COMMANDS}, but got {commands!r}")
@@ -135,11 +141,12 @@ class LockStepClock:
         self.answers_only = commands == "answers"
         # Frames are stamped on the wall clock (python-can's virtual bus, SocketCAN, UDP).
         self.wall_time = wall_time
+        self.gate = gate
 
     def run(self, node: Node, receive: Receive, stop: threading.Event | None = None) -> ClockStats:
         stats = ClockStats(self.kind, self.period_s)
         begin = time.perf_counter()
-        status_sent = self._publish(node)
+        status_sent = self._publish(node, stop)
         published = time.perf_counter()
         while not node.finished and node.abort is None and not (stop is not None and stop.is_set()):
             deadline = time.perf_counter() + self.wall_timeout_s
@@ -166,14 +173,16 @@ class LockStepClock:
                         break
                     node.handle(msg, 0.0, not_before=math.inf)
             if not node.finished:
-                status_sent = self._publish(node)
+                status_sent = self._publish(node, stop)
                 published = time.perf_counter()
         node.finish()
         stats.wall_s = time.perf_counter() - begin
         return stats
 
-    def _publish(self, node: Node) -> float | None:
-        """Publish the period; the wall time before it, below which no command answers it."""
+    def _publish(self, node: Node, stop: threading.Event | None = None) -> float | None:
+        """Publish the period once the gate lets it start; the wall time before, below which no command answers it."""
+        if self.gate is not None:
+            self.gate(stop)
         sent = self.wall_time() if self.answers_only else None
         node.publish()
         return sent

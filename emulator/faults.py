@@ -409,13 +409,17 @@ def spec_from_command(command: RigFaultCommand, start_s: float) -> FaultSpec:
 
 
 # -- the run's bookkeeping ---------------------------------------------------------------------
+#: Where a fault of the run came from: the scenario file, ETC_RigFaultCommand, the control API (emulator.steering).
+FaultSource = Literal["scenario", "bus", "api"]
+
+
 @dataclass
 class FaultRun:
     """One fault during a run: its spec, its window as it happened, and what it did."""
 
     index: int
     spec: FaultSpec
-    source: Literal["scenario", "bus"]
+    source: FaultSource
     rng: np.random.Generator
     started_s: float | None = None  # where its window began (None: not yet)
     ended_s: float | None = None  # where it ended (None: not yet)
@@ -485,10 +489,25 @@ class FaultInjector:
         self.refusals: list[str] = []
         self.last_rig_command = RIG_COMMAND_RESULTS["none"]
 
-    def _add(self, spec: FaultSpec, source: Literal["scenario", "bus"]) -> None:
+    def _add(self, spec: FaultSpec, source: FaultSource) -> int:
         index = len(self.runs)
         rng = np.random.default_rng([self._seed, FAULT_SEED_STREAM, index])
         self.runs.append(FaultRun(index, spec, source, rng))
+        return index
+
+    def inject(self, spec: FaultSpec) -> int:
+        """A fault the control API injects (checked already), in force from its ``start_s``; its index.
+
+        Its noise is seeded from its index like a scenario fault's, so the same fault at the same
+        place of a scenario's list (emulator.steering's replay) draws the same numbers.
+        """
+        return self._add(spec, "api")
+
+    def stop(self, index: int, t: float) -> None:
+        """End fault ``index`` from plant time t on (as a rig command's clear does; a no-op once it ended)."""
+        run = self.runs[index]
+        if run.ended_s is None:
+            run.stop_s = t if run.stop_s is None else min(run.stop_s, t)
 
     @property
     def declared(self) -> bool:

@@ -33,8 +33,8 @@ from __future__ import annotations
 
 import math
 from collections.abc import Callable, Sequence
-from dataclasses import dataclass, field
-from typing import Any, cast
+from dataclasses import dataclass, field, replace
+from typing import Any, Protocol, cast
 
 import can
 import numpy as np
@@ -77,8 +77,9 @@ from emulator.model.params import SensorConfig
 from emulator.model.period import PeriodIntegrator, period_requests, period_switches
 from emulator.model.plant import motor_current_a, on_end_stop
 from emulator.model.sensors import tps_adc, tps_analog
-from emulator.scenario import Scenario
-from emulator.trace import TraceRecorder, TraceRow
+from emulator.scenario import Phase, Scenario, first_tick_at
+from emulator.steering import Action, Steering
+from emulator.trace import EventMark, Trace, TraceRecorder, TraceRow
 from etcs_common.errors import EXIT_BAD_INPUT, EXIT_FAILED, ConfigError
 from etcs_common.signals import Reference
 
@@ -165,6 +166,18 @@ class FaultSwitch:
         self.injector.command(parse_rig_fault_command(values), (tick + 1) * self._period_s)
 
 
+class Captures(Protocol):
+    """The control API's extra logs (``emulator.runner``): a problem line, or None, when one cannot start."""
+
+    def start(self, name: str) -> str | None: ...
+
+    def stop(self, name: str) -> None: ...
+
+
+#: Writes an event into the bus log as a comment (text, the frames' time stamp), where the format has comments.
+EventSink = Callable[[str, float], None]
+
+
 class EmulatorNode:
     """Plant + scenario player; frames in through :meth:`handle`, out through ``send``.
 
@@ -186,8 +199,15 @@ class EmulatorNode:
         wall_time: Callable[[], float] | None = None,
         integrator: PeriodIntegrator | None = None,
         layout: BusMapping | None = None,
+        steering: Steering | None = None,
+        captures: Captures | None = None,
+        on_event: EventSink | None = None,
     ) -> None:
-        """``layout``: the bus layout to speak (a mapping, :mod:`dbc.layout`); None: the built-in contract's."""
+        """``layout``: the bus layout to speak (a mapping, :mod:`dbc.layout`); None: the built-in contract's.
+
+        ``steering``: the control API's actions, taken at the start of each period (:mod:`emulator.steering`);
+        ``captures`` starts and stops its extra logs; ``on_event`` writes each event mark into the bus log.
+        """
         self.scenario = scenario
         #: Advances the plant one period (compiled when numba runs; ``PeriodIntegrator(reference=True)``: pure Python).
         self.integrator = integrator if integrator is not None else PeriodIntegrator()
@@ -224,6 +244,21 @@ class EmulatorNode:
         self.recorder = TraceRecorder()
         self._reference_tick = -1
         self._reference = scenario.reference(0.0)
+        # The steering (None: the run is the scenario's, and costs nothing more than this None).
+        self._steering = steering
+        self._captures = captures
+        self._on_event = on_event
+        self._manual: Phase | None = None  # the API's stimulus in force
+        self._api_faults: dict[int, int] = {}  # an API fault's id -> its index in the injector
+        #: The run's event marks, in order (the trace's ``event`` column, report.json's ``events``).
+        self.marks: list[EventMark] = []
+        self._scenario_events: dict[int, list[str]] = {}
+        for event in scenario.events:
+            self._scenario_events.setdefault(first_tick_at(event.start_s, scenario.control_period_s), []).append(
+                event.label
+            )
+        self._period_started = -1
+        self._period_hooks = steering is not None or bool(self._scenario_events)  # one test per period
 
     # -- what the runner and the tests read of the collaborators -----------------------
     @property
@@ -259,9 +294,61 @@ class EmulatorNode:
     def _reference_now(self) -> Reference:
         """The scenario's reference at this tick, evaluated once per tick."""
         if self._reference_tick != self.tick:
-            self._reference = self.scenario.reference(self.t)
+            self._reference = self._reference_at(self.t)
             self._reference_tick = self.tick
         return self._reference
+
+    def _reference_at(self, t: float) -> Reference:
+        """The API's stimulus while one is in force, else the scenario's reference."""
+        if self._manual is not None:
+            return self._manual.own_reference(t)
+        return self.scenario.reference(t)
+
+    # -- the start of a period: scenario events, steering -----------------------------------
+    def _start_period(self) -> None:
+        """Mark the scenario's events of this tick and take the steering's actions (once per tick)."""
+        if self._period_started == self.tick:
+            return
+        self._period_started = self.tick
+        for label in self._scenario_events.get(self.tick, ()):
+            self._mark(label, "scenario")
+        if self._steering is not None and not self.finished:  # the run's end starts no period
+            for action in self._steering.at_period(self.tick):
+                self._apply(action)
+
+    def _apply(self, action: Action) -> None:
+        """One steering action, at the start of this tick's period (before anything of it is sent)."""
+        kind, t = action.kind, self.t
+        if kind == "stimulus" and action.stimulus is not None:
+            self._manual = action.stimulus.as_phase()
+        elif kind == "clear_stimulus":
+            self._manual = None
+        elif kind == "fault" and action.fault is not None:
+            self._api_faults[action.id] = self.faults.inject(replace(action.fault, start_s=t))
+        elif kind == "clear_fault":
+            for fault_id in action.fault_ids:
+                self.faults.stop(self._api_faults[fault_id], t)
+        elif kind == "mark":
+            self._mark(action.label, "api")
+        elif kind in ("capture_start", "capture_stop"):
+            problem = "the run has no captures folder" if self._captures is None else None
+            if self._captures is not None:
+                if kind == "capture_start":
+                    problem = self._captures.start(action.name)
+                else:
+                    self._captures.stop(action.name)
+            if problem is not None and self._steering is not None:
+                self._steering.refused(action, problem)
+
+    def _mark(self, label: str, source: str) -> None:
+        mark = EventMark(len(self.marks) + 1, label, self.tick, self.t, source)
+        self.marks.append(mark)
+        if self._on_event is not None:
+            self._on_event(f"etcs event {mark.id}: {label}", self.bus.stamp(self.tick))
+
+    def trace(self) -> Trace:
+        """The trace so far, with the run's event marks."""
+        return self.recorder.trace(self.marks)
 
     # -- bus side -----------------------------------------------------------------------
     def _refused(self, reason: str) -> None:
@@ -278,6 +365,8 @@ class EmulatorNode:
         noted in the ECU's answer record, where it excuses the ECU.
         """
         self._published_late = late
+        if self._period_hooks:
+            self._start_period()
         faults = self._faults_now()
         ref = self._reference_now()
         bus, tick = self.bus, self.tick
@@ -394,11 +483,26 @@ class EmulatorNode:
             impact_speed=max(period.impact_speeds, default=0.0), faults_active=faults.mask,
             ecu_fail_safe=self.diag.fail_safe_code,
         ))  # fmt: skip
+        if self._steering is not None:
+            self._publish_state(t0, theta0, omega0, ref, asked.request_v[-1], period.applied_last_v, faults.mask)
         self.answers.close(t0, status_fresh=self.bus.awaits_answer, rig_fault=self._published_late)
         self.theta, self.omega = theta, omega
         self.applied_v = period.applied_last_v
         self.saturated = period.saturated
         self.tick += 1
+
+    def _publish_state(self, t0: float, theta: float, omega: float, ref: Reference, request_v: float,
+                       applied_v: float, mask: int) -> None:  # fmt: skip
+        """The period's row for the control API's state (a dict of numbers; NaN, JSON's null, as None)."""
+        assert self._steering is not None
+        fail_safe = self.diag.fail_safe_code
+        self._steering.publish({
+            "tick": self.tick, "t_s": t0, "theta_rad": theta, "omega_rad_s": omega, "u_request_v": request_v,
+            "u_applied_v": applied_v, "target_rad": ref.angle_rad, "bound_low_rad": ref.bound_low_rad,
+            "bound_high_rad": ref.bound_high_rad, "envelope_low_rad": ref.envelope_low_rad,
+            "envelope_high_rad": ref.envelope_high_rad, "z1_rad": theta - ref.angle_rad, "faults_active": mask,
+            "ecu_fail_safe": None if math.isnan(fail_safe) else fail_safe, "command_timeout": self.timeout_active,
+        })  # fmt: skip
 
     def finish(self) -> None:
         """Publish and record the state at the end of the run (the trace's last row).
@@ -409,7 +513,7 @@ class EmulatorNode:
         if self._published_tick != self.tick:
             self.publish()
         faults = self._faults_now()
-        ref = self.scenario.reference(self.t)
+        ref = self._reference_at(self.t)
         self.recorder.append(TraceRow.at(
             self.t, self.theta, self.omega, ref, u_request=self.command.voltage_v, u_applied=self.applied_v,
             z1=self.theta - ref.angle_rad, z2=self.diag.z2_rad_s, eta_hat=self.diag.eta_hat,

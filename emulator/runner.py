@@ -23,6 +23,7 @@ from emulator.faults import FaultLogEntry
 from emulator.model.period import integrator_for
 from emulator.node import Abort, EmulatorNode, status_cycle_note
 from emulator.scenario import Scenario
+from emulator.steering import Steering
 from emulator.trace import Trace
 from etcs_common.heartbeat import Heartbeat
 from etcs_common.sending import PatientSender
@@ -73,10 +74,12 @@ def make_clock(
     lockstep_wall_timeout_s: float = 1.0,
     lockstep_commands: str = "answers",
     realtime: RealTimeOptions = RealTimeOptions(),
+    gate: Callable[[threading.Event | None], None] | None = None,
 ) -> LockStepClock | RealTimeClock:
+    """The clock of ``kind``; ``gate`` (lock-step only: a real-time clock never waits) holds it before a period."""
     if kind == "lockstep":
         return LockStepClock(
-            scenario.control_period_s, wall_timeout_s=lockstep_wall_timeout_s, commands=lockstep_commands
+            scenario.control_period_s, wall_timeout_s=lockstep_wall_timeout_s, commands=lockstep_commands, gate=gate
         )
     return RealTimeClock(scenario.control_period_s, options=realtime)
 
@@ -129,6 +132,17 @@ class LogWriter(can.Listener):
     def on_message_received(self, msg: can.Message) -> None:
         self.writer.on_message_received(msg)
 
+    def comment(self, text: str, timestamp: float) -> None:
+        """A comment line in the log where the format has one: ASC (an event line), BLF (a global marker).
+
+        Nowhere else: candump, TRC and CSV logs have no comment python-can writes (TRC's
+        ``log_event`` writes its frame lines), so an event mark is not in them.
+        """
+        if isinstance(self.writer, can.ASCWriter):
+            self.writer.log_event(text, timestamp)
+        elif isinstance(self.writer, can.BLFWriter):  # its markers are ASCII (python-can encodes them so off Windows)
+            self.writer.log_event(text.encode("ascii", "backslashreplace").decode("ascii"), timestamp)
+
     def stop(self) -> None:
         try:
             self.writer.stop()
@@ -143,6 +157,48 @@ def open_log_writer(path: Path, channel_name: str) -> LogWriter:
     without a channel gets the writer's default.
     """
     return LogWriter(path, channel_name)
+
+
+class CaptureSet:
+    """The control API's extra captures: a candump log of every frame sent and received, from start to stop.
+
+    Each is ``<folder>/<name>.log``, written fresh (:class:`LogWriter`); all still open are closed
+    at the end of the run. The node calls :meth:`start` and :meth:`stop` at a period's start.
+    """
+
+    def __init__(self, folder: Path | None, channel_name: str) -> None:
+        self._folder = folder
+        self._channel = channel_name
+        self._open: dict[str, LogWriter] = {}
+        self._writers: tuple[LogWriter, ...] = ()
+
+    def start(self, name: str) -> str | None:
+        """Open capture ``name``; the problem, if it cannot be (no folder, the file system's refusal)."""
+        if self._folder is None:
+            return "the run has no captures folder"
+        if name in self._open:
+            return f"capture '{name}' is open already"
+        try:
+            self._folder.mkdir(parents=True, exist_ok=True)
+            self._open[name] = LogWriter(self._folder / f"{name}.log", self._channel)
+        except OSError as exc:
+            return f"cannot write {name}.log ({exc.strerror or exc})"
+        self._writers = tuple(self._open.values())
+        return None
+
+    def stop(self, name: str) -> None:
+        writer = self._open.pop(name, None)
+        self._writers = tuple(self._open.values())
+        if writer is not None:
+            writer.stop()
+
+    def on_message_received(self, msg: can.Message) -> None:
+        for writer in self._writers:
+            writer.on_message_received(msg)
+
+    def close(self) -> None:
+        for name in list(self._open):
+            self.stop(name)
 
 
 def channel_free(write: Callable[[can.Message], None]) -> Callable[[can.Message], None]:
@@ -172,8 +228,15 @@ def run_emulator(
     heartbeat: Heartbeat | None = None,
     layout: BusMapping | None = None,
     progress: Callable[[int], None] | None = None,
+    steering: Steering | None = None,
+    captures_dir: Path | None = None,
 ) -> EmulatorResult:
     """Run the scenario to its end (or until ``stop``); the bus log is flushed in every case.
+
+    ``steering``: the control API's steering of the run (:mod:`emulator.steering`): its actions
+    take effect at the start of a period; in lock-step it pauses and steps the clock. Its
+    captures go into ``captures_dir`` (None: a capture is refused). Event marks (the steering's,
+    the scenario's ``events:``) go into the bus log as comments where its format has them.
 
     ``layout``: the bus layout to speak (a mapping); None: the built-in contract's.
     ``progress`` is told the periods done, on every receive (it rate-limits itself).
@@ -184,18 +247,24 @@ def run_emulator(
     _note_once(status_cycle_note(scenario, contract))
     writer = open_log_writer(log_path, channel_name) if log_path is not None else None
     listeners = [channel_free(writer.on_message_received)] if writer is not None else []
+    captures = CaptureSet(captures_dir, channel_name) if steering is not None else None
+    if captures is not None:
+        listeners.append(channel_free(captures.on_message_received))
+    if steering is not None:
+        steering.attach(captures=captures_dir is not None, layout_name=layout.path.name if layout else None)
     integrator = integrator_for(clock_kind, scenario.ticks)
     integrator.warm_up(scenario.plant_model())
     send = PatientSender(bus)
     node = EmulatorNode(
         scenario, contract, send, listeners=listeners,
         plant_timestamps=clock_kind == "lockstep", wall_time=time.time, integrator=integrator, layout=layout,
+        steering=steering, captures=captures, on_event=writer.comment if writer is not None else None,
     )  # fmt: skip
     # Only the frames the node looks at reach it (kernel filters on SocketCAN).
     bus.set_filters(node.receiver.can_filters())
     clock = make_clock(
         clock_kind, scenario, lockstep_wall_timeout_s=lockstep_wall_timeout_s, lockstep_commands=lockstep_commands,
-        realtime=realtime,
+        realtime=realtime, gate=_gate(steering, node) if steering is not None and clock_kind == "lockstep" else None,
     )  # fmt: skip
     receive_frame: Receive = receive or bus.recv
     if heartbeat is not None:
@@ -207,12 +276,16 @@ def run_emulator(
             on_ready()
         stats = clock.run(node, receive_frame, stop)
     finally:
+        if steering is not None:
+            steering.close()
+        if captures is not None:
+            captures.close()
         if heartbeat is not None:
             heartbeat.close()
         if writer is not None:
             writer.stop()
     return EmulatorResult(
-        trace=node.recorder.trace(),
+        trace=node.trace(),
         clock=stats,
         receive=node.receiver.stats.as_dict(),
         impacts=node.impacts.count,
@@ -237,6 +310,15 @@ def _note_once(note: str) -> None:
     if note and note not in _NOTES_SAID:
         _NOTES_SAID.add(note)
         print(f"{program_name()}: note: {note}", file=sys.stderr)
+
+
+def _gate(steering: Steering, node: EmulatorNode) -> Callable[[threading.Event | None], None]:
+    """The lock-step clock's gate: the steering's, at the node's tick."""
+
+    def gate(stop: threading.Event | None) -> None:
+        steering.gate(node.tick, stop)
+
+    return gate
 
 
 def _reporting(receive: Receive, node: EmulatorNode, progress: Callable[[int], None]) -> Receive:

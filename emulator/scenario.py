@@ -19,7 +19,7 @@ from pathlib import Path
 from typing import Any, Literal
 
 from emulator.expectations import Expectation, check_expectations
-from emulator.faults import FaultSpec, RigControl
+from emulator.faults import TIME_EPS_S, FaultSpec, RigControl
 from emulator.model.params import PlantParams, PlantProfile, Realism
 from emulator.model.plant import Disturbance, PlantModel
 from etcs_common.config import ConfigError, build, check, param, read_yaml
@@ -117,6 +117,76 @@ class Phase:
         return Reference(angle, rate, accel, *self.envelope_rad, *self.bounds_rad)
 
 
+#: An event label: what a tester wrote (the API's mark), kept short and on one line.
+MAX_LABEL_CHARS = 200
+
+
+def starts_by(start_s: float, t: float) -> bool:
+    """Whether plant time t has reached ``start_s`` (as a fault's start: within TIME_EPS_S, so a written
+    0.3 s is tick 300 at 1 ms although 300 x 0.001 is not 0.3 in floats)."""
+    return t >= start_s - TIME_EPS_S
+
+
+def first_tick_at(start_s: float, period_s: float) -> int:
+    """The first tick whose plant time (tick x period) reaches ``start_s`` by :func:`starts_by`."""
+    tick = max(math.ceil((start_s - TIME_EPS_S) / period_s) - 1, 0)
+    while not starts_by(start_s, tick * period_s):
+        tick += 1
+    return tick
+
+
+@dataclass(frozen=True, kw_only=True)
+class Stimulus:
+    """A manual stimulus: in [start_s, end_s) a constant target replaces the phases' reference (as a hold).
+
+    What the control API's ``PUT /api/stimulus`` sets, written back as a scenario key so that a
+    steered run replays (:mod:`emulator.steering`). ``envelope_rad`` omitted: [target, target].
+    """
+
+    start_s: float = param(0.0, ge=0, le=1e6, unit="s")
+    end_s: float | None = param(None, gt=0, le=1e6, unit="s", doc="omitted: to the end of the run")
+    target_rad: float = param(ge=-1, le=3)
+    envelope_rad: tuple[float, float] | None = param(None, ge=-1, le=3, doc="[Y_l, Y_h]; omitted: [target, target]")
+    bounds_rad: tuple[float, float] = param(ge=-1, le=3, doc="[k_c low, k_c high]")
+
+    def as_phase(self) -> Phase:
+        """The hold phase this stimulus is (its validation and its reference are a hold's)."""
+        envelope = self.envelope_rad if self.envelope_rad is not None else (self.target_rad, self.target_rad)
+        return Phase(start_s=self.start_s, kind="hold", target_rad=self.target_rad, envelope_rad=envelope,
+                     bounds_rad=self.bounds_rad)  # fmt: skip
+
+    def validate(self, problems: list[str], source: str, key: str) -> None:
+        hold: list[str] = []
+        self.as_phase().validate(hold, source, key)
+        # A hold phase names its keys below its own ("phases[2].target_rad"); a stimulus at the top names them bare.
+        problems.extend(hold if key else [p.replace("key '.", "key '", 1) for p in hold])
+        if self.end_s is not None:
+            check(problems, self.end_s > self.start_s, source, f"{key}.end_s",
+                  f"expected later than start_s ({self.start_s:g}), but got {self.end_s:g}")  # fmt: skip
+
+    def in_force(self, t: float) -> bool:
+        return starts_by(self.start_s, t) and (self.end_s is None or not starts_by(self.end_s, t))
+
+
+@dataclass(frozen=True, kw_only=True)
+class Event:
+    """An event mark: a label at a time (the trace's ``event`` column, report.json's ``events``, a log comment)."""
+
+    start_s: float = param(0.0, ge=0, le=1e6, unit="s")
+    label: str = param()
+
+    def validate(self, problems: list[str], source: str, key: str) -> None:
+        problems.extend(f"{source}: key '{key}.label': {p}" for p in label_problems(self.label))
+
+
+def label_problems(label: str) -> list[str]:
+    """Why ``label`` is no event label ([] if it is one): 1..200 printable characters."""
+    if not label or len(label) > MAX_LABEL_CHARS or not label.isprintable():
+        shown = f"{len(label)} characters" if label.isprintable() else "non-printable characters"
+        return [f"expected 1 to {MAX_LABEL_CHARS} printable characters, but got {shown}"]
+    return []
+
+
 @dataclass(frozen=True, kw_only=True)
 class InitialState:
     theta_rad: float = param(ge=-1, le=3)
@@ -154,9 +224,12 @@ class Scenario:
     faults: tuple[FaultSpec, ...] = param((), doc="injected faults, see emulator.faults")
     rig_control: RigControl = field(default_factory=RigControl)
     expect: tuple[Expectation, ...] = param((), doc="checks on the firmware's behaviour, see emulator.expectations")
+    stimulus: tuple[Stimulus, ...] = param((), doc="manual stimuli overriding the phases' reference")
+    events: tuple[Event, ...] = param((), doc="event marks (a steered run's, replayed)")
 
     def __post_init__(self) -> None:
         object.__setattr__(self, "_starts", tuple(p.start_s for p in self.phases))
+        object.__setattr__(self, "_stimuli", tuple((s, s.as_phase()) for s in self.stimulus))
 
     @property
     def step_s(self) -> float:
@@ -174,7 +247,11 @@ class Scenario:
         return max(bisect_right(self._starts, t) - 1, 0)  # type: ignore[attr-defined]
 
     def reference(self, t: float) -> Reference:
-        """The target, its derivatives, envelope and bounds at plant time t."""
+        """The target, its derivatives, envelope and bounds at plant time t (a stimulus in force overrides phases)."""
+        if self.stimulus:
+            for stimulus, phase in self._stimuli:  # type: ignore[attr-defined]
+                if stimulus.in_force(t):
+                    return phase.own_reference(t)
         i = self.phase_index(t)
         phase = self.phases[i]
         if phase.kind != "transition":
@@ -189,19 +266,24 @@ class Scenario:
 
     def _validate_faults(self, problems: list[str], source: str) -> None:
         """The faults' rules that need the rest of the scenario (each fault checks its own)."""
-        realism = self.plant.realism
         for i, fault in enumerate(self.faults):
             key = f"faults[{i}]"
             check(problems, fault.start_s < self.duration_s, source, f"{key}.start_s",
                   f"expected before the end of the run ({self.duration_s:g} s), but got {fault.start_s:g}")  # fmt: skip
-            if fault.voltage_v is not None:
-                check(problems, fault.voltage_v <= realism.sensors.reference_v, source, f"{key}.voltage_v",
-                      f"expected at most the sensor reference ({realism.sensors.reference_v:g} V), "
-                      f"but got {fault.voltage_v:g}")  # fmt: skip
-            if fault.angle_rad is not None and realism.end_stops:
-                low, high = realism.end_stop_low_rad, realism.end_stop_high_rad
-                check(problems, low <= fault.angle_rad <= high, source, f"{key}.angle_rad",
-                      f"expected between the end stops [{low:g}, {high:g}], but got {fault.angle_rad:g}")  # fmt: skip
+            self.check_fault_fits(fault, problems, source, key)
+
+    def check_fault_fits(self, fault: FaultSpec, problems: list[str], source: str, key: str) -> None:
+        """The rules of a fault that need this scenario's plant (a scenario fault's, and one the API injects)."""
+        realism = self.plant.realism
+        prefix = f"{key}." if key else ""
+        if fault.voltage_v is not None:
+            check(problems, fault.voltage_v <= realism.sensors.reference_v, source, f"{prefix}voltage_v",
+                  f"expected at most the sensor reference ({realism.sensors.reference_v:g} V), "
+                  f"but got {fault.voltage_v:g}")  # fmt: skip
+        if fault.angle_rad is not None and realism.end_stops:
+            low, high = realism.end_stop_low_rad, realism.end_stop_high_rad
+            check(problems, low <= fault.angle_rad <= high, source, f"{prefix}angle_rad",
+                  f"expected between the end stops [{low:g}, {high:g}], but got {fault.angle_rad:g}")  # fmt: skip
 
     def work_problem(self, duration_name: str = "duration_s") -> str:
         """Why the run exceeds MAX_SUBSTEPS_PER_RUN, or "" (in floats: a 1e-320 s period must not overflow)."""
@@ -214,8 +296,25 @@ class Scenario:
             f" = {substeps:.3g}"
         )
 
+    def _validate_steering(self, problems: list[str], source: str) -> None:
+        """The stimuli and events in the run, in order; stimuli one at a time (each checks itself as a hold)."""
+        starts = [("stimulus", i, s.start_s) for i, s in enumerate(self.stimulus)]
+        starts += [("events", i, e.start_s) for i, e in enumerate(self.events)]
+        for name, i, start_s in starts:
+            check(problems, start_s < self.duration_s, source, f"{name}[{i}].start_s",
+                  f"expected before the end of the run ({self.duration_s:g} s), but got {start_s:g}")  # fmt: skip
+        for i, (a, b) in enumerate(zip(self.stimulus, self.stimulus[1:], strict=False)):
+            end = a.end_s if a.end_s is not None else math.inf
+            check(problems, b.start_s >= end, source, f"stimulus[{i + 1}].start_s",
+                  f"expected at or after stimulus[{i}]'s end ({end:g}; stimuli follow each other without "
+                  f"overlapping), but got {b.start_s:g}")  # fmt: skip
+        for i, (e, f) in enumerate(zip(self.events, self.events[1:], strict=False)):
+            check(problems, f.start_s >= e.start_s, source, f"events[{i + 1}].start_s",
+                  f"expected at or after events[{i}].start_s ({e.start_s:g}), but got {f.start_s:g}")  # fmt: skip
+
     def validate(self, problems: list[str], source: str, key: str) -> None:
         self._validate_faults(problems, source)
+        self._validate_steering(problems, source)
         check_expectations(self.expect, {f.kind for f in self.faults}, self.rig_control.accept_fault_commands,
                            len(self.phases), problems, source)  # fmt: skip
         if not self.phases:
@@ -304,4 +403,7 @@ def load_scenario(path: str | Path, *, duration_s: float | None = None) -> Scena
     return scenario
 
 
-__all__ = ["ConfigError", "Phase", "Scenario", "load_scenario", "scenario_from_mapping"]
+__all__ = [
+    "ConfigError", "Event", "Phase", "Scenario", "Stimulus", "first_tick_at", "label_problems", "load_scenario",
+    "scenario_from_mapping", "starts_by",
+]  # fmt: skip

@@ -11,7 +11,7 @@ import math
 from collections.abc import Sequence
 from dataclasses import dataclass
 from pathlib import Path
-from typing import NamedTuple, cast
+from typing import Any, NamedTuple, cast
 
 import numpy as np
 
@@ -64,16 +64,46 @@ class TraceRow(NamedTuple):
 #: Column order of trace.csv (the row's fields).
 COLUMNS: tuple[str, ...] = TraceRow._fields
 _INDEX = {name: i for i, name in enumerate(COLUMNS)}
+#: trace.csv's last column when the run marked events (a scenario's ``events:``, the control API's marks):
+#: 0 = none, n = the n-th event of the run, in the row of the period it was marked at. Only then: a
+#: run without events writes the columns it always wrote.
+EVENT_COLUMN = "event"
+
+
+@dataclass(frozen=True)
+class EventMark:
+    """One event of a run: its number (from 1), its label, the tick whose period start it marks, its plant time."""
+
+    id: int
+    label: str
+    tick: int
+    t_s: float
+    source: str = "scenario"  # "scenario" (its events: key) or "api" (a mark through the control API)
+
+    def as_dict(self) -> dict[str, Any]:
+        """As report.json's ``events`` lists it."""
+        return {"id": self.id, "label": self.label, "tick": self.tick, "t_s": round(self.t_s, 9), "source": self.source}
 
 
 @dataclass(frozen=True)
 class Trace:
-    """Columns of equal length as float64 arrays (NaN where a value is unknown)."""
+    """Columns of equal length as float64 arrays (NaN where a value is unknown), and the run's event marks."""
 
     data: np.ndarray  # shape (rows, len(COLUMNS))
+    marks: tuple[EventMark, ...] = ()  # row = tick; trace.csv's ``event`` column when there are any
 
     def __getitem__(self, column: str) -> np.ndarray:
+        if column == EVENT_COLUMN:
+            return self.event_column()
         return self.data[:, _INDEX[column]]
+
+    def event_column(self) -> np.ndarray:
+        """0 in every row but those of a mark (the last mark of a row, if one period has several)."""
+        column = np.zeros(len(self))
+        for mark in self.marks:
+            if 0 <= mark.tick < len(column):
+                column[mark.tick] = mark.id
+        return column
 
     def __len__(self) -> int:
         return int(self.data.shape[0])
@@ -84,10 +114,13 @@ class Trace:
         A block of rows at a time, column by column: a value is formatted once per distinct
         value of its block's column (traces repeat values: quantised signals, flags).
         """
+        data, columns = self.data, COLUMNS
+        if self.marks:
+            data, columns = np.column_stack((self.data, self.event_column())), (*COLUMNS, EVENT_COLUMN)
         with open_replacing(Path(path), "w", newline="", encoding="utf-8") as f:
-            f.write(",".join(COLUMNS) + _LINE_END)
+            f.write(",".join(columns) + _LINE_END)
             for start in range(0, len(self), _CSV_BLOCK_ROWS):
-                f.write(_block_text(self.data[start : start + _CSV_BLOCK_ROWS]))
+                f.write(_block_text(data[start : start + _CSV_BLOCK_ROWS]))
 
     @classmethod
     def read_csv(cls, path: str | Path) -> Trace:
@@ -95,8 +128,19 @@ class Trace:
             reader = csv.reader(f)
             header = next(reader)
             order = [header.index(c) for c in COLUMNS]
+            if EVENT_COLUMN in header:
+                order.append(header.index(EVENT_COLUMN))
             rows = [[float(r[i]) for i in order] for r in reader]
-        return cls(np.array(rows, dtype=float).reshape(-1, len(COLUMNS)))
+        table = np.array(rows, dtype=float).reshape(-1, len(order))
+        if len(order) == len(COLUMNS):
+            return cls(table)
+        data = table[:, : len(COLUMNS)]
+        # The labels are report.json's: the CSV keeps the numbers only.
+        marks = tuple(
+            EventMark(int(table[row, -1]), "", int(row), float(data[row, _INDEX["t"]]))
+            for row in np.flatnonzero(table[:, -1])
+        )
+        return cls(np.ascontiguousarray(data), marks)
 
 
 _LINE_END = "\r\n"  # csv.writer's
@@ -154,5 +198,5 @@ class TraceRecorder:
     def __len__(self) -> int:
         return len(self._rows)
 
-    def trace(self) -> Trace:
-        return Trace(np.array(self._rows, dtype=float).reshape(-1, len(COLUMNS)))
+    def trace(self, marks: Sequence[EventMark] = ()) -> Trace:
+        return Trace(np.array(self._rows, dtype=float).reshape(-1, len(COLUMNS)), tuple(marks))

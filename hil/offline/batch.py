@@ -100,6 +100,8 @@ def simulate_batch(
     if reference:
         return _reference_batch(cases, stop)
     kernel, note = (None, hil.offline.simulate.NUMBA_MISSING) if hil.offline.simulate.NUMBA_MISSING else _batch_kernel()
+    if any(scenario.stimulus for scenario, _ in cases):
+        kernel, note = None, hil.offline.simulate.STIMULUS_NOTE
     if kernel is not None:
         try:
             return _simulate_compiled(kernel, cases, stop)

@@ -41,6 +41,8 @@ except ImportError as error:  # no numba: the reference path runs, and the resul
     NUMBA_MISSING = f"numba is not available ({error})"
 
 Engine = Literal["compiled", "reference"]
+#: Why a scenario with ``stimulus:`` runs the reference path: the compiled kernels evaluate the phase table only.
+STIMULUS_NOTE = "the compiled kernel knows the phases only: a scenario with stimulus: runs the reference path"
 
 #: Control periods per kernel call: between calls ``stop`` is looked at (1 000 periods take about 1 ms).
 CHUNK_TICKS = 1000
@@ -68,6 +70,8 @@ def simulate(
     if reference:
         return simulate_reference(scenario, controller, stop, progress=progress)
     kernel, note = _compiled_kernel()
+    if scenario.stimulus:
+        kernel, note = None, STIMULUS_NOTE
     if kernel is not None:
         try:
             return _simulate_compiled(kernel, scenario, controller, stop, progress)

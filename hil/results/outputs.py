@@ -79,6 +79,8 @@ def build_report(
         "substeps": scenario.substeps,
         "metrics": compute_metrics(trace, scenario),
     }
+    if trace.marks:  # the run's event marks (a scenario's events:, the control API's); extra may add "steering"
+        report["events"] = [mark.as_dict() for mark in trace.marks]
     report.update(extra or {})
     if source is not None:
         report["provenance"] = provenance(source)

@@ -31,6 +31,7 @@ from emulator.clocks import RealTimeOptions
 from emulator.node import Abort
 from emulator.runner import EmulatorResult, run_emulator
 from emulator.scenario import Scenario
+from emulator.steering import Steering
 from etcs_common.cli import DEFAULT_VIRTUAL_CHANNEL, IN_PROCESS_INTERFACES
 from etcs_common.config import shorten
 from etcs_common.errors import EXIT_BAD_INPUT, EXIT_FAILED, BusSetupError
@@ -68,6 +69,8 @@ def run_virtual(
     heartbeat: Heartbeat | None = None,
     layout: BusMapping | None = None,
     progress: Callable[[int], None] | None = None,
+    steering: Steering | None = None,
+    captures_dir: Path | None = None,
 ) -> RunResult:
     """Both nodes in this process on an in-process bus, ``virtual`` or ``etcs_local`` (a fresh channel by default).
 
@@ -87,6 +90,7 @@ def run_virtual(
         result = run_emulator(
             emu_bus, scenario, contract, clock_kind, log_path=log_path, channel_name=log_channel, stop=stop,
             receive=peer.receive, realtime=realtime, heartbeat=heartbeat, layout=layout, progress=progress,
+            steering=steering, captures_dir=captures_dir,
         )  # fmt: skip
     finally:
         emu_bus.shutdown()
@@ -138,6 +142,8 @@ def run_two_processes(
     heartbeat: Heartbeat | None = None,
     layout: BusMapping | None = None,
     progress: Callable[[int], None] | None = None,
+    steering: Steering | None = None,
+    captures_dir: Path | None = None,
 ) -> RunResult:
     """The emulator here, ``etcs-controller`` as a child process on the same bus (and layout)."""
     with tempfile.TemporaryDirectory(prefix="etcs-ctrl-") as tmp:
@@ -154,7 +160,8 @@ def run_two_processes(
             _wait_ready(child, ready_timeout_s)
             result = run_emulator(
                 bus, scenario, contract, clock_kind, log_path=log_path, channel_name=channel_name, stop=stop,
-                realtime=realtime, heartbeat=heartbeat, layout=layout, progress=progress,
+                realtime=realtime, heartbeat=heartbeat, layout=layout, progress=progress, steering=steering,
+                captures_dir=captures_dir,
             )  # fmt: skip
         finally:
             child.terminate()
