@@ -42,6 +42,12 @@ CONTROLLER_IDLE_TIMEOUT_S = 1.0
 #: flood began (past the default 0.5 s: the controller went to its safe state, and the
 #: flooded run was not the calm one).
 LOCKSTEP_TIMEOUT_S = 10.0
+#: Real time: the controller's late or doubled answers the emulator takes as scheduling noise
+#: (``--max-late-share``; the default 1 % allows none in a 60-period run). The VM's stalls
+#: delay a Python node's answer past the next status now and then: once in 60 periods of
+#: case 3 in a CI run (the controller silent 64 ms at a 40 ms period, far from a command
+#: timeout). The same allowance as the VM conformance run's (``conformance_vm.MAX_LATE_SHARE``).
+REALTIME_MAX_LATE_SHARE = 0.03
 
 
 @dataclasses.dataclass(frozen=True)
@@ -151,7 +157,8 @@ def run_loop(
         emulator = start_node(
             "emulator",
             [str(spec.scenario), *BUS_ARGS, "--clock", spec.clock, "--duration", str(spec.duration_s),
-             "--out", str(emu_dir), "--quiet", "--lockstep-timeout", str(LOCKSTEP_TIMEOUT_S), *spec.node_args],
+             "--out", str(emu_dir), "--quiet", "--lockstep-timeout", str(LOCKSTEP_TIMEOUT_S), *spec.node_args,
+             *(["--max-late-share", str(REALTIME_MAX_LATE_SHARE)] if spec.clock == "realtime" else [])],
             out / "emulator.out",
         )  # fmt: skip
         procs.append(emulator)

@@ -187,8 +187,15 @@ def test_the_loop_holds_under_a_cangen_flood_and_no_bad_command_is_applied(
     clock, bus = run.report["clock"], run.report["bus"]
     ticks = run.scenario.ticks
     assert clock["periods"] == ticks and clock["command_waits_timed_out"] == 0, clock
-    # Every one of the controller's answers arrived valid (the receiver's count includes the stale ones).
-    assert received["accepted"].get("ETC_Command") == ticks, (bus, run.controller_report)
+    # Every status was answered or, when a flood frame had answered it first and the next status
+    # was out before the controller read it, skipped (the controller answers only the newest of a
+    # backlog); every one of the controller's answers arrived valid (the receiver's count includes
+    # the stale ones), but perhaps its last, the answer to the final state, sent after the
+    # emulator's last period.
+    controller = run.controller_report
+    assert controller["statuses"] + controller["skipped_statuses"] in (ticks, ticks + 1), controller
+    sent = controller["commands"] + sum(controller["safe_commands"].values())
+    assert sent - received["accepted"].get("ETC_Command", 0) in (0, 1), (bus, controller)
     assert bus["stale_commands"] <= run.report["ecu_answers"]["rejected"], (bus, run.report["ecu_answers"])
     assert run.report["metrics"]["angle_bound_violations"]["samples"] == 0, run.report["metrics"]
     if bus["stale_commands"]:

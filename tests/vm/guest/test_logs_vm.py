@@ -81,6 +81,12 @@ def test_report_of_a_realtime_capture_uses_the_log_time(loop_runs: LoopRuns, wor
         assert exit_code == 0 and report["verdict"] == "pass", report["reasons"]
     assert exit_code == {"pass": 0, "fail": 1}[report["verdict"]], report["reasons"]
     status = report["cycle_times"]["ETC_Status"]
-    assert abs(status["mean_period_ms"] / 1e3 - run.period_s) < 0.1 * run.period_s, status
+    # Deadlines are absolute, so the statuses keep the period on average, unless the clock had to
+    # re-base its schedule (a resync: the VM kept it from the CPU for periods on end, as with three
+    # busy processes beside it, when 36 of 60 periods overran and the mean period was 53 ms). Never early.
+    mean_s = status["mean_period_ms"] / 1e3
+    assert mean_s > 0.9 * run.period_s, status
+    if run.report["clock"]["resyncs"] == 0:
+        assert abs(mean_s - run.period_s) < 0.1 * run.period_s, (status, run.report["clock"])
     # The DBC's cycle is 1 ms: a 25 Hz scenario does not keep it, which is said, and does not gate.
     assert report["checks"]["cycle_times"]["passed"] is False and not report["checks"]["cycle_times"]["gating"]
