@@ -335,6 +335,11 @@ def add_control_arguments(parser: argparse.ArgumentParser) -> None:
         "port, printed on stderr); another host than the loopback needs --control-token",
     )  # fmt: skip
     add_control_token_argument(group)
+    group.add_argument(
+        "--control-paused", action="store_true",
+        help="lock-step: start paused before the first period, until a client resumes or steps the run (so a "
+        "script attaches before anything happens)",
+    )  # fmt: skip
 
 
 def add_control_token_argument(parser: argparse.ArgumentParser | argparse._ArgumentGroup) -> None:

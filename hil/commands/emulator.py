@@ -108,7 +108,8 @@ def _body(args: argparse.Namespace) -> int:
         from hil.live.session import start_session
 
         session = start_session(args.control.host, args.control.port, token, scenario, contract, args.clock,
-                                layout=layout, late_share=args.max_late_share, prog=PROG)  # fmt: skip
+                                layout=layout, late_share=args.max_late_share, prog=PROG,
+                                paused=args.control_paused)  # fmt: skip
     try:
         return _run(args, scenario, contract, layout, out_dir, log_path, stop, session)
     finally:

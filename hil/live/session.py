@@ -90,13 +90,23 @@ def start_session(
     mode: str = "emulator",
     announce: bool = True,
     limits: Limits | None = None,
+    paused: bool = False,
 ) -> LiveSession:
-    """Steering, monitor and server of one run; the URL said on stderr (``PROG: control API on URL``)."""
+    """Steering, monitor and server of one run; the URL said on stderr (``PROG: control API on URL``).
+
+    ``paused`` (lock-step): the run waits before its first period until a client resumes or steps it.
+    """
     from emulator.steering import Steering
     from hil.live.monitor import LiveMonitor
     from hil.live.server import Limits, serve
 
     steering = Steering(scenario, clock)
+    if paused:
+        if clock != "lockstep":
+            from etcs_common.errors import ConfigError
+
+            raise ConfigError(["--control-paused: only a lock-step run waits (this clock is realtime)"])
+        steering.pause()
     monitor = LiveMonitor(contract, layout=layout, scenario=scenario, late_share=late_share, name=scenario.name)
     monitor.start()
     try:
