@@ -92,8 +92,12 @@ def _fault_status(path: Path) -> list[tuple[float, int]]:
     from hil.logs.reader import LogFrames
 
     message = load_contract().message(FAULT_STATUS)
-    return [(msg.timestamp, int(message.decode(bytes(msg.data))["ActiveFaults"]))
-            for msg in LogFrames(path) if msg.arbitration_id == message.frame_id]  # fmt: skip
+    found = []
+    for msg in LogFrames(path):
+        if msg.arbitration_id == message.frame_id:
+            values: Any = message.decode(bytes(msg.data))
+            found.append((msg.timestamp, int(values["ActiveFaults"])))
+    return found
 
 
 def test_a_steered_lockstep_run_end_to_end(start_rig: Any) -> None:
