@@ -10,10 +10,14 @@ from __future__ import annotations
 import asyncio
 import contextlib
 import json
+import os
 import socket
+import subprocess
+import sys
 import threading
 import time
 from collections.abc import Iterator, Mapping
+from pathlib import Path
 from typing import Any
 
 import aiohttp
@@ -22,6 +26,7 @@ import pytest
 from etcs_common.errors import ConfigError
 from hil.live.client import ControlClient, ControlError
 from hil.live.server import Limits, LiveServer, serve
+from tests.conftest import ROOT
 
 TOKEN = "a-test-token-of-enough-characters"
 #: Generous wall bounds for things that happen "soon" (never asserted as durations).
@@ -524,3 +529,81 @@ def test_a_closed_server_leaves_no_thread_or_socket_and_closes_twice() -> None:
     assert set(threading.enumerate()) <= before
     with pytest.raises(OSError), socket.create_connection(("127.0.0.1", server.port), timeout=2):
         pass
+
+
+# -- a real run under fire ------------------------------------------------------------------------
+
+
+def test_hostile_requests_during_a_real_run_change_none_of_its_frames(tmp_path: Path) -> None:
+    """A steered lock-step run (nothing steered but pause and resume) under every kind of hostile request
+    writes the same trace.csv and bus.log, byte for byte, as the same run without --control."""
+    base = [sys.executable, "-m", "hil", "run", str(ROOT / "scenarios" / "case1.yaml"), "--duration", "0.2",
+            "--no-plot", "--quiet"]  # fmt: skip
+    env = {k: v for k, v in os.environ.items() if k != "ETCS_CONTROL_TOKEN"}
+    calm = subprocess.run([*base, "--out", str(tmp_path / "calm")], cwd=ROOT, capture_output=True, text=True,
+                          timeout=PATIENCE_S * 6, check=False, env=env)  # fmt: skip
+    assert calm.returncode == 0, calm.stderr
+    steered = [*base, "--out", str(tmp_path / "steered"), "--control", "0", "--control-paused"]
+    process = subprocess.Popen(steered, cwd=ROOT, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True,
+                               env=env)  # fmt: skip
+    try:
+        assert process.stderr is not None
+        line = process.stderr.readline()
+        url = line.strip().rsplit(" ", 1)[-1]
+        assert url.startswith("http://127.0.0.1:"), line
+        port = int(url.rsplit(":", 1)[1])
+        client = ControlClient(url)
+        client.wait_until(lambda s: s["control"]["held"], timeout_s=PATIENCE_S)
+        _barrage(port)
+        tick = client.state()["control"]["tick"]
+        never_reads = _handshake(port)
+        try:
+            _barrage(port)
+            assert client.state()["control"]["tick"] == tick  # still held where it was: nothing got through
+            client.resume()
+            _barrage(port)
+        finally:
+            never_reads.close()
+        _, err = process.communicate(timeout=PATIENCE_S * 6)
+        assert process.returncode == 0, err
+    finally:
+        if process.poll() is None:
+            process.kill()
+            process.wait()
+    for name in ("trace.csv", "bus.log"):
+        assert (tmp_path / "steered" / name).read_bytes() == (tmp_path / "calm" / name).read_bytes(), name
+    report = json.loads((tmp_path / "steered" / "report.json").read_text())
+    assert [entry["action"] for entry in report["steering"]] == ["pause", "resume"]
+
+
+def _barrage(port: int) -> None:
+    """One of each hostile request at a real server; each gets its one error (or is closed), none gets through."""
+
+    class At:
+        def __init__(self, port: int) -> None:
+            self.port = port
+
+    server: Any = At(port)
+    bad_bodies = [b"not json", b"[" * 8000 + b"]" * 8000, b'{"label": NaN}', b'{"label": 1e999}',
+                  b'{"label": "x", "evil": 1}', b"[1]", b'{"label": 7}']  # fmt: skip
+    for body in bad_bodies:
+        assert request(server, "POST", "/api/events", body)[0] == 400
+    for body in (b'{"kind": "tps_offset", "target": "tps1"}', b'{"kind": "no_such_kind"}',
+                 b'{"kind": "tps_offset", "target": "tps1", "offset_v": 99}'):  # fmt: skip
+        answer = request(server, "POST", "/api/faults", body)
+        assert answer[0] == 400, answer
+        error_of(answer)
+    head = (f"POST /api/events HTTP/1.1\r\nHost: 127.0.0.1:{port}\r\nContent-Type: application/json\r\n"
+            f"Content-Length: {10**9}\r\nConnection: close\r\n\r\n").encode()  # fmt: skip
+    assert raw(server, head)[0] == 413
+    assert request(server, "GET", "/static/../../../../etc/passwd")[0] == 404
+    assert request(server, "GET", "/api/state", headers={"Host": "rebound.example"})[0] == 403
+    assert request(server, "PUT", "/api/stimulus", b'{"target_rad": "high", "bounds_rad": [0, 1]}')[0] == 400
+
+    async def disconnect_mid_stream() -> None:
+        async with aiohttp.ClientSession() as session:
+            ws = await session.ws_connect(f"http://127.0.0.1:{port}/api/stream?hz=30")
+            await ws.receive()
+            ws._response.connection.transport.abort()  # type: ignore[union-attr]
+
+    asyncio.run(disconnect_mid_stream())
