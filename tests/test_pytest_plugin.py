@@ -110,6 +110,41 @@ def test_a_fault_switched_at_run_time_puts_the_ecu_safe_and_back_in_the_same_per
     assert rig_threads() == []
 
 
+def test_a_fault_injected_through_the_control_api_lands_in_the_same_period_every_run(
+    pytester: pytest.Pytester,
+) -> None:
+    """``etb.start(..., control=True)``: the run's control API, its client as ``run.control``."""
+    pytester.makepyfile(f"""
+        import pytest
+
+        @pytest.mark.parametrize("again", [1, 2])
+        def test_api_disagreement(etb, again):
+            run = etb.start("{SCENARIOS}/faults/rig_control.yaml", control=True)
+            info = run.control.info()
+            assert (info["mode"], info["control"], info["clock"]) == ("pytest", True, "lockstep")
+            assert run.wait_until(lambda s: s.t >= 0.2).t == pytest.approx(0.2)
+            fault = run.control.inject_fault("tps_disagreement", "tps2", angle_error_rad=0.1)
+            run.control.mark("tps2 disagrees")
+            safe = run.wait_until(lambda s: s.ecu_enable == 0)
+            assert safe.faults_active == ("tps_disagreement",)
+            assert [f["id"] for f in run.control.state()["control"]["api_faults"]] == [fault]
+            run.control.clear_fault(fault)
+            back = run.wait_until(lambda s: s.ecu_enable == 1)
+            assert back.faults_active == () and back.t > safe.t
+            result = run.finish()
+            (logged,) = result.report["faults"]
+            assert (logged["kind"], logged["target"]) == ("tps_disagreement", "tps2")
+            assert [e["label"] for e in result.report["events"]] == ["tps2 disagrees"]
+            assert [a["action"] for a in result.report["steering"]] == ["fault", "mark", "clear_fault"]
+            print("API", logged["start_s"], logged["end_s"], safe.t, back.t)
+    """)
+    result = pytester.runpytest(*QUIET, "-s")
+    result.assert_outcomes(passed=2)
+    lines = [line.split("API ")[1] for line in result.outlines if "API " in line]
+    assert lines == ["0.201 0.202 0.201 0.211"] * 2, lines  # the fault in the period held, on every run
+    assert rig_threads() == [] and not [t for t in threading.enumerate() if t.name == "etcs-live-server"]
+
+
 def test_failures_say_why_and_every_run_is_closed_however_the_test_ends(pytester: pytest.Pytester) -> None:
     pytester.makepyfile(f"""
         import pytest

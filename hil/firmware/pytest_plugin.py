@@ -11,6 +11,15 @@ turns it off). It gives two fixtures:
   faults while it runs (:meth:`EtbRun.inject`, :meth:`EtbRun.clear`: ETC_RigFaultCommand
   frames on the bus, as a tester sends them), then :meth:`EtbRun.finish` judges it.
 
+``etb.start(path, control=True)`` also serves the run's control API (:mod:`hil.live.server`, on
+127.0.0.1, any free port) and gives its Python client as :attr:`EtbRun.control`
+(:class:`hil.live.client.ControlClient`): the test injects and clears any fault kind at run time
+(``run.control.inject_fault("tps_offset", "tps1", offset_v=0.4)``, ``run.control.clear_fault(id)``),
+sets a manual stimulus, marks events (in report.json and the trace), starts captures
+(``<run folder>/captures``), as a script would against ``etcs-emulator --control``. Wait with
+:meth:`EtbRun.wait_until` (it holds a lock-step run where it holds, so what the test does then lands
+in the same period on every run); the run's record goes into its report.json (``steering``).
+
 The firmware under test: ``--etb-ecu CMD`` (placeholders as ``etcs-hil test --ecu``:
 ``{interface} {channel} {scenario} {out} {port}``), started fresh for each run on a private
 bus (udp_multicast by default) and stopped after it; without it, the reference ECU in this
@@ -51,6 +60,7 @@ if TYPE_CHECKING:
     from emulator.runner import EmulatorResult
     from emulator.scenario import Scenario
     from hil.firmware.ecu_process import EcuProcess
+    from hil.live.client import ControlClient
 
 CLOCKS = ("lockstep", "realtime")
 #: etcs_common.cli's: the buses inside one process (not imported at pytest's start: python-can is slow to import).
@@ -355,7 +365,7 @@ class _Attached:
 class EtbRun:
     """One scenario running in a background thread; see :meth:`Etb.start`."""
 
-    def __init__(self, etb: Etb, path: Path, scenario: Scenario, folder: Path) -> None:
+    def __init__(self, etb: Etb, path: Path, scenario: Scenario, folder: Path, *, control: bool = False) -> None:
         self._etb = etb
         self.rig = etb.rig
         self.path = path
@@ -390,6 +400,11 @@ class EtbRun:
         #: Lock-step runs are held where a wait_until holds, and at their start (the plant waits for the ECU anyway).
         self._holds = self.rig.clock == "lockstep"
         self._held = self._holds
+        self._control = control
+        self._steering: Any = None
+        self._server: Any = None
+        #: The run's control API client (``etb.start(..., control=True)``; else None).
+        self.control: ControlClient | None = None
         _LIVE.add(self)
 
     # -- starting -------------------------------------------------------------------------------
@@ -401,6 +416,8 @@ class EtbRun:
         contract = load_contract()
         self._encoder = contract.encoder(RIG_FAULT_COMMAND)
         try:
+            if self._control:
+                self._serve_control()
             receive = self._open_in_process(contract) if self.rig.in_process else self._open_with_process()
             self._thread = threading.Thread(target=self._run, args=(contract, receive), daemon=True,
                                             name=f"etb-{self.scenario.name}")  # fmt: skip
@@ -408,6 +425,19 @@ class EtbRun:
         except BaseException:
             self._close_resources()
             raise
+
+    def _serve_control(self) -> None:
+        """The run's Steering and its control API on 127.0.0.1 (any free port), and the client of it."""
+        from emulator.steering import Steering
+        from hil.live.client import ControlClient
+        from hil.live.server import serve
+
+        self._steering = Steering(self.scenario, self.rig.clock)
+        self._server = serve(None, self._steering, info={
+            "mode": "pytest", "clock": self.rig.clock, "scenario": self.scenario.name,
+            "period_s": self.scenario.control_period_s, "duration_s": self.scenario.duration_s,
+        })  # fmt: skip
+        self.control = ControlClient(self._server.url)
 
     def _open_in_process(self, contract: Any) -> Callable[[float], can.Message | None]:
         import uuid
@@ -543,7 +573,7 @@ class EtbRun:
             self._emulator = run_emulator(
                 self._rig_bus, self.scenario, contract, self.rig.clock, log_path=self.folder / "bus.log",
                 channel_name=self._log_channel or self.rig.interface, stop=self._stop, lockstep_wall_timeout_s=timeout,
-                receive=receive, progress=self._on_period,
+                receive=receive, progress=self._on_period, **self._steered(),
             )  # fmt: skip
             self._watcher.changed = True
             self._on_period(self.scenario.ticks, hold=False, final=True)  # the last row's state (published too)
@@ -554,6 +584,11 @@ class EtbRun:
                 self._ended = True
                 self._held = False
                 self._cond.notify_all()
+
+    def _steered(self) -> dict[str, Any]:
+        if self._steering is None:
+            return {}
+        return {"steering": self._steering, "captures_dir": self.folder / "captures"}
 
     def _on_period(self, tick: int, *, hold: bool = True, final: bool = False) -> None:
         """Before each receive of the rig: a new state is offered to the waiting predicate, held there if it holds.
@@ -814,6 +849,10 @@ class EtbRun:
             checks.append(clock_check(clock_summary, MAX_OVERRUN_SHARE))
         extra: dict[str, Any] = {"interface": self.rig.interface, "channel": self._channel, "clock": clock_summary,
                                  "bus": result.summary()}  # fmt: skip
+        if self._steering is not None:
+            from emulator.steering import steering_report
+
+            extra.update(steering_report(self._steering))
         if self._ecu is not None and ended is not None:
             extra["ecu"] = {"argv": self._ecu.argv, "exit": ended.describe(), "early_exit": ended.early,
                             "ready_via": self._ecu.ready_via, "pid": ended.pid}  # fmt: skip
@@ -848,6 +887,8 @@ class EtbRun:
         self._closed = True
         _LIVE.discard(self)
         self._ecu_exit = None
+        if self._server is not None:
+            self._server.close()
         try:
             if self._ecu is not None:
                 with contextlib.suppress(RuntimeError):  # never started
@@ -899,8 +940,12 @@ class Etb:
         __tracebackhide__ = True
         return self.start(scenario_path, duration_s=duration_s).finish()
 
-    def start(self, scenario_path: str | os.PathLike[str], *, duration_s: float | None = None) -> EtbRun:
-        """Start the scenario in a background thread, the rig obeying ETC_RigFaultCommand (:class:`EtbRun`)."""
+    def start(self, scenario_path: str | os.PathLike[str], *, duration_s: float | None = None,
+              control: bool = False) -> EtbRun:  # fmt: skip
+        """Start the scenario in a background thread, the rig obeying ETC_RigFaultCommand (:class:`EtbRun`).
+
+        ``control``: serve the run's control API too; :attr:`EtbRun.control` is its client.
+        """
         __tracebackhide__ = True
         from emulator.faults import RigControl
         from emulator.scenario import load_scenario
@@ -917,7 +962,7 @@ class Etb:
         scenario = dataclasses.replace(scenario, rig_control=RigControl(accept_fault_commands=True))
         folder = self._new_folder(path.stem)
         prepare_out_dir(folder, files=("trace.csv", "report.json", "plot.png", "bus.log", "ecu.log", "ecu.err.log"))
-        run = EtbRun(self, path.resolve(), scenario, folder)
+        run = EtbRun(self, path.resolve(), scenario, folder, control=control)
         self.runs.append(run)
         run._start()
         return run
