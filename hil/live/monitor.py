@@ -55,6 +55,7 @@ from dbc.contract import (
 )
 from hil.logs.decode import LogDecoder
 from hil.logs.judge import Judgement, LogCounts, judge_decoded
+from hil.results.verdict import Check
 
 if TYPE_CHECKING:
     from dbc.mapping import BusMapping
@@ -73,6 +74,27 @@ JUDGE_SHARE = 0.2
 FEED_CHUNK = 1 << 15
 #: Checks that can only be decided at the end of a run: "pending" while it goes on.
 DECIDED_AT_THE_END = ("coverage",)
+#: A cursor of :meth:`LiveMonitor.series_since` counts rows below this; above, the series' generation.
+_GENERATION = 1 << 40
+
+
+def pending(check: Check, data_end_s: float | None, period_s: float, *, final: bool) -> bool:
+    """Whether a failed check may still pass as the run goes on: not a failure yet, while the run is live.
+
+    The coverage check (the run has not spanned its scenario yet), and a scenario expectation
+    whose window has not come ("not judged": its anchor not yet seen, no period in it) or whose
+    failure is at the data's end (a "within" rule not yet held at the window's end).
+    """
+    if final or check.passed:
+        return False
+    if check.name in DECIDED_AT_THE_END:
+        return True
+    if not check.name.startswith("expect."):
+        return False
+    if "not judged" in check.message:
+        return True
+    edge = (data_end_s if data_end_s is not None else 0.0) - 1.5 * period_s
+    return check.time_s is not None and check.time_s >= edge
 
 
 class LiveMonitor(can.Listener):
@@ -131,6 +153,7 @@ class LiveMonitor(can.Listener):
         # Published by the worker, read by any thread (replaced whole, never changed in place).
         self._series = np.zeros((0, len(SERIES_COLUMNS)))
         self._complete_rows = 0
+        self._generation = 0  # bumped when a re-judge changes rows already published (a new time base)
         self._state: dict[str, Any] = self._empty_state()
 
     # -- the bus's side ---------------------------------------------------------------------------
@@ -226,20 +249,28 @@ class LiveMonitor(can.Listener):
         state["monitor"]["judge_cost_s"] = round(self._judge_cost_s, 6)
         # The last row may still get its answer (the command after the status): shown once the next status came.
         complete = len(series) if final else max(len(series) - 1, 0)
+        old, shown = self._series, self._complete_rows
+        kept = min(shown, complete)
+        changed = shown > complete or not np.array_equal(old[:kept, 0], series[:kept, 0])
         with self._lock:
             self._series, self._complete_rows, self._state = series, complete, state
+            if changed:
+                self._generation += 1
         return judged
 
     def _note_failures(self, judged: Judgement) -> None:
         """When each check first failed: its own time where it has one, else the data's end when it was seen."""
         verdict, report = judged.verdict, judged.report
+        if not report["rows"]:
+            return  # no status yet: nothing is judged, nothing failed
         seen_at = report["data_end_s"] if report["data_end_s"] is not None else 0.0
+        period = report["control_period_s"]
         first_episode: dict[str, float] = {}
         for episode in (*verdict.violations, *verdict.timeouts):
             kind = "command_timeouts" if episode.kind == "command_timeout" else episode.kind
             first_episode[kind] = min(first_episode.get(kind, math.inf), episode.start_s)
         for check in verdict.checks:
-            if check.passed or check.name in self._first_failed or check.name in DECIDED_AT_THE_END:
+            if check.passed or check.name in self._first_failed or pending(check, seen_at, period, final=False):
                 continue
             when = check.time_s if check.time_s is not None else first_episode.get(check.name, seen_at)
             self._first_failed[check.name] = float(when)
@@ -264,7 +295,9 @@ class LiveMonitor(can.Listener):
 
     def _state_of(self, judged: Judgement, decoded: Any, series: np.ndarray, *, final: bool) -> dict[str, Any]:
         report, verdict = judged.report, judged.verdict
-        last = dict(zip(SERIES_COLUMNS, series[-1].tolist(), strict=True)) if len(series) else {}
+        # The last row may still wait for its answer: the panels read the one before it while the run goes on.
+        row = len(series) - 1 if final or len(series) < 2 else len(series) - 2
+        last = dict(zip(SERIES_COLUMNS, series[row].tolist(), strict=True)) if len(series) else {}
         receive = report["receive"]
         by_reason: dict[str, int] = {}
         for key, n in receive.get("rejected", {}).items():
@@ -273,14 +306,14 @@ class LiveMonitor(can.Listener):
         shown = ("cycle_ms", "mean_period_ms", "jitter_p99_ms", "jitter_max_ms", "kept", "note", "frames")
         cycles = {name: {k: entry.get(k) for k in shown} for name, entry in report["cycle_times"].items()}
         checks = []
+        data_end, period = report["data_end_s"], report["control_period_s"]
         for check in verdict.checks:
-            pending = not final and check.name in DECIDED_AT_THE_END and not check.passed
+            waiting = pending(check, data_end, period, final=final)
             checks.append({
                 "name": check.name, "passed": check.passed, "gating": check.gating, "message": check.message,
-                "pending": pending, "first_failed_s": self._first_failed.get(check.name),
+                "pending": waiting, "first_failed_s": None if waiting else self._first_failed.get(check.name),
             })  # fmt: skip
-        decided = [c for c in verdict.checks if c.gating and not (not final and c.name in DECIDED_AT_THE_END)]
-        passed = all(c.passed for c in decided)
+        passed = all(c["passed"] or c["pending"] for c in checks if c["gating"])
         answers = report["ecu_answers"]
         return _json_ready({
             "t_s": last.get("t"),
@@ -358,17 +391,20 @@ class LiveMonitor(can.Listener):
         return {**state, "monitor": {**state["monitor"], "queued": len(self._queue), "received": self._received}}
 
     def series_since(self, cursor: int, max_points: int = DEFAULT_MAX_POINTS) -> tuple[dict[str, Any], int]:
-        """The rows from row ``cursor`` on (0: the whole run), decimated to ``max_points``; and the next cursor.
+        """The rows after ``cursor`` (0: the whole run), decimated to ``max_points``; and the next cursor.
 
-        A cursor past the rows (a re-judge that found fewer, e.g. a new time base) starts again at 0:
-        the answer then has ``"reset": true``.
+        The cursor is opaque (the rows seen and the series' generation). When a re-judge changed
+        rows already given (the time base found anew as the run went on), the answer starts again
+        at the first row and has ``"reset": true``: the rows given before are to be dropped.
         """
         with self._lock:
-            series, complete = self._series, self._complete_rows
-        reset = cursor > complete or cursor < 0
-        start = 0 if reset else cursor
+            series, complete, generation = self._series, self._complete_rows, self._generation
+        seen, of = cursor % _GENERATION, cursor // _GENERATION
+        reset = cursor != 0 and (of != generation or seen > complete or cursor < 0)
+        start = 0 if reset else seen
         block = series[start:complete]
-        return _columns(decimate(block, max_points), rows=len(block), first_row=start, reset=reset), complete
+        out = _columns(decimate(block, max_points), rows=len(block), first_row=start, reset=reset)
+        return out, generation * _GENERATION + complete
 
     def series_window(self, start_s: float, end_s: float, max_points: int = DEFAULT_MAX_POINTS) -> dict[str, Any]:
         """The rows with ``start_s <= t <= end_s``, decimated to ``max_points`` (scroll-back and zoom)."""
