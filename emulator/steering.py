@@ -34,12 +34,13 @@ import threading
 from collections.abc import Mapping, Sequence
 from dataclasses import dataclass, replace
 from pathlib import Path
-from typing import Any, Literal
+from typing import Any, Literal, TypeVar
 
 from emulator.faults import KINDS, FaultSpec
 from emulator.scenario import NAME_PATTERN, Scenario, Stimulus, first_tick_at, label_problems, scenario_from_mapping
 from etcs_common.config import ConfigError, build, read_yaml
 
+T = TypeVar("T")
 ActionKind = Literal["stimulus", "clear_stimulus", "fault", "clear_fault", "mark", "capture_start", "capture_stop"]
 #: How an HTTP layer may answer a refused request: a bad value, no such thing, not now (state), too many.
 Refusal = Literal["invalid", "not_found", "conflict", "busy"]
@@ -176,7 +177,12 @@ class Steering:
     def set_stimulus(self, data: Mapping[str, Any]) -> dict[str, Any]:
         """A manual stimulus in place of the scenario's reference: {"target_rad", "bounds_rad", "envelope_rad"?}."""
         _refuse_run_time_keys(data, "stimulus")
-        stimulus = build(Stimulus, data, source="stimulus")
+        stimulus = _built(Stimulus, data, "stimulus")
+        if self._tick < 0:  # it may start the run: the scenario's rules of t = 0 (the plate inside the bounds)
+            problems: list[str] = []
+            replace(self.scenario, stimulus=(stimulus,)).validate(problems, "stimulus", "")
+            if problems:
+                raise SteeringError(problems)
         return self._queue_action("stimulus", stimulus=stimulus)
 
     def clear_stimulus(self) -> dict[str, Any]:
@@ -186,7 +192,7 @@ class Steering:
     def inject_fault(self, data: Mapping[str, Any]) -> dict[str, Any]:
         """A fault from the next period, checked as a scenario's (kind, target, duration_s, the kind's parameter)."""
         _refuse_run_time_keys(data, "fault")
-        spec = build(FaultSpec, data, source="fault")
+        spec = _built(FaultSpec, data, "fault")
         problems: list[str] = []
         self.scenario.check_fault_fits(spec, problems, "fault", "")
         if self._layout_name is not None and spec.info.group == "bus":
@@ -305,7 +311,8 @@ class Steering:
             ]  # fmt: skip
             return {
                 "tick": None, "t_s": None, **snapshot, "clock": self.clock_kind, "paused": self._paused,
-                "held": self._waiting_at is not None, "steps_left": self._steps, "ended": self._ended,
+                "held": self._waiting_at is not None, "held_at": self._waiting_at, "steps_left": self._steps,
+                "ended": self._ended,
                 "pending": len(self._queue), "stimulus": copy.deepcopy(self._stimulus), "api_faults": faults,
                 "events": [dict(m) for m in self._marks], "captures": sorted(self._captures_open),
             }  # fmt: skip
@@ -408,6 +415,15 @@ class Steering:
             self._marks.append({"label": action.label, "tick": tick, "t_s": round(tick * self.period_s, 9)})
 
 
+def _built(cls: type[T], data: Any, source: str) -> T:
+    """``build``, its problems a SteeringError (the file-less source names the request)."""
+    try:
+        return build(cls, data, source=source)
+    except ConfigError as exc:
+        # A dataclass's own rules name their keys below the one it was given ("faults[2].offset_v"): here none.
+        raise SteeringError([p.replace(": key '.", ": key '", 1) for p in exc.problems]) from None
+
+
 def _refuse_run_time_keys(data: Any, what: str) -> None:
     if not isinstance(data, Mapping):
         return  # build() says what it expected
@@ -468,13 +484,18 @@ def duration_for_ticks(start_s: float, end_tick: int, period_s: float, *, prefer
 
 
 def steering_scenario(
-    scenario_data: Mapping[str, Any], record: Sequence[Mapping[str, Any]], *, scenario: Scenario | None = None
+    scenario_data: Mapping[str, Any],
+    record: Sequence[Mapping[str, Any]],
+    *,
+    scenario: Scenario | None = None,
+    check: bool = True,
 ) -> dict[str, Any]:
     """The scenario file that replays a steered run: ``scenario_data`` + the record's stimuli, faults and events.
 
     ``scenario_data``: the run's scenario file as read (``read_yaml``, its ``base:`` merged in);
     ``scenario``: the scenario the run used (its ``--duration``); default: built from the data.
     Every time written maps back to the tick the action took effect at (:func:`time_for_tick`).
+    ``check``: load the result as a scenario (ConfigError if it does not: a bug of this function).
     """
     if scenario is None:
         scenario = scenario_from_mapping(dict(scenario_data), source="steering")
@@ -492,7 +513,8 @@ def steering_scenario(
     events = _replayed_events(scenario, actions, period)
     if events or "events" in out:
         out["events"] = events
-    scenario_from_mapping(copy.deepcopy(out), source="steering.yaml")  # it loads, or this is a bug
+    if check:
+        scenario_from_mapping(copy.deepcopy(out), source="steering.yaml")  # it loads, or this is a bug
     return out
 
 
@@ -604,11 +626,14 @@ def write_steering_yaml(out_dir: Path, scenario_path: Path, steering: Steering) 
     from etcs_common.files import write_text
 
     data = read_yaml(scenario_path, kind="scenario", known=scenario_keys())
-    replay = steering_scenario(data, steering.record(), scenario=steering.scenario)
+    replay = steering_scenario(data, steering.record(), scenario=steering.scenario, check=False)
     path = Path(out_dir) / "steering.yaml"
-    header = (f"# The steering of a run of {Path(scenario_path).name}, as a scenario: run it to replay the run.\n"
-              "# (faults commanded over the bus by ETC_RigFaultCommand are not in it: they come from the bus again)\n"
-              )  # fmt: skip
+    header = f"# The steering of a run of {Path(scenario_path).name}, as a scenario: run it to replay the run.\n"
+    header += "# (faults commanded over the bus by ETC_RigFaultCommand are not in it: they come from the bus again)\n"
+    try:
+        scenario_from_mapping(copy.deepcopy(replay), source="steering.yaml")
+    except ConfigError as exc:  # written all the same: the run's steering is not lost at its end
+        header += f"# It does not load as it is: {'; '.join(exc.problems)}\n"
     write_text(path, header + yaml.safe_dump(replay, sort_keys=False, allow_unicode=True))
     return path
 
