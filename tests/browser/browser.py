@@ -43,11 +43,12 @@ def prepare() -> None:
     if not missing():
         return
     if os.geteuid() != 0 or shutil.which("apt-get") is None:
-        raise RuntimeError(f"the browser tests need {', '.join(missing())}: apt-get install {' '.join(DEBIAN_PACKAGES)}")
+        needed = " ".join(DEBIAN_PACKAGES)
+        raise RuntimeError(f"the browser tests need {', '.join(missing())}: apt-get install {needed}")
     env = {**os.environ, "DEBIAN_FRONTEND": "noninteractive"}
     subprocess.run(["apt-get", "install", "-y", "-qq", *DEBIAN_PACKAGES], check=True, env=env, timeout=900)
     if missing():
-        raise RuntimeError(f"apt-get installed {' '.join(DEBIAN_PACKAGES)}, but {', '.join(missing())} is still missing")
+        raise RuntimeError(f"apt-get installed {' '.join(DEBIAN_PACKAGES)}, but {', '.join(missing())} is missing")
 
 
 def start_browser(profile_dir: Path | None = None) -> Any:
