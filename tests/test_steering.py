@@ -431,3 +431,21 @@ def test_actions_at_any_ticks_replay_identically(contract: Contract, tmp_path: P
     replay = scenario_from_mapping(steering_scenario(base_data(), steering.record(), scenario=sc), source="replay")
     run_virtual(replay, PARAMS, contract, "lockstep", log_path=folder / "replay.log")
     assert (folder / "steered.log").read_bytes() == (folder / "replay.log").read_bytes()
+
+
+def test_a_real_time_run_takes_actions_and_never_waits(contract: Contract) -> None:
+    sc = scenario(duration_s=0.1)
+    steering = Steering(sc, "realtime")
+    steering.mark("before the start")
+    run = run_virtual(sc, PARAMS, contract, "realtime", steering=steering).emulator
+    assert run.completed and [(m.label, m.tick) for m in run.trace.marks] == [("before the start", 0)]
+    assert steering.state()["tick"] == sc.ticks - 1 and steering.state()["theta_rad"] == run.trace["theta"][-2]
+
+
+def test_a_simulation_follows_a_scenario_stimulus_on_the_reference_path() -> None:
+    from hil.offline.simulate import STIMULUS_NOTE, simulate
+
+    sc = scenario(stimulus=[{"start_s": 0.05, **STIMULUS}])
+    result = simulate(sc, PARAMS)
+    assert result.engine == "reference" and result.engine_note == STIMULUS_NOTE
+    assert np.all(result.trace["theta_ref"][50:] == 0.5)
