@@ -7,7 +7,7 @@ import io
 import sys
 import threading
 import time
-from collections.abc import Callable
+from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, Literal
@@ -230,6 +230,7 @@ def run_emulator(
     progress: Callable[[int], None] | None = None,
     steering: Steering | None = None,
     captures_dir: Path | None = None,
+    extra_listeners: Sequence[Callable[[can.Message], Any]] = (),
 ) -> EmulatorResult:
     """Run the scenario to its end (or until ``stop``); the bus log is flushed in every case.
 
@@ -238,6 +239,8 @@ def run_emulator(
     captures go into ``captures_dir`` (None: a capture is refused). Event marks (the steering's,
     the scenario's ``events:``) go into the bus log as comments where its format has them.
 
+    ``extra_listeners`` get every frame the node sends and takes, after the bus log (a live monitor's
+    queue: each must return at once, the loop calls it per frame).
     ``layout``: the bus layout to speak (a mapping); None: the built-in contract's.
     ``progress`` is told the periods done, on every receive (it rate-limits itself).
 
@@ -250,6 +253,7 @@ def run_emulator(
     captures = CaptureSet(captures_dir, channel_name) if steering is not None else None
     if captures is not None:
         listeners.append(channel_free(captures.on_message_received))
+    listeners.extend(extra_listeners)
     if steering is not None:
         steering.attach(captures=captures_dir is not None, layout_name=layout.path.name if layout else None)
     integrator = integrator_for(clock_kind, scenario.ticks)

@@ -112,8 +112,8 @@ def _run_one(args: argparse.Namespace, case: Case, contract: Contract, stop: thr
 
     scenario, controller, layout = case.scenario, case.controller, case.layout
     steered: dict[str, Any] = {}
-    if session is not None:  # the monitor's frames come through run_emulator's listeners, where it takes them
-        steered = {"steering": session.steering, "captures_dir": case.out_dir / "captures"}
+    if session is not None:  # the steering, and the monitor fed by the node's frames
+        steered = session.emulator_options(case.out_dir / "captures")
     bar = Progress(scenario.ticks, unit="period", desc=scenario.name, enabled=not args.quiet)
     progress = bar.to if bar.shown else None
     try:

@@ -42,19 +42,12 @@ class LiveSession:
         return [self.monitor.on_message_received]
 
     def emulator_options(self, captures_dir: Path | None) -> dict[str, Any]:
-        """``run_emulator``'s keyword arguments for this session: the steering, the captures folder, the listeners.
+        """``run_emulator``'s (and ``run_virtual``'s) keyword arguments for this session.
 
-        The monitor is fed by the node's own listeners where ``run_emulator`` takes them (every
-        frame sent and taken, at plant time in lock-step, as the bus log has them).
+        The steering, the captures folder, and the monitor as a listener of every frame the node
+        sends and takes (at plant time in lock-step, as the bus log has them).
         """
-        import inspect
-
-        from emulator.runner import run_emulator
-
-        options: dict[str, Any] = {"steering": self.steering, "captures_dir": captures_dir}
-        if "listeners" in inspect.signature(run_emulator).parameters:
-            options["listeners"] = self.listeners
-        return options
+        return {"steering": self.steering, "captures_dir": captures_dir, "extra_listeners": self.listeners}
 
     def report_part(self) -> dict[str, Any]:
         """report.json's share of the steering (its record)."""

@@ -16,7 +16,7 @@ import sys
 import tempfile
 import threading
 import uuid
-from collections.abc import Callable
+from collections.abc import Callable, Sequence
 from dataclasses import dataclass, replace
 from pathlib import Path
 from typing import Any
@@ -71,6 +71,7 @@ def run_virtual(
     progress: Callable[[int], None] | None = None,
     steering: Steering | None = None,
     captures_dir: Path | None = None,
+    extra_listeners: Sequence[Callable[[can.Message], Any]] = (),
 ) -> RunResult:
     """Both nodes in this process on an in-process bus, ``virtual`` or ``etcs_local`` (a fresh channel by default).
 
@@ -90,7 +91,7 @@ def run_virtual(
         result = run_emulator(
             emu_bus, scenario, contract, clock_kind, log_path=log_path, channel_name=log_channel, stop=stop,
             receive=peer.receive, realtime=realtime, heartbeat=heartbeat, layout=layout, progress=progress,
-            steering=steering, captures_dir=captures_dir,
+            steering=steering, captures_dir=captures_dir, extra_listeners=extra_listeners,
         )  # fmt: skip
     finally:
         emu_bus.shutdown()
@@ -144,6 +145,7 @@ def run_two_processes(
     progress: Callable[[int], None] | None = None,
     steering: Steering | None = None,
     captures_dir: Path | None = None,
+    extra_listeners: Sequence[Callable[[can.Message], Any]] = (),
 ) -> RunResult:
     """The emulator here, ``etcs-controller`` as a child process on the same bus (and layout)."""
     with tempfile.TemporaryDirectory(prefix="etcs-ctrl-") as tmp:
@@ -161,7 +163,7 @@ def run_two_processes(
             result = run_emulator(
                 bus, scenario, contract, clock_kind, log_path=log_path, channel_name=channel_name, stop=stop,
                 realtime=realtime, heartbeat=heartbeat, layout=layout, progress=progress, steering=steering,
-                captures_dir=captures_dir,
+                captures_dir=captures_dir, extra_listeners=extra_listeners,
             )  # fmt: skip
         finally:
             child.terminate()
