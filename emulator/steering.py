@@ -645,6 +645,7 @@ def replace_start(spec: FaultSpec, tick: int, period_s: float) -> FaultSpec:
 
 #: The fault kinds and their parameter, for an API's ``info``: {kind: {"group", "parameter", "required", "targets"}}.
 def fault_kinds() -> dict[str, dict[str, Any]]:
+    """Every fault kind: its group, its parameter, whether required, the targets it takes (none: an actuator's)."""
     from emulator.faults import BUS_TARGETS, SENSOR_TARGETS
 
     targets = {"sensor": list(SENSOR_TARGETS), "bus": list(BUS_TARGETS), "actuator": []}

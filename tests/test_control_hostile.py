@@ -535,7 +535,7 @@ def test_a_closed_server_leaves_no_thread_or_socket_and_closes_twice() -> None:
 
 
 def test_hostile_requests_during_a_real_run_change_none_of_its_frames(tmp_path: Path) -> None:
-    """A steered lock-step run (nothing steered but pause and resume) under every kind of hostile request
+    """A steered lock-step run (nothing steered but pause, step and resume) under every kind of hostile request
     writes the same trace.csv and bus.log, byte for byte, as the same run without --control."""
     base = [sys.executable, "-m", "hil", "run", str(ROOT / "scenarios" / "case1.yaml"), "--duration", "0.2",
             "--no-plot", "--quiet"]  # fmt: skip
@@ -560,8 +560,11 @@ def test_hostile_requests_during_a_real_run_change_none_of_its_frames(tmp_path: 
         try:
             _barrage(port)
             assert client.state()["control"]["tick"] == tick  # still held where it was: nothing got through
-            client.resume()
+            # Half the run is let through and the barrage starts while it runs (after a resume the
+            # run could end, and its server close, before the barrage began).
+            client.step(100)
             _barrage(port)
+            client.resume()
         finally:
             never_reads.close()
         _, err = process.communicate(timeout=PATIENCE_S * 6)
@@ -573,7 +576,7 @@ def test_hostile_requests_during_a_real_run_change_none_of_its_frames(tmp_path: 
     for name in ("trace.csv", "bus.log"):
         assert (tmp_path / "steered" / name).read_bytes() == (tmp_path / "calm" / name).read_bytes(), name
     report = json.loads((tmp_path / "steered" / "report.json").read_text())
-    assert [entry["action"] for entry in report["steering"]] == ["pause", "resume"]
+    assert [entry["action"] for entry in report["steering"]] == ["pause", "step", "resume"]
 
 
 def _barrage(port: int) -> None:

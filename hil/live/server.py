@@ -52,6 +52,7 @@ from urllib.parse import urlsplit
 
 from aiohttp import ClientSession, ClientTimeout, WSCloseCode, WSMsgType, web
 
+from emulator.steering import fault_kinds
 from etcs_common.cli import check_control_bind, is_loopback
 from etcs_common.errors import ConfigError
 
@@ -108,15 +109,6 @@ class Limits:
     stream_queue: int = 8  # messages waiting for one client
     stream_buffer_bytes: int = 256 * 1024  # bytes its socket may hold unsent, past which it is dropped
     proxy_timeout_s: float = 5.0
-
-
-def fault_kinds() -> dict[str, dict[str, Any]]:
-    """Every fault kind: its group, its parameter, whether required, the targets it takes (for the page)."""
-    from emulator.faults import BUS_TARGETS, KINDS, SENSOR_TARGETS
-
-    targets = {"sensor": list(SENSOR_TARGETS), "bus": list(BUS_TARGETS), "actuator": [""]}
-    return {kind: {"group": info.group, "parameter": info.parameter, "required": info.required,
-                   "targets": targets[info.group]} for kind, info in KINDS.items()}  # fmt: skip
 
 
 class RequestError(Exception):
