@@ -14,6 +14,7 @@ nav:
   - Logs in, verdicts out: logs.md
   - Results: results.md
   - Testing your firmware: firmware.md
+  - The live rig: live.md
   - Layouts: layouts.md
   - The bus contract: contract.md
   - Faults and fail-safe: faults.md
