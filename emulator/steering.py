@@ -192,6 +192,12 @@ class Steering:
     def inject_fault(self, data: Mapping[str, Any]) -> dict[str, Any]:
         """A fault from the next period, checked as a scenario's (kind, target, duration_s, the kind's parameter)."""
         _refuse_run_time_keys(data, "fault")
+        kind = data.get("kind")
+        if isinstance(kind, str) and kind not in KINDS:
+            # The kinds are too many to list in one line (GET /api/info lists them): say what came.
+            short = len(kind) <= 40 and kind.isprintable()
+            shown = kind if short else kind[:40].encode("unicode_escape").decode() + "…"
+            raise SteeringError([f"fault: key 'kind': no fault kind {shown!r} (GET /api/info lists them: fault_kinds)"])
         spec = _built(FaultSpec, data, "fault")
         problems: list[str] = []
         self.scenario.check_fault_fits(spec, problems, "fault", "")

@@ -368,6 +368,15 @@ def is_loopback(host: str) -> bool:
         return False
 
 
+def check_control_arguments(args: argparse.Namespace) -> None:
+    """:func:`add_control_arguments`' flags together: a bind that needs a token, a pause nothing could resume."""
+    if args.control is None:
+        if args.control_paused:
+            raise ConfigError(["--control-paused: expected --control too (only an API client can resume the run)"])
+        return
+    check_control_bind(args.control.host, control_token(args))
+
+
 def check_control_bind(host: str, token: str | None, *, flag: str = "--control") -> None:
     """A non-loopback bind needs a token, and a token must be long and header-safe (one-line ConfigError)."""
     if token is not None:

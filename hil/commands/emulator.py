@@ -22,7 +22,7 @@ from etcs_common.cli import (
     add_verdict_arguments,
     bus_report,
     channel_of,
-    check_control_bind,
+    check_control_arguments,
     control_token,
     log_channel,
     number,
@@ -95,8 +95,7 @@ def _body(args: argparse.Namespace) -> int:
         check_layout_fits(scenario, layout)
     refuse_in_process_bus(args, PROG)
     token = control_token(args)
-    if args.control is not None:
-        check_control_bind(args.control.host, token)
+    check_control_arguments(args)
     out_dir = args.out
     if out_dir is not None:
         prepare_out_dir(out_dir, files=(*OUTPUT_FILES, *((STEERING_FILE,) if args.control is not None else ())))

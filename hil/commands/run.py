@@ -24,7 +24,7 @@ from etcs_common.cli import (
     bus_argv,
     bus_report,
     channel_of,
-    check_control_bind,
+    check_control_arguments,
     control_token,
     log_channel,
     open_bus,
@@ -63,10 +63,10 @@ def add_parser(subparsers: Any) -> argparse.ArgumentParser:
 
 
 def run(args: argparse.Namespace) -> int:
+    check_control_arguments(args)
     if args.control is not None:
         from etcs_common.errors import ConfigError
 
-        check_control_bind(args.control.host, control_token(args))
         if args.controller is not None and len(args.controller) > 1:
             raise ConfigError(["--control: steers one run, but several laws would run (give --controller one law)"])
     return run_laws(args, "run", run_one)
