@@ -455,7 +455,7 @@ def refuse_in_process_bus(args: argparse.Namespace, prog: str) -> None:
         raise BusSetupError(
             f"-i {args.interface} is a bus inside one process, and {prog} runs alone in its own: use "
             "-i socketcan -c vcan0 (SocketCAN), -i udp_multicast [-c GROUP] (between processes on any host), "
-            "or etcs-hil run for both nodes in one process"
+            "or etcs-hil run (with --control for its live page) for both nodes in one process"
         )
 
 

@@ -222,6 +222,20 @@ def test_the_flags_refuse_a_non_loopback_bind_without_a_token(tmp_path: Path) ->
     assert not (tmp_path / "x").exists()  # refused before the output folder was made
 
 
+def test_a_pause_without_the_api_to_resume_it_is_refused(tmp_path: Path) -> None:
+    for cmd in ([sys.executable, "-m", "hil", "run", str(SCENARIO), "--out", str(tmp_path / "x")],
+                [sys.executable, "-m", "hil.commands.emulator", str(SCENARIO), "-i", "udp_multicast",
+                 "--clock", "lockstep", "--out", str(tmp_path / "x")]):  # fmt: skip
+        done = subprocess.run([*cmd, "--control-paused"], cwd=ROOT, capture_output=True, text=True,
+                              timeout=PATIENCE_S, check=False)  # fmt: skip
+        assert done.returncode == 2, done.stderr
+        assert done.stderr.strip().splitlines() == [
+            f"{'etcs-hil' if cmd[2] == 'hil' else 'etcs-emulator'}: error: --control-paused: expected --control too "
+            "(only an API client can resume the run)"
+        ]
+    assert not (tmp_path / "x").exists()
+
+
 def test_control_address_and_token_flags() -> None:
     import argparse
 

@@ -314,10 +314,17 @@ def test_the_monitor_command_watches_a_bus_counts_a_malformed_frame_and_writes_i
 
 
 def test_the_monitor_command_refuses_bad_input_in_one_line(tmp_path: Path) -> None:
-    done = subprocess.run([console("etcs-hil"), "monitor", "--host", "192.0.2.1", "--out", str(tmp_path)],
+    bus = ["-i", "udp_multicast", "-c", "239.74.3.3"]
+    done = subprocess.run([console("etcs-hil"), "monitor", *bus, "--host", "192.0.2.1", "--out", str(tmp_path)],
                           capture_output=True, text=True, cwd=ROOT, timeout=DEADLINE_S, check=False)  # fmt: skip
     assert done.returncode == 2 and len(done.stderr.strip().splitlines()) == 1
     assert "--host 192.0.2.1" in done.stderr and "token" in done.stderr
-    done = subprocess.run([console("etcs-hil"), "monitor", "--fail-on", "coverage", "--out", str(tmp_path)],
+    done = subprocess.run([console("etcs-hil"), "monitor", *bus, "--fail-on", "coverage", "--out", str(tmp_path)],
                           capture_output=True, text=True, cwd=ROOT, timeout=DEADLINE_S, check=False)  # fmt: skip
     assert done.returncode == 2 and "--scenario" in done.stderr and len(done.stderr.strip().splitlines()) == 1
+    # Alone in its process, an in-process bus (the default, -i virtual) would carry nothing to watch.
+    done = subprocess.run([console("etcs-hil"), "monitor", "--out", str(tmp_path)],
+                          capture_output=True, text=True, cwd=ROOT, timeout=DEADLINE_S, check=False)  # fmt: skip
+    assert done.returncode == 2 and len(done.stderr.strip().splitlines()) == 1
+    assert "-i virtual is a bus inside one process" in done.stderr and "etcs-hil run (with --control" in done.stderr
+    assert not (tmp_path / "report.json").exists()

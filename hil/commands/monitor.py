@@ -39,6 +39,7 @@ from etcs_common.cli import (
     open_bus,
     prepare_out_dir,
     received_signal,
+    refuse_in_process_bus,
     stop_on_signals,
 )
 
@@ -105,6 +106,7 @@ def run(args: argparse.Namespace) -> int:
 
     contract = load_contract(args.dbc)
     layout = load_layout(args.mapping, "monitor")
+    refuse_in_process_bus(args, "etcs-hil monitor")
     if "coverage" in args.fail_on and args.scenario is None:
         raise ConfigError(["--fail-on coverage: expected --scenario FILE too (the bus is judged against its duration)"])
     scenario = load_scenario(args.scenario) if args.scenario is not None else None
@@ -130,7 +132,8 @@ def run(args: argparse.Namespace) -> int:
     started = time.monotonic()
     try:
         writer = open_log_writer(log_path, log_channel(args))
-        server = serve(monitor, None, host=args.host, port=args.port, token=None if is_loopback(args.host) else token,
+        server = serve(monitor, None, host=args.host, port=args.port, flag="--host/--port",
+                       token=None if is_loopback(args.host) else token,
                        proxy_control=args.control, proxy_token=token, info=info)  # fmt: skip
         print(f"{PROG}: the live page on {server.url}/", file=sys.stderr, flush=True)
         if args.open:

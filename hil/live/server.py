@@ -313,13 +313,14 @@ def serve(
     proxy_token: str | None = None,
     info: Mapping[str, Any],
     limits: Limits = Limits(),  # frozen: one shared default is safe
+    flag: str = "--control",
 ) -> LiveServer:
     """Serve the page, the state and (with ``steering`` or ``proxy_control``) the control API; see the module.
 
     ConfigError (one line, exit 2) for a non-loopback ``host`` without ``token``, a bad
-    ``proxy_control`` URL, or an address that cannot be listened on.
+    ``proxy_control`` URL, or an address that cannot be listened on (named by ``flag``).
     """
-    check_control_bind(host, token)
+    check_control_bind(host, token, flag=flag)
     if steering is not None and proxy_control is not None:
         raise ValueError("serve: a steering or a proxied control URL, not both")
     if proxy_control is not None:
@@ -349,7 +350,7 @@ def serve(
         thread.join()
         error = outcome.get("error")
         reason = error.strerror if isinstance(error, OSError) and error.strerror else str(error)
-        raise ConfigError([f"--control {host}:{port}: cannot listen there ({reason})"])
+        raise ConfigError([f"{flag} {host}:{port}: cannot listen there ({reason})"])
     return LiveServer(app, thread, loop, host, outcome["port"])
 
 
