@@ -158,7 +158,10 @@
     $("view-range").textContent = `${v.min.toFixed(2)} – ${v.max.toFixed(2)} s` +
       (follow ? "" : " (history)");
     redraws += 1;
+    // What was drawn last, for scripts and the browser tests: redraws, points, the last time plotted.
     document.body.dataset.redraws = String(redraws);
+    document.body.dataset.points = String(v.cols.t.length);
+    document.body.dataset.plotEnd = String(v.cols.t[v.cols.t.length - 1]);
   }
 
   // -- history ---------------------------------------------------------------------------------
