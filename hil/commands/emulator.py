@@ -11,7 +11,7 @@ import sys
 import threading
 from collections.abc import Sequence
 from pathlib import Path
-from typing import TYPE_CHECKING
+from typing import TYPE_CHECKING, Any
 
 from etcs_common.cli import (
     add_bus_arguments,
@@ -106,7 +106,7 @@ def _body(args: argparse.Namespace) -> int:
     if args.control is not None:
         from hil.live.session import start_session
 
-        session = start_session(args.control.host, args.control.port, token, scenario, contract, args.clock,
+        session = start_session(args.control.host, args.control.port, token, scenario, args.clock,
                                 layout=layout, late_share=args.max_late_share, prog=PROG,
                                 paused=args.control_paused)  # fmt: skip
     try:
@@ -131,15 +131,17 @@ def _run(args: argparse.Namespace, scenario: Scenario, contract: Contract, layou
 
     bus = open_bus(args, **bus_options(layout))
     bar = Progress(scenario.ticks, unit="period", desc=scenario.name, enabled=not args.quiet)
-    steered = session.emulator_options(out_dir / "captures" if out_dir is not None else None) if session else {}
+    progress = bar.to if bar.shown else None
+    steered: dict[str, Any] = {"progress": progress}
+    if session is not None:
+        steered = session.emulator_options(out_dir / "captures" if out_dir is not None else None, progress)
     try:
         result = run_emulator(
             bus, scenario, contract, args.clock, log_path=log_path,
             channel_name=log_channel(args), stop=stop, lockstep_wall_timeout_s=args.lockstep_timeout,
             lockstep_commands=args.lockstep_commands, realtime=RealTimeOptions(args.rt_priority, args.busy_wait),
             on_ready=(lambda: print("READY", flush=True)) if args.ready else None,
-            heartbeat=heartbeat_from(args.heartbeat), layout=layout, progress=bar.to if bar.shown else None,
-            **steered,
+            heartbeat=heartbeat_from(args.heartbeat), layout=layout, **steered,
         )  # fmt: skip
     finally:
         bar.close()

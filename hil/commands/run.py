@@ -88,7 +88,7 @@ def run_one(args: argparse.Namespace) -> Outcome:
     if args.control is not None:
         from hil.live.session import start_session
 
-        session = start_session(args.control.host, args.control.port, control_token(args), scenario, contract,
+        session = start_session(args.control.host, args.control.port, control_token(args), scenario,
                                 args.clock, layout=layout, late_share=args.max_late_share, prog=PROG,
                                 mode="run", paused=args.control_paused)  # fmt: skip
     try:
@@ -111,17 +111,16 @@ def _run_one(args: argparse.Namespace, case: Case, contract: Contract, stop: thr
     from hil.rig.closed_loop import RunResult, run_two_processes, run_virtual
 
     scenario, controller, layout = case.scenario, case.controller, case.layout
-    steered: dict[str, Any] = {}
-    if session is not None:  # the steering, and the monitor fed by the node's frames
-        steered = session.emulator_options(case.out_dir / "captures")
     bar = Progress(scenario.ticks, unit="period", desc=scenario.name, enabled=not args.quiet)
-    progress = bar.to if bar.shown else None
+    steered: dict[str, Any] = {"progress": bar.to if bar.shown else None}
+    if session is not None:  # the steering, and the monitor fed by the node's frames
+        steered = session.emulator_options(case.out_dir / "captures", steered["progress"])
     try:
         if args.interface in IN_PROCESS_INTERFACES:
             run: RunResult = run_virtual(
                 scenario, controller, contract, args.clock, log_path=log_path,
                 channel=args.channel, stop=stop, realtime=realtime, interface=args.interface,
-                heartbeat=heartbeat_from(args.heartbeat), layout=layout, progress=progress, **steered,
+                heartbeat=heartbeat_from(args.heartbeat), layout=layout, **steered,
             )  # fmt: skip
         else:
             if args.interface == "udp_multicast" and args.channel is None and "port" not in args.bus_kwargs:
@@ -133,7 +132,7 @@ def _run_one(args: argparse.Namespace, case: Case, contract: Contract, stop: thr
                 run = run_two_processes(
                     args.scenario, scenario, contract, args.clock, bus, bus_argv(args), law=controller.law,
                     log_path=log_path, channel_name=log_channel(args), stop=stop, realtime=realtime,
-                    heartbeat=heartbeat_from(args.heartbeat), layout=layout, progress=progress, **steered,
+                    heartbeat=heartbeat_from(args.heartbeat), layout=layout, **steered,
                 )  # fmt: skip
             finally:
                 bus.shutdown()

@@ -1,4 +1,4 @@
-"""The live rig of one emulator run (``--control``): its Steering, a LiveMonitor of its frames, and the server.
+"""The live rig of one emulator run (``--control``): its Steering here, the LiveMonitor and the server in a child.
 
 ``etcs-emulator --control`` and ``etcs-hil run --control`` (and the pytest plugin's controlled
 runs) share this: :func:`start_session` before the run, :attr:`LiveSession.listeners` and
@@ -18,36 +18,47 @@ from typing import TYPE_CHECKING, Any
 if TYPE_CHECKING:
     import can
 
-    from dbc.contract import Contract
     from dbc.mapping import BusMapping
     from emulator.scenario import Scenario
     from emulator.steering import Steering
-    from hil.live.monitor import LiveMonitor
-    from hil.live.server import Limits, LiveServer
+    from hil.live.server import Limits
+    from hil.live.sidecar import ChildRig
 
 
 @dataclass
 class LiveSession:
+    """The Steering (in this process: the loop applies it) and the child serving the page and the API."""
+
     steering: Steering
-    monitor: LiveMonitor
-    server: LiveServer
+    rig: ChildRig
 
     @property
     def url(self) -> str:
-        return self.server.url
+        return self.rig.url
 
     @property
     def listeners(self) -> list[Callable[[can.Message], None]]:
-        """What the node hands every frame it sends and takes (the monitor's queue: an append)."""
-        return [self.monitor.on_message_received]
+        """What the node hands every frame it sends and takes (the forwarder's queue: an append)."""
+        return [self.rig.forwarder.on_message_received]
 
-    def emulator_options(self, captures_dir: Path | None) -> dict[str, Any]:
+    def emulator_options(self, captures_dir: Path | None,
+                         progress: Callable[[int], None] | None = None) -> dict[str, Any]:  # fmt: skip
         """``run_emulator``'s (and ``run_virtual``'s) keyword arguments for this session.
 
-        The steering, the captures folder, and the monitor as a listener of every frame the node
-        sends and takes (at plant time in lock-step, as the bus log has them).
+        The steering, the captures folder, the forwarder as a listener of every frame the node
+        sends and takes (at plant time in lock-step, as the bus log has them), and ``progress``
+        (the caller's, or None) with the forwarder's :meth:`~hil.live.sidecar.FrameForwarder.idle`
+        after it: the loop calls it just before it waits for a frame.
         """
-        return {"steering": self.steering, "captures_dir": captures_dir, "extra_listeners": self.listeners}
+        idle = self.rig.forwarder.idle
+
+        def progress_and_idle(tick: int) -> None:
+            if progress is not None:
+                progress(tick)
+            idle(tick)
+
+        return {"steering": self.steering, "captures_dir": captures_dir, "extra_listeners": self.listeners,
+                "progress": progress_and_idle}  # fmt: skip
 
     def report_part(self) -> dict[str, Any]:
         """report.json's share of the steering (its record)."""
@@ -62,11 +73,8 @@ class LiveSession:
         return write_steering_yaml(out_dir, scenario_path, self.steering)
 
     def close(self) -> None:
-        """The server first (no request reaches a stopped monitor), then the monitor's worker."""
-        try:
-            self.server.close()
-        finally:
-            self.monitor.stop()
+        """The last frames to the child, then the child's end (its server and monitor)."""
+        self.rig.close()
 
 
 def start_session(
@@ -74,7 +82,6 @@ def start_session(
     port: int,
     token: str | None,
     scenario: Scenario,
-    contract: Contract,
     clock: str,
     *,
     layout: BusMapping | None = None,
@@ -87,11 +94,14 @@ def start_session(
 ) -> LiveSession:
     """Steering, monitor and server of one run; the URL said on stderr (``PROG: control API on URL``).
 
-    ``paused`` (lock-step): the run waits before its first period until a client resumes or steps it.
+    The monitor and the server run in a child process (:mod:`hil.live.sidecar`: in this one they
+    cost a 1 kHz real-time loop thousands of overruns); the child decodes with the packaged
+    contract, as the emulator's commands speak it. ``paused`` (lock-step): the run waits before
+    its first period until a client resumes or steps it.
     """
     from emulator.steering import Steering
-    from hil.live.monitor import LiveMonitor
-    from hil.live.server import Limits, serve
+    from hil.live.server import Limits
+    from hil.live.sidecar import ChildConfig, serve_in_child
 
     steering = Steering(scenario, clock)
     if paused:
@@ -100,16 +110,13 @@ def start_session(
 
             raise ConfigError(["--control-paused: only a lock-step run waits (this clock is realtime)"])
         steering.pause()
-    monitor = LiveMonitor(contract, layout=layout, scenario=scenario, late_share=late_share, name=scenario.name)
-    monitor.start()
-    try:
-        server = serve(monitor, steering, host=host, port=port, token=token, limits=limits or Limits(), info={
-            "mode": mode, "clock": clock, "scenario": scenario.name, "period_s": scenario.control_period_s,
-            "duration_s": scenario.duration_s, "layout": layout.path.name if layout is not None else None,
-        })  # fmt: skip
-    except BaseException:
-        monitor.stop()
-        raise
+    info = {
+        "mode": mode, "clock": clock, "scenario": scenario.name, "period_s": scenario.control_period_s,
+        "duration_s": scenario.duration_s, "layout": layout.path.name if layout is not None else None,
+    }  # fmt: skip
+    config = ChildConfig(host, port, token, scenario, layout.path if layout is not None else None, late_share,
+                         limits or Limits(), info, control=True)  # fmt: skip
+    rig = serve_in_child(config, steering)
     if announce:
-        print(f"{prog}: control API on {server.url}", file=sys.stderr, flush=True)
-    return LiveSession(steering, monitor, server)
+        print(f"{prog}: control API on {rig.url}", file=sys.stderr, flush=True)
+    return LiveSession(steering, rig)
