@@ -11,10 +11,13 @@ of ``GET /api/state`` at 10 Hz. The clock's own figures come from each run's rep
 overruns (a period whose work ended after the next deadline), resyncs, and the wake-up lateness
 p50/p99/max.
 
-Noise: the spread of the plain runs among themselves. The verdict line says whether the live
-runs' mean overruns lie within the plain runs' range widened by that spread.
+Noise: the spread of the plain runs among themselves. Each configuration's summary line says
+whether the live runs' mean overruns lie within the plain runs' range widened by that spread.
+The configurations: which clients (the page in Chromium with the stream and the poller; only
+the stream and the poller; none, ``--control`` alone) and the runs' ``--rt-priority`` (0, or
+SCHED_FIFO 50: a browser on the same two cores otherwise takes the loop's CPU).
 
-    python benchmarks/live_cost.py --seconds 10 --repeats 3
+    python benchmarks/live_cost.py --seconds 8 --repeats 3
 """
 
 from __future__ import annotations
@@ -42,16 +45,18 @@ URL_LINE = re.compile(r"control API on (http://\S+)")
 class Clients:
     """The page in headless Chromium, a WebSocket reader and a state poller, against ``url``, until stop()."""
 
-    def __init__(self, url: str) -> None:
+    def __init__(self, url: str, page: bool) -> None:
         self.url = url
         self._stop = threading.Event()
         self.counts = {"stream_messages": 0, "state_polls": 0}
         self._threads = [threading.Thread(target=self._stream, daemon=True),
                          threading.Thread(target=self._poll, daemon=True)]  # fmt: skip
-        from browser import start_browser
+        self.browser = None
+        if page:
+            from browser import start_browser
 
-        self.browser = start_browser()
-        self.browser.get(url)
+            self.browser = start_browser()
+            self.browser.get(url)
         for thread in self._threads:
             thread.start()
 
@@ -87,28 +92,33 @@ class Clients:
 
     def stop(self) -> dict[str, Any]:
         self._stop.set()
-        drawn = self.browser.execute_script("return [document.body.dataset.redraws, document.body.dataset.plotEnd]")
-        self.browser.quit()
+        drawn = [0, 0.0]
+        if self.browser is not None:
+            drawn = self.browser.execute_script("return [document.body.dataset.redraws, document.body.dataset.plotEnd]")
+            self.browser.quit()
         for thread in self._threads:
             thread.join(timeout=5)
         return {**self.counts, "page_redraws": int(drawn[0] or 0), "page_plot_end_s": float(drawn[1] or 0.0)}
 
 
-def one_run(seconds: float, live: bool, work: Path) -> dict[str, Any]:
+def one_run(seconds: float, live: bool, work: Path, *, clients: str, rt_priority: int) -> dict[str, Any]:
     out = Path(tempfile.mkdtemp(dir=work))
     argv = [sys.executable, "-m", "hil.cli", "run", str(ROOT / "scenarios" / "case1.yaml"), "--clock", "realtime",
-            "--duration", str(seconds), "--out", str(out / "run"), "--no-plot", "--quiet"]  # fmt: skip
+            "--duration", str(seconds), "--out", str(out / "run"), "--no-plot", "--quiet",
+            "--rt-priority", str(rt_priority)]  # fmt: skip
     if live:
         argv += ["--control", "127.0.0.1:0"]
     proc = subprocess.Popen(argv, cwd=ROOT, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    clients_kind = clients
     clients = None
-    extra: dict[str, Any] = {}
+    extra: dict[str, Any] = {"clients": clients_kind if live else "none", "rt_priority": rt_priority}
     if live:
         assert proc.stderr is not None
         for line in proc.stderr:
             match = URL_LINE.search(line)
             if match:
-                clients = Clients(match.group(1).rstrip("/") + "/")
+                if clients_kind != "none":
+                    clients = Clients(match.group(1).rstrip("/") + "/", page=clients_kind == "page")
                 break
     proc.wait(timeout=seconds * 10 + 120)
     if clients is not None:
@@ -123,31 +133,49 @@ def one_run(seconds: float, live: bool, work: Path) -> dict[str, Any]:
     }  # fmt: skip
 
 
+def parse_configs(text: str) -> list[tuple[str, int]]:
+    """``CLIENTS:PRIORITY,...`` (e.g. ``page:0,page:50``) as pairs."""
+    configs = []
+    for item in text.split(","):
+        clients, _, priority = item.partition(":")
+        if clients not in ("page", "api", "none"):
+            raise argparse.ArgumentTypeError(f"expected page, api or none before ':', but got {clients!r}")
+        configs.append((clients, int(priority or 0)))
+    return configs
+
+
 def main() -> int:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    parser.add_argument("--seconds", type=float, default=10.0, help="plant seconds per run (default 10)")
-    parser.add_argument("--repeats", type=int, default=3, help="runs per mode, interleaved (default 3)")
+    parser.add_argument("--seconds", type=float, default=8.0, help="plant seconds per run (default 8)")
+    parser.add_argument("--repeats", type=int, default=3, help="runs per mode and configuration, interleaved")
+    parser.add_argument(
+        "--configs", type=parse_configs, default=parse_configs("none:0,page:0,none:50,api:50,page:50"),
+        help="CLIENTS:RT_PRIORITY pairs to measure, each plain against live: CLIENTS is page (the page in "
+        "Chromium, the stream and the poller), api (the stream and the poller) or none (--control alone); "
+        "RT_PRIORITY the runs' --rt-priority (0: none). Default none:0,page:0,none:50,api:50,page:50",
+    )  # fmt: skip
     add_results_argument(parser, "live_cost")
     args = parser.parse_args()
     results = Results("live_cost", args.results, options_of(args))
-    runs: dict[str, list[dict[str, Any]]] = {"plain": [], "live": []}
     with tempfile.TemporaryDirectory(prefix="etcs-live-cost-") as work:
-        for _ in range(args.repeats):
-            for live in (False, True):
-                record = one_run(args.seconds, live, Path(work))
-                runs[record["mode"]].append(record)
-                results.emit(record)
-    plain = [r["overruns"] for r in runs["plain"]]
-    live = [r["overruns"] for r in runs["live"]]
-    spread = max(plain) - min(plain)
-    within = min(plain) - spread <= mean(live) <= max(plain) + spread
-    results.emit({
-        "name": "live_cost_summary", "plain_overruns": plain, "live_overruns": live,
-        "plain_mean": mean(plain), "live_mean": mean(live), "noise_spread": spread,
-        "plain_p99_us": [r["lateness_p99_us"] for r in runs["plain"]],
-        "live_p99_us": [r["lateness_p99_us"] for r in runs["live"]],
-        "within_noise": within,
-    })  # fmt: skip
+        for clients, priority in args.configs:
+            runs: dict[str, list[dict[str, Any]]] = {"plain": [], "live": []}
+            for _ in range(args.repeats):
+                for live in (False, True):
+                    record = one_run(args.seconds, live, Path(work), clients=clients, rt_priority=priority)
+                    runs[record["mode"]].append(record)
+                    results.emit(record)
+            plain = [r["overruns"] for r in runs["plain"]]
+            live_overruns = [r["overruns"] for r in runs["live"]]
+            spread = max(plain) - min(plain)
+            results.emit({
+                "name": "live_cost_summary", "clients": clients, "rt_priority": priority,
+                "periods_per_run": runs["plain"][0]["periods"], "plain_overruns": plain,
+                "live_overruns": live_overruns, "noise_spread": spread,
+                "plain_p99_us": [r["lateness_p99_us"] for r in runs["plain"]],
+                "live_p99_us": [r["lateness_p99_us"] for r in runs["live"]],
+                "within_noise": min(plain) - spread <= mean(live_overruns) <= max(plain) + spread,
+            })  # fmt: skip
     results.write()
     return 0
 
