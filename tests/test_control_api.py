@@ -279,3 +279,62 @@ def test_the_token_over_a_real_run(start_rig: Any) -> None:
     _held(client)
     client.resume()
     assert rig.wait() == 0, "".join(rig.stderr)
+
+
+def _children_of(pid: int) -> list[int]:
+    """The processes whose parent is ``pid`` (from /proc)."""
+    found = []
+    for entry in Path("/proc").iterdir():
+        if entry.name.isdigit():
+            try:
+                fields = (entry / "stat").read_text().rsplit(")", 1)[1].split()
+            except OSError:
+                continue
+            if int(fields[1]) == pid:
+                found.append(int(entry.name))
+    return found
+
+
+def _gone(pid: int) -> bool:
+    try:
+        state = (Path("/proc") / str(pid) / "stat").read_text().rsplit(")", 1)[1].split()[0]
+    except OSError:
+        return True
+    return state == "Z"  # ended, not yet reaped by its (new) parent
+
+
+def test_the_live_rigs_process_never_outlives_its_run(tmp_path: Path) -> None:
+    """--control serves from a child process; Ctrl-C leaves it to the run, and a killed run takes it along."""
+    import signal
+    import time
+
+    for ending in ("sigint", "sigkill"):
+        cmd = [sys.executable, "-m", "hil", "run", str(SCENARIO), "--clock", "realtime", "--duration", "600",
+               "--control", "0", "--out", str(tmp_path / ending), "--no-plot", "--quiet"]  # fmt: skip
+        process = subprocess.Popen(cmd, cwd=ROOT, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True)
+        try:
+            assert process.stderr is not None
+            url = process.stderr.readline().strip().rsplit(" ", 1)[-1]
+            client = ControlClient(url)
+            client.wait_until(lambda s: (s["control"]["tick"] or 0) > 100, timeout_s=PATIENCE_S)
+            children = _children_of(process.pid)
+            assert len(children) >= 1, children  # the live rig's process (and perhaps multiprocessing's tracker)
+            if ending == "sigint":
+                # A terminal's Ctrl-C reaches the whole process group: the child ignores it, the run ends
+                # itself and then its child, which still serves the final state meanwhile.
+                process.send_signal(signal.SIGINT)
+                for child in children:
+                    os.kill(child, signal.SIGINT)
+                assert process.wait(timeout=PATIENCE_S) == 130
+                assert json.loads((tmp_path / ending / "report.json").read_text())["completed"] is False
+            else:
+                process.kill()
+                process.wait(timeout=PATIENCE_S)
+            deadline = time.monotonic() + PATIENCE_S
+            while not all(_gone(child) for child in children):
+                assert time.monotonic() < deadline, f"the live rig's process outlived its run ({ending})"
+                time.sleep(0.1)
+        finally:
+            if process.poll() is None:
+                process.kill()
+                process.wait()

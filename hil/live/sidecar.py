@@ -52,6 +52,8 @@ CHUNK = 64
 START_TIMEOUT_S = 120.0
 #: How long the child may take to finish once the run is over.
 STOP_TIMEOUT_S = 10.0
+#: How long the page is still served once the run is over, so its stream pushes the final state.
+LINGER_S = 1.0
 #: The Steering's methods the child may call (its request side, state and record).
 STEERING_CALLS = frozenset({
     "set_stimulus", "clear_stimulus", "inject_fault", "clear_fault", "mark", "start_capture", "stop_capture",
@@ -285,6 +287,7 @@ def child_main(config: ChildConfig, frames: Connection, calls: Connection | None
         ready.send(("error", exc.problems))
         return
     ready.send(("ready", server.url))
+    ended = False
     try:
         while True:
             try:
@@ -296,12 +299,15 @@ def child_main(config: ChildConfig, frames: Connection, calls: Connection | None
                     steering.cache(message[1])
                 continue
             if message[0] != "frames":
+                ended = message[0] == "end"
                 break
             for values in message[1]:
                 monitor.on_message_received(frame_of(values))
     finally:
+        monitor.stop()  # the last frames decoded and judged
+        if ended:  # the page gets the run's final state before the server goes
+            time.sleep(LINGER_S)
         server.close()
-        monitor.stop()
 
 
 @dataclass
