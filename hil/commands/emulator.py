@@ -108,7 +108,7 @@ def _body(args: argparse.Namespace) -> int:
 
         session = start_session(args.control.host, args.control.port, token, scenario, args.clock,
                                 layout=layout, late_share=args.max_late_share, prog=PROG,
-                                paused=args.control_paused)  # fmt: skip
+                                paused=args.control_paused, rt_priority=args.rt_priority)  # fmt: skip
     try:
         return _run(args, scenario, contract, layout, out_dir, log_path, stop, session)
     finally:

@@ -90,7 +90,8 @@ def run_one(args: argparse.Namespace) -> Outcome:
 
         session = start_session(args.control.host, args.control.port, control_token(args), scenario,
                                 args.clock, layout=layout, late_share=args.max_late_share, prog=PROG,
-                                mode="run", paused=args.control_paused)  # fmt: skip
+                                mode="run", paused=args.control_paused,
+                                rt_priority=args.rt_priority)  # fmt: skip
     try:
         outcome = _run_one(args, case, contract, stop, log_path, realtime, session)
         if session is not None:

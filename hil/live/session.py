@@ -91,13 +91,15 @@ def start_session(
     announce: bool = True,
     limits: Limits | None = None,
     paused: bool = False,
+    rt_priority: int = 0,
 ) -> LiveSession:
     """Steering, monitor and server of one run; the URL said on stderr (``PROG: control API on URL``).
 
     The monitor and the server run in a child process (:mod:`hil.live.sidecar`: in this one they
     cost a 1 kHz real-time loop thousands of overruns); the child decodes with the packaged
     contract, as the emulator's commands speak it. ``paused`` (lock-step): the run waits before
-    its first period until a client resumes or steps it.
+    its first period until a client resumes or steps it. ``rt_priority``: the loop's SCHED_FIFO
+    priority (0: none); the session's two threads in this process get one less.
     """
     from emulator.steering import Steering
     from hil.live.server import Limits
@@ -116,7 +118,7 @@ def start_session(
     }  # fmt: skip
     config = ChildConfig(host, port, token, scenario, layout.path if layout is not None else None, late_share,
                          limits or Limits(), info, control=True)  # fmt: skip
-    rig = serve_in_child(config, steering)
+    rig = serve_in_child(config, steering, priority=max(rt_priority - 1, 1) if rt_priority > 0 else 0)
     if announce:
         print(f"{prog}: control API on {rig.url}", file=sys.stderr, flush=True)
     return LiveSession(steering, rig)

@@ -36,6 +36,7 @@ from typing import TYPE_CHECKING, Any
 
 import can
 
+from emulator.clocks import raise_priority
 from emulator.steering import SteeringError
 from etcs_common.errors import ConfigError
 
@@ -84,9 +85,11 @@ class FrameForwarder:
     from it after the switch interval, which is what a 1 kHz loop cannot spare).
     """
 
-    def __init__(self, conn: Connection, state: Callable[[], dict[str, Any]] | None = None) -> None:
+    def __init__(self, conn: Connection, state: Callable[[], dict[str, Any]] | None = None, *,
+                 priority: int = 0) -> None:  # fmt: skip
         self._conn = conn
         self._state = state
+        self._priority = priority
         self._frames: list[tuple[Any, ...]] = []
         self._lock = threading.Lock()
         self._due = threading.Event()
@@ -125,6 +128,7 @@ class FrameForwarder:
         return True
 
     def _run(self) -> None:
+        raise_priority(self._priority)
         # Woken by idle(); without it (a loop that never waits) every BATCH_S all the same.
         while True:
             self._due.wait(10 * BATCH_S)
@@ -145,13 +149,15 @@ class FrameForwarder:
 class SteeringServer:
     """Answers the child's calls of the Steering, one at a time, on a thread of the emulator's process."""
 
-    def __init__(self, conn: Connection, steering: Steering) -> None:
+    def __init__(self, conn: Connection, steering: Steering, *, priority: int = 0) -> None:
         self._conn = conn
         self._steering = steering
+        self._priority = priority
         self._thread = threading.Thread(target=self._run, name="etcs-live-steering", daemon=True)
         self._thread.start()
 
     def _run(self) -> None:
+        raise_priority(self._priority)
         while True:
             try:
                 name, args = self._conn.recv()
@@ -332,8 +338,14 @@ class ChildRig:
                 self.steering_server.join(STOP_TIMEOUT_S)
 
 
-def serve_in_child(config: ChildConfig, steering: Steering | None) -> ChildRig:
-    """Start the child; return once it listens. ConfigError (one line) if it cannot."""
+def serve_in_child(config: ChildConfig, steering: Steering | None, *, priority: int = 0) -> ChildRig:
+    """Start the child; return once it listens. ConfigError (one line) if it cannot.
+
+    ``priority``: SCHED_FIFO for the two threads this leaves in the emulator's process (0: none).
+    Under a real-time loop they need one: a normal thread that holds the interpreter lock when a
+    browser or any other process preempts it keeps the loop waiting for as long (priority
+    inversion); the loop's own priority is one above, so they never preempt it.
+    """
     context = multiprocessing.get_context("spawn")  # no fork of a process with threads and numba in it
     frames_child, frames_parent = context.Pipe(duplex=False)
     ready_parent, ready_child = context.Pipe(duplex=False)
@@ -360,8 +372,10 @@ def serve_in_child(config: ChildConfig, steering: Steering | None) -> ChildRig:
     if answer[0] == "error":
         process.join(STOP_TIMEOUT_S)
         raise ConfigError(list(answer[1]))
-    steering_server = SteeringServer(calls_parent, steering) if steering is not None and calls_parent else None
-    forwarder = FrameForwarder(frames_parent, steering.state if steering is not None else None)
+    steering_server = (
+        SteeringServer(calls_parent, steering, priority=priority) if steering is not None and calls_parent else None
+    )
+    forwarder = FrameForwarder(frames_parent, steering.state if steering is not None else None, priority=priority)
     return ChildRig(process, answer[1], forwarder, steering_server)
 
 

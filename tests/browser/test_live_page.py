@@ -170,7 +170,8 @@ def test_the_monitors_page_steps_a_paused_emulator_through_its_control_url(tmp_p
             assert mon.wait(timeout=DEADLINE_S) == 130
     report = json.loads((tmp_path / "emu" / "report.json").read_text())
     actions = [entry["action"] for entry in report["steering"]]
-    assert actions[:3] == ["pause", "step", "step"] and "fault" in actions and actions[-1] == "resume", actions
+    # The fault takes effect at the start of the next period, the resume at once: either may be recorded first.
+    assert actions[:3] == ["pause", "step", "step"] and sorted(actions[3:]) == ["fault", "resume"], actions
     watched = json.loads((tmp_path / "monitor" / "report.json").read_text())
     # Every status the emulator sent, unless UDP lost some on the way to the monitor (then counted).
     assert watched["rows"] == report["rows"] or watched["receive"]["lost_frames"] > 0, (watched["rows"], report["rows"])
