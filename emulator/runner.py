@@ -18,7 +18,7 @@ from can.io.generic import MessageWriter, TextIOMessageWriter
 from dbc.contract import Contract
 from dbc.mapping import BusMapping
 from emulator.answers import EcuAnswers
-from emulator.clocks import ClockStats, LockStepClock, RealTimeClock, RealTimeOptions
+from emulator.clocks import ClockStats, Gate, LockStepClock, RealTimeClock, RealTimeOptions
 from emulator.faults import FaultLogEntry
 from emulator.model.period import integrator_for
 from emulator.node import Abort, EmulatorNode, status_cycle_note
@@ -74,7 +74,7 @@ def make_clock(
     lockstep_wall_timeout_s: float = 1.0,
     lockstep_commands: str = "answers",
     realtime: RealTimeOptions = RealTimeOptions(),
-    gate: Callable[[threading.Event | None], None] | None = None,
+    gate: Gate | None = None,
 ) -> LockStepClock | RealTimeClock:
     """The clock of ``kind``; ``gate`` (lock-step only: a real-time clock never waits) holds it before a period."""
     if kind == "lockstep":
@@ -316,7 +316,7 @@ def _note_once(note: str) -> None:
         print(f"{program_name()}: note: {note}", file=sys.stderr)
 
 
-def _gate(steering: Steering, node: EmulatorNode) -> Callable[[threading.Event | None], None]:
+def _gate(steering: Steering, node: EmulatorNode) -> Gate:
     """The lock-step clock's gate: the steering's, at the node's tick."""
 
     def gate(stop: threading.Event | None) -> None:

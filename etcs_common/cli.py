@@ -374,6 +374,8 @@ def check_control_arguments(args: argparse.Namespace) -> None:
         if args.control_paused:
             raise ConfigError(["--control-paused: expected --control too (only an API client can resume the run)"])
         return
+    if args.control_paused and args.clock != "lockstep":
+        raise ConfigError([f"--control-paused: only a lock-step run waits (this clock is {args.clock})"])
     check_control_bind(args.control.host, control_token(args))
 
 

@@ -1,8 +1,8 @@
 """The live rig of one emulator run (``--control``): its Steering here, the LiveMonitor and the server in a child.
 
 ``etcs-emulator --control`` and ``etcs-hil run --control`` (and the pytest plugin's controlled
-runs) share this: :func:`start_session` before the run, :attr:`LiveSession.listeners` and
-:attr:`LiveSession.steering` into ``run_emulator``, :meth:`LiveSession.report_part` into
+runs) share this: :func:`start_session` before the run, :meth:`LiveSession.emulator_options`
+into ``run_emulator``, :meth:`LiveSession.report_part` into
 report.json, :meth:`LiveSession.write_replay` for ``<out>/steering.yaml``, :meth:`LiveSession.close`
 after it (however the run ended).
 """
@@ -16,8 +16,6 @@ from pathlib import Path
 from typing import TYPE_CHECKING, Any
 
 if TYPE_CHECKING:
-    import can
-
     from dbc.mapping import BusMapping
     from emulator.scenario import Scenario
     from emulator.steering import Steering
@@ -36,11 +34,6 @@ class LiveSession:
     def url(self) -> str:
         return self.rig.url
 
-    @property
-    def listeners(self) -> list[Callable[[can.Message], None]]:
-        """What the node hands every frame it sends and takes (the forwarder's queue: an append)."""
-        return [self.rig.forwarder.on_message_received]
-
     def emulator_options(self, captures_dir: Path | None,
                          progress: Callable[[int], None] | None = None) -> dict[str, Any]:  # fmt: skip
         """``run_emulator``'s (and ``run_virtual``'s) keyword arguments for this session.
@@ -57,8 +50,8 @@ class LiveSession:
                 progress(tick)
             idle(tick)
 
-        return {"steering": self.steering, "captures_dir": captures_dir, "extra_listeners": self.listeners,
-                "progress": progress_and_idle}  # fmt: skip
+        return {"steering": self.steering, "captures_dir": captures_dir,
+                "extra_listeners": [self.rig.forwarder.on_message_received], "progress": progress_and_idle}  # fmt: skip
 
     def report_part(self) -> dict[str, Any]:
         """report.json's share of the steering (its record)."""
@@ -107,17 +100,15 @@ def start_session(
 
     steering = Steering(scenario, clock)
     if paused:
-        if clock != "lockstep":
-            from etcs_common.errors import ConfigError
-
-            raise ConfigError(["--control-paused: only a lock-step run waits (this clock is realtime)"])
+        if clock != "lockstep":  # the flags are checked before (etcs_common.cli.check_control_arguments)
+            raise ValueError("start_session: only a lock-step run can start paused")
         steering.pause()
     info = {
         "mode": mode, "clock": clock, "scenario": scenario.name, "period_s": scenario.control_period_s,
         "duration_s": scenario.duration_s, "layout": layout.path.name if layout is not None else None,
     }  # fmt: skip
     config = ChildConfig(host, port, token, scenario, layout.path if layout is not None else None, late_share,
-                         limits or Limits(), info, control=True)  # fmt: skip
+                         limits or Limits(), info)  # fmt: skip
     rig = serve_in_child(config, steering, priority=max(rt_priority - 1, 1) if rt_priority > 0 else 0)
     if announce:
         print(f"{prog}: control API on {rig.url}", file=sys.stderr, flush=True)

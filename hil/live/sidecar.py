@@ -264,7 +264,6 @@ class ChildConfig:
     late_share: float
     limits: Limits
     info: dict[str, Any]
-    control: bool
 
 
 def child_main(config: ChildConfig, frames: Connection, calls: Connection | None, ready: Connection) -> None:
