@@ -644,11 +644,6 @@ def write_steering_yaml(out_dir: Path, scenario_path: Path, steering: Steering) 
     return path
 
 
-def replace_start(spec: FaultSpec, tick: int, period_s: float) -> FaultSpec:
-    """An API fault's spec as the injector takes it: from the start of period ``tick``."""
-    return replace(spec, start_s=tick * period_s)
-
-
 #: The fault kinds and their parameter, for an API's ``info``: {kind: {"group", "parameter", "required", "targets"}}.
 def fault_kinds() -> dict[str, dict[str, Any]]:
     """Every fault kind: its group, its parameter, whether required, the targets it takes (none: an actuator's)."""
