@@ -82,7 +82,7 @@ from emulator.model.sensors import tps_adc, tps_analog
 from emulator.scenario import Phase, Scenario, first_tick_at
 from emulator.steering import Action, Steering
 from emulator.trace import EventMark, Trace, TraceRecorder, TraceRow
-from etcs_common.errors import EXIT_BAD_INPUT, EXIT_FAILED, ConfigError
+from etcs_common.errors import EXIT_BAD_INPUT, Abort, ConfigError
 from etcs_common.signals import Reference
 
 #: The refusals of rig fault commands a run keeps (emulator.faults keeps as many of its own).
@@ -90,23 +90,6 @@ _REFUSALS_KEPT = 10
 #: A command's timestamp is compared with the status time only when the two clocks agree
 #: this closely (a hardware adapter may stamp frames on a clock of its own).
 TIMESTAMP_TRUST_S = 60.0
-
-
-@dataclass(frozen=True)
-class Abort:
-    """Why a run stopped before the end of its scenario, and the exit code that calls for."""
-
-    reason: str
-    exit_code: int
-
-    @classmethod
-    def plant_diverged(cls, t0_s: float, period_s: float, theta_rad: float, omega_rad_s: float) -> Abort:
-        """The plant state left the finite numbers in the period starting at ``t0_s``: the run failed."""
-        return cls(
-            f"the plant state became non-finite between t = {t0_s:.6g} s and {t0_s + period_s:.6g} s "
-            f"(angle {theta_rad!r} rad, rate {omega_rad_s!r} rad/s): check the plant parameters",
-            EXIT_FAILED,
-        )
 
 
 @dataclass

@@ -10,7 +10,7 @@ import time
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any, Literal
+from typing import Any
 
 import can
 from can.io.generic import MessageWriter, TextIOMessageWriter
@@ -21,17 +21,16 @@ from emulator.answers import EcuAnswers
 from emulator.clocks import ClockStats, Gate, LockStepClock, RealTimeClock, RealTimeOptions
 from emulator.faults import FaultLogEntry
 from emulator.model.period import integrator_for
-from emulator.node import Abort, EmulatorNode, status_cycle_note
+from emulator.node import EmulatorNode, status_cycle_note
 from emulator.scenario import Scenario
 from emulator.steering import Steering
 from emulator.trace import Trace
+from etcs_common.errors import Abort
 from etcs_common.heartbeat import Heartbeat
 from etcs_common.sending import PatientSender
 from etcs_common.text import program_name
 
 Receive = Callable[[float], can.Message | None]
-ClockKind = Literal["lockstep", "realtime"]
-CLOCKS: tuple[str, ...] = ("lockstep", "realtime")
 
 
 @dataclass(frozen=True)

@@ -36,6 +36,7 @@ from dataclasses import dataclass, replace
 from pathlib import Path
 from typing import Any, Literal, TypeVar
 
+from emulator import CLOCKS
 from emulator.faults import KINDS, FaultSpec
 from emulator.scenario import NAME_PATTERN, Scenario, Stimulus, first_tick_at, label_problems, scenario_from_mapping
 from etcs_common.config import ConfigError, build, read_yaml
@@ -44,7 +45,6 @@ T = TypeVar("T")
 ActionKind = Literal["stimulus", "clear_stimulus", "fault", "clear_fault", "mark", "capture_start", "capture_stop"]
 #: How an HTTP layer may answer a refused request: a bad value, no such thing, not now (state), too many.
 Refusal = Literal["invalid", "not_found", "conflict", "busy"]
-CLOCKS = ("lockstep", "realtime")
 
 #: Actions waiting for the next period: more is a client flooding the loop, not a tester.
 MAX_PENDING = 1000

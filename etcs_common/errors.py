@@ -1,11 +1,30 @@
-"""One exception tree for the project, caught once at each command-line boundary."""
+"""One exception tree for the project, caught once at each command-line boundary; the exit codes; a run's early end."""
 
 from __future__ import annotations
+
+from dataclasses import dataclass
 
 #: Exit codes of every command: a run that completed but failed its checks, and bad input or
 #: setup (a file, a flag, a bus that cannot be used). Signals give 128 + the signal number.
 EXIT_FAILED = 1
 EXIT_BAD_INPUT = 2
+
+
+@dataclass(frozen=True)
+class Abort:
+    """Why a run stopped before the end of its scenario, and the exit code that calls for."""
+
+    reason: str
+    exit_code: int
+
+    @classmethod
+    def plant_diverged(cls, t0_s: float, period_s: float, theta_rad: float, omega_rad_s: float) -> Abort:
+        """The plant state left the finite numbers in the period starting at ``t0_s``: the run failed."""
+        return cls(
+            f"the plant state became non-finite between t = {t0_s:.6g} s and {t0_s + period_s:.6g} s "
+            f"(angle {theta_rad!r} rad, rate {omega_rad_s!r} rad/s): check the plant parameters",
+            EXIT_FAILED,
+        )
 
 
 class EtcsError(Exception):

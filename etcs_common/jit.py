@@ -73,10 +73,26 @@ def check_numba_environment(environ: Any = os.environ) -> None:
 
 
 def _import_numba() -> Any:
-    """``import numba``, its warnings about values it could not parse each made one line."""
+    """``import numba``, its warnings about values it could not parse each made one line.
+
+    Also imports ``numba.np.arraymath`` with scipy hidden, when scipy is not imported yet: that
+    module asks once, at its import, whether scipy's BLAS is there, only to pick how ``np.dot``
+    of two vectors is compiled (BLAS or a plain loop), and the asking imports ``scipy.linalg``:
+    0.3-0.45 s of every compiled command's start here. No kernel of this project calls
+    ``np.dot``; every other linear-algebra function asks again when it is compiled, and scipy
+    imports as usual afterwards (tests/test_compiled.py).
+    """
+    hide_scipy = "scipy" not in sys.modules
     with warnings.catch_warnings(record=True) as caught:
         warnings.simplefilter("always")
-        import numba
+        if hide_scipy:
+            sys.modules["scipy"] = None  # type: ignore[assignment]  # an import of it raises ImportError
+        try:
+            import numba
+            import numba.np.arraymath  # numba imports it at the first compile or cache load anyway
+        finally:
+            if hide_scipy:
+                del sys.modules["scipy"]
     for warning in caught:
         match = _UNPARSED.match(str(warning.message))
         if match:

@@ -37,14 +37,20 @@ COMMANDS = {
 }
 
 
-def _parser() -> argparse.ArgumentParser:
+def _parser(only: str | None = None) -> argparse.ArgumentParser:
+    """The whole command line; with ``only``, that one subcommand's parser and no other.
+
+    A command line that names its subcommand parses the same either way (tests/test_cli.py), and
+    importing the other eleven modules to build their parsers took about 0.1 s of every command.
+    """
     parser = argparse.ArgumentParser(
         prog=PROG,
         description="Electronic throttle HIL: close the loop between the emulated throttle body and a controller.",
     )
     sub = parser.add_subparsers(dest="command", required=True, metavar="{" + ",".join(COMMANDS) + "}")
-    for module in COMMANDS.values():
-        importlib.import_module(module).add_parser(sub)
+    for name, module in COMMANDS.items():
+        if only is None or name == only:
+            importlib.import_module(module).add_parser(sub)
     return parser
 
 
@@ -56,7 +62,16 @@ def main(argv: Sequence[str] | None = None) -> int:
     if _asks_version(sys.argv[1:] if argv is None else argv):
         print(f"{PROG} {project_version()}")  # what argparse's version action prints, without building every parser
         return 0
-    return run_cli(_body, _parser, argv, prog=PROG)
+    command = _command_of(sys.argv[1:] if argv is None else argv)
+    return run_cli(_body, lambda: _parser(command), argv, prog=PROG)
+
+
+def _command_of(argv: Sequence[str]) -> str | None:
+    """The subcommand ``argv`` names, if its first token past ``--debug`` is one; else None (build them all)."""
+    for token in argv:
+        if token != "--debug":
+            return token if token in COMMANDS else None
+    return None
 
 
 def _asks_version(argv: Sequence[str]) -> bool:

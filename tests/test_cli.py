@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import argparse
 import json
 import subprocess
 import sys
@@ -13,6 +14,7 @@ from hypothesis import strategies as st
 
 from controller.cli import main as controller_main
 from emulator.trace import COLUMNS, Trace
+from hil import cli as hil_cli
 from hil.cli import main as hil_main
 from hil.commands.emulator import main as emulator_main
 from tests.conftest import ROOT, SCENARIOS, console, lonely_bus
@@ -37,6 +39,35 @@ def test_help(main, argv, capsys) -> None:
     if (argv != ["--help"] or main is not hil_main) and "simulate" not in argv:
         assert "-i INTERFACE, --interface INTERFACE" in out and "-c CHANNEL, --channel CHANNEL" in out
         assert "-b BITRATE, --bitrate BITRATE" in out
+
+
+def _subparser(parser: argparse.ArgumentParser, name: str) -> argparse.ArgumentParser:
+    sub = next(a for a in parser._actions if isinstance(a, argparse._SubParsersAction))
+    return sub.choices[name]
+
+
+#: What each subcommand needs to parse, where that is not one scenario file.
+ARGUMENTS = {"resim": ["a.log", "--scenario", "x.yaml"], "diff": ["a.log", "b.log"], "mapping": ["check", "m.yaml"],
+             "doctor": []}  # fmt: skip
+
+
+@pytest.mark.parametrize("name", list(hil_cli.COMMANDS))
+def test_a_subcommand_parses_alone_as_among_all(name: str) -> None:
+    """main builds only the parser of the subcommand named: its help and defaults are those of the whole line."""
+    alone, among_all = hil_cli._parser(name), hil_cli._parser()
+    assert list(_subparser(alone, name)._actions) and _subparser(alone, name).format_help() == _subparser(
+        among_all, name
+    ).format_help()
+    argv = [name, *ARGUMENTS.get(name, ["x.yaml"])]
+    assert vars(alone.parse_known_args(argv)[0]) == vars(among_all.parse_known_args(argv)[0])
+    assert hil_cli._command_of(["--debug", name, "--help"]) == name
+    assert hil_cli._command_of(["--help"]) is None and hil_cli._command_of(["nosuch"]) is None
+
+
+def test_an_unknown_subcommand_still_lists_them_all(capsys) -> None:
+    assert hil_main(["nosuch"]) == 2
+    err = capsys.readouterr().err
+    assert "invalid choice: 'nosuch'" in err and all(name in err for name in hil_cli.COMMANDS)
 
 
 def test_simulate_writes_its_outputs(tmp_path: Path, capsys) -> None:

@@ -156,6 +156,35 @@ def test_the_compiled_kernels_are_cached_on_disk(tmp_path: Path) -> None:
     assert any(name.startswith("simulate._build_kernel") for name in cached), cached
 
 
+def _python(code: str) -> subprocess.CompletedProcess[str]:
+    return subprocess.run([sys.executable, "-c", code], cwd=ROOT, capture_output=True, text=True, timeout=300,
+                          check=False)  # fmt: skip
+
+
+def test_numba_starts_without_scipy_and_scipy_and_linear_algebra_work_after() -> None:
+    """etcs_common.jit keeps scipy out of numba's start (0.3-0.45 s), and nothing of scipy or numba's linalg breaks."""
+    code = (
+        "import sys\nimport numpy as np\nimport etcs_common.jit as jit\n"
+        "print('scipy' in sys.modules)\n"
+        "from tests.conftest import case\nfrom hil.offline.simulate import simulate\n"
+        "s, p = case('case1'); print(simulate(s, p).engine, 'scipy' in sys.modules)\n"
+        "import scipy.linalg\nprint(float(scipy.linalg.solve([[2.0, 0.0], [0.0, 4.0]], [2.0, 2.0])[1]))\n"
+        "solve = jit.numba.njit(lambda a, b: np.linalg.solve(a, b))\n"
+        "print(float(solve(np.array([[2.0, 0.0], [0.0, 4.0]]), np.array([2.0, 2.0]))[1]))\n"
+        "dot = jit.numba.njit(lambda a, b: np.dot(a, b))\n"
+        "print(float(dot(np.array([1.0, 2.0]), np.array([3.0, 4.0]))))\n"
+    )
+    run = _python(code)
+    assert run.returncode == 0, run.stderr
+    assert run.stdout.split("\n") == ["False", "compiled False", "0.5", "0.5", "11.0", ""]
+
+
+def test_numba_imported_after_scipy_leaves_scipy_as_it_was() -> None:
+    run = _python("import sys, scipy.linalg\nimport etcs_common.jit\n"
+                  "print(sys.modules['scipy'] is not None, 'scipy.linalg' in sys.modules)\n")  # fmt: skip
+    assert (run.returncode, run.stdout) == (0, "True True\n"), run.stderr
+
+
 # ---- the pieces, on drawn inputs ----------------------------------------------------------------
 
 finite = st.floats(-1e3, 1e3, allow_nan=False)

@@ -172,8 +172,8 @@ def test_a_second_emulator_on_the_bus_stops_the_run(contract: Contract) -> None:
 
 
 def test_an_abort_line_stays_one_line_within_300_characters(capsys) -> None:
-    from emulator.node import Abort
     from emulator.trace import COLUMNS, Trace
+    from etcs_common.errors import Abort
     from hil.results.outputs import end_of_run
 
     trace = Trace(np.zeros((3, len(COLUMNS))))

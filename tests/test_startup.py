@@ -66,3 +66,13 @@ def test_a_short_run_without_a_plot_imports_no_plotting_compiler_server_or_clust
     loaded = _imported_after(code)
     assert "hil.rig.closed_loop" in loaded and (out / "bus.log").exists()  # it ran
     assert [name for name in NOT_FOR_A_SHORT_RUN if name in loaded] == []
+
+
+def test_a_subcommands_parser_imports_nothing_heavy_but_yaml() -> None:
+    """Building one subcommand's parser (all main builds) loads no numpy, python-can, cantools nor numba."""
+    from hil.cli import COMMANDS
+
+    code = "import hil.cli\n" + "".join(f"hil.cli._parser({name!r})\n" for name in COMMANDS) + "hil.cli._parser()"
+    loaded = _imported_after(code)
+    assert [name for name in HEAVY if name in loaded and name != "yaml"] == []  # yaml: the laws' parameter files
+

@@ -46,9 +46,9 @@ STEERING_FILE = "steering.yaml"
 
 
 def _parser() -> argparse.ArgumentParser:
+    from emulator import CLOCKS
     from emulator.clocks import LOCKSTEP_COMMANDS
-    from emulator.runner import CLOCKS
-    from hil.results.verdict import OPTIONAL_CHECKS
+    from hil.results import OPTIONAL_CHECKS
 
     parser = argparse.ArgumentParser(
         prog=PROG,

@@ -42,14 +42,14 @@ if TYPE_CHECKING:
     from dbc.contract import Contract
     from dbc.mapping import BusMapping
     from emulator.clocks import RealTimeOptions
-    from emulator.node import Abort
     from emulator.scenario import Scenario
     from emulator.trace import Trace
+    from etcs_common.errors import Abort
     from hil.live.session import LiveSession
 
 
 def add_parser(subparsers: Any) -> argparse.ArgumentParser:
-    from emulator.runner import CLOCKS
+    from emulator import CLOCKS
 
     p = add_case_parser(subparsers, "run", "emulator and controller nodes against each other over a python-can bus")
     p.add_argument("--clock", choices=CLOCKS, default="lockstep", help="lockstep (default) or realtime")
@@ -192,7 +192,7 @@ def add_case_parser(subparsers: Any, name: str, help_text: str) -> argparse.Argu
 
 
 def add_case_outputs(p: argparse.ArgumentParser, *, clock: bool) -> None:
-    from hil.results.verdict import OPTIONAL_CHECKS
+    from hil.results import OPTIONAL_CHECKS
 
     add_verdict_arguments(p, OPTIONAL_CHECKS, clock=clock)
     p.add_argument("--quiet", action="store_true", help="print only the output folder")

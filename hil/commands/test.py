@@ -35,7 +35,7 @@ REALTIME_INTERFACES = ("socketcan", "pcan", "kvaser", "vector", "ixxat", "nican"
 
 
 def add_parser(subparsers: Any) -> argparse.ArgumentParser:
-    from emulator.runner import CLOCKS
+    from emulator import CLOCKS
 
     parser = subparsers.add_parser(
         "test", help="run a firmware under test against a suite of scenarios and judge it",

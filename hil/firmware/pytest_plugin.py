@@ -54,6 +54,8 @@ from typing import TYPE_CHECKING, Any
 
 import pytest
 
+from emulator import CLOCKS
+
 if TYPE_CHECKING:
     import can
 
@@ -62,7 +64,6 @@ if TYPE_CHECKING:
     from hil.firmware.ecu_process import EcuProcess
     from hil.live.client import ControlClient
 
-CLOCKS = ("lockstep", "realtime")
 #: etcs_common.cli's: the buses inside one process (not imported at pytest's start: python-can is slow to import).
 IN_PROCESS_INTERFACES = ("virtual", "etcs_local")
 #: The bus log's channel name for a private virtual channel (etcs_common.cli's DEFAULT_VIRTUAL_CHANNEL).

@@ -65,9 +65,9 @@ import numpy as np
 import hil.offline.simulate
 from controller import laws
 from controller.params import ControllerParams
-from emulator.node import Abort
 from emulator.scenario import Scenario
 from emulator.trace import COLUMNS, Trace
+from etcs_common.errors import Abort
 from hil.offline.simulate import SimulationResult, simulate, simulate_reference
 
 try:

@@ -27,10 +27,9 @@ from controller.params import ControllerParams
 from emulator.model.fmu import FmuError
 from emulator.model.period import integrate_period
 from emulator.model.plant import applied_voltage, on_end_stop
-from emulator.node import Abort
 from emulator.scenario import Scenario
 from emulator.trace import COLUMNS, Trace, TraceRecorder, TraceRow
-from etcs_common.errors import EXIT_BAD_INPUT
+from etcs_common.errors import EXIT_BAD_INPUT, Abort
 from etcs_common.signals import Measurement
 
 try:

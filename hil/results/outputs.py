@@ -17,7 +17,7 @@ from hil.results.verdict import Check, judge
 
 if TYPE_CHECKING:
     from emulator.faults import FaultLogEntry
-    from emulator.node import Abort
+    from etcs_common.errors import Abort
 
 #: What a run may write into its output folder (checked writable before the run starts).
 OUTPUT_FILES = ("trace.csv", "trace.parquet", "report.json", "plot.png", "bus.log")

@@ -33,11 +33,9 @@ import numpy as np
 
 from emulator.trace import Trace
 from etcs_common.files import open_replacing
+from hil.results import OPTIONAL_CHECKS
 from hil.results.metrics import bound_depths
 
-#: Checks that always gate, and the ones ``--fail-on`` may add.
-ALWAYS_GATING = ("angle_bound", "error_bound")
-OPTIONAL_CHECKS = ("command_timeouts", "rejected_frames", "cycle_times", "clock")
 #: Episodes listed per kind in report.json (all are counted): a chattering loop can make
 #: tens of thousands, and a report must stay readable.
 MAX_EPISODES_LISTED = 100

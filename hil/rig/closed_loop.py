@@ -28,13 +28,12 @@ from controller.params import ControllerParams
 from dbc.contract import Contract
 from dbc.mapping import BusMapping
 from emulator.clocks import RealTimeOptions
-from emulator.node import Abort
 from emulator.runner import EmulatorResult, run_emulator
 from emulator.scenario import Scenario
 from emulator.steering import Steering
 from etcs_common.cli import DEFAULT_RUN_INTERFACE, DEFAULT_VIRTUAL_CHANNEL, IN_PROCESS_INTERFACES
 from etcs_common.config import shorten
-from etcs_common.errors import EXIT_BAD_INPUT, EXIT_FAILED, BusSetupError
+from etcs_common.errors import EXIT_BAD_INPUT, EXIT_FAILED, Abort, BusSetupError
 from etcs_common.heartbeat import HEARTBEAT_ENV, Heartbeat
 
 #: The interfaces whose buses reach only this process: ``run`` closes the loop here on them.
