@@ -147,16 +147,27 @@ def _run(scenario: Path, out: Path) -> subprocess.CompletedProcess[str]:
                           capture_output=True, text=True, timeout=600, check=False)  # fmt: skip
 
 
+def _run_in_process(scenario: Path) -> Any:
+    """What ``etcs-hil run`` runs (both nodes, lock-step, over the default in-process bus), without its process."""
+    from dbc.contract import load_contract
+    from hil.rig.closed_loop import run_virtual
+
+    return run_virtual(load_scenario(scenario), load_controller_params(scenario), load_contract(), "lockstep").emulator
+
+
 @pytest.mark.slow
 @pytest.mark.parametrize("path", SHIPPED, ids=_name)
 def test_a_lockstep_run_on_the_fmu_matches_the_native_plant(path: Path, fmu: Path, tmp_path: Path) -> None:
-    """etcs-hil run (lock-step, both nodes over the virtual bus): trace.csv's angle and rate, model exchange."""
-    native = _run(path, tmp_path / "native")
-    on_fmu = _run(fmu_scenario_file(path, fmu, tmp_path), tmp_path / "fmu")
-    assert on_fmu.returncode == native.returncode, on_fmu.stderr
-    a, b = _trace_csv(tmp_path / "fmu" / "trace.csv"), _trace_csv(tmp_path / "native" / "trace.csv")
-    assert len(a["t"]) == len(b["t"]) > 1
-    assert _max_difference(a, b) <= TOLERANCE_RAD
+    """A lock-step run (both nodes over the bus), model exchange: the angle and rate of every row.
+
+    In this process (two fresh processes per scenario cost a minute and a half of the suite);
+    the command itself is compared on both interfaces and versions below.
+    """
+    native = _run_in_process(path)
+    on_fmu = _run_in_process(fmu_scenario_file(path, fmu, tmp_path))
+    assert on_fmu.plant_engine == "reference" and (on_fmu.completed, on_fmu.abort) == (native.completed, native.abort)
+    assert len(on_fmu.trace) == len(native.trace) > 1
+    assert _max_difference(on_fmu.trace, native.trace) <= TOLERANCE_RAD
 
 
 @pytest.mark.parametrize("version", ["2.0", "3.0"])
