@@ -169,3 +169,20 @@ def test_run_compares_laws_over_the_bus_and_refuses_one_log_for_several(tmp_path
     err = capsys.readouterr().err.strip().splitlines()
     assert code == 2 and len(err) == 1 and "--log" in err[0]
     assert not (tmp_path / "refused").exists()
+
+
+def test_plot_png_is_the_pixels_of_matplotlibs_own_constrained_save(tmp_path: Path, capsys) -> None:
+    """plot_runs lays the figure out once, not twice: the same image as savefig with the layout engine on."""
+    from PIL import Image
+
+    from hil.results.figure import PNG_DPI, plot_runs
+
+    heavy = _heavy_scenario(tmp_path)
+    runs = _runs(*(_simulate(tmp_path, heavy, law, capsys, "--no-plot") for law in ("ablf", "pid")))
+    plot_runs(runs, tmp_path / "ours.png", "heavy")
+    figure = draw_runs(runs, "heavy")
+    assert figure.get_layout_engine() is not None
+    figure.savefig(tmp_path / "matplotlib.png", dpi=PNG_DPI, format="png")
+    ours, theirs = (np.asarray(Image.open(tmp_path / name)) for name in ("ours.png", "matplotlib.png"))
+    assert ours.shape == theirs.shape == (11 * PNG_DPI, 11 * PNG_DPI, 4)
+    assert np.array_equal(ours, theirs)

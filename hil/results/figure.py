@@ -139,11 +139,20 @@ def title_of(reports: Sequence[dict[str, Any]]) -> str:
     return f"{first.get('scenario', '?')}: {laws}" + (f" ({where} plant)" if where else "")
 
 
+#: plot.png's resolution [dots per inch]: 1100 x 1100 pixels.
+PNG_DPI = 100
+
+
 def plot_runs(runs: Sequence[PlottedRun], path: Path, title: str) -> None:
     """Draw ``runs`` (one law or several, on the same scenario) into ``path`` (PNG)."""
     figure = draw_runs(runs, title)
+    # The constrained layout once, at the saving dpi, then none: savefig would otherwise draw every
+    # artist twice, once to lay out and once to render (the same pixels; 5-10 % of the figure's time).
+    figure.set_dpi(PNG_DPI)
+    figure.get_layout_engine().execute(figure)
+    figure.set_layout_engine("none")
     with replacing(path) as new:
-        figure.savefig(new, dpi=100, format="png")
+        figure.savefig(new, dpi=PNG_DPI, format="png")
 
 
 def draw_runs(runs: Sequence[PlottedRun], title: str) -> Any:
