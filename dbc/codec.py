@@ -30,10 +30,8 @@ from cantools.database.conversion import (
     LinearIntegerConversion,
 )
 
+from dbc.names import COUNTER_SIGNAL
 from etcs_common.errors import FrameError
-
-CRC_SIGNAL = "CRC"
-COUNTER_SIGNAL = "Counter"
 
 
 def crc8_table(poly: int) -> tuple[int, ...]:

@@ -24,60 +24,51 @@ import cantools
 from can.typechecking import CanFilter
 from cantools.database.can import Database, Message, Signal
 
-from dbc.codec import COUNTER_SIGNAL, CRC_SIGNAL, MessageCodec, frame_crc, message_codec
+from dbc.codec import MessageCodec, frame_crc, message_codec
+from dbc.names import (  # the names, here too: every layer above imports them from this module
+    COMMAND,
+    COMMAND_ENABLE,
+    COMMAND_VOLTAGE,
+    CONTROLLER_DIAG,
+    COUNTER_SIGNAL,
+    CRC_SIGNAL,
+    DIAG_ETA_HAT,
+    DIAG_FAIL_SAFE,
+    DIAG_LAW,
+    DIAG_TRACKING_ERROR,
+    DIAG_VIRTUAL_ERROR,
+    FAULT_STATUS,
+    FAULT_STATUS_ACTIVE,
+    FAULT_STATUS_COUNT,
+    FAULT_STATUS_LAST_COMMAND,
+    FAULT_STATUS_RIG_CONTROL,
+    LIMITS,
+    LIMITS_SIGNALS,
+    RIG_ACTIVATE,
+    RIG_DURATION,
+    RIG_FAULT_COMMAND,
+    RIG_KIND,
+    RIG_TARGET,
+    RIG_VALUE,
+    RIG_VALUE_GIVEN,
+    SENSORS,
+    SENSORS_CURRENT,
+    SENSORS_TPS1,
+    SENSORS_TPS2,
+    STATUS,
+    STATUS_ANGLE,
+    STATUS_APPLIED_VOLTAGE,
+    STATUS_END_STOP,
+    STATUS_RATE,
+    STATUS_REJECTED,
+    STATUS_SATURATED,
+    STATUS_TIMEOUT,
+    TARGET,
+    TARGET_ACCEL,
+    TARGET_ANGLE,
+    TARGET_RATE,
+)
 from etcs_common.errors import ContractError
-
-COMMAND = "ETC_Command"
-STATUS = "ETC_Status"
-SENSORS = "ETC_Sensors"
-TARGET = "ETC_Target"
-LIMITS = "ETC_Limits"
-CONTROLLER_DIAG = "ETC_ControllerDiag"
-#: Rig control (IDs 0x100-0x10F): fault injection switched at run time, and what is injected now.
-RIG_FAULT_COMMAND = "ETC_RigFaultCommand"
-FAULT_STATUS = "ETC_FaultStatus"
-
-# The signals the code builds and parses (dbc.messages gives them domain meaning), named here so
-# that the contract checks them against the DBC without importing the layer above it.
-#: ETC_Status
-STATUS_ANGLE = "ThrottleAngle"
-STATUS_RATE = "AngularRate"
-STATUS_APPLIED_VOLTAGE = "AppliedVoltage"
-STATUS_TIMEOUT = "CommandTimeout"
-STATUS_SATURATED = "SupplySaturated"
-STATUS_END_STOP = "EndStopContact"
-STATUS_REJECTED = "CommandRejected"
-#: ETC_Command
-COMMAND_ENABLE = "Enable"
-COMMAND_VOLTAGE = "VoltageRequest"
-#: ETC_Sensors
-SENSORS_TPS1 = "Tps1Voltage"
-SENSORS_TPS2 = "Tps2Voltage"
-SENSORS_CURRENT = "MotorCurrent"
-#: ETC_Target
-TARGET_ANGLE = "TargetAngle"
-TARGET_RATE = "TargetRate"
-TARGET_ACCEL = "TargetAccel"
-#: ETC_Limits, in the order of etcs_common.signals.Reference's last four fields
-LIMITS_SIGNALS = ("EnvelopeLow", "EnvelopeHigh", "BoundLow", "BoundHigh")
-#: ETC_ControllerDiag
-DIAG_LAW = "Law"
-DIAG_FAIL_SAFE = "FailSafe"
-DIAG_ETA_HAT = "EtaHat"
-DIAG_TRACKING_ERROR = "TrackingError"
-DIAG_VIRTUAL_ERROR = "VirtualError"
-#: ETC_FaultStatus
-FAULT_STATUS_RIG_CONTROL = "RigControl"
-FAULT_STATUS_LAST_COMMAND = "LastRigCommand"
-FAULT_STATUS_ACTIVE = "ActiveFaults"
-FAULT_STATUS_COUNT = "ActiveCount"
-#: ETC_RigFaultCommand
-RIG_ACTIVATE = "Activate"
-RIG_VALUE_GIVEN = "ValueGiven"
-RIG_KIND = "FaultKind"
-RIG_TARGET = "FaultTarget"
-RIG_VALUE = "Value"
-RIG_DURATION = "Duration"
 
 #: Every message, its builder's signal names: checked against the DBC when the contract loads.
 SIGNALS: dict[str, tuple[str, ...]] = {

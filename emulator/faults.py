@@ -31,18 +31,21 @@ from __future__ import annotations
 import math
 from collections.abc import Iterable, Mapping, Sequence
 from dataclasses import dataclass, field, fields, replace
-from typing import Any, Literal, cast, get_type_hints
+from typing import TYPE_CHECKING, Any, Literal, cast, get_type_hints
 
-import can
 import numpy as np
-from cantools.database.can import Message
 
-from dbc.contract import COUNTER_SIGNAL, LIMITS, RIG_FAULT_COMMAND, SENSORS, STATUS, TARGET, frame_crc
-from dbc.messages import RIG_KIND, RIG_VALUE, RigFaultCommand
+from dbc.names import COUNTER_SIGNAL, LIMITS, RIG_FAULT_COMMAND, RIG_KIND, RIG_VALUE, SENSORS, STATUS, TARGET
 from emulator.model.params import SensorConfig
 from emulator.model.plant import PlantModel
 from emulator.model.sensors import TpsReading, Track, tps_analog, track_slope_v_per_rad
 from etcs_common.config import ConfigError, build, check, param
+
+if TYPE_CHECKING:  # python-can and cantools at run time only where frames are: a scenario's fault list needs neither
+    import can
+    from cantools.database.can import Message
+
+    from dbc.messages import RigFaultCommand
 
 FaultKind = Literal[
     "tps_stuck", "tps_offset", "tps_drift", "tps_noise", "tps_open_circuit", "tps_short_to_supply",
@@ -305,6 +308,8 @@ class CounterField:
         mask = ((1 << self.length) - 1) << self.start
         value = int.from_bytes(frame.data, "little") & ~mask | (counter << self.start) & mask
         data = bytearray(value.to_bytes(len(frame.data), "little"))
+        from dbc.codec import frame_crc  # loaded with the contract by then: the frame came from its codec
+
         data[0] = frame_crc(frame.arbitration_id, data)
         return _copy(frame, data)
 
@@ -382,7 +387,7 @@ def release(state: BusFaultState) -> tuple[list[can.Message], BusFaultState]:
 
 
 def _copy(frame: can.Message, data: bytes | bytearray) -> can.Message:
-    return can.Message(
+    return type(frame)(
         arbitration_id=frame.arbitration_id, is_extended_id=frame.is_extended_id, data=bytes(data),
         timestamp=frame.timestamp,
     )  # fmt: skip

@@ -76,3 +76,24 @@ def test_a_subcommands_parser_imports_nothing_heavy_but_yaml() -> None:
     loaded = _imported_after(code)
     assert [name for name in HEAVY if name in loaded and name != "yaml"] == []  # yaml: the laws' parameter files
 
+
+
+def test_simulate_imports_neither_python_can_nor_cantools(tmp_path: Path) -> None:
+    """An offline run has no bus: python-can and cantools (0.15 s here) stay out of it."""
+    code = (f"from hil.cli import main\nassert main(['simulate', {str(SCENARIOS / 'case1.yaml')!r}, '--duration', "
+            f"'0.05', '--no-plot', '--quiet', '--out', {str(tmp_path / 'out')!r}]) == 0")  # fmt: skip
+    loaded = _imported_after(code)
+    assert (tmp_path / "out" / "trace.csv").exists()
+    assert [name for name in ("can", "cantools", "dbc.contract", "matplotlib", "scipy") if name in loaded] == []
+
+
+def test_the_dbc_package_gives_its_names_when_asked() -> None:
+    """``import dbc`` loads nothing heavy; ``dbc.Contract`` and the rest load the contract then."""
+    loaded = _imported_after("import dbc, dbc.names")
+    assert "dbc.contract" not in loaded and "cantools" not in loaded
+    import dbc
+    from dbc.contract import Contract
+
+    assert dbc.Contract is Contract and dbc.STATUS == "ETC_Status" and callable(dbc.crc8_j1850)
+    with pytest.raises(AttributeError):
+        _ = dbc.nosuch
