@@ -59,29 +59,23 @@ def _body(args: argparse.Namespace) -> int:
 
 
 def main(argv: Sequence[str] | None = None) -> int:
-    if _asks_version(sys.argv[1:] if argv is None else argv):
+    tokens = sys.argv[1:] if argv is None else argv
+    if _first_token(tokens) == "--version":
         print(f"{PROG} {project_version()}")  # what argparse's version action prints, without building every parser
         return 0
-    command = _command_of(sys.argv[1:] if argv is None else argv)
+    command = _command_of(tokens)
     return run_cli(_body, lambda: _parser(command), argv, prog=PROG)
+
+
+def _first_token(argv: Sequence[str]) -> str | None:
+    """What argparse acts on first: the first token past ``--debug``, the top level's only other flag."""
+    return next((token for token in argv if token != "--debug"), None)
 
 
 def _command_of(argv: Sequence[str]) -> str | None:
     """The subcommand ``argv`` names, if its first token past ``--debug`` is one; else None (build them all)."""
-    for token in argv:
-        if token != "--debug":
-            return token if token in COMMANDS else None
-    return None
-
-
-def _asks_version(argv: Sequence[str]) -> bool:
-    """Whether argparse would act on ``--version`` first: it comes before any subcommand, help or unknown option."""
-    for token in argv:
-        if token == "--version":
-            return True
-        if token != "--debug":  # the top level's only other flag; anything else goes to argparse
-            return False
-    return False
+    first = _first_token(argv)
+    return first if first in COMMANDS else None
 
 
 if __name__ == "__main__":

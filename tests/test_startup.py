@@ -77,7 +77,6 @@ def test_a_subcommands_parser_imports_nothing_heavy_but_yaml() -> None:
     assert [name for name in HEAVY if name in loaded and name != "yaml"] == []  # yaml: the laws' parameter files
 
 
-
 def test_simulate_imports_neither_python_can_nor_cantools(tmp_path: Path) -> None:
     """An offline run has no bus: python-can and cantools (0.15 s here) stay out of it."""
     code = (f"from hil.cli import main\nassert main(['simulate', {str(SCENARIOS / 'case1.yaml')!r}, '--duration', "
