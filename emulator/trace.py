@@ -6,10 +6,13 @@ bus, and (later) from a decoded CAN log, so metrics are computed one way for all
 
 from __future__ import annotations
 
+import contextlib
 import csv
+import importlib.util
 import json
 import math
 import sys
+import threading
 from collections.abc import Iterator, Sequence
 from dataclasses import dataclass
 from pathlib import Path
@@ -140,16 +143,16 @@ class Trace:
         return path
 
     def write_parquet(self, path: str | Path) -> None:
-        """Parquet (zstd) of float64 columns: the values bit for bit; the event marks, labels too, in its metadata."""
-        pa, pq = _pyarrow_parquet("trace.parquet")
+        """Parquet (zstd) of float64 columns: the values bit for bit; the event marks, labels too, in its metadata.
+
+        Row groups of :data:`_PARQUET_GROUP_ROWS`, as :class:`TraceStream` writes them: the same bytes.
+        """
         data, columns = self._columns()
-        table = pa.table({name: np.ascontiguousarray(data[:, j]) for j, name in enumerate(columns)})
-        if self.marks:
-            marks = json.dumps([mark.as_dict() | {"t_s": mark.t_s} for mark in self.marks])
-            table = table.replace_schema_metadata({_MARKS_KEY: marks})
         with open_replacing(Path(path), "wb") as f:
-            # No dictionary pages: float columns rarely repeat enough, and trying costs more than zstd saves.
-            pq.write_table(table, f, compression="zstd", use_dictionary=False)
+            writer = _ParquetBlocks(f, columns, self.marks)
+            for start in range(0, len(data), _PARQUET_GROUP_ROWS):
+                writer.write(data[start : start + _PARQUET_GROUP_ROWS])
+            writer.close()
 
     @classmethod
     def read(cls, path: str | Path) -> Trace:
@@ -232,8 +235,25 @@ def check_trace_format(trace_format: str) -> None:
     """ConfigError (one line) for a format this installation cannot write: before a run, not after it."""
     if trace_format not in TRACE_FORMATS:
         raise ConfigError([f"--trace-format: expected one of {', '.join(TRACE_FORMATS)}, but got {trace_format!r}"])
-    if trace_format == "parquet":
-        _pyarrow_parquet("--trace-format parquet")
+    if trace_format == "parquet" and not _importable("pyarrow", "pyarrow.parquet"):
+        _pyarrow_parquet("--trace-format parquet")  # its one-line error
+
+
+def _importable(*names: str) -> bool:
+    """Whether the modules can be imported, found without importing them (pyarrow takes 0.1 s: a run imports it
+    in its trace's thread). A module set to None in sys.modules cannot; a submodule not imported yet is taken
+    to be where its package is."""
+    for name in names:
+        if name in sys.modules:
+            if sys.modules[name] is None:
+                return False
+        elif "." not in name:
+            try:
+                if importlib.util.find_spec(name) is None:
+                    return False
+            except (ImportError, ValueError):
+                return False
+    return True
 
 
 def _pyarrow_parquet(what: str) -> tuple[Any, Any]:
@@ -450,6 +470,166 @@ def arrow_column_text(column: np.ndarray) -> Any:
     if repeated:
         text = text.take(pa.array(np.repeat(np.arange(len(starts)), np.diff(np.append(starts, n)))))
     return text
+
+
+#: Rows of one Parquet row group (a trace of 500 s at 1 ms has four).
+_PARQUET_GROUP_ROWS = 1 << 17
+
+
+class _ParquetBlocks:
+    """A Parquet file of the trace's float64 columns, written a row group at a time into ``f``."""
+
+    def __init__(self, f: Any, columns: Sequence[str], marks: Sequence[EventMark]) -> None:
+        pa, pq = _pyarrow_parquet("trace.parquet")
+        metadata = {_MARKS_KEY: json.dumps([mark.as_dict() | {"t_s": mark.t_s} for mark in marks])} if marks else None
+        self._pa, self._columns = pa, tuple(columns)
+        self._schema = pa.schema([(name, pa.float64()) for name in columns], metadata=metadata)
+        # No dictionary pages: float columns rarely repeat enough, and trying costs more than zstd saves.
+        self._writer = pq.ParquetWriter(f, self._schema, compression="zstd", use_dictionary=False)
+
+    def write(self, block: np.ndarray) -> None:
+        """One row group of ``block``'s rows (at most _PARQUET_GROUP_ROWS)."""
+        arrays = [self._pa.array(np.ascontiguousarray(block[:, j])) for j in range(len(self._columns))]
+        self._writer.write_table(self._pa.Table.from_arrays(arrays, schema=self._schema))
+
+    def close(self) -> None:
+        self._writer.close()
+
+
+def _csv_block(block: np.ndarray, arrow: bool) -> bytes | memoryview:
+    """The CSV text of ``block``'s rows: pyarrow's formatter or repr's (the same bytes)."""
+    return _arrow_block(block) if arrow else _block_text(block).encode("ascii")
+
+
+class TraceStream:
+    """A trace file written while its rows are still being computed, a block at a time, in a thread of its own.
+
+    For a run that fills one row array in order (the offline kernel): :meth:`offer` hands over the
+    rows final so far (a view of the array's first rows), and a thread formats and writes each whole
+    block as soon as it is complete, while the run goes on: the compiled kernel lets go of the
+    interpreter lock, so on two cores the trace costs almost no time of its own. :meth:`end` gives the
+    trace itself (its rows, then no more: the thread writes the rest), and :meth:`place` waits for the
+    thread and renames the new file into place. The bytes are those :meth:`Trace.write` writes: the
+    blocks start where its blocks start (CSV: :data:`_CSV_BLOCK_ROWS`; Parquet: its row groups).
+    :meth:`abandon` removes the new file (the target stays as it was).
+
+    A trace with event marks is written by :meth:`Trace.write` at :meth:`place` (the CSV's header
+    and the Parquet's schema carry them, and they are known only at the end).
+    """
+
+    def __init__(self, out_dir: Path, trace_format: str, rows: int) -> None:
+        """``rows``: the most rows the run can have (a long CSV is formatted by pyarrow, as Trace.write does)."""
+        check_trace_format(trace_format)
+        self.path = out_dir / f"trace.{trace_format}"
+        self._format = trace_format
+        self._block = _PARQUET_GROUP_ROWS if trace_format == "parquet" else _CSV_BLOCK_ROWS
+        self._expected_rows = rows
+        self._files = contextlib.ExitStack()
+        self._file = self._files.enter_context(open_replacing(self.path, "wb"))
+        self._ready = threading.Condition()
+        self._rows: np.ndarray = np.empty((0, len(COLUMNS)))  # the rows offered so far (guarded by _ready)
+        self._ended = False  # no more rows: the thread writes the rest
+        self._cancelled = False
+        self._trace: Trace | None = None
+        self._error: BaseException | None = None
+        self._thread = threading.Thread(target=self._write_all, name="trace-stream", daemon=True)
+        self._thread.start()
+
+    def offer(self, rows: np.ndarray) -> None:
+        """The run's rows so far (they do not change after this); the thread wakes for each whole block."""
+        with self._ready:
+            if self._ended:
+                return
+            whole = len(rows) // self._block > len(self._rows) // self._block
+            self._rows = rows
+            if whole:
+                self._ready.notify()
+
+    def end(self, trace: Trace) -> None:
+        """``trace`` is the run's (its rows begin with those offered): the thread writes the rest. Once only."""
+        with self._ready:
+            if self._ended:
+                return
+            self._trace, self._ended = trace, True
+            if not trace.marks:
+                self._rows = trace.data
+            else:
+                self._cancelled = True  # its header or schema names the marks: Trace.write at place()
+            self._ready.notify()
+
+    def place(self) -> Path:
+        """Wait for the thread, and rename the new file onto trace.csv/trace.parquet; raises what the thread raised."""
+        if not self._ended:
+            raise RuntimeError("TraceStream.place before end")
+        self._thread.join()
+        assert self._trace is not None
+        if self._error is not None or self._cancelled:
+            self._close(self._error or _StreamAbandonedError())
+            if self._error is not None:
+                raise self._error
+            return self._trace.write(self.path.parent, self._format)
+        self._close(None)
+        return self.path
+
+    def abandon(self) -> None:
+        """Stop the thread and remove the new file; the target stays as it was. Safe to call more than once."""
+        with self._ready:
+            self._cancelled = self._ended = True
+            self._ready.notify()
+        self._thread.join()
+        self._close(_StreamAbandonedError())
+
+    def _close(self, error: BaseException | None) -> None:
+        if error is None:
+            self._files.close()
+        else:
+            self._files.__exit__(type(error), error, None)  # the new file removed, not placed
+        self._files = contextlib.ExitStack()
+
+    def _write_all(self) -> None:
+        try:
+            self._write_blocks()
+        except BaseException as error:  # raised in the run's thread, by place()
+            self._error = error
+
+    def _write_blocks(self) -> None:
+        """Each whole block as it is offered, the rest once ended; the writer opens with the first rows (pyarrow
+        imports then, in this thread, while the run's kernel computes)."""
+        written, writer = 0, None
+        try:
+            while True:
+                with self._ready:
+                    while not (self._cancelled or self._ended or len(self._rows) - written >= self._block):
+                        self._ready.wait()
+                    if self._cancelled:
+                        return
+                    rows, ended = self._rows, self._ended
+                end = len(rows) if ended else written + (len(rows) - written) // self._block * self._block
+                if writer is None:
+                    writer = self._open_writer()
+                for start in range(written, end, self._block):
+                    block = rows[start : min(start + self._block, end)]
+                    if isinstance(writer, _ParquetBlocks):
+                        writer.write(block)
+                    else:
+                        self._file.write(_csv_block(block, writer))
+                written = end
+                if ended:
+                    return
+        finally:
+            if isinstance(writer, _ParquetBlocks):
+                writer.close()
+
+    def _open_writer(self) -> _ParquetBlocks | bool:
+        """The Parquet writer, or for CSV (its header written) whether pyarrow formats it; pyarrow imports here."""
+        if self._format == "parquet":
+            return _ParquetBlocks(self._file, COLUMNS, ())
+        self._file.write((",".join(COLUMNS) + _LINE_END).encode("ascii"))
+        return _worth_pyarrow(self._expected_rows)
+
+
+class _StreamAbandonedError(Exception):
+    """The reason given to a stream's new file when it is removed, not placed."""
 
 
 class TraceRecorder:

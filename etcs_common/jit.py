@@ -108,9 +108,13 @@ if "numba" not in sys.modules:  # once, before numba reads its environment
 numba = _import_numba()
 
 
-def compiled(function: F) -> F:
-    """``numba.njit(cache=True)``; without a writable cache directory, compiled anew in each process."""
+def compiled(function: F, *, nogil: bool = False) -> F:
+    """``numba.njit(cache=True)``; without a writable cache directory, compiled anew in each process.
+
+    ``nogil``: the kernel lets go of the interpreter lock while it runs (other threads' Python goes on).
+    numba's cache does not key on it: a kernel given it must change its closure too (see hil.offline.simulate).
+    """
     try:
-        return cast(F, numba.njit(cache=True)(function))
+        return cast(F, numba.njit(cache=True, nogil=nogil)(function))
     except RuntimeError:  # numba found no writable place for its cache (read-only install and home)
-        return cast(F, numba.njit(function))
+        return cast(F, numba.njit(nogil=nogil)(function))

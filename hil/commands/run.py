@@ -43,7 +43,7 @@ if TYPE_CHECKING:
     from dbc.mapping import BusMapping
     from emulator.clocks import RealTimeOptions
     from emulator.scenario import Scenario
-    from emulator.trace import Trace
+    from emulator.trace import Trace, TraceStream
     from etcs_common.errors import Abort
     from hil.live.session import LiveSession
 
@@ -335,17 +335,18 @@ def compare(args: argparse.Namespace, parent: Path, outcomes: list[Outcome]) -> 
 
 def finish(
     args: argparse.Namespace, case: Case, trace: Trace, report: dict[str, Any], abort: Abort | None,
-    log_path: Path | None,
+    log_path: Path | None, trace_stream: TraceStream | None = None,
 ) -> Outcome:  # fmt: skip
     """Write the files (whatever happened), print the table, and say why the run ended early, if it did.
 
     A run that is part of a comparison (:func:`run_laws`) prints nothing: the comparison's table follows.
+    ``trace_stream``: the trace as the run wrote it (:func:`hil.results.outputs.write_outputs`).
     """
     from hil.results.outputs import end_of_run, write_outputs
     from hil.results.tables import metrics_table
 
     files = write_outputs(case.out_dir, trace, report, plot_png=not args.no_plot, bus_log=log_path,
-                          trace_format=getattr(args, "trace_format", "csv"))  # fmt: skip
+                          trace_format=getattr(args, "trace_format", "csv"), trace_stream=trace_stream)  # fmt: skip
     if not getattr(args, "comparison_part", False):
         print(case.out_dir if args.quiet else f"{metrics_table(report)}\nwrote {', '.join(files.values())}")
     foreign = report.get("bus", {}).get("emulator_receive", {}).get("foreign_own_frames")

@@ -27,21 +27,35 @@ def run(args: argparse.Namespace) -> int:
 
 
 def run_one(args: argparse.Namespace) -> Outcome:
-    """One law's run (``args.controller`` names one law, or None for the scenario's)."""
+    """One law's run (``args.controller`` names one law, or None for the scenario's).
+
+    The trace file is written while the kernel computes it (:class:`emulator.trace.TraceStream`, on
+    the other core), and its last block while the report is built.
+    """
+    from emulator.trace import TraceStream
     from hil.offline.simulate import simulate
     from hil.progress import Progress
     from hil.results.outputs import build_report
 
     case = load_case(args, "simulate")
     scenario, controller = case.scenario, case.controller
-    with Progress(scenario.ticks, unit="period", desc=scenario.name, enabled=not args.quiet) as bar:
-        result = simulate(scenario, controller, stop=stop_on_signals(), reference=args.reference, progress=bar.to)
-    if result.engine_note:
-        print(f"{PROG}: note: {result.engine_note}", file=sys.stderr)
-    report = build_report(
-        result.trace, scenario, mode="simulate", law=controller.law, completed=result.completed,
-        aborted=result.abort.reason if result.abort else None,
-        extra={"barrier_exits": result.barrier_exits, "engine": result.engine, "engine_note": result.engine_note},
-        fail_on=args.fail_on, source=args.scenario,
-    )  # fmt: skip
-    return finish(args, case, result.trace, report, result.abort, None)
+    case.out_dir.mkdir(parents=True, exist_ok=True)
+    stream = TraceStream(case.out_dir, args.trace_format, scenario.ticks + 1)
+    try:
+        with Progress(scenario.ticks, unit="period", desc=scenario.name, enabled=not args.quiet) as bar:
+            result = simulate(
+                scenario, controller, stop=stop_on_signals(), reference=args.reference, progress=bar.to,
+                rows=stream.offer,
+            )  # fmt: skip
+        stream.end(result.trace)
+        if result.engine_note:
+            print(f"{PROG}: note: {result.engine_note}", file=sys.stderr)
+        report = build_report(
+            result.trace, scenario, mode="simulate", law=controller.law, completed=result.completed,
+            aborted=result.abort.reason if result.abort else None,
+            extra={"barrier_exits": result.barrier_exits, "engine": result.engine, "engine_note": result.engine_note},
+            fail_on=args.fail_on, source=args.scenario,
+        )  # fmt: skip
+        return finish(args, case, result.trace, report, result.abort, None, trace_stream=stream)
+    finally:
+        stream.abandon()  # after place(), nothing is left to abandon

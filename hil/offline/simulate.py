@@ -63,12 +63,14 @@ class SimulationResult:
 
 def simulate(
     scenario: Scenario, controller: ControllerParams, stop: threading.Event | None = None, *, reference: bool = False,
-    progress: Callable[[int], None] | None = None,
+    progress: Callable[[int], None] | None = None, rows: Callable[[np.ndarray], None] | None = None,
 ) -> SimulationResult:  # fmt: skip
     """Simulate the scenario to its end, or until ``stop`` is set or the plant state stops being finite.
 
     ``reference=True`` runs the pure-Python functions instead of their compiled kernels (same result, slower).
-    ``progress`` is told the periods done, every CHUNK_TICKS of them.
+    ``progress`` is told the periods done, every CHUNK_TICKS of them. ``rows`` (the compiled path) is given
+    the trace's rows computed so far after each kernel call: the first rows of one array, which do not
+    change after (:class:`emulator.trace.TraceStream` writes them while the kernel goes on).
     """
     if reference:
         return simulate_reference(scenario, controller, stop, progress=progress)
@@ -79,7 +81,7 @@ def simulate(
         kernel, note = None, FMU_NOTE
     if kernel is not None:
         try:
-            return _simulate_compiled(kernel, scenario, controller, stop, progress)
+            return _simulate_compiled(kernel, scenario, controller, stop, progress, rows)
         except Exception as error:  # numba's own errors (a compiler that cannot build the kernel here)
             if not _is_numba_error(error):
                 raise
@@ -146,15 +148,20 @@ def simulate_reference(
 
 def _simulate_compiled(
     kernel: Any, scenario: Scenario, controller: ControllerParams, stop: threading.Event | None,
-    progress: Callable[[int], None] | None = None,
+    progress: Callable[[int], None] | None = None, on_rows: Callable[[np.ndarray], None] | None = None,
 ) -> SimulationResult:  # fmt: skip
-    """The same loop as :func:`simulate_reference`, CHUNK_TICKS periods per kernel call."""
+    """The same loop as :func:`simulate_reference`, CHUNK_TICKS periods per kernel call.
+
+    The kernel lets go of the interpreter lock: ``on_rows``'s thread formats rows meanwhile.
+    """
     plant = plant_kernels.plant_constants(scenario.plant_model())
     law, phases = law_kernels.law_constants(controller), plant_kernels.phase_table(scenario)
     law_state = law_kernels.state_tuple(laws.initial_state(controller))
     period, substeps, h = float(scenario.control_period_s), int(scenario.substeps), float(scenario.step_s)
     theta, omega = float(scenario.initial_state.theta_rad), float(scenario.initial_state.omega_rad_s)
-    rows = np.empty((scenario.ticks + 1, len(COLUMNS)))  # pages are touched only as rows are written
+    # Column-major: the report, the figure and the trace writers read the trace column by column (a column
+    # is then contiguous: the report takes half the time); pages are touched only as rows are written.
+    rows = np.empty((scenario.ticks + 1, len(COLUMNS)), order="F")
     tick = 0
     while True:
         stopping = stop is not None and stop.is_set()
@@ -166,6 +173,8 @@ def _simulate_compiled(
         if diverged or final:
             break
         tick = end
+        if on_rows is not None:
+            on_rows(rows[:written])
         if progress is not None:
             progress(tick)
     abort = Abort.plant_diverged((written - 1) * period, period, theta, omega) if diverged else None
@@ -187,7 +196,8 @@ def _compiled_kernel() -> tuple[Any, str]:
     unwritten = kernel_row.unwritten_columns()
     if unwritten:
         return None, f"the compiled kernel writes no value for the trace's column(s) {', '.join(unwritten)}"
-    return _build_kernel(kernel_row.callees_digest((plant_kernels, law_kernels))), ""
+    # "nogil" in the closure: numba's cache keys on the closure, not on njit's flags.
+    return _build_kernel(kernel_row.callees_digest((plant_kernels, law_kernels)) + ";nogil"), ""
 
 
 def _build_kernel(sources_digest: str) -> Any:
@@ -234,4 +244,6 @@ def _build_kernel(sources_digest: str) -> Any:
                 return theta, omega, law_state, tick, not last
         return theta, omega, law_state, tick, False
 
-    return plant_kernels.compiled(run_periods)
+    from etcs_common.jit import compiled
+
+    return compiled(run_periods, nogil=True)

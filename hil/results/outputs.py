@@ -17,6 +17,7 @@ from hil.results.verdict import Check, judge
 
 if TYPE_CHECKING:
     from emulator.faults import FaultLogEntry
+    from emulator.trace import TraceStream
     from etcs_common.errors import Abort
 
 #: What a run may write into its output folder (checked writable before the run starts).
@@ -95,14 +96,22 @@ def build_report(
 
 def write_outputs(
     out_dir: Path, trace: Trace, report: dict[str, Any], *, plot_png: bool = True, bus_log: Path | None = None,
-    trace_format: str = "csv",
+    trace_format: str = "csv", trace_stream: TraceStream | None = None,
 ) -> dict[str, str]:  # fmt: skip
-    """trace.csv (or trace.parquet, ``trace_format``), report.json and plot.png; returns them by kind."""
+    """trace.csv (or trace.parquet, ``trace_format``), report.json and plot.png; returns them by kind.
+
+    ``trace_stream``: the trace file already being written while the run computed it (in ``out_dir``, in
+    ``trace_format``): it is finished and placed instead of written anew.
+    """
     out_dir.mkdir(parents=True, exist_ok=True)
     files = {"trace": out_dir / f"trace.{trace_format}", "report": out_dir / "report.json"}
     if plot_png:
         files["plot"] = out_dir / "plot.png"
-    trace.write(out_dir, trace_format)
+    if trace_stream is not None:
+        trace_stream.end(trace)
+        trace_stream.place()
+    else:
+        trace.write(out_dir, trace_format)
     report["files"] = {k: str(v) for k, v in files.items()}
     if bus_log is not None and bus_log.exists():
         report["files"]["bus_log"] = str(bus_log)
