@@ -513,13 +513,16 @@ class TraceStream:
     blocks start where its blocks start (CSV: :data:`_CSV_BLOCK_ROWS`; Parquet: its row groups).
     :meth:`abandon` removes the new file (the target stays as it was).
 
-    A trace with event marks is written by :meth:`Trace.write` at :meth:`place` (the CSV's header
-    and the Parquet's schema carry them, and they are known only at the end).
+    Event marks go into the CSV's header and the Parquet's schema, so they must be known when the
+    file opens: ``marks``, for a trace that is whole when the stream starts (:meth:`end` at once,
+    nothing offered). A trace that ends with other marks than those is written by :meth:`Trace.write`
+    at :meth:`place`.
     """
 
-    def __init__(self, out_dir: Path, trace_format: str, rows: int) -> None:
+    def __init__(self, out_dir: Path, trace_format: str, rows: int, marks: Sequence[EventMark] = ()) -> None:
         """``rows``: the most rows the run can have (a long CSV is formatted by pyarrow, as Trace.write does)."""
         check_trace_format(trace_format)
+        self._marks = tuple(marks)
         self.path = out_dir / f"trace.{trace_format}"
         self._format = trace_format
         self._block = _PARQUET_GROUP_ROWS if trace_format == "parquet" else _CSV_BLOCK_ROWS
@@ -537,6 +540,8 @@ class TraceStream:
 
     def offer(self, rows: np.ndarray) -> None:
         """The run's rows so far (they do not change after this); the thread wakes for each whole block."""
+        if self._marks:
+            raise RuntimeError("TraceStream.offer on a stream with marks: its rows carry the event column")
         with self._ready:
             if self._ended:
                 return
@@ -551,10 +556,10 @@ class TraceStream:
             if self._ended:
                 return
             self._trace, self._ended = trace, True
-            if not trace.marks:
-                self._rows = trace.data
+            if trace.marks == self._marks:
+                self._rows = trace._columns()[0]
             else:
-                self._cancelled = True  # its header or schema names the marks: Trace.write at place()
+                self._cancelled = True  # its header or schema names other marks: Trace.write at place()
             self._ready.notify()
 
     def place(self) -> Path:
@@ -622,9 +627,10 @@ class TraceStream:
 
     def _open_writer(self) -> _ParquetBlocks | bool:
         """The Parquet writer, or for CSV (its header written) whether pyarrow formats it; pyarrow imports here."""
+        columns = (*COLUMNS, EVENT_COLUMN) if self._marks else COLUMNS
         if self._format == "parquet":
-            return _ParquetBlocks(self._file, COLUMNS, ())
-        self._file.write((",".join(COLUMNS) + _LINE_END).encode("ascii"))
+            return _ParquetBlocks(self._file, columns, self._marks)
+        self._file.write((",".join(columns) + _LINE_END).encode("ascii"))
         return _worth_pyarrow(self._expected_rows)
 
 

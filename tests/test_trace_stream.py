@@ -102,6 +102,19 @@ def test_a_trace_with_marks_is_written_whole_with_them(fmt: str, tmp_path: Path)
     assert [(m.id, m.tick) for m in Trace.read(tmp_path / f"trace.{fmt}").marks] == [(1, 10), (2, 33)]
 
 
+@pytest.mark.parametrize("fmt", FORMATS)
+def test_a_whole_trace_with_marks_streams_them_from_the_start(fmt: str, tmp_path: Path) -> None:
+    """write_outputs' case: the trace is whole when its stream opens, marks and all."""
+    data = sample_rows(70)
+    trace = Trace(data, (EventMark(1, "step", 0, 0.0), EventMark(2, "gust", 69, 0.069)))
+    stream = TraceStream(tmp_path, fmt, len(trace), trace.marks)
+    with pytest.raises(RuntimeError):
+        stream.offer(data)  # its rows would lack the event column
+    stream.end(trace)
+    stream.place()
+    assert (tmp_path / f"trace.{fmt}").read_bytes() == whole(tmp_path, trace, fmt)
+
+
 def test_a_write_that_fails_in_the_thread_raises_in_place_and_places_nothing(
     tmp_path: Path, monkeypatch: pytest.MonkeyPatch
 ) -> None:

@@ -100,26 +100,31 @@ def write_outputs(
 ) -> dict[str, str]:  # fmt: skip
     """trace.csv (or trace.parquet, ``trace_format``), report.json and plot.png; returns them by kind.
 
-    ``trace_stream``: the trace file already being written while the run computed it (in ``out_dir``, in
-    ``trace_format``): it is finished and placed instead of written anew.
+    The trace is written in a thread of its own (:class:`emulator.trace.TraceStream`) while report.json
+    and the figure are (pyarrow's formatter lets go of the interpreter lock); every file is placed
+    whole, the trace last. ``trace_stream``: the trace file already being written while the run
+    computed it (in ``out_dir``, in ``trace_format``): it is finished instead of begun.
     """
+    from emulator.trace import TraceStream
+
     out_dir.mkdir(parents=True, exist_ok=True)
     files = {"trace": out_dir / f"trace.{trace_format}", "report": out_dir / "report.json"}
     if plot_png:
         files["plot"] = out_dir / "plot.png"
-    if trace_stream is not None:
-        trace_stream.end(trace)
-        trace_stream.place()
-    else:
-        trace.write(out_dir, trace_format)
-    report["files"] = {k: str(v) for k, v in files.items()}
-    if bus_log is not None and bus_log.exists():
-        report["files"]["bus_log"] = str(bus_log)
-    write_json(files["report"], report)
-    if plot_png:
-        from hil.results.figure import PlottedRun, plot_runs, title_of
+    stream = trace_stream or TraceStream(out_dir, trace_format, len(trace), trace.marks)
+    try:
+        stream.end(trace)
+        report["files"] = {k: str(v) for k, v in files.items()}
+        if bus_log is not None and bus_log.exists():
+            report["files"]["bus_log"] = str(bus_log)
+        write_json(files["report"], report)
+        if plot_png:
+            from hil.results.figure import PlottedRun, plot_runs, title_of
 
-        plot_runs([PlottedRun(report["controller"].upper(), trace, report)], files["plot"], title_of([report]))
+            plot_runs([PlottedRun(report["controller"].upper(), trace, report)], files["plot"], title_of([report]))
+        stream.place()
+    finally:
+        stream.abandon()  # after place(), nothing is left to abandon
     return report["files"]
 
 
