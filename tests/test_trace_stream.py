@@ -46,7 +46,7 @@ def sample_rows(n: int, seed: int = 0) -> np.ndarray:
 
 def whole(tmp_path: Path, trace: Trace, fmt: str) -> bytes:
     folder = tmp_path / "whole"
-    folder.mkdir(exist_ok=True)
+    folder.mkdir(parents=True, exist_ok=True)
     return trace.write(folder, fmt).read_bytes()
 
 
@@ -203,3 +203,18 @@ def test_the_compiled_kernel_lets_other_threads_run(monkeypatch: pytest.MonkeyPa
     assert end - start > 0.05
     inside = [s for s in stamps if start + 0.2 * (end - start) < s < end - 0.2 * (end - start)]
     assert inside, f"no note in the middle of a {end - start:.3f} s kernel call"
+
+
+def test_write_outputs_keeps_the_trace_when_the_figure_fails(tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
+    from hil.results import figure
+    from hil.results.outputs import write_outputs
+
+    def broken(*arguments: object) -> None:
+        raise RuntimeError("the figure broke")
+
+    monkeypatch.setattr(figure, "plot_runs", broken)
+    trace = Trace(sample_rows(90))
+    with pytest.raises(RuntimeError, match="figure broke"):
+        write_outputs(tmp_path, trace, {"controller": "ablf"}, plot_png=True)
+    assert (tmp_path / "trace.csv").read_bytes() == whole(tmp_path / "w", trace, "csv")
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["report.json", "trace.csv", "w"]

@@ -102,8 +102,9 @@ def write_outputs(
 
     The trace is written in a thread of its own (:class:`emulator.trace.TraceStream`) while report.json
     and the figure are (pyarrow's formatter lets go of the interpreter lock); every file is placed
-    whole, the trace last. ``trace_stream``: the trace file already being written while the run
-    computed it (in ``out_dir``, in ``trace_format``): it is finished instead of begun.
+    whole, the trace last, also when report.json or the figure failed. ``trace_stream``: the trace
+    file already being written while the run computed it (in ``out_dir``, in ``trace_format``): it is
+    finished instead of begun.
     """
     from emulator.trace import TraceStream
 
@@ -112,8 +113,8 @@ def write_outputs(
     if plot_png:
         files["plot"] = out_dir / "plot.png"
     stream = trace_stream or TraceStream(out_dir, trace_format, len(trace), trace.marks)
+    stream.end(trace)
     try:
-        stream.end(trace)
         report["files"] = {k: str(v) for k, v in files.items()}
         if bus_log is not None and bus_log.exists():
             report["files"]["bus_log"] = str(bus_log)
@@ -122,9 +123,8 @@ def write_outputs(
             from hil.results.figure import PlottedRun, plot_runs, title_of
 
             plot_runs([PlottedRun(report["controller"].upper(), trace, report)], files["plot"], title_of([report]))
-        stream.place()
     finally:
-        stream.abandon()  # after place(), nothing is left to abandon
+        stream.place()  # the trace is kept whatever failed after it (a failed write of its own removes it)
     return report["files"]
 
 
