@@ -390,17 +390,20 @@ def test_the_packed_law_constants_and_state_unpack_to_the_same_values(
 # ---- the kernel's cache --------------------------------------------------------------------------
 
 
-@pytest.mark.parametrize("build", [hil.offline.batch._batch_kernel, hil.offline.simulate._compiled_kernel])
-def test_the_cache_key_holds_the_digest_of_the_kernels_it_calls(build: typing.Any) -> None:
+@pytest.mark.parametrize(
+    ("build", "flags"), [(hil.offline.batch._batch_kernel, ""), (hil.offline.simulate._compiled_kernel, ";nogil")]
+)
+def test_the_cache_key_holds_the_digest_of_the_kernels_it_calls(build: typing.Any, flags: str) -> None:
     """numba keys a cached kernel on its own file and its closure: the digest of the column order and of its callees'
-    module names and files (the plant's, the law's and the row writer's)."""
+    module names and files (the plant's, the law's and the row writer's), and the njit flags the cache does not key
+    on (simulate's kernel lets go of the interpreter lock: one cached before it did must not be loaded)."""
     kernel, note = build()
     assert note == "" and kernel is not None
     parts = [",".join(COLUMNS).encode()]
     for module in (plant_kernels, law_kernels, kernel_row):
         parts += [module.__name__.encode(), Path(module.__file__).read_bytes()]
     digest = hashlib.sha256(b"\0".join(parts)).hexdigest()
-    assert [cell.cell_contents for cell in kernel.py_func.__closure__] == [digest]
+    assert [cell.cell_contents for cell in kernel.py_func.__closure__] == [digest + flags]
     assert kernel.py_func.__code__.co_filename == build.__wrapped__.__code__.co_filename
 
 
