@@ -145,12 +145,16 @@ PNG_DPI = 100
 
 def plot_runs(runs: Sequence[PlottedRun], path: Path, title: str) -> None:
     """Draw ``runs`` (one law or several, on the same scenario) into ``path`` (PNG)."""
+    import matplotlib as mpl
+
     figure = draw_runs(runs, title)
-    # The constrained layout once, at the saving dpi, then none: savefig would otherwise draw every
-    # artist twice, once to lay out and once to render (the same pixels; 5-10 % of the figure's time).
+    # The constrained layout once, at the saving dpi, then no layout engine at all: with one (even
+    # matplotlib's "none" placeholder), savefig draws every artist twice, once without rendering to
+    # lay out and once to render (the same pixels: tests/test_figure.py; a third of the figure's time).
     figure.set_dpi(PNG_DPI)
     figure.get_layout_engine().execute(figure)
-    figure.set_layout_engine("none")
+    with mpl.rc_context({"figure.autolayout": False, "figure.constrained_layout.use": False}):
+        figure.set_layout_engine(None)  # None, with those two off: no engine (a user's matplotlibrc may set them)
     with replacing(path) as new:
         figure.savefig(new, dpi=PNG_DPI, format="png")
 
