@@ -8,6 +8,7 @@ cantools, python-can and the rest, so a SIGTERM in the first second is handled t
 from __future__ import annotations
 
 import argparse
+import gc
 import math
 import os
 import re
@@ -764,6 +765,14 @@ def run_cli(
     body do): a signal before the run unwinds at once with 130/143 and one line; a signal
     during the run (after :func:`stop_on_signals`) stops it, the body writes what it has,
     and the exit code is 130/143 all the same.
+
+    ``argv`` None is the process's own command line (a console script), whose end is the
+    process's end: the objects still alive then are frozen (``gc.freeze``), so that the
+    interpreter's last full collection at exit does not walk them all. numba's and pyarrow's
+    registries are some hundred thousand objects: that walk took 0.06-0.1 s of every compiled
+    command's exit. Nothing is left unwritten by it: every file is closed and placed by then,
+    and no finalizer of ours waits for that collection. A caller that passes ``argv`` (the
+    tests) keeps its collector as it was.
     """
     state = _Signals()
     _ACTIVE.append(state)
@@ -777,6 +786,8 @@ def run_cli(
         parser = make_parser()
         parser.add_argument("--version", action="version", version=f"%(prog)s {project_version()}")
         code = _parse_and_run(body, parser, argv)
+        if argv is None:
+            gc.freeze()
         if code == 0 and state.signum is not None:
             return exit_code_of_signal(state.signum)
         return code
