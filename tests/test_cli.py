@@ -477,3 +477,20 @@ def test_a_channel_default_fits_its_interface(argv: list[str], expected: str, ca
     err = capsys.readouterr().err
     assert err.startswith(expected) and err.count("\n") == 1, err
     assert "vcan0" not in err
+
+
+def test_only_the_process_own_command_line_freezes_the_collector_at_its_end(
+    monkeypatch: pytest.MonkeyPatch, tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    """main() of a console script (argv None) freezes what is alive for the exit; main(argv) of a caller does not."""
+    from etcs_common import cli as common_cli
+
+    frozen: list[bool] = []
+    monkeypatch.setattr(common_cli.gc, "freeze", lambda: frozen.append(True))
+    argv = ["run", str(tmp_path / "missing.yaml")]  # one line and exit 2: the run ends at once
+    assert hil_main(argv) == 2
+    assert frozen == []
+    monkeypatch.setattr(sys, "argv", ["etcs-hil", *argv])
+    assert hil_main() == 2
+    assert frozen == [True]
+    assert len(capsys.readouterr().err.strip().splitlines()) == 2
