@@ -191,11 +191,15 @@ def test_the_loop_holds_under_a_cangen_flood_and_no_bad_command_is_applied(
     # was out before the controller read it, skipped (the controller answers only the newest of a
     # backlog); every one of the controller's answers arrived valid (the receiver's count includes
     # the stale ones), but perhaps its last, the answer to the final state, sent after the
-    # emulator's last period.
+    # emulator's last period, and those the emulator's socket dropped under the flood: the
+    # kernel's receive queue overflows when the flood starves the emulator (a CI run lost 2 of
+    # the ECU's frames at 0.04x real time), and the receiver counts each as lost by its counter
+    # jump. A command the rig read and did not count is still an error.
     controller = run.controller_report
     assert controller["statuses"] + controller["skipped_statuses"] in (ticks, ticks + 1), controller
     sent = controller["commands"] + sum(controller["safe_commands"].values())
-    assert sent - received["accepted"].get("ETC_Command", 0) in (0, 1), (bus, controller)
+    missing = sent - received["accepted"].get("ETC_Command", 0)
+    assert 0 <= missing <= 1 + received["lost_frames"], (bus, controller)
     assert bus["stale_commands"] <= run.report["ecu_answers"]["rejected"], (bus, run.report["ecu_answers"])
     assert run.report["metrics"]["angle_bound_violations"]["samples"] == 0, run.report["metrics"]
     if bus["stale_commands"]:
