@@ -15,7 +15,15 @@ from matplotlib.colors import to_rgba
 
 from emulator.trace import Trace
 from hil.cli import main as hil_main
-from hil.results.figure import PlottedRun, draw_runs, log_floor, settling_instants, spans
+from hil.results.figure import (
+    MINOR_TICKS_MAX_DECADES,
+    PlottedRun,
+    draw_runs,
+    log_floor,
+    plain_log_label,
+    settling_instants,
+    spans,
+)
 from tests.conftest import SCENARIOS
 
 REALISTIC_CASE2 = SCENARIOS / "realistic" / "case2.yaml"
@@ -186,3 +194,70 @@ def test_plot_png_is_the_pixels_of_matplotlibs_own_constrained_save(tmp_path: Pa
     ours, theirs = (np.asarray(Image.open(tmp_path / name)) for name in ("ours.png", "matplotlib.png"))
     assert ours.shape == theirs.shape == (11 * PNG_DPI, 11 * PNG_DPI, 4)
     assert np.array_equal(ours, theirs)
+
+
+@pytest.mark.parametrize(
+    ("mathtext", "plain"),
+    [
+        (r"$\mathdefault{10^{-6}}$", "10⁻⁶"),
+        (r"$\mathdefault{10^{0}}$", "10⁰"),
+        (r"$\mathdefault{10^{12}}$", "10¹²"),
+        (r"$\mathdefault{2\times10^{-3}}$", "2×10⁻³"),
+        (r"$\mathdefault{-5\times10^{1}}$", "−5×10¹"),
+        ("", ""),
+        (r"$\mathdefault{10^{1.50}}$", r"$\mathdefault{10^{1.50}}$"),  # any other form: mathtext's
+        (r"$\mathdefault{0}$", r"$\mathdefault{0}$"),
+    ],
+)
+def test_a_log_tick_label_is_written_in_plain_text(mathtext: str, plain: str) -> None:
+    assert plain_log_label(mathtext) == plain
+
+
+def test_the_log_panel_labels_matplotlibs_ticks_in_plain_text_and_drops_a_ruler_of_minor_ticks(
+    tmp_path: Path, capsys
+) -> None:
+    from matplotlib.ticker import LogFormatterSciNotation, LogLocator, NullLocator
+
+    from hil.results.figure import _log_ticks
+    from hil.results.tables import new_figure
+
+    folder = _simulate(tmp_path, SCENARIOS / "case2.yaml", "ablf", capsys, "--no-plot", "--duration", "20")
+    fig = draw_runs(_runs(folder), "case2")
+    fig.canvas.draw()
+    log_ax = fig.axes[2]
+    low, high = log_ax.get_ylim()
+    assert np.log10(high / low) > MINOR_TICKS_MAX_DECADES  # the residual spans many decades
+    assert isinstance(log_ax.yaxis.get_minor_locator(), NullLocator)
+    reference = LogFormatterSciNotation()  # matplotlib's own, on the same axis
+    reference.set_axis(log_ax.yaxis)
+    ticks = log_ax.yaxis.get_major_ticks()
+    locations = log_ax.yaxis.get_majorticklocs()
+    reference.set_locs(locations)
+    labels = [tick.label1.get_text() for tick in ticks[: len(locations)]]
+    assert [plain_log_label(reference(loc)) for loc in locations] == labels
+    assert any(label.startswith("10⁻") for label in labels) and not any("$" in label for label in labels)
+
+    # A narrow residual keeps matplotlib's minor ticks, labelled alike (2x10^-3 ...) in plain text.
+    narrow = new_figure().subplots()
+    narrow.semilogy([0.0, 1.0], [1.2e-3, 6e-3])
+    _log_ticks(narrow)
+    narrow.figure.canvas.draw()
+    assert isinstance(narrow.yaxis.get_minor_locator(), LogLocator)
+    minor = [tick.label1.get_text() for tick in narrow.yaxis.get_minor_ticks()]
+    assert any("×10⁻³" in label for label in minor) and not any("$" in label for label in minor)
+
+
+def test_the_spines_left_out_of_the_layout_do_not_move_a_panel(tmp_path: Path, capsys) -> None:
+    heavy = _heavy_scenario(tmp_path)
+    runs = _runs(*(_simulate(tmp_path, heavy, law, capsys, "--no-plot") for law in ("ablf", "pid")))
+    positions = []
+    for every_spine in (False, True):
+        figure = draw_runs(runs, "heavy")
+        if every_spine:
+            for ax in figure.axes:
+                assert not ax.spines["left"].get_in_layout()
+                for spine in ax.spines.values():
+                    spine.set_in_layout(True)
+        figure.get_layout_engine().execute(figure)
+        positions.append([ax.get_position().bounds for ax in figure.axes])
+    np.testing.assert_allclose(positions[0], positions[1], rtol=0, atol=1e-9)  # of the figure: 1e-6 px

@@ -17,6 +17,9 @@ to each bucket's extremes (:func:`hil.results.tables.envelope`); the shaded span
 
 from __future__ import annotations
 
+import functools
+import math
+import re
 from collections.abc import Sequence
 from dataclasses import dataclass
 from pathlib import Path
@@ -38,6 +41,15 @@ OTHER_COLOURS = ("tab:purple", "tab:brown", "tab:pink", "tab:olive", "tab:cyan")
 #: law can cross a bound thousands of times; each span is a matplotlib patch).
 MAX_SPANS = 60
 
+#: The log panel keeps matplotlib's minor ticks (2-9 of every decade) up to this many decades.
+#: Beyond, they are a ruler (at 8 decades, one every 3 px) and a third of the panel's tick work.
+MINOR_TICKS_MAX_DECADES = 3.0
+
+#: Exponents as Unicode superscripts: "10⁻⁶" is plain text, where matplotlib's "$10^{-6}$" goes
+#: through its mathtext parser (a tenth of the figure's time, for the log panel's 7 or so labels).
+_SUPERSCRIPT = str.maketrans("0123456789-", "⁰¹²³⁴⁵⁶⁷⁸⁹⁻")
+_MATHTEXT_POWER = re.compile(r"\$\\mathdefault\{(?:(-?)([0-9.]+)\\times)?10\^\{(-?[0-9]+)\}\}\$")
+
 #: The lowest floor of the log panel [rad]: |z1| is exactly 0 at some samples, which a log axis cannot show.
 LOG_FLOOR_RAD = 1e-12
 
@@ -56,6 +68,44 @@ class PlottedRun:
     label: str
     trace: Trace
     report: dict[str, Any]
+
+
+def plain_log_label(label: str) -> str:
+    """A log axis' tick label as matplotlib's scientific formatter writes it, in plain text.
+
+    ``$\\mathdefault{10^{-6}}$`` becomes ``10⁻⁶`` and ``$\\mathdefault{2\\times10^{-3}}$``
+    ``2×10⁻³``; an empty label stays empty, and any other form is left to mathtext as it is.
+    """
+    match = _MATHTEXT_POWER.fullmatch(label)
+    if match is None:
+        return label
+    sign, coefficient, exponent = match.groups()
+    mantissa = f"{'−' if sign else ''}{coefficient}×" if coefficient else ""
+    return f"{mantissa}10{exponent.translate(_SUPERSCRIPT)}"
+
+
+@functools.cache
+def _plain_log_formatter() -> type:
+    """matplotlib's ``LogFormatterSciNotation`` (the same ticks labelled, minor ones thinned alike), in plain text."""
+    from matplotlib.ticker import LogFormatterSciNotation
+
+    class PlainLogFormatter(LogFormatterSciNotation):
+        def __call__(self, x: float, pos: int | None = None) -> str:
+            return plain_log_label(super().__call__(x, pos))
+
+    return PlainLogFormatter
+
+
+def _log_ticks(ax: Any) -> None:
+    """The log panel's tick labels in plain text, and its minor ticks only where they can be told apart."""
+    from matplotlib.ticker import NullLocator
+
+    formatter = _plain_log_formatter()
+    ax.yaxis.set_major_formatter(formatter())
+    ax.yaxis.set_minor_formatter(formatter(labelOnlyBase=False))
+    low, high = ax.get_ylim()  # the autoscaled view
+    if low > 0 and math.log10(high / low) > MINOR_TICKS_MAX_DECADES:
+        ax.yaxis.set_minor_locator(NullLocator())
 
 
 def colour_of(label: str, index: int) -> str:
@@ -141,6 +191,9 @@ def title_of(reports: Sequence[dict[str, Any]]) -> str:
 
 #: plot.png's resolution [dots per inch]: 1100 x 1100 pixels.
 PNG_DPI = 100
+#: zlib's level for plot.png: 3 encodes in 60 % of the default 6's time for a file 15 % larger
+#: (35 ms against 59 ms, 112 KiB against 97 KiB, on 500 s of case 2); the pixels are the same.
+PNG_COMPRESS_LEVEL = 3
 
 
 def plot_runs(runs: Sequence[PlottedRun], path: Path, title: str) -> None:
@@ -156,7 +209,7 @@ def plot_runs(runs: Sequence[PlottedRun], path: Path, title: str) -> None:
     with mpl.rc_context({"figure.autolayout": False, "figure.constrained_layout.use": False}):
         figure.set_layout_engine(None)  # None, with those two off: no engine (a user's matplotlibrc may set them)
     with replacing(path) as new:
-        figure.savefig(new, dpi=PNG_DPI, format="png")
+        figure.savefig(new, dpi=PNG_DPI, format="png", pil_kwargs={"compress_level": PNG_COMPRESS_LEVEL})
 
 
 def draw_runs(runs: Sequence[PlottedRun], title: str) -> Any:
@@ -224,7 +277,13 @@ def draw_runs(runs: Sequence[PlottedRun], title: str) -> Any:
     voltage_ax.set_ylabel("voltage [V]")
     voltage_ax.set_xlabel("time [s]")
     angle_ax.set_title(title)
+    _log_ticks(log_ax)
     for ax in (angle_ax, error_ax, log_ax, voltage_ax):
+        # The left, right and top spines carry no tick mark beyond a tick label or the title, so
+        # the layout does not need their extents (the same positions: tests/test_figure.py); each
+        # one costs a pass over its axis' ticks, twice per layout.
+        for side in ("left", "right", "top"):
+            ax.spines[side].set_in_layout(False)
         ax.grid(alpha=0.3)
         ax.legend(loc="upper left", bbox_to_anchor=(1.01, 1.0), fontsize=8, frameon=False, borderaxespad=0)
     return fig

@@ -4,7 +4,6 @@ from __future__ import annotations
 
 import json
 import math
-import warnings
 from collections.abc import Sequence
 from pathlib import Path
 from typing import Any
@@ -142,15 +141,17 @@ def envelope(t: np.ndarray, *columns: np.ndarray, max_points: int = MAX_PLOT_POI
     if rows <= max_points:
         return (t, *columns)
     size = math.ceil(rows / (max_points // 2))
-    buckets = math.ceil(rows / size)
-    pad = buckets * size - rows
+    whole = rows // size  # buckets of ``size`` rows; a shorter last one is reduced on its own
     times = np.repeat(t[::size], 2)
     out = [times]
     for column in columns:
-        blocks = np.concatenate([column, np.full(pad, np.nan)]).reshape(buckets, size)
-        with warnings.catch_warnings():
-            warnings.simplefilter("ignore", RuntimeWarning)  # an all-NaN bucket is a gap, not an error
-            low, high = np.nanmin(blocks, axis=1), np.nanmax(blocks, axis=1)
+        # fmin/fmax skip NaN without copying the column (nanmin copies it twice); a bucket
+        # with no finite value comes out NaN, a gap, as it should.
+        blocks = column[: whole * size].reshape(whole, size)
+        low, high = np.fmin.reduce(blocks, axis=1), np.fmax.reduce(blocks, axis=1)
+        if whole * size < rows:
+            rest = column[whole * size :]
+            low, high = np.append(low, np.fmin.reduce(rest)), np.append(high, np.fmax.reduce(rest))
         out.append(np.column_stack([low, high]).ravel())
     return tuple(out)
 
