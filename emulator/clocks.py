@@ -19,6 +19,8 @@ from typing import Any, Protocol
 import can
 import numpy as np
 
+from etcs_common.quantiles import percentile
+
 Receive = Callable[[float], "can.Message | None"]
 #: Called by the lock-step clock before each period starts: blocks while the run is paused (emulator.steering).
 Gate = Callable[["threading.Event | None"], None]
@@ -78,8 +80,8 @@ class ClockStats:
         if self.lateness_ns:
             late = np.asarray(self.lateness_ns, dtype=float) / 1000.0
             out.update(
-                period_error_p50_us=round(float(np.percentile(late, 50)), 2),
-                period_error_p99_us=round(float(np.percentile(late, 99)), 2),
+                period_error_p50_us=round(percentile(late, 50), 2),
+                period_error_p99_us=round(percentile(late, 99), 2),
                 period_error_max_us=round(float(late.max()), 2),
             )
         if self.kind == "lockstep":

@@ -180,7 +180,9 @@ class FaultSpec:
 PARAMETERS: tuple[str, ...] = tuple(
     f.name for f in fields(FaultSpec) if f.name not in ("kind", "target", "start_s", "duration_s", "trigger")
 )
-_INT_PARAMETERS = {name for name in PARAMETERS if get_type_hints(FaultSpec)[name] == int | None}
+_INT_PARAMETERS = {
+    name for name, hint in get_type_hints(FaultSpec).items() if name in PARAMETERS and hint == int | None
+}  # the hints once: get_type_hints evaluates every annotation
 
 
 @dataclass(frozen=True, kw_only=True)

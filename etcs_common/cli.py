@@ -106,11 +106,9 @@ def add_bus_arguments(parser: argparse.ArgumentParser, *, default_interface: str
 
 def interface_name(text: str) -> str:
     """An argparse ``type``: a python-can interface (built in or an entry point), or one line with close matches."""
-    from importlib.metadata import entry_points
-
     import can
 
-    known = sorted(set(can.VALID_INTERFACES) | {ep.name for ep in entry_points(group="can.interface")})
+    known = sorted(can.VALID_INTERFACES)  # python-can's own and the entry points' it read at import
     if text in known:
         return text
     lower = text.lower()

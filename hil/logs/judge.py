@@ -25,6 +25,7 @@ import numpy as np
 
 from dbc.contract import COMMAND, CONTROLLER_DIAG, COUNTER_SIGNAL, STATUS, Contract
 from emulator.trace import COLUMNS, Trace
+from etcs_common.quantiles import percentile
 from hil.results.verdict import Check, Verdict
 
 if TYPE_CHECKING:
@@ -267,7 +268,7 @@ def cycle_times(decoded: DecodedLog, contract: Contract) -> dict[str, Any]:
             deviation = np.abs(deviation)
             entry.update({
                 "mean_period_ms": float(np.mean(intervals)) * 1e3,
-                "jitter_p99_ms": float(np.percentile(deviation, 99)) * 1e3,
+                "jitter_p99_ms": percentile(deviation, 99) * 1e3,
                 "jitter_max_ms": float(np.max(deviation)) * 1e3,
             })  # fmt: skip
         entry["meaningful"] = note is None

@@ -31,6 +31,7 @@ import numpy as np
 
 from dbc.contract import COMMAND, CONTROLLER_DIAG
 from emulator.answers import ANSWER_COLUMNS, EcuAnswers
+from etcs_common.quantiles import percentile
 from hil.results.verdict import Check
 
 #: The contract's messages that the ECU sends (the DBC's transmitter ECU).
@@ -223,6 +224,6 @@ def answers_summary(answers: EcuAnswers) -> dict[str, Any]:
         "safe_periods": int(np.count_nonzero(answers["enable"] < 0.5)),
     }
     if len(known):
-        out.update(latency_first_s=float(known[0]), latency_p50_s=float(np.percentile(known, 50)),
-                   latency_p99_s=float(np.percentile(known, 99)), latency_max_s=float(known.max()))  # fmt: skip
+        out.update(latency_first_s=float(known[0]), latency_p50_s=percentile(known, 50),
+                   latency_p99_s=percentile(known, 99), latency_max_s=float(known.max()))  # fmt: skip
     return out
