@@ -121,6 +121,10 @@ def run(args: argparse.Namespace) -> int:
         decoded, contract, scenario=scenario, layout=layout, fail_on=args.fail_on, late_share=args.max_late_share,
         source=path, counts=counts,
     )  # fmt: skip
+    # Judged: the decoded frames and the answer record are not held while the outputs are written
+    # (on 2 M frames, some 90 MB the trace's writer and the figure no longer add to).
+    channel, time_base = decoded.channel, decoded.time_base
+    del decoded, _
     receive, foreign, frames = report["receive"], report["foreign"], report["frames"]
     reference_source = report["reference_source"]
     files = write_outputs(out_dir, trace, report, plot_png=not args.no_plot)
@@ -133,7 +137,7 @@ def run(args: argparse.Namespace) -> int:
         outside = sum(foreign.values())
         print(f"frames: {frames} read, {sum(receive['accepted'].values())} accepted, "
               f"{sum(receive['rejected'].values())} rejected, {outside} outside the layout "
-              f"(channel {decoded.channel}, time base {decoded.time_base})")  # fmt: skip
+              f"(channel {channel}, time base {time_base})")  # fmt: skip
         print(f"bounds from {_said(reference_source['bounds'])}, target from {_said(reference_source['target'])}")
         print("wrote " + ", ".join([*files.values(), *([str(args.junit)] if args.junit else [])]))
     return 0 if verdict.passed else 1

@@ -95,8 +95,7 @@ def judge_decoded(
         counts = LogCounts(decoded.frames, decoded.receive, decoded.foreign, decoded.malformed_lines,
                            decoded.unreadable)  # fmt: skip
     receive = counts.receive
-    logged = log_trace(decoded)
-    trace, reference_source = with_scenario_reference(logged.trace, scenario)
+    trace, reference_source = with_scenario_reference(log_trace(decoded).trace, scenario)
     period = decoded.cycle_s if decoded.cycle_s > 0 else 1e-3
     if scenario is not None:
         metrics = compute_metrics(trace, scenario)
@@ -169,13 +168,17 @@ _REFERENCE_COLUMNS = {
 def with_scenario_reference(trace: Trace, scenario: Scenario | None) -> tuple[Trace, dict[str, Any]]:
     """The trace with the scenario's bounds and target on the rows the log gave none, and where each came from.
 
+    The rows are filled in place when the trace's columns are contiguous (a log's trace is made
+    so, for this), so a long log's trace is held once, not twice (55 MB on 2 M frames); any other
+    trace is copied first.
+
     A log's own ETC_Limits and ETC_Target win; a row before the first of them (a capture that
     joined late, a layout that carries no limits) takes the scenario's at its plant time, and
     without a scenario stays unknown (NaN), which the verdict does not take for a bound held.
     Per part (``bounds``, ``target``): ``source`` ("log", "scenario", "log+scenario" or
     "none") and the rows from each and still unknown.
     """
-    data = trace.data.copy(order="F")
+    data = trace.data if trace.data.flags.f_contiguous and trace.data.flags.writeable else trace.data.copy(order="F")
     col = {c: i for i, c in enumerate(COLUMNS)}
     t = data[:, col["t"]]
     known = {part: np.isfinite(data[:, col[columns[0]]]) for part, columns in _REFERENCE_COLUMNS.items()}
