@@ -255,3 +255,24 @@ def test_fail_on_coverage_without_a_scenario_is_refused_in_one_line(run_dir: Pat
     )  # fmt: skip
     assert result.returncode == 2
     assert result.stderr.strip().count("\n") == 0 and "--scenario" in result.stderr
+
+
+def test_a_logs_trace_gets_the_scenarios_reference_in_place_and_any_other_trace_a_copy() -> None:
+    """A long log's trace is held once: with_scenario_reference fills a column-major trace's rows where it is."""
+    from emulator.scenario import load_scenario
+    from emulator.trace import COLUMNS, Trace
+    from hil.logs.judge import with_scenario_reference
+
+    scenario = load_scenario(SCENARIOS / "case1.yaml")
+    rows = np.full((50, len(COLUMNS)), np.nan, order="F")
+    rows[:, COLUMNS.index("t")] = np.arange(50) * 1e-3
+    rows[:, COLUMNS.index("theta")] = 0.1
+    filled, source = with_scenario_reference(Trace(rows), scenario)
+    assert np.shares_memory(filled.data, rows) and source["target"]["scenario_rows"] == 50
+    assert np.isfinite(rows[:, COLUMNS.index("theta_ref")]).all()  # filled where it was
+    row_major = np.ascontiguousarray(np.where(np.isnan(rows), np.nan, rows))
+    row_major[:, COLUMNS.index("theta_ref")] = np.nan
+    copied, _ = with_scenario_reference(Trace(row_major), scenario)
+    assert not np.shares_memory(copied.data, row_major)
+    assert np.isnan(row_major[:, COLUMNS.index("theta_ref")]).all()  # the caller's trace as it was
+    assert np.array_equal(copied.data, filled.data, equal_nan=True)
