@@ -216,7 +216,7 @@ def test_a_log_tick_label_is_written_in_plain_text(mathtext: str, plain: str) ->
 def test_the_log_panel_labels_matplotlibs_ticks_in_plain_text_and_drops_a_ruler_of_minor_ticks(
     tmp_path: Path, capsys
 ) -> None:
-    from matplotlib.ticker import LogFormatterSciNotation, LogLocator, NullLocator
+    from matplotlib.ticker import LogFormatterSciNotation, LogLocator
 
     from hil.results.figure import _log_ticks
     from hil.results.tables import new_figure
@@ -227,7 +227,13 @@ def test_the_log_panel_labels_matplotlibs_ticks_in_plain_text_and_drops_a_ruler_
     log_ax = fig.axes[2]
     low, high = log_ax.get_ylim()
     assert np.log10(high / low) > MINOR_TICKS_MAX_DECADES  # the residual spans many decades
-    assert isinstance(log_ax.yaxis.get_minor_locator(), NullLocator)
+    # No ruler of 2-9 minor ticks: every decade in view has a tick (major or minor) and a label, nothing else.
+    decades = np.arange(np.ceil(np.log10(low)), np.floor(np.log10(high)) + 1)
+    ticked = np.concatenate([log_ax.yaxis.get_majorticklocs(), log_ax.yaxis.get_minorticklocs()])
+    in_view = np.log10(ticked[(ticked >= low) & (ticked <= high)])
+    assert np.array_equal(np.sort(in_view), decades)
+    minor_labels = [tick.label1.get_text() for tick in log_ax.yaxis.get_minor_ticks()]
+    assert len(log_ax.yaxis.get_minorticklocs()) < len(decades) and all(minor_labels)
     reference = LogFormatterSciNotation()  # matplotlib's own, on the same axis
     reference.set_axis(log_ax.yaxis)
     ticks = log_ax.yaxis.get_major_ticks()
@@ -242,7 +248,7 @@ def test_the_log_panel_labels_matplotlibs_ticks_in_plain_text_and_drops_a_ruler_
     narrow.semilogy([0.0, 1.0], [1.2e-3, 6e-3])
     _log_ticks(narrow)
     narrow.figure.canvas.draw()
-    assert isinstance(narrow.yaxis.get_minor_locator(), LogLocator)
+    assert isinstance(narrow.yaxis.get_minor_locator(), LogLocator) and len(narrow.yaxis.get_minorticklocs()) > 4
     minor = [tick.label1.get_text() for tick in narrow.yaxis.get_minor_ticks()]
     assert any("×10⁻³" in label for label in minor) and not any("$" in label for label in minor)
 

@@ -44,6 +44,8 @@ MAX_SPANS = 60
 #: The log panel keeps matplotlib's minor ticks (2-9 of every decade) up to this many decades.
 #: Beyond, they are a ruler (at 8 decades, one every 3 px) and a third of the panel's tick work.
 MINOR_TICKS_MAX_DECADES = 3.0
+#: A tick at every decade up to this many (LogLocator thins its ticks to ``numticks``).
+_DECADE_TICKS = 64
 
 #: Exponents as Unicode superscripts: "10⁻⁶" is plain text, where matplotlib's "$10^{-6}$" goes
 #: through its mathtext parser (a tenth of the figure's time, for the log panel's 7 or so labels).
@@ -97,15 +99,19 @@ def _plain_log_formatter() -> type:
 
 
 def _log_ticks(ax: Any) -> None:
-    """The log panel's tick labels in plain text, and its minor ticks only where they can be told apart."""
-    from matplotlib.ticker import NullLocator
+    """The log panel's tick labels in plain text, and its minor ticks only where they can be told apart.
+
+    Past :data:`MINOR_TICKS_MAX_DECADES` the minor ticks are the decades alone: the major ones
+    then stand every other decade or further apart, and each decade keeps its tick and label.
+    """
+    from matplotlib.ticker import LogLocator
 
     formatter = _plain_log_formatter()
     ax.yaxis.set_major_formatter(formatter())
     ax.yaxis.set_minor_formatter(formatter(labelOnlyBase=False))
     low, high = ax.get_ylim()  # the autoscaled view
     if low > 0 and math.log10(high / low) > MINOR_TICKS_MAX_DECADES:
-        ax.yaxis.set_minor_locator(NullLocator())
+        ax.yaxis.set_minor_locator(LogLocator(subs=(1.0,), numticks=_DECADE_TICKS))
 
 
 def colour_of(label: str, index: int) -> str:
