@@ -45,10 +45,22 @@ sys.path.insert(0, str(ROOT))
 
 import numba  # noqa: E402
 
+from controller import compiled as law_kernels  # noqa: E402
 from controller.params import ControllerParams, load_controller_params  # noqa: E402
+from emulator.model import compiled as plant_kernels  # noqa: E402
 from emulator.scenario import Scenario, load_scenario  # noqa: E402
 from etcs_common.jit import usable_cores  # noqa: E402
-from hil.offline.batch import LANES, ROW_BYTES, simulate_batch  # noqa: E402
+
+# _lane_law, _lane_plant: names law_lanes and plant_lanes read, bound to their inlined forms in kernel_namespace()
+from hil.offline.batch import (  # noqa: E402
+    LANES,
+    ROW_BYTES,
+    _lane_law,
+    _lane_plant,
+    kernel_namespace,
+    simulate_batch,
+    with_globals,
+)  # fmt: skip
 from hil.offline.simulate import simulate  # noqa: E402
 
 SIZES = (1, 100, 1000, 10000)
@@ -162,6 +174,87 @@ def bench(n: int, repeats: int, rows_bytes: float, seed: int, baseline: types.Mo
     return line
 
 
+def law_lanes(
+    lc: np.ndarray, thetas: np.ndarray, omegas: np.ndarray, references: np.ndarray, law_state: np.ndarray,
+    exits: np.ndarray, voltage: np.ndarray, h: float,
+) -> None:  # fmt: skip
+    """The law's part of a block's sub-step in ``_advance_block``, once a row: each lane's law_step in turn,
+    at the angle, rate and reference of that lane's row (real trajectories: the law's branches go as they go)."""
+    for row in range(thetas.shape[0]):
+        r = references[row]
+        ref = (r[0], r[1], r[2], r[3], r[4], r[5], r[6])
+        for k in range(LANES):
+            state = (law_state[0, k], law_state[1, k], exits[k], law_state[2, k])
+            out, state = law_kernels.law_step(_lane_law(lc, k), thetas[row, k], omegas[row, k], ref, state, h)
+            law_state[0, k], law_state[1, k], exits[k], law_state[2, k] = state
+            voltage[k] = out[0]
+
+
+def plant_lanes(
+    pc: np.ndarray, cosines: np.ndarray, theta: np.ndarray, omega: np.ndarray, voltage: np.ndarray, h: float,
+    rounds: int,
+) -> None:  # fmt: skip
+    """The plant's part of a block's sub-step in ``_advance_block``, ``rounds`` times: substep_at over the lanes."""
+    for _ in range(rounds):
+        for k in range(LANES):
+            theta_next, omega_next, _, _, _ = plant_kernels.substep_at(
+                _lane_plant(pc, k), (cosines[0, k], cosines[1, k], cosines[2, k]), theta[k], omega[k], voltage[k], h
+            )  # fmt: skip
+            theta[k], omega[k] = theta_next, omega_next
+
+
+def parts(seed: int, rounds: int = 20_000) -> dict[str, object]:
+    """What a trajectory's sub-step costs in the batch kernel's two parts, on one core, per lane.
+
+    The two loops of ``_advance_block`` (hil/offline/batch.py), compiled on the batch kernel's own namespace
+    (the same inlined law and plant kernels, numba's Python error model), on a block of LANES drawn plants of
+    case 1: the law of each lane in turn, at the states of the block's own trajectories (their trace rows,
+    so its branches are taken as in the run), and the plant's RK4 sub-step of every lane (vectorised, no
+    branch). Beside them, what 4 000 plant-seconds per second per core leaves for all of a sub-step.
+    """
+    namespace = kernel_namespace()
+    law = numba.njit(error_model="python")(with_globals(law_lanes, namespace))
+    plant = numba.njit(error_model="python")(with_globals(plant_lanes, namespace))
+    cases = drawn_cases(LANES, 1.0, seed)
+    scenario, controller = cases[0]
+    h = float(scenario.step_s)
+    pc = np.ascontiguousarray(np.stack([plant_kernels.packed_constants(s.plant_model()) for s, _ in cases], axis=1))
+    lc = np.ascontiguousarray(np.stack([law_kernels.packed_law_constants(c) for _, c in cases], axis=1))
+    traces = [simulate(s, c).trace for s, c in cases]
+    rows = min(len(trace) for trace in traces)
+    thetas = np.ascontiguousarray(np.stack([trace["theta"][:rows] for trace in traces], axis=1))
+    omegas = np.ascontiguousarray(np.stack([trace["omega"][:rows] for trace in traces], axis=1))
+    table = plant_kernels.phase_table(scenario)
+    references = np.array([plant_kernels.reference(table, float(t)) for t in traces[0]["t"][:rows]])
+    rng = np.random.default_rng(seed)
+    timings = {}
+    for name in ("law", "plant"):
+        best = float("inf")
+        for _ in range(8):  # the first call compiles
+            voltage = rng.uniform(-1.0, 1.0, LANES)
+            law_state, exits = np.zeros((3, LANES)), np.zeros(LANES, dtype=np.int64)
+            law_state[2] = np.nan  # no observer state yet, as laws.initial_state
+            start = time.perf_counter()
+            if name == "law":
+                passes = max(1, rounds // rows)
+                for _ in range(passes):
+                    law(lc, thetas, omegas, references, law_state, exits, voltage, h)
+                evaluations = passes * rows * LANES
+            else:
+                theta, omega = thetas[rows // 2].copy(), omegas[rows // 2].copy()
+                plant(pc, np.cos(rng.uniform(0.0, 6.0, (3, LANES))), theta, omega, voltage, h, rounds)
+                evaluations = rounds * LANES
+            best = min(best, (time.perf_counter() - start) / evaluations)
+        timings[name] = best * 1e9
+    budget = 1e9 / (4000 / h)  # 4 000 plant-s/s per core: 1 / h sub-steps each
+    return {
+        "name": "batch_parts", "lanes": LANES, "law": controller.law, "step_s": h,
+        "law_ns_per_lane": round(timings["law"], 1), "plant_substep_ns_per_lane": round(timings["plant"], 1),
+        "budget_ns_per_lane_at_4000_per_core": round(budget, 1),
+        "law_share_of_budget": round(timings["law"] / budget, 2),
+    }  # fmt: skip
+
+
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--sizes", default=",".join(map(str, SIZES)), help="trajectory counts, comma-separated")
@@ -187,6 +280,7 @@ def main() -> None:
         baseline.simulate_batch([warm])
     for n in map(int, args.sizes.split(",")):
         results.emit(bench(n, args.repeats, args.rows_gb * 1e9, args.seed, baseline))
+    results.emit(parts(args.seed))
     results.write()
 
 

@@ -326,7 +326,7 @@ def inlined(module: types.ModuleType, names: Sequence[str]) -> types.ModuleType:
     copy = types.ModuleType(f"{module.__name__}.inlined", module.__doc__)
     for name, kernel in vars(module).items():
         if name in names:
-            kernel = namespace[name] = numba.njit(inline="always")(_clone(kernel.py_func, namespace))  # noqa: PLW2901
+            kernel = namespace[name] = numba.njit(inline="always")(with_globals(kernel.py_func, namespace))  # noqa: PLW2901
         setattr(copy, name, kernel)
     missing = set(names) - set(vars(copy))
     if missing:
@@ -544,19 +544,29 @@ def _build_kernel(sources_digest: str) -> Any:
 
     import numba
 
-    kernel_globals = {
+    kernel_globals = kernel_namespace()
+    # Stated, not left to the default: a kernel first compiled from a prange body takes numpy's error model.
+    kernel_globals["_advance_block"] = numba.njit(error_model="python")(with_globals(_advance_block, kernel_globals))
+    return _parallel(with_globals(run_batch, kernel_globals))
+
+
+def kernel_namespace() -> dict[str, Any]:
+    """The globals the batch kernel is compiled with: this module's, with the :func:`inlined` copies of the
+    plant's and the law's kernels and the lane accessors compiled to inline (``benchmarks/batch_speed.py``
+    times the law's and the plant's parts of a block's sub-step on it, :func:`with_globals` of its own loops)."""
+    import numba
+
+    namespace = {
         **globals(),
         "plant_kernels": inlined(plant_kernels, INLINED[plant_kernels.__name__]),
         "law_kernels": inlined(law_kernels, INLINED[law_kernels.__name__]),
     }
     for name in ("_lane_plant", "_lane_law"):
-        kernel_globals[name] = numba.njit(inline="always")(_clone(globals()[name], kernel_globals))
-    # Stated, not left to the default: a kernel first compiled from a prange body takes numpy's error model.
-    kernel_globals["_advance_block"] = numba.njit(error_model="python")(_clone(_advance_block, kernel_globals))
-    return _parallel(_clone(run_batch, kernel_globals))
+        namespace[name] = numba.njit(inline="always")(with_globals(globals()[name], namespace))
+    return namespace
 
 
-def _clone(function: Callable[..., Any], namespace: dict[str, Any]) -> Any:
+def with_globals(function: Callable[..., Any], namespace: dict[str, Any]) -> Any:
     """``function`` with ``namespace`` as its globals (same code, closure, name and qualified name)."""
     clone = types.FunctionType(
         function.__code__, namespace, function.__name__, function.__defaults__, function.__closure__
