@@ -28,6 +28,7 @@ from __future__ import annotations
 
 import argparse
 import importlib.util
+import json
 import subprocess
 import sys
 import tempfile
@@ -255,6 +256,70 @@ def parts(seed: int, rounds: int = 20_000) -> dict[str, object]:
     }  # fmt: skip
 
 
+#: Trajectories of the cores record: the size the goal is stated at.
+CORES_TRAJECTORIES = 1000
+
+
+def timed_calls(cases: list[tuple[Scenario, ControllerParams]], calls: int) -> list[float]:
+    """Wall seconds of ``calls`` calls of ``simulate_batch(cases)`` (the rows of each let go before the next)."""
+    walls = []
+    for _ in range(calls):
+        start = time.perf_counter()
+        results = simulate_batch(cases)
+        walls.append(time.perf_counter() - start)
+        del results
+    return walls
+
+
+def worker(barrier: Path, index: int, calls: int, seed: int) -> None:
+    """One of two single-thread processes timed side by side: warm up, say so, wait for the other, time, print."""
+    numba.set_num_threads(1)
+    cases = drawn_cases(CORES_TRAJECTORIES, 1.0, seed)
+    timed_calls(cases[:LANES], 1)  # the kernel loaded, the first pages touched
+    (barrier / f"ready-{index}").touch()
+    while not all((barrier / f"ready-{other}").exists() for other in (0, 1)):
+        time.sleep(0.001)
+    walls = timed_calls(cases, calls)
+    print(json.dumps({"walls": walls}))
+
+
+def cores(seed: int, calls: int = 5) -> dict[str, object]:
+    """The kernel on one core alone, on both (two threads), and as two single-thread processes side by side,
+    each the best of ``calls`` calls (the least disturbed, as in :func:`bench`).
+
+    The last says what the machine's cores give when both compute: each process alone on its core, no thread
+    of numba's shared, started together (a barrier after warm-up) on the same work. If the two processes slow
+    each other as much as two threads do, the cores share the hardware's throughput (a VM's vCPUs on one
+    physical core's threads, or memory), and that, not the kernel, sets the figure per core when both run.
+    """
+    cases = drawn_cases(CORES_TRAJECTORIES, 1.0, seed)
+    threads = numba.get_num_threads()
+    rates: dict[str, float] = {}
+    for name, count in (("one_thread", 1), ("two_threads", 2)):
+        numba.set_num_threads(min(count, threads))
+        rates[name] = CORES_TRAJECTORIES / min(timed_calls(cases, calls))
+    numba.set_num_threads(threads)
+    with tempfile.TemporaryDirectory(prefix="etcs-bench-") as barrier:
+        argv = [sys.executable, __file__, "--worker", barrier, "--repeats", str(calls), "--seed", str(seed)]
+        processes = [
+            subprocess.Popen([*argv, "--worker-index", str(index)], stdout=subprocess.PIPE, text=True)
+            for index in (0, 1)
+        ]
+        outputs = [process.communicate()[0] for process in processes]
+    if any(process.returncode for process in processes):
+        raise SystemExit("a side-by-side worker failed")
+    side_by_side = [CORES_TRAJECTORIES / min(json.loads(out)["walls"]) for out in outputs]
+    return {
+        "name": "batch_cores", "trajectories": CORES_TRAJECTORIES, "statistic": f"best of {calls}",
+        "one_thread_plant_seconds_per_s": round(rates["one_thread"], 1),
+        "two_threads_plant_seconds_per_s": round(rates["two_threads"], 1),
+        "two_threads_per_core": round(rates["two_threads"] / 2, 1),
+        "side_by_side_per_process": [round(rate, 1) for rate in side_by_side],
+        "side_by_side_over_alone": round(float(np.mean(side_by_side)) / rates["one_thread"], 2),
+        "two_threads_over_alone": round(rates["two_threads"] / 2 / rates["one_thread"], 2),
+    }  # fmt: skip
+
+
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--sizes", default=",".join(map(str, SIZES)), help="trajectory counts, comma-separated")
@@ -267,8 +332,14 @@ def main() -> None:
         help=f"also time the batch kernel of this git revision, in the same run (default {BASELINE}, the kernel "
         "before lanes; 'none' skips it)",
     )  # fmt: skip
+    parser.add_argument("--no-cores", action="store_true", help="skip the one core / both cores record")
+    parser.add_argument("--worker", type=Path, help=argparse.SUPPRESS)  # a side-by-side process (cores())
+    parser.add_argument("--worker-index", type=int, default=0, help=argparse.SUPPRESS)
     add_results_argument(parser, "batch_speed")
     args = parser.parse_args()
+    if args.worker is not None:
+        worker(args.worker, args.worker_index, args.repeats, args.seed)
+        return
     results = Results("batch_speed", args.results, options_of(args))
     if args.threads is not None:
         numba.set_num_threads(args.threads)
@@ -281,6 +352,8 @@ def main() -> None:
     for n in map(int, args.sizes.split(",")):
         results.emit(bench(n, args.repeats, args.rows_gb * 1e9, args.seed, baseline))
     results.emit(parts(args.seed))
+    if not args.no_cores and usable_cores() >= 2:
+        results.emit(cores(args.seed))
     results.write()
 
 
