@@ -16,7 +16,7 @@ trajectories. What differs is not the arithmetic:
   the sums themselves;
 * the lanes go through a sub-step together (:func:`_advance_block`): the law of each lane, then
   the plant's ``substep_at`` of every lane in one loop with no branch in its body, which LLVM
-  vectorises (AVX2: 4 float64 a vector); a lane whose trajectory is over is computed along and
+  vectorises (AVX2: 4 float64 a vector, AVX-512: 8); a lane whose trajectory is over is computed along and
   its result dropped by a select;
 * the disturbance's cosines, a function of (frequency, phase, t) alone, are evaluated once per
   sub-step for lanes that share them (``disturbance_cosine``, which ``substep`` calls itself);
