@@ -376,7 +376,8 @@ class ReceiveStats:
         else:
             evidence = (f"two nodes send {self.interleaved_message} on the bus ({self.interleaved_sequence + 2} "
                         "frames whose alive counters interleave two sequences)")  # fmt: skip
-        return f"{evidence}: two rigs on one channel? Give each its own channel"
+        # The diagnosis first: a line cut to fit (a parent's error line quoting this one) keeps it.
+        return f"two rigs on one channel? {evidence}; give each its own channel"
 
 
 class SecondSenderWatch:

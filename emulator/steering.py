@@ -315,9 +315,13 @@ class Steering:
                  "state": _fault_state(f, self._tick, self.period_s)}
                 for i, f in self._faults.items()
             ]  # fmt: skip
+            # Held: waiting in the gate with nothing let through. Between a step (or a resume) and the loop's
+            # waking it still waits, but is no longer held: a client polling for "held" after a step must not
+            # read the hold the step ended (a loaded machine's loop wakes late).
+            held_at = self._waiting_at if self._paused and self._steps == 0 else None
             return {
                 "tick": None, "t_s": None, **snapshot, "clock": self.clock_kind, "paused": self._paused,
-                "held": self._waiting_at is not None, "held_at": self._waiting_at, "steps_left": self._steps,
+                "held": held_at is not None, "held_at": held_at, "steps_left": self._steps,
                 "ended": self._ended,
                 "pending": len(self._queue), "stimulus": copy.deepcopy(self._stimulus), "api_faults": faults,
                 "events": [dict(m) for m in self._marks], "captures": sorted(self._captures_open),

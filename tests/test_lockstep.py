@@ -182,6 +182,29 @@ def test_an_abort_line_stays_one_line_within_300_characters(capsys) -> None:
     assert err.count("\n") == 1 and len(err) <= 301 and err.rstrip().endswith("everything up to there is written)")
 
 
+def test_a_second_sender_line_quoted_and_cut_to_fit_keeps_its_diagnosis(capsys) -> None:
+    """``run`` quotes its controller child's line in its own, cut to fit 300 characters: the diagnosis comes first.
+
+    A CI run under load had the controller see 8 frames of 2 messages: the evidence grew, and the cut
+    fell inside "two rigs on one channel", which then was at the line's end.
+    """
+    from dbc.contract import ReceiveStats
+    from emulator.trace import COLUMNS, Trace
+    from etcs_common.errors import Abort
+    from hil.results.outputs import end_of_run
+
+    stats = ReceiveStats(foreign_own_frames={"ETC_ControllerDiag": 123456, "ETC_Command": 654321, "X": 7},
+                         foreign_sequence=99999)  # fmt: skip
+    for line in (stats.second_sender_line("controller"),
+                 ReceiveStats(interleaved_sequence=99999, interleaved_message="ETC_Command" * 5).second_sender_line(
+                     "emulator")):  # fmt: skip
+        assert line.startswith("two rigs on one channel? ")
+        end_of_run("etcs-hil", Trace(np.zeros((3, len(COLUMNS)))), 3.0, Abort(f"etcs-controller exited with 2: {line}",
+                   EXIT_BAD_INPUT), written=True)  # fmt: skip
+        err = capsys.readouterr().err
+        assert len(err) <= 301 and "two rigs on one channel?" in err, err
+
+
 def test_its_own_frames_looped_back_are_not_a_second_emulator(contract: Contract) -> None:
     scenario, _ = case("case1")
     sent: list[can.Message] = []

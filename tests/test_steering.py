@@ -309,6 +309,25 @@ def test_pause_holds_the_loop_and_step_lets_exactly_n_periods_through(contract: 
     assert steering.state()["ended"] and not steering.state()["held"]
 
 
+def test_a_step_ends_the_hold_at_once_though_the_loop_has_not_woken_yet(contract: Contract) -> None:
+    """A client polling for "held" after a step waits for the new hold, not the one the step ended.
+
+    The test holds the steering's lock across the step and the read, so the loop (waiting in the
+    gate for that lock) cannot have woken: what a loaded machine does to a late-waking loop, for sure.
+    """
+    with steered_run(scenario(), contract) as (steering, _):
+        wait_held(steering, 0)
+        with steering._cond:  # the loop cannot take its step before this block ends
+            steering.step(5)
+            stepped = steering.state()
+            assert (stepped["held"], stepped["held_at"], stepped["steps_left"]) == (False, None, 5)
+        wait_held(steering, 5)
+        assert steering.state()["tick"] == 4
+        with steering._cond:
+            steering.resume()
+            assert not steering.state()["held"]
+
+
 def test_a_paused_run_ends_on_its_stop_event(contract: Contract) -> None:
     stop = threading.Event()
     with steered_run(scenario(), contract, stop=stop) as (steering, results):

@@ -175,7 +175,7 @@ def run_two_processes(
         controller = json.loads(report_path.read_text()) if report_path.exists() else {}
     if child.returncode not in _CONTROLLER_STOPPED_OK and result.abort is None:
         # The controller gave up (a second ECU on the bus, a bad setup): the run failed with it.
-        last = _last_line(err)
+        last = _last_line(err).removeprefix("etcs-controller: error: ")  # "etcs-controller exited with N" says it
         code = EXIT_BAD_INPUT if child.returncode == EXIT_BAD_INPUT else EXIT_FAILED
         result = replace(result, abort=Abort(f"etcs-controller exited with {child.returncode}: {last}", code))
     return RunResult(result, controller)
