@@ -260,26 +260,15 @@ def parts(seed: int, rounds: int = 20_000) -> dict[str, object]:
 CORES_TRAJECTORIES = 1000
 
 
-def timed_calls(cases: list[tuple[Scenario, ControllerParams]], calls: int) -> list[float]:
-    """Wall seconds of ``calls`` calls of ``simulate_batch(cases)`` (the rows of each let go before the next)."""
-    walls = []
-    for _ in range(calls):
-        start = time.perf_counter()
-        results = simulate_batch(cases)
-        walls.append(time.perf_counter() - start)
-        del results
-    return walls
-
-
 def worker(barrier: Path, index: int, calls: int, seed: int) -> None:
     """One of two single-thread processes timed side by side: warm up, say so, wait for the other, time, print."""
     numba.set_num_threads(1)
     cases = drawn_cases(CORES_TRAJECTORIES, 1.0, seed)
-    timed_calls(cases[:LANES], 1)  # the kernel loaded, the first pages touched
+    best_of(simulate_batch, cases[:LANES], 1)  # the kernel loaded, the first pages touched
     (barrier / f"ready-{index}").touch()
     while not all((barrier / f"ready-{other}").exists() for other in (0, 1)):
         time.sleep(0.001)
-    walls = timed_calls(cases, calls)
+    walls, _ = best_of(simulate_batch, cases, calls)
     print(json.dumps({"walls": walls}))
 
 
@@ -297,7 +286,7 @@ def cores(seed: int, calls: int = 5) -> dict[str, object]:
     rates: dict[str, float] = {}
     for name, count in (("one_thread", 1), ("two_threads", 2)):
         numba.set_num_threads(min(count, threads))
-        rates[name] = CORES_TRAJECTORIES / min(timed_calls(cases, calls))
+        rates[name] = CORES_TRAJECTORIES / min(best_of(simulate_batch, cases, calls)[0])
     numba.set_num_threads(threads)
     with tempfile.TemporaryDirectory(prefix="etcs-bench-") as barrier:
         argv = [sys.executable, __file__, "--worker", barrier, "--repeats", str(calls), "--seed", str(seed)]

@@ -23,6 +23,7 @@ from typing import Any
 
 import can
 
+from controller.cli import PROG as CONTROLLER_PROG
 from controller.node import ControllerNode
 from controller.params import ControllerParams
 from dbc.contract import Contract
@@ -175,9 +176,9 @@ def run_two_processes(
         controller = json.loads(report_path.read_text()) if report_path.exists() else {}
     if child.returncode not in _CONTROLLER_STOPPED_OK and result.abort is None:
         # The controller gave up (a second ECU on the bus, a bad setup): the run failed with it.
-        last = _last_line(err).removeprefix("etcs-controller: error: ")  # "etcs-controller exited with N" says it
+        last = _last_line(err).removeprefix(f"{CONTROLLER_PROG}: error: ")  # "... exited with N" names it
         code = EXIT_BAD_INPUT if child.returncode == EXIT_BAD_INPUT else EXIT_FAILED
-        result = replace(result, abort=Abort(f"etcs-controller exited with {child.returncode}: {last}", code))
+        result = replace(result, abort=Abort(f"{CONTROLLER_PROG} exited with {child.returncode}: {last}", code))
     return RunResult(result, controller)
 
 
