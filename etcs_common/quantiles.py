@@ -34,7 +34,9 @@ def percentile(values: ArrayLike, q: float) -> float:
         below = math.floor(virtual)
         above = below + 1
     gamma = virtual - below  # numpy's weight, from the same (negative) index
-    ordered = np.partition(data, sorted({below % count, above % count, count - 1}))
+    # numpy's own kth, as it passes them (0 and -1 too, unnormalised): equal values (0.0 and -0.0)
+    # end up where numpy's partition puts them only if the selection is the same.
+    ordered = np.partition(data, sorted({0, -1, below, above}))
     if math.isnan(ordered[-1]):  # NaN sorts last: numpy's answer is that NaN
         return float(ordered[-1])
     low, high = float(ordered[below]), float(ordered[above])  # Python floats: the same IEEE steps, no warnings

@@ -7,7 +7,7 @@ import sys
 
 import numpy as np
 import pytest
-from hypothesis import given, settings
+from hypothesis import example, given, settings
 from hypothesis import strategies as st
 from hypothesis.extra.numpy import arrays
 
@@ -28,6 +28,7 @@ def _same(ours: float, numpy: float) -> bool:
 @pytest.mark.filterwarnings("ignore::RuntimeWarning")  # numpy's own, on inf - inf
 @settings(max_examples=600, deadline=None)
 @given(arrays(np.float64, st.integers(1, 60), elements=values), shares)
+@example(np.array([0.0, -0.0, -0.0, -1.0, -1.0]), 88.0)  # which zero: numpy's partition, with numpy's kth
 def test_the_percentile_is_numpys_bit_for_bit(data: np.ndarray, q: float) -> None:
     expected = float(np.percentile(data, q))
     assert _same(percentile(data, q), expected), (percentile(data, q), expected)
