@@ -30,7 +30,7 @@ from cantools.database.conversion import (
     LinearIntegerConversion,
 )
 
-from dbc.names import COUNTER_SIGNAL
+from dbc.names import COUNTER_SIGNAL, CRC_SIGNAL
 from etcs_common.errors import FrameError
 
 
@@ -328,28 +328,45 @@ def _generate(message: Message, *, contract_crc: bool = True) -> tuple[str, dict
     add = src.add
 
     add("def encode(values, counter):")
-    # Phase 1, as FrameEncoder did for every given value: range check and clipping.
-    add("    get = values.get")
+    # Phase 1, fast: the values a node gives, every signal but the CRC and the counter, each in its
+    # range. Anything else (a signal missing or extra, a value to clip or refuse) takes the full check.
+    given = [(k, s) for k, s in enumerate(signals) if not (contract_crc and s.name in (CRC_SIGNAL, COUNTER_SIGNAL))]
     add("    try:")
-    add("        found = 0")
+    add(f"        if len(values) != {len(given)}:")
+    add("            raise _RefusedError")
+    for k, signal in enumerate(signals):
+        if signal.name == CRC_SIGNAL and contract_crc:
+            add(f"        v{k} = 0")
+        elif signal.name == COUNTER_SIGNAL and contract_crc:
+            add(f"        v{k} = counter")
+        else:
+            add(f"        v{k} = values[{signal.name!r}]")
+    ranges = " and ".join(f"{src.const(_limits(s)[0])} <= v{k} <= {src.const(_limits(s)[1])}" for k, s in given)
+    add(f"        if not ({ranges or 'True'}):")
+    add("            raise _RefusedError")
+    add("    except Exception:")
+    # Phase 1 in full, as FrameEncoder did for every given value: range check and clipping.
+    add("        get = values.get")
+    add("        try:")
+    add("            found = 0")
     for k, signal in enumerate(signals):
         low_text, high_text = (src.const(x) for x in _limits(signal))
-        add(f"        v{k} = get({signal.name!r}, _MISSING)")
-        add(f"        if v{k} is _MISSING:")
-        add(f"            v{k} = 0")
-        add("        else:")
-        add("            found += 1")
-        add(f"            if not ({low_text} <= v{k} <= {high_text}):")
-        add(f"                if _isfinite(v{k}):")
-        add(f"                    v{k} = {low_text} if v{k} < {low_text} else {high_text}")
-        add("                else:")
-        add("                    raise _RefusedError")
+        add(f"            v{k} = get({signal.name!r}, _MISSING)")
+        add(f"            if v{k} is _MISSING:")
+        add(f"                v{k} = 0")
+        add("            else:")
+        add("                found += 1")
+        add(f"                if not ({low_text} <= v{k} <= {high_text}):")
+        add(f"                    if _isfinite(v{k}):")
+        add(f"                        v{k} = {low_text} if v{k} < {low_text} else {high_text}")
+        add("                    else:")
+        add("                        raise _RefusedError")
         if signal.name == COUNTER_SIGNAL and contract_crc:
-            add(f"        v{k} = counter")
-    add("        if found != len(values):")
-    add("            raise _RefusedError")
-    add("    except Exception as exc:")
-    add("        _refuse(values, exc)")
+            add(f"            v{k} = counter")
+    add("            if found != len(values):")
+    add("                raise _RefusedError")
+    add("        except Exception as exc:")
+    add("            _refuse(values, exc)")
     # Phase 2, as cantools in signal order: physical → raw.
     for k, conversion in enumerate(conversions):
         add(f"    r{k} = {_raw_expression(src, conversion, f'v{k}')}")

@@ -150,6 +150,10 @@ class LogWriter(can.Listener):
         if isinstance(channel, int) or (isinstance(channel, str) and channel.isdigit()):
             channel = f"can{channel}"  # as the writer names a numbered channel
 
+        # The frames of a lock-step period share one stamp, and a run has a handful of IDs: both texts are kept.
+        heads: dict[int, str] = {}
+        stamp: list[Any] = [None, ""]
+
         def write_frame(msg: can.Message) -> None:
             msg.channel = None  # as channel_free: the writer's own name, stable across runs
             first = candump.last_timestamp  # the writer keeps its first frame's stamp: none goes before it
@@ -159,8 +163,12 @@ class LogWriter(can.Listener):
             timestamp = msg.timestamp
             if timestamp is None or timestamp < first:
                 timestamp = first
-            end = _RX_END if msg.is_rx else _TX_END
-            write(f"({timestamp:f}) {channel} {msg.arbitration_id:03X}#{msg.data.hex().upper()}{end}")
+            if timestamp != stamp[0] or not timestamp:  # 0.0 and -0.0 are equal, not written alike
+                stamp[0], stamp[1] = timestamp, f"({timestamp:f}) {channel} "
+            head = heads.get(msg.arbitration_id)
+            if head is None:
+                head = heads[msg.arbitration_id] = f"{msg.arbitration_id:03X}#"
+            write(f"{stamp[1]}{head}{msg.data.hex().upper()}{_RX_END if msg.is_rx else _TX_END}")
 
         return write_frame
 

@@ -132,7 +132,10 @@ def physical(signal: Any) -> st.SearchStrategy[Any]:
 
 @st.composite
 def value_sets(draw: st.DrawFn, message: Message) -> dict[str, Any]:
-    names = draw(st.lists(st.sampled_from([s.name for s in message.signals]), unique=True))
+    if draw(st.booleans()):  # what a node gives: every signal but the CRC and the counter (the fast path)
+        names = draw(st.permutations([s.name for s in message.signals if s.name not in ("CRC", "Counter")]))
+    else:
+        names = draw(st.lists(st.sampled_from([s.name for s in message.signals]), unique=True))
     by_name = {s.name: s for s in message.signals}
     values = {name: draw(physical(by_name[name])) for name in names}
     if draw(st.integers(0, 20)) == 0:

@@ -13,7 +13,8 @@ from emulator.runner import LogWriter, channel_free
 
 frames = st.builds(
     can.Message,
-    timestamp=st.one_of(st.none(), st.floats(0.0, 2e9, allow_nan=False)),
+    # a few stamps over and over too, as a lock-step period's frames share one (the listener keeps its text)
+    timestamp=st.one_of(st.none(), st.sampled_from([0.0, 1.0, 1.7e9 + 0.001]), st.floats(0.0, 2e9, allow_nan=False)),
     arbitration_id=st.integers(0, 0x7FF),
     is_extended_id=st.booleans(),
     is_remote_frame=st.booleans(),
