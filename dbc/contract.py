@@ -318,6 +318,7 @@ class Received(NamedTuple):
         return self.outcome == ACCEPTED
 
 
+_new_tuple = tuple.__new__
 _UNKNOWN = Received(NOT_FOR_ME, reason="unknown_id")
 _EXTENDED = Received(NOT_FOR_ME, reason="extended")
 _ERROR = Received(NOT_FOR_ME, reason="error")
@@ -403,6 +404,12 @@ class SecondSenderWatch:
         run = self._foreign_run.get(key, 0) + 1 if follows else 0
         self._foreign_counter[key], self._foreign_run[key] = counter, run
         self.stats.foreign_sequence = max(self.stats.foreign_sequence, run)
+
+    def in_step(self, key: Hashable, last: int) -> None:
+        """:meth:`consumed` of a frame that continues the last (``delta`` 1): it ends any interleaved run."""
+        self._before_last[key] = last
+        if self._interleave_run.get(key):
+            self._interleave_run[key] = 0
 
     def consumed(self, key: Hashable, name: str, counter: int, last: int, delta: int, modulo: int) -> None:
         before_last = self._before_last.get(key)
@@ -493,18 +500,22 @@ class FrameReceiver:
         values = message.check(data)  # CRC, decode, then the ranges narrower than the bits
         if isinstance(values, str):
             return self._reject(name, values)
+        frame_id = msg.arbitration_id
         counter = int(values[COUNTER_SIGNAL])
-        last = self._last_counter.get(msg.arbitration_id)
+        last = self._last_counter.get(frame_id)
         if last is not None:
             delta = (counter - last) % COUNTER_MODULO
             if delta == 0:
                 return self._reject(name, "stale_counter")
-            self.stats.lost_frames += delta - 1
-            self._watch.consumed(msg.arbitration_id, name, counter, last, delta, COUNTER_MODULO)
-        self._last_counter[msg.arbitration_id] = counter
+            if delta == 1:  # in step (nearly every frame): what consumed() does then, without the call
+                self._watch.in_step(frame_id, last)
+            else:
+                self.stats.lost_frames += delta - 1
+                self._watch.consumed(frame_id, name, counter, last, delta, COUNTER_MODULO)
+        self._last_counter[frame_id] = counter
         accepted = self.stats.accepted
         accepted[name] = accepted.get(name, 0) + 1
-        return Received(ACCEPTED, name, None, values)
+        return _new_tuple(Received, (ACCEPTED, name, None, values))  # Received(...) without its Python __new__
 
     def _reject(self, name: str, reason: str) -> Received:
         self.stats.reject(f"{name}:{reason}")

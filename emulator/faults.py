@@ -524,6 +524,8 @@ class FaultInjector:
     # -- per period ------------------------------------------------------------------------
     def update(self, t: float, theta_rad: float, sensors: SensorConfig) -> None:
         """Start and end faults for the period beginning at t (plate at theta)."""
+        if not self.runs:  # none declared or injected yet: nothing in force (active and mask stay as made)
+            return
         for run in self.runs:
             if run.started_s is None and run.ended_s is None and starts(run.spec, t, theta_rad):
                 run.started_s = window_start(run.spec, t)

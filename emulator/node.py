@@ -372,7 +372,7 @@ class EmulatorNode:
         bus, tick = self.bus, self.tick
         bus.new_period()
         rig = self._faults.rig_status()
-        if bus.due(FAULT_STATUS, tuple(map(int, rig)), tick):
+        if bus.due(FAULT_STATUS, rig, tick):  # its fields are bools and ints: equal as the raw values are
             for frame in bus.frames(FAULT_STATUS, fault_status_signals(rig)):  # never faulted: the rig's own
                 bus.emit(frame, tick)
         if bus.due(LIMITS, bus.limits_raw(ref), tick):
