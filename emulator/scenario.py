@@ -15,6 +15,7 @@ from __future__ import annotations
 import math
 from bisect import bisect_right
 from dataclasses import dataclass, field, fields, replace
+from functools import cached_property
 from pathlib import Path
 from typing import Any, Literal
 
@@ -273,7 +274,7 @@ class Scenario:
     def step_s(self) -> float:
         return self.control_period_s / self.substeps
 
-    @property
+    @cached_property  # asked twice a period in a run: the fields it comes from are frozen
     def ticks(self) -> int:
         """Control periods in the run (plant time is always tick * period, never a running sum)."""
         return round(self.duration_s / self.control_period_s)

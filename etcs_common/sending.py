@@ -75,8 +75,9 @@ class PatientSender:
                     continue
                 return self._drop(now)
             self.sent += 1
-            self.dropped_in_a_row = 0
-            self._refused_since = None
+            if self.dropped_in_a_row:  # _refused_since is set only with a drop
+                self.dropped_in_a_row = 0
+                self._refused_since = None
             return True
 
     def _drop(self, now: float) -> bool:
