@@ -74,8 +74,8 @@ from dbc.messages import (
     command_signals,
     diag_signals,
     parse_limits,
+    parse_measurement,
     parse_sensors,
-    parse_status,
     parse_target,
     reference_from,
 )  # fmt: skip
@@ -225,7 +225,7 @@ class ControllerNode:
             fault = self._arrival_fault(lost=lost)
             batch_fault = batch_fault or fault
             newest = _Status(
-                parse_status(v).measurement, self._fresh_target(), self._fresh_limits(),
+                parse_measurement(v), self._fresh_target(), self._fresh_limits(),
                 self._tps if self._tps_fresh else None, batch_fault,
             )  # fmt: skip
             self._tps_fresh = False

@@ -86,6 +86,11 @@ def status_signals(status: Status) -> dict[str, float]:
     }
 
 
+def parse_measurement(values: Signals) -> Measurement:
+    """``parse_status(values).measurement``, without the flags (the ECU's every period)."""
+    return Measurement(values[STATUS_ANGLE], values[STATUS_RATE])
+
+
 def parse_status(values: Signals) -> Status:
     return Status(
         values[STATUS_ANGLE], values[STATUS_RATE], values[STATUS_APPLIED_VOLTAGE],

@@ -24,8 +24,10 @@ from dbc.contract import (
     frame_crc,
     load_contract,
 )
+from dbc.messages import parse_measurement, parse_status
 from emulator.model.params import Realism, SensorConfig
 from etcs_common.errors import ContractError, FrameError
+from etcs_common.signals import Measurement
 from etcs_common.throttle import PlantParams
 from tests.conftest import REALDATA
 
@@ -90,6 +92,19 @@ def test_every_message_round_trips(data) -> None:
     assert name == message.name
     for key, value in values.items():
         assert decoded[key] == pytest.approx(value, abs=message.get_signal_by_name(key).scale / 2)
+
+
+@settings(max_examples=50, deadline=None)
+@given(data=st.data())
+def test_the_ecus_measurement_is_the_status_ones(data) -> None:
+    """parse_measurement (the ECU's per-period shortcut) gives parse_status's measurement, from decoded frames."""
+    contract = load_contract()
+    message = contract.message(STATUS)
+    frame = contract.encoder(STATUS).encode(_signal_values(message, data.draw))
+    values = contract.receiver([STATUS]).receive(frame).values
+    assert values is not None
+    measurement = parse_measurement(values)
+    assert type(measurement) is Measurement and measurement == parse_status(values).measurement
 
 
 @settings(max_examples=100, deadline=None)
