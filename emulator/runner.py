@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import gc
 import gzip
 import io
 import sys
@@ -319,7 +320,14 @@ def run_emulator(
     try:
         if on_ready is not None:
             on_ready()
-        stats = clock.run(node, receive_frame, stop)
+        # What the set-up made lives through the run (numba's compiler, once loaded, is most of it): out of the
+        # collector's sight while the clock runs, a full collection walks only what the run makes (a 50 s run
+        # spent 0.15-0.19 s in three of them, which in real time would each be a stall of tens of periods).
+        gc.freeze()
+        try:
+            stats = clock.run(node, receive_frame, stop)
+        finally:
+            gc.unfreeze()
     finally:
         if steering is not None:
             steering.close()

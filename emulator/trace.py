@@ -646,7 +646,9 @@ class TraceRecorder:
         self._rows: list[Sequence[float]] = []
 
     def append(self, row: TraceRow) -> None:
-        self._rows.append(row)
+        # Kept as a plain tuple of numbers: the garbage collector stops tracking those at its first pass
+        # (named tuples it tracks for ever), so a long run's full collections do not walk every row.
+        self._rows.append(tuple(row))
 
     def __len__(self) -> int:
         return len(self._rows)
