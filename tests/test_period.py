@@ -151,6 +151,9 @@ def test_a_command_takes_over_at_the_first_substep_starting_at_or_after_its_arri
     assert arrival_substep(0.1 * 3 / 100, 0.1 / 100) == 3  # 3 h computed with a rounding error above it
     # the later of two in one sub-step stays after it (and wins), whatever their order in time
     assert period_switches([(2.5 * h, 1.0), (0.0, 2.0), (2.2 * h, 3.0)], h) == [(0, 2.0), (3, 1.0), (3, 3.0)]
+    # one command (a lock-step period's), a list or any iterable: the same switch
+    assert period_switches([(2.2 * h, 3.0)], h) == period_switches(iter([(2.2 * h, 3.0)]), h) == [(3, 3.0)]
+    assert period_switches([], h) == []
 
 
 # -- a row and the next status agree -------------------------------------------------------------

@@ -45,6 +45,9 @@ def period_switches(arrivals: Iterable[tuple[float, float]], step_s: float) -> l
 
     Sorted by sub-step, stably: of two in one sub-step the later arrival stays after, and wins.
     """
+    if isinstance(arrivals, list) and len(arrivals) == 1:  # a lock-step period's one command: nothing to sort
+        offset, volts = arrivals[0]
+        return [(arrival_substep(offset, step_s), volts)]
     return sorted(((arrival_substep(offset, step_s), volts) for offset, volts in arrivals),
                   key=lambda switch: switch[0])  # fmt: skip
 
