@@ -13,7 +13,9 @@ Run by ``tests/vm/test_vm_conformance.py`` in one VM boot (``python tests/vm/con
    10 Hz), and the same in lock-step (``late-lockstep``), which cannot see the bug.
 
 Each run's exit code, wall time and folder go into ``DIR/conformance.json``; the host test reads
-that and each run's ``summary.json``.
+that and each run's ``summary.json``. A reference or C run whose checks failed is run once more
+(:func:`run_test`: the shared host can stall the VM), its first try kept beside it and named in
+the record and in the host test's output.
 
 How the Python programs are started: a fresh Python process costs 15-40 s of imports in the VM,
 and numba's import and first compile 45-100 s more. So by default this script imports the CLIs
@@ -207,7 +209,41 @@ def etcs_hil(argv: list[str], log: Path, warm_up: list[str] | None = None) -> in
 
 
 def run_test(name: str, argv: list[str], out: Path, record: dict[str, Any], *, warm_up: bool = False,
-             clock: str = "realtime") -> None:  # fmt: skip
+             clock: str = "realtime", again_if_failed: bool = False) -> None:  # fmt: skip
+    """One ``etcs-hil test`` run into ``out/name``, recorded under ``name``.
+
+    ``again_if_failed``: a run whose checks failed (exit 1) is run once more, its first folder and log kept as
+    ``name-first-try``, and its failures in ``record[name]["first_try"]``. For a firmware expected to pass:
+    the VM shares a loaded host, which can stall it for a few hundred ms (a status answered 48 ms after it
+    went out, at 40 ms periods, once in a run that otherwise kept every period); a firmware that is really
+    late is late in both runs. The seeded late-answer bug is never run again: it must fail at once.
+    """
+    _run_test(name, argv, out, record, warm_up=warm_up, clock=clock)
+    if not again_if_failed or record[name]["rc"] != 1:
+        return
+    first = out / f"{name}-first-try"
+    shutil.rmtree(first, ignore_errors=True)
+    (out / name).rename(first)
+    (out / f"{name}.log").rename(out / f"{name}-first-try.log")
+    first_try = {**record[name], "folder": str(first), "log": str(out / f"{name}-first-try.log"),
+                 "failed": _failed_tests(first)}  # fmt: skip
+    print(f"conformance_vm: {name}: first try failed ({first_try['failed']}): once more", flush=True)
+    _run_test(name, argv, out, record, warm_up=warm_up, clock=clock)
+    record[name]["first_try"] = first_try
+
+
+def _failed_tests(folder: Path) -> dict[str, list[str]]:
+    """The tests of a run's summary.json that did not pass, and the checks each failed."""
+    try:
+        summary = json.loads((folder / "summary.json").read_text())
+    except (OSError, ValueError) as error:
+        return {"(no summary.json)": [type(error).__name__]}
+    return {test["name"]: [check["name"] for check in test.get("checks", []) if not check.get("passed", True)]
+            for test in summary["tests"] if test["verdict"] != "pass"}  # fmt: skip
+
+
+def _run_test(name: str, argv: list[str], out: Path, record: dict[str, Any], *, warm_up: bool,
+              clock: str) -> None:  # fmt: skip
     folder = out / name
     options = [*BUS, "--clock", clock, "--no-plot", "--max-overrun-share", MAX_OVERRUN_SHARE, "--max-late-share",
                MAX_LATE_SHARE, "--ecu-ready-timeout", READY_TIMEOUT_S]  # fmt: skip
@@ -258,9 +294,10 @@ def main(argv: Sequence[str] | None = None) -> int:
             else:
                 client = [*fork_client, "etcs-controller", "--"]
                 ecu = ["--ecu", shlex.join([*client, "{scenario}", "-i", "{interface}", "-c", "{channel}", "--ready"])]
-            run_test("reference", [str(SUITE), *ecu], out, record, warm_up=not use_exec())
+            run_test("reference", [str(SUITE), *ecu], out, record, warm_up=not use_exec(), again_if_failed=True)
         if "c" in only:
-            run_test("c", [str(SUITE), "--ecu", f"{binary} --period {PERIOD_S} {{channel}}"], out, record)
+            run_test("c", [str(SUITE), "--ecu", f"{binary} --period {PERIOD_S} {{channel}}"], out, record,
+                     again_if_failed=True)  # fmt: skip
         if "late" in only:
             program = [sys.executable, str(FIRMWARE_PY)] if use_exec() else [*fork_client, "etb_firmware", "--"]
             firmware = shlex.join([*program, "-i", "{interface}", "-c", "{channel}", "--period", str(LATE_PERIOD_S),

@@ -76,6 +76,9 @@ def conformance(vm: provision.VmAssets, tmp_path_factory: pytest.TempPathFactory
     make_s = record.get("make_s", float("nan"))
     print(f"\nVM conformance: boot {result.boot_s:.0f} s, imports {record['imports_s']:.0f} s, make {make_s:.0f} s, "
           f"{walls}; whole VM run {result.elapsed_s:.0f} s; files in {out}")  # fmt: skip
+    for name in ("reference", "c"):  # a run the VM's stalls failed is run once more (conformance_vm.run_test)
+        if "first_try" in record.get(name, {}):
+            print(f"VM conformance: {name} failed its first try, run again: {record[name]['first_try']['failed']}")
     return ConformanceBoot(result, out, record)
 
 
