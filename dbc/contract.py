@@ -412,8 +412,11 @@ class SecondSenderWatch:
             self._interleave_run[key] = 0
 
     def consumed(self, key: Hashable, name: str, counter: int, last: int, delta: int, modulo: int) -> None:
+        if delta == 1:
+            self.in_step(key, last)
+            return
         before_last = self._before_last.get(key)
-        interleaved = before_last is not None and delta != 1 and (counter - before_last) % modulo == 1
+        interleaved = before_last is not None and (counter - before_last) % modulo == 1
         run = self._interleave_run.get(key, 0) + 1 if interleaved else 0
         self._interleave_run[key] = run
         self._before_last[key] = last
@@ -507,7 +510,7 @@ class FrameReceiver:
             delta = (counter - last) % COUNTER_MODULO
             if delta == 0:
                 return self._reject(name, "stale_counter")
-            if delta == 1:  # in step (nearly every frame): what consumed() does then, without the call
+            if delta == 1:  # in step (nearly every frame): consumed() would call in_step() for it
                 self._watch.in_step(frame_id, last)
             else:
                 self.stats.lost_frames += delta - 1

@@ -153,9 +153,11 @@ class LogWriter(can.Listener):
 
         # The frames of a lock-step period share one stamp, and a run has a handful of IDs: both texts are kept.
         heads: dict[int, str] = {}
-        stamp: list[Any] = [None, ""]
+        stamp: float | None = None
+        stamp_text = ""
 
         def write_frame(msg: can.Message) -> None:
+            nonlocal stamp, stamp_text
             msg.channel = None  # as channel_free: the writer's own name, stable across runs
             first = candump.last_timestamp  # the writer keeps its first frame's stamp: none goes before it
             if first is None or msg.is_error_frame or msg.is_extended_id or msg.is_remote_frame or msg.is_fd:
@@ -164,12 +166,12 @@ class LogWriter(can.Listener):
             timestamp = msg.timestamp
             if timestamp is None or timestamp < first:
                 timestamp = first
-            if timestamp != stamp[0] or not timestamp:  # 0.0 and -0.0 are equal, not written alike
-                stamp[0], stamp[1] = timestamp, f"({timestamp:f}) {channel} "
+            if timestamp != stamp or not timestamp:  # 0.0 and -0.0 are equal, not written alike
+                stamp, stamp_text = timestamp, f"({timestamp:f}) {channel} "
             head = heads.get(msg.arbitration_id)
             if head is None:
                 head = heads[msg.arbitration_id] = f"{msg.arbitration_id:03X}#"
-            write(f"{stamp[1]}{head}{msg.data.hex().upper()}{_RX_END if msg.is_rx else _TX_END}")
+            write(f"{stamp_text}{head}{msg.data.hex().upper()}{_RX_END if msg.is_rx else _TX_END}")
 
         return write_frame
 
@@ -321,8 +323,8 @@ def run_emulator(
         if on_ready is not None:
             on_ready()
         # What the set-up made lives through the run (numba's compiler, once loaded, is most of it): out of the
-        # collector's sight while the clock runs, a full collection walks only what the run makes (a 50 s run
-        # spent 0.15-0.19 s in three of them, which in real time would each be a stall of tens of periods).
+        # collector's sight while the clock runs, a full collection walks only what the run makes. In 50 s of
+        # case 2 the loop made one of 96 ms before; in real time that is a stall of about 100 periods.
         gc.freeze()
         try:
             stats = clock.run(node, receive_frame, stop)

@@ -22,6 +22,7 @@ from __future__ import annotations
 
 import math
 from collections.abc import Iterable, Sequence
+from operator import itemgetter
 from typing import Any, NamedTuple
 
 from emulator.model.plant import PlantModel, applied_voltage, substep
@@ -40,16 +41,17 @@ def arrival_substep(offset_s: float, step_s: float) -> int:
     return math.ceil(offset_s / step_s - _ARRIVAL_TOLERANCE)
 
 
+_SUBSTEP = itemgetter(0)
+
+
 def period_switches(arrivals: Iterable[tuple[float, float]], step_s: float) -> list[tuple[int, float]]:
     """:func:`period_requests`' ``switches`` from one period's commands, (offset_s, volts) in arrival order.
 
     Sorted by sub-step, stably: of two in one sub-step the later arrival stays after, and wins.
     """
-    if isinstance(arrivals, list) and len(arrivals) == 1:  # a lock-step period's one command: nothing to sort
-        offset, volts = arrivals[0]
-        return [(arrival_substep(offset, step_s), volts)]
-    return sorted(((arrival_substep(offset, step_s), volts) for offset, volts in arrivals),
-                  key=lambda switch: switch[0])  # fmt: skip
+    switches = [(arrival_substep(offset, step_s), volts) for offset, volts in arrivals]
+    switches.sort(key=_SUBSTEP)  # list.sort is stable
+    return switches
 
 
 class PeriodRequests(NamedTuple):
