@@ -10,6 +10,7 @@ one run. Prints one JSON object per line:
   {"name": "run_process", "case": "case2", "bus": "etcs_local", "realtime_factor": ...}  (the whole etcs-hil run)
   {"name": "simulate_speed", "case": "case1", "realtime_factor": ...}
   {"name": "lockstep_cost_us", "bus": "virtual", ...per frame and per period...}  (and "bus": "etcs_local")
+  {"name": "lockstep_shares", "case": "case2", "pieces_share": ..., "rest_cut_for_goal": ...}  (in one run)
   {"name": "emulator_work_us", "case": "case1", "publish": ..., "advance": ..., "total": ...}
 
 The real-time lines run once more beside a second process that keeps a core busy
@@ -52,6 +53,7 @@ sys.path.insert(0, str(ROOT))
 
 from controller.params import ControllerParams, load_controller_params  # noqa: E402
 from dbc.contract import STATUS, Contract, load_contract  # noqa: E402
+from dbc.names import COUNTER_SIGNAL, CRC_SIGNAL  # noqa: E402
 from emulator.clocks import RealTimeOptions, raise_priority  # noqa: E402
 from emulator.scenario import Scenario, load_scenario  # noqa: E402
 from hil.offline.simulate import simulate  # noqa: E402
@@ -189,14 +191,10 @@ def frames_per_period(run: RunResult) -> float:
     return (run.emulator.frames_sent + from_ecu) / run.emulator.clock.periods
 
 
-def bench_speeds(repeats: int) -> tuple[list[dict[str, object]], dict[str, dict[str, float]]]:
-    """Lock-step on each bus (the buses alternate, best of ``repeats``) and ``simulate``, per case.
-
-    Also returns, per bus, case 3's wall time per period and frames per period for the cost line.
-    """
+def bench_speeds(repeats: int) -> list[dict[str, object]]:
+    """Lock-step on each bus (the buses alternate, best of ``repeats``) and ``simulate``, per case."""
     contract = load_contract()
     out: list[dict[str, object]] = []
-    periods: dict[str, dict[str, float]] = {}
     for name in CASES:
         path = ROOT / "scenarios" / f"{name}.yaml"
         scenario, params = load_scenario(path), load_controller_params(path)
@@ -210,8 +208,6 @@ def bench_speeds(repeats: int) -> tuple[list[dict[str, object]], dict[str, dict[
             clock = best[bus].emulator.clock
             out.append({"name": "lockstep_speed", "case": name, "bus": bus,
                         "realtime_factor": round(clock.summary()["realtime_factor"], 2)})  # fmt: skip
-            if name == COST_CASE:
-                periods[bus] = {"period_us": clock.wall_s / clock.periods * 1e6, "frames": frames_per_period(best[bus])}
         simulate(replace(scenario, duration_s=0.01), params)  # the kernels' compile or cache load, not timed
         for engine in ("compiled", "reference"):
             start = time.perf_counter()
@@ -220,27 +216,32 @@ def bench_speeds(repeats: int) -> tuple[list[dict[str, object]], dict[str, dict[
             out.append({"name": "simulate_speed", "case": name, "engine": result.engine,
                         "realtime_factor": round(scenario.duration_s / wall, 2),
                         "law_evaluations_per_s": round(scenario.ticks * scenario.substeps / wall)})  # fmt: skip
-    return out, periods
+    return out
 
 
 #: The long lock-step run: 50 s of case 2, as in ``etcs-hil run scenarios/case2.yaml --duration 50``.
 LONG_CASE, LONG_S = "case2", 50.0
 
 
-def bench_long(repeats: int) -> list[dict[str, object]]:
+def bench_long(repeats: int) -> tuple[list[dict[str, object]], dict[str, dict[str, float]]]:
     """50 s of case 2 in lock-step on each bus: the loop in this process, then ``etcs-hil run`` as a process.
 
-    The buses alternate; the best of ``repeats`` is kept for each.
+    The buses alternate; the best of ``repeats`` is kept for each. Also returns, per bus, the
+    best loop's wall time per period and frames per period, for the cost line.
     """
     contract = load_contract()
     path = ROOT / "scenarios" / f"{LONG_CASE}.yaml"
     scenario, params = load_scenario(path, duration_s=LONG_S), load_controller_params(path)
     loop: dict[str, float] = {}
     process: dict[str, float] = {}
+    periods: dict[str, dict[str, float]] = {}
     for _ in range(repeats):
         for bus in BUSES:
-            wall = lockstep_run(scenario, params, contract, bus).emulator.clock.wall_s
-            loop[bus] = min(loop.get(bus, wall), wall)
+            run = lockstep_run(scenario, params, contract, bus)
+            clock = run.emulator.clock
+            if clock.wall_s < loop.get(bus, float("inf")):
+                loop[bus] = clock.wall_s
+                periods[bus] = {"period_us": clock.wall_s / clock.periods * 1e6, "frames": frames_per_period(run)}
     for _ in range(repeats):
         for bus in BUSES:
             wall = run_process(path, bus)
@@ -250,7 +251,7 @@ def bench_long(repeats: int) -> list[dict[str, object]]:
            "realtime_factor": round(LONG_S / loop[bus], 2)} for bus in BUSES),
         *({"name": "run_process", "case": LONG_CASE, "bus": bus, "process_s": round(process[bus], 2),
            "realtime_factor": round(LONG_S / process[bus], 2)} for bus in BUSES),
-    ]  # fmt: skip
+    ], periods  # fmt: skip
 
 
 def run_process(path: Path, bus: str) -> float:
@@ -266,10 +267,6 @@ def run_process(path: Path, bus: str) -> float:
         start = time.perf_counter()
         subprocess.run(argv, cwd=ROOT, env=env, check=True, capture_output=True)
         return time.perf_counter() - start
-
-
-#: The case whose lock-step periods are broken down into costs.
-COST_CASE = "case3"
 
 
 def best_us(fn: Callable[[], object], n: int = 2000) -> float:
@@ -302,6 +299,108 @@ def empty_recv_us(interface: str) -> float:
         return best_us(lambda: bus.recv(0.0))
     finally:
         bus.shutdown()
+
+
+#: The pieces of a lock-step period that :func:`bench_shares` times inside one run, by
+#: (module, class or None, attribute); none calls another.
+SHARE_PIECES: dict[str, tuple[str, str | None, str]] = {
+    "encode": ("dbc.contract", "FrameEncoder", "encode"),
+    "receive_and_check": ("dbc.contract", "FrameReceiver", "receive"),
+    "bus_send": ("hil.rig.localbus", "LocalBus", "send"),
+    "bus_recv": ("hil.rig.localbus", "LocalBus", "recv"),
+    "advance": ("emulator.node", "EmulatorNode", "advance"),
+    "law": ("controller.laws", None, "step"),
+}
+
+#: The loop's real-time factor the lock-step goal asks for.
+LOOP_GOAL = 15.0
+
+
+@contextlib.contextmanager
+def timing(targets: dict[str, tuple[object, str]], spent: dict[str, float], calls: dict[str, int]) -> Iterator[None]:
+    """Each ``owner.attribute`` wrapped so its calls add their wall seconds to ``spent[key]`` (restored after)."""
+    clock = time.perf_counter
+    originals = [(owner, attribute, getattr(owner, attribute)) for owner, attribute in targets.values()]
+    for key, (owner, attribute, original) in zip(targets, originals, strict=True):
+
+        def timed(
+            *args: object, _original: Callable[..., object] = original, _key: str = key, **kwargs: object
+        ) -> object:
+            start = clock()
+            try:
+                return _original(*args, **kwargs)
+            finally:
+                spent[_key] += clock() - start
+                calls[_key] += 1
+
+        setattr(owner, attribute, timed)
+    try:
+        yield
+    finally:
+        for owner, attribute, original in originals:
+            setattr(owner, attribute, original)
+
+
+class _Noop:
+    def run(self) -> None:
+        return None
+
+
+def timing_overhead_s(n: int = 200_000) -> tuple[float, float]:
+    """What timing adds to a call: inside its own measurement, and in all (best of 5 rounds each)."""
+    noop = _Noop()
+    plain = inside = whole = float("inf")
+    for _ in range(5):
+        start = time.perf_counter()
+        for _ in range(n):
+            noop.run()
+        plain = min(plain, (time.perf_counter() - start) / n)
+        spent, calls = {"noop": 0.0}, {"noop": 0}
+        with timing({"noop": (_Noop, "run")}, spent, calls):
+            start = time.perf_counter()
+            for _ in range(n):
+                noop.run()
+            whole = min(whole, (time.perf_counter() - start) / n)
+        inside = min(inside, spent["noop"] / n)
+    return inside - plain, whole - plain
+
+
+def bench_shares(periods: dict[str, dict[str, float]]) -> dict[str, object]:
+    """The share of a 50 s lock-step loop (etcs_local) each piece takes, timed inside one run.
+
+    Unlike :func:`bench_costs`, the pieces and the loop are timed on the same minute. The
+    timing's own cost is taken out (``timing_overhead_s``). ``rest_cut_for_goal`` is how much
+    the rest (the nodes' own Python) would have to shrink for the loop to reach ``LOOP_GOAL``
+    from the fastest loop of :func:`bench_long`, the pieces staying as they are.
+    """
+    import importlib
+
+    contract = load_contract()
+    path = ROOT / "scenarios" / f"{LONG_CASE}.yaml"
+    scenario, params = load_scenario(path, duration_s=LONG_S), load_controller_params(path)
+    targets: dict[str, tuple[object, str]] = {}
+    for key, (module, cls, attribute) in SHARE_PIECES.items():
+        owner = importlib.import_module(module)
+        targets[key] = (getattr(owner, cls) if cls else owner, attribute)
+    inside_s, whole_s = timing_overhead_s()
+    spent, calls = dict.fromkeys(SHARE_PIECES, 0.0), dict.fromkeys(SHARE_PIECES, 0)
+    with timing(targets, spent, calls):
+        clock = lockstep_run(scenario, params, contract, LOCAL_INTERFACE).emulator.clock
+    loop_s = clock.wall_s - sum(calls.values()) * whole_s
+    pieces = {key: (spent[key] - calls[key] * inside_s) / loop_s for key in SHARE_PIECES}
+    share = sum(pieces.values())
+    period_us = periods[LOCAL_INTERFACE]["period_us"]
+    budget_us = scenario.control_period_s * 1e6 / LOOP_GOAL
+    rest_us = (1 - share) * period_us
+    return {
+        "name": "lockstep_shares", "case": LONG_CASE, "seconds": LONG_S, "bus": LOCAL_INTERFACE,
+        **{f"{key}_share": round(value, 3) for key, value in pieces.items()},
+        "pieces_share": round(share, 3), "rest_share": round(1 - share, 3),
+        "timed_calls_per_period": round(sum(calls.values()) / clock.periods, 1),
+        "fastest_period_us": round(period_us, 1), "goal_period_us": round(budget_us, 1),
+        "rest_us": round(rest_us, 1), "rest_budget_us": round(max(budget_us - share * period_us, 0.0), 1),
+        "rest_cut_for_goal": round(1 - max(budget_us - share * period_us, 0.0) / rest_us, 2),
+    }  # fmt: skip
 
 
 def bench_emulator_work(repeats: int = 3) -> list[dict[str, object]]:
@@ -343,26 +442,68 @@ def bench_emulator_work(repeats: int = 3) -> list[dict[str, object]]:
     return out
 
 
-def bench_costs(periods: dict[str, dict[str, float]]) -> list[dict[str, object]]:
-    """Where a lock-step period goes, per bus: each piece timed alone (best of 5), in microseconds.
+#: Seconds of the long case whose frames time the codec's share of a period.
+CODEC_SAMPLE_S = 2.0
 
-    Per period: the codec (encode + check and decode, once per frame), the bus (send + recv
-    once per frame: the floor no faster codec or physics can go below), the plant's period,
-    the law once, and the rest of the measured period (nodes, clock, receiver counters):
-    bookkeeping.
+
+def codec_per_period_us(contract: Contract, scenario: Scenario, params: ControllerParams) -> float:
+    """The codec's µs per period on the frames a lock-step run of ``scenario`` put on the bus.
+
+    Each frame is encoded again from its own values (by its message's encoder) and checked
+    and decoded (by a receiver of every message), in bus order: the period's real mix of
+    messages and values (``encode_frame`` is the largest message's alone). Best of 5
+    rounds, each with new encoders and a new receiver.
+    """
+    frames: list[can.Message] = []
+    run = run_virtual(
+        scenario, params, contract, "lockstep", interface=LOCAL_INTERFACE, extra_listeners=[frames.append]
+    )
+    names = {message.frame_id: message.name for message in contract.database.messages}
+    sample = [(names[frame.arbitration_id], frame) for frame in frames if frame.arbitration_id in names]
+    values = [
+        {key: value for key, value in contract.codec(contract.message(name)).decode(frame.data).items()
+         if key not in (CRC_SIGNAL, COUNTER_SIGNAL)}
+        for name, frame in sample
+    ]  # fmt: skip
+    kinds = sorted({name for name, _ in sample})
+    best = float("inf")
+    for _ in range(5):
+        encoders = {name: contract.encoder(name) for name in kinds}
+        receiver = contract.receiver(kinds)
+        start = time.perf_counter()
+        for (name, _), frame_values in zip(sample, values, strict=True):
+            encoders[name].encode(frame_values)
+        for _, frame in sample:
+            receiver.receive(frame)
+        best = min(best, time.perf_counter() - start)
+    return best / run.emulator.clock.periods * 1e6
+
+
+def bench_costs(periods: dict[str, dict[str, float]]) -> list[dict[str, object]]:
+    """Where a period of the long lock-step run goes, per bus: each piece timed alone (best of 5), in µs.
+
+    ``periods`` is :func:`bench_long`'s. Per period: the codec (encode + check and decode,
+    once per frame, on a sample of the run's own frames: :func:`codec_per_period_us`), the
+    bus (send + recv once per frame: the floor no faster codec or physics can go below), the
+    emulator's advance (the plant's period on the integrator that run used, its sensors and
+    trace row), the law once, and the rest of the measured
+    period (the nodes' own Python, the clock): bookkeeping.
     """
     from controller import laws
+    from emulator.model.period import integrator_for
     from emulator.node import EmulatorNode
     from etcs_common.signals import Measurement
 
     contract = load_contract()
-    path = ROOT / "scenarios" / f"{COST_CASE}.yaml"
-    scenario, params = load_scenario(path), load_controller_params(path)
+    path = ROOT / "scenarios" / f"{LONG_CASE}.yaml"
+    scenario, params = load_scenario(path, duration_s=LONG_S), load_controller_params(path)
     status = contract.encoder(STATUS)
     values = {"ThrottleAngle": 0.3, "AngularRate": 0.1, "AppliedVoltage": 1.0}
     frames = [status.encode(values) for _ in range(20000)]
     receiver = contract.receiver([STATUS])
-    node = EmulatorNode(scenario, contract, lambda msg: None)
+    integrator = integrator_for("lockstep", scenario.ticks)  # the engine the long run chose
+    integrator.warm_up(scenario.plant_model())
+    node = EmulatorNode(scenario, contract, lambda msg: None, integrator=integrator)
     ref = scenario.reference(0.1)
     state = laws.initial_state(params)
     frame_iter = iter(frames)
@@ -375,20 +516,22 @@ def bench_costs(periods: dict[str, dict[str, float]]) -> list[dict[str, object]]
         "plant_period_10_substeps": best_us(node.advance, 500),
         "control_law": best_us(lambda: laws.step(Measurement(0.3, 0.1), ref, params, state, 1e-3)),
     }
+    codec_us = codec_per_period_us(contract, replace(scenario, duration_s=CODEC_SAMPLE_S), params)
     out: list[dict[str, object]] = []
     for bus in BUSES:
-        per_frame = pieces["encode_frame"] + pieces["check_and_decode_frame"]
         n = periods[bus]["frames"]
         per_period = {
-            "codec": n * per_frame,
+            "codec": codec_us,
             "bus": n * pieces[f"{bus}_send_and_recv"],
             "plant": pieces["plant_period_10_substeps"],
             "law": pieces["control_law"],
         }
         measured = periods[bus]["period_us"]
-        per_period["bookkeeping"] = measured - sum(per_period.values())
+        floor_us = sum(per_period.values())
+        per_period["bookkeeping"] = measured - floor_us
         out.append({
-            "name": "lockstep_cost_us", "bus": bus, "case": COST_CASE, **pieces,
+            "name": "lockstep_cost_us", "bus": bus, "case": LONG_CASE, "seconds": LONG_S,
+            "engine": integrator.engine, **pieces,
             "frames_per_period": round(n, 2),
             "codec_and_bus_per_period": round(per_period["codec"] + per_period["bus"], 1),
             "period_measured": round(measured, 1),
@@ -396,6 +539,9 @@ def bench_costs(periods: dict[str, dict[str, float]]) -> list[dict[str, object]]
             # Bus send + recv for every frame of a period: lock-step cannot run faster on this bus.
             "bus_floor_per_period": round(per_period["bus"], 1),
             "bus_floor_realtime_factor": round(scenario.control_period_s * 1e6 / per_period["bus"], 1),
+            # Every piece but the bookkeeping: the speed if the two nodes' own Python cost nothing.
+            "pieces_floor_per_period": round(floor_us, 1),
+            "pieces_floor_realtime_factor": round(scenario.control_period_s * 1e6 / floor_us, 1),
         })  # fmt: skip
     return out
 
@@ -427,8 +573,9 @@ def main(argv: list[str] | None = None) -> int:
         results.emit(bench_realtime(args.seconds, RealTimeOptions(busy_wait=True)))
         for options in (RealTimeOptions(), RealTimeOptions(busy_wait=True)):
             results.emit(bench_realtime(args.seconds, options, loaded=True))
-    speeds, periods = bench_speeds(max(args.repeats, 1))
-    for record in (*speeds, *bench_long(max(args.repeats - 1, 1)), *bench_costs(periods), *bench_emulator_work()):
+    long_records, periods = bench_long(max(args.repeats - 1, 1))
+    records = (*bench_speeds(max(args.repeats, 1)), *long_records, *bench_costs(periods), bench_shares(periods))
+    for record in (*records, *bench_emulator_work()):
         results.emit(record)
     results.write()
     return 0
