@@ -51,14 +51,17 @@ from results import Results, add_results_argument, options_of
 ROOT = Path(__file__).resolve().parent.parent
 sys.path.insert(0, str(ROOT))
 
+from controller import laws  # noqa: E402
 from controller.params import ControllerParams, load_controller_params  # noqa: E402
-from dbc.contract import STATUS, Contract, load_contract  # noqa: E402
+from dbc.contract import STATUS, Contract, FrameEncoder, FrameReceiver, load_contract  # noqa: E402
 from dbc.names import COUNTER_SIGNAL, CRC_SIGNAL  # noqa: E402
 from emulator.clocks import RealTimeOptions, raise_priority  # noqa: E402
+from emulator.node import EmulatorNode  # noqa: E402
 from emulator.scenario import Scenario, load_scenario  # noqa: E402
 from hil.offline.simulate import simulate  # noqa: E402
 from hil.rig.closed_loop import RunResult, run_virtual  # noqa: E402
 from hil.rig.localbus import INTERFACE as LOCAL_INTERFACE  # noqa: E402
+from hil.rig.localbus import LocalBus  # noqa: E402
 
 CASES = ("case1", "case2", "case3")
 PERIOD_S = 0.001
@@ -221,6 +224,11 @@ def bench_speeds(repeats: int) -> list[dict[str, object]]:
 
 #: The long lock-step run: 50 s of case 2, as in ``etcs-hil run scenarios/case2.yaml --duration 50``.
 LONG_CASE, LONG_S = "case2", 50.0
+LONG_PATH = ROOT / "scenarios" / f"{LONG_CASE}.yaml"
+
+
+def long_case() -> tuple[Scenario, ControllerParams]:
+    return load_scenario(LONG_PATH, duration_s=LONG_S), load_controller_params(LONG_PATH)
 
 
 def bench_long(repeats: int) -> tuple[list[dict[str, object]], dict[str, dict[str, float]]]:
@@ -230,8 +238,7 @@ def bench_long(repeats: int) -> tuple[list[dict[str, object]], dict[str, dict[st
     best loop's wall time per period and frames per period, for the cost line.
     """
     contract = load_contract()
-    path = ROOT / "scenarios" / f"{LONG_CASE}.yaml"
-    scenario, params = load_scenario(path, duration_s=LONG_S), load_controller_params(path)
+    scenario, params = long_case()
     loop: dict[str, float] = {}
     process: dict[str, float] = {}
     periods: dict[str, dict[str, float]] = {}
@@ -244,7 +251,7 @@ def bench_long(repeats: int) -> tuple[list[dict[str, object]], dict[str, dict[st
                 periods[bus] = {"period_us": clock.wall_s / clock.periods * 1e6, "frames": frames_per_period(run)}
     for _ in range(repeats):
         for bus in BUSES:
-            wall = run_process(path, bus)
+            wall = run_process(LONG_PATH, bus)
             process[bus] = min(process.get(bus, wall), wall)
     return [
         *({"name": "lockstep_50s", "case": LONG_CASE, "bus": bus, "loop_s": round(loop[bus], 2),
@@ -301,15 +308,15 @@ def empty_recv_us(interface: str) -> float:
         bus.shutdown()
 
 
-#: The pieces of a lock-step period that :func:`bench_shares` times inside one run, by
-#: (module, class or None, attribute); none calls another.
-SHARE_PIECES: dict[str, tuple[str, str | None, str]] = {
-    "encode": ("dbc.contract", "FrameEncoder", "encode"),
-    "receive_and_check": ("dbc.contract", "FrameReceiver", "receive"),
-    "bus_send": ("hil.rig.localbus", "LocalBus", "send"),
-    "bus_recv": ("hil.rig.localbus", "LocalBus", "recv"),
-    "advance": ("emulator.node", "EmulatorNode", "advance"),
-    "law": ("controller.laws", None, "step"),
+#: The pieces of a lock-step period that :func:`bench_shares` times inside one run, as
+#: (owner, attribute); none calls another.
+SHARE_PIECES: dict[str, tuple[object, str]] = {
+    "encode": (FrameEncoder, "encode"),
+    "receive_and_check": (FrameReceiver, "receive"),
+    "bus_send": (LocalBus, "send"),
+    "bus_recv": (LocalBus, "recv"),
+    "advance": (EmulatorNode, "advance"),
+    "law": (laws, "step"),
 }
 
 #: The loop's real-time factor the lock-step goal asks for.
@@ -373,18 +380,11 @@ def bench_shares(periods: dict[str, dict[str, float]]) -> dict[str, object]:
     the rest (the nodes' own Python) would have to shrink for the loop to reach ``LOOP_GOAL``
     from the fastest loop of :func:`bench_long`, the pieces staying as they are.
     """
-    import importlib
-
     contract = load_contract()
-    path = ROOT / "scenarios" / f"{LONG_CASE}.yaml"
-    scenario, params = load_scenario(path, duration_s=LONG_S), load_controller_params(path)
-    targets: dict[str, tuple[object, str]] = {}
-    for key, (module, cls, attribute) in SHARE_PIECES.items():
-        owner = importlib.import_module(module)
-        targets[key] = (getattr(owner, cls) if cls else owner, attribute)
+    scenario, params = long_case()
     inside_s, whole_s = timing_overhead_s()
     spent, calls = dict.fromkeys(SHARE_PIECES, 0.0), dict.fromkeys(SHARE_PIECES, 0)
-    with timing(targets, spent, calls):
+    with timing(SHARE_PIECES, spent, calls):
         clock = lockstep_run(scenario, params, contract, LOCAL_INTERFACE).emulator.clock
     loop_s = clock.wall_s - sum(calls.values()) * whole_s
     pieces = {key: (spent[key] - calls[key] * inside_s) / loop_s for key in SHARE_PIECES}
@@ -392,14 +392,15 @@ def bench_shares(periods: dict[str, dict[str, float]]) -> dict[str, object]:
     period_us = periods[LOCAL_INTERFACE]["period_us"]
     budget_us = scenario.control_period_s * 1e6 / LOOP_GOAL
     rest_us = (1 - share) * period_us
+    rest_budget_us = max(budget_us - share * period_us, 0.0)  # what the goal's period leaves beside the pieces
     return {
         "name": "lockstep_shares", "case": LONG_CASE, "seconds": LONG_S, "bus": LOCAL_INTERFACE,
         **{f"{key}_share": round(value, 3) for key, value in pieces.items()},
         "pieces_share": round(share, 3), "rest_share": round(1 - share, 3),
         "timed_calls_per_period": round(sum(calls.values()) / clock.periods, 1),
         "fastest_period_us": round(period_us, 1), "goal_period_us": round(budget_us, 1),
-        "rest_us": round(rest_us, 1), "rest_budget_us": round(max(budget_us - share * period_us, 0.0), 1),
-        "rest_cut_for_goal": round(1 - max(budget_us - share * period_us, 0.0) / rest_us, 2),
+        "rest_us": round(rest_us, 1), "rest_budget_us": round(rest_budget_us, 1),
+        "rest_cut_for_goal": round(1 - rest_budget_us / rest_us, 2),
     }  # fmt: skip
 
 
@@ -410,7 +411,6 @@ def bench_emulator_work(repeats: int = 3) -> list[dict[str, object]]:
     ``repeats`` runs; per period, in microseconds.
     """
     from dbc.contract import COMMAND
-    from emulator.node import EmulatorNode
 
     contract = load_contract()
     out: list[dict[str, object]] = []
@@ -486,17 +486,15 @@ def bench_costs(periods: dict[str, dict[str, float]]) -> list[dict[str, object]]
     once per frame, on a sample of the run's own frames: :func:`codec_per_period_us`), the
     bus (send + recv once per frame: the floor no faster codec or physics can go below), the
     emulator's advance (the plant's period on the integrator that run used, its sensors and
-    trace row), the law once, and the rest of the measured
-    period (the nodes' own Python, the clock): bookkeeping.
+    trace row), the law once, and the rest of the measured period (the nodes' own Python, the
+    clock): bookkeeping. The pieces are timed on their own minute, not the run's, and faster
+    alone than inside the loop (:func:`bench_shares` times them there).
     """
-    from controller import laws
     from emulator.model.period import integrator_for
-    from emulator.node import EmulatorNode
     from etcs_common.signals import Measurement
 
     contract = load_contract()
-    path = ROOT / "scenarios" / f"{LONG_CASE}.yaml"
-    scenario, params = load_scenario(path, duration_s=LONG_S), load_controller_params(path)
+    scenario, params = long_case()
     status = contract.encoder(STATUS)
     values = {"ThrottleAngle": 0.3, "AngularRate": 0.1, "AppliedVoltage": 1.0}
     frames = [status.encode(values) for _ in range(20000)]
@@ -527,8 +525,7 @@ def bench_costs(periods: dict[str, dict[str, float]]) -> list[dict[str, object]]
             "law": pieces["control_law"],
         }
         measured = periods[bus]["period_us"]
-        floor_us = sum(per_period.values())
-        per_period["bookkeeping"] = measured - floor_us
+        per_period["bookkeeping"] = measured - sum(per_period.values())
         out.append({
             "name": "lockstep_cost_us", "bus": bus, "case": LONG_CASE, "seconds": LONG_S,
             "engine": integrator.engine, **pieces,
@@ -539,9 +536,6 @@ def bench_costs(periods: dict[str, dict[str, float]]) -> list[dict[str, object]]
             # Bus send + recv for every frame of a period: lock-step cannot run faster on this bus.
             "bus_floor_per_period": round(per_period["bus"], 1),
             "bus_floor_realtime_factor": round(scenario.control_period_s * 1e6 / per_period["bus"], 1),
-            # Every piece but the bookkeeping: the speed if the two nodes' own Python cost nothing.
-            "pieces_floor_per_period": round(floor_us, 1),
-            "pieces_floor_realtime_factor": round(scenario.control_period_s * 1e6 / floor_us, 1),
         })  # fmt: skip
     return out
 
