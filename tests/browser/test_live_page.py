@@ -137,6 +137,48 @@ def test_the_runs_own_page_follows_it_and_its_fault_button_injects_the_fault(tmp
     assert active.any() and not active[0], "faults_active: the fault is not in the trace, or was there from the start"
 
 
+#: Page script: hold every step request this long before it goes (a slow network or a busy rig).
+SLOW_STEP_JS = """
+const sent = window.fetch;
+window.fetch = (path, init) => String(path).endsWith("/api/simulation/step")
+  ? new Promise((go) => setTimeout(go, 1500)).then(() => sent(path, init))
+  : sent(path, init);
+"""
+
+
+def test_the_panel_sends_its_requests_in_the_order_clicked(tmp_path: Path) -> None:
+    """Step, then Resume at once, while the step's request is slow: the run steps, then runs to its end.
+
+    A browser sends concurrent requests on connections of their own; had the page not waited
+    for each answer, the rig would have resumed first and then stepped, and the run would have
+    stayed paused after its steps (what most likely kept a CI run's emulator from ending, until
+    it was killed 90 s after its resume: the monitor's page test did not wait for its second
+    step's answer before it resumed).
+    """
+    from etcs_common.cli import private_multicast_group
+
+    group, port = private_multicast_group()
+    bus = ["-i", "udp_multicast", "-c", group, "--bus-kwargs", f"port={port}"]
+    scenario = str(ROOT / "scenarios" / "case1.yaml")
+    emulator = [sys.executable, "-m", "hil.commands.emulator", scenario, *bus, "--clock", "lockstep",
+                "--duration", "1", "--control", "127.0.0.1:0", "--control-paused", "--out", str(tmp_path / "emu"),
+                "--quiet", "--no-plot"]  # fmt: skip
+    controller = [console("etcs-controller"), scenario, *bus, "--idle-timeout", "120"]
+    with started(controller), started(emulator) as emu, browser(tmp_path) as driver:
+        driver.get(url_of(emu) + "/")
+        wait_for("the control panel", lambda: driver.find_element("id", "control").is_displayed())
+        driver.execute_script(SLOW_STEP_JS)
+        field = driver.find_element("id", "step-periods")
+        field.clear()
+        field.send_keys("50")
+        driver.find_element("id", "sim-step").click()
+        driver.find_element("id", "sim-resume").click()
+        assert emu.wait(timeout=DEADLINE_S) == 0
+    report = json.loads((tmp_path / "emu" / "report.json").read_text())
+    actions = [entry["action"] for entry in report["steering"]]
+    assert actions == ["pause", "step", "resume"], report["steering"]
+
+
 def test_the_monitors_page_steps_a_paused_emulator_through_its_control_url(tmp_path: Path) -> None:
     from etcs_common.cli import private_multicast_group
 

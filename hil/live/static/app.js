@@ -5,6 +5,7 @@
   const MIN_FRAME_MS = 1000 / 30; // at most ~30 redraws a second
   const MAX_BUFFER = 120000; // streamed rows kept in the page; older ones come from /api/series
   const MAX_DRAW = 4000; // more rows than this in a window: the server's min/max decimation instead
+  const CONTROL_TIMEOUT_MS = 30000; // a control request unanswered this long is given up (the next click goes)
   const FOLLOW_FETCH_MS = 1000; // how often a window the buffer does not hold is fetched while following
   const $ = (id) => document.getElementById(id);
 
@@ -412,8 +413,21 @@
 
   // -- control ---------------------------------------------------------------------------------
 
-  async function call(method, path, body) {
-    const init = { method, credentials: "same-origin", headers: {} };
+  // The panel's requests go one at a time, in the order clicked: each waits for the answer to
+  // the one before. A browser sends concurrent requests on separate connections, and the rig
+  // applies them as they arrive, so a Step then a Resume could be applied as Resume then Step
+  // (a run left paused). A request unanswered after CONTROL_TIMEOUT_MS is given up, so one lost
+  // answer does not hold every later click.
+  let inFlight = Promise.resolve();
+
+  function call(method, path, body) {
+    const answered = inFlight.then(() => send(method, path, body));
+    inFlight = answered;
+    return answered;
+  }
+
+  async function send(method, path, body) {
+    const init = { method, credentials: "same-origin", headers: {}, signal: AbortSignal.timeout(CONTROL_TIMEOUT_MS) };
     if (body !== undefined) {
       init.headers["Content-Type"] = "application/json";
       init.body = JSON.stringify(body);
