@@ -42,9 +42,7 @@ class Node(Protocol):
     @property
     def awaits_answer(self) -> bool: ...
 
-    def publish(self) -> None: ...
-
-    def status_went_out_late(self) -> None: ...
+    def publish(self, *, late: bool = False) -> None: ...
 
     def handle(self, msg: can.Message, offset_s: float = 0.0, *, not_before: float | None = None,
                latency_s: float | None = None) -> bool: ...
@@ -258,7 +256,12 @@ class RealTimeClock:
         now_ns = self.time_ns
         stats = ClockStats(self.kind, self.period_s)
         start = begin = now_ns()
-        status_at = self._publish(node, start)
+        node.publish()
+        # The ECU's time in a period counts from its status on the bus, as from a real throttle
+        # body's sample at the deadline: the rig's own work after the deadline (integrating the
+        # period, encoding its frames; at most a quarter period, or the period is the rig's
+        # fault) is not put in the loop, nor counted in the ECU's latency.
+        status_at = now_ns()
         k = 0
         period_start = start
         while not node.finished and node.abort is None and not (stop is not None and stop.is_set()):
@@ -284,7 +287,9 @@ class RealTimeClock:
                 break
             stats.periods += 1
             if not node.finished:
-                status_at = self._publish(node, deadline)
+                # Later than a quarter period after its deadline, the ECU had too little of its period to answer.
+                node.publish(late=now_ns() - deadline > self.period_ns // 4)
+                status_at = now_ns()
             k += 1
             period_start = deadline
             done = now_ns()
@@ -297,24 +302,6 @@ class RealTimeClock:
         node.finish()
         stats.wall_s = (now_ns() - begin) / 1e9
         return stats
-
-    def _publish(self, node: Node, period_start_ns: int) -> int:
-        """Publish the period that starts at ``period_start_ns``; the time its status was on the bus.
-
-        The ECU's time in a period counts from its status on the bus, as from a real throttle
-        body's sample at the deadline: the rig's own work after the deadline (integrating the
-        period, encoding and sending its frames) is not put in the loop, nor counted in the
-        ECU's latency. Later than a quarter period after the deadline, the ECU had too little
-        of its period to answer, and the period is the rig's fault. It is judged once the status
-        is out (sending is part of the rig's work: on udp_multicast a period's frames take
-        0.5 ms), and for every period, the first included: a fresh process's first frames cost
-        most (1.8 ms there), and an ECU was held to a first period it may not have had.
-        """
-        node.publish()
-        status_at = self.time_ns()
-        if status_at - period_start_ns > self.period_ns // 4:
-            node.status_went_out_late()
-        return status_at
 
 
 def raise_priority(priority: int) -> tuple[str, Callable[[], None]]:

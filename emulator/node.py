@@ -358,9 +358,13 @@ class EmulatorNode:
         if self.abort is None:
             self.abort = Abort(line, EXIT_BAD_INPUT)
 
-    def publish(self) -> None:
-        """Send this period's frames (the status last: it triggers the ECU)."""
-        self._published_late = False
+    def publish(self, *, late: bool = False) -> None:
+        """Send this period's frames (the status last: it triggers the ECU).
+
+        ``late``: the clock publishes this period's status late (real time, a loaded machine):
+        noted in the ECU's answer record, where it excuses the ECU.
+        """
+        self._published_late = late
         if self._period_hooks:
             self._start_period()
         faults = self._faults_now()
@@ -388,14 +392,6 @@ class EmulatorNode:
         self.command.rejected_since_status = False
         self.commands_this_period = self.rejected_this_period = 0
         self._published_tick = self.tick
-
-    def status_went_out_late(self) -> None:
-        """The clock saw this period's status reach the bus late (real time, a loaded machine).
-
-        Noted in the ECU's answer record, where it excuses the ECU: it had too little of the
-        period left to answer in.
-        """
-        self._published_late = True
 
     def _motor_current(self) -> float:
         """ETC_Sensors' current: an FMU plant's output when it has one (emulator.model.fmu), else from the params."""

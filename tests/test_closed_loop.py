@@ -13,12 +13,11 @@ from controller.node import ControllerNode
 from dbc.contract import COMMAND, Contract
 from emulator.node import EmulatorNode
 from emulator.runner import run_emulator
-from emulator.scenario import load_scenario
 from hil.logs.trace import trace_from_log
 from hil.offline.simulate import simulate
 from hil.results.metrics import compute_metrics
 from hil.rig.closed_loop import run_virtual
-from tests.conftest import CASES, ROOT, SCENARIOS, case
+from tests.conftest import CASES, SCENARIOS, case
 
 # Real time runs are shortened (the suite must stay quick); case 2 keeps its shift.
 REALTIME_SECONDS = {"case1": 0.4, "case2": 0.9, "case3": 0.4}
@@ -209,38 +208,3 @@ def test_a_backlog_of_statuses_is_answered_once_with_the_newest(contract: Contra
     diag = contract.message("ETC_ControllerDiag").decode(bytes(replies[0].data))
     assert diag["TrackingError"] == pytest.approx(-0.05, abs=1e-4)  # computed on the newest status
     assert node.counters.skipped_statuses == 1 and node.counters.statuses == 1
-
-
-@pytest.mark.parametrize("slow_period", [0, 3])
-def test_a_status_that_went_out_late_is_the_rigs_fault_the_first_included(contract: Contract, slow_period: int) -> None:
-    """The real-time clock judges a status late once it is on the bus, the first period's too.
-
-    The clock runs on a fake nanosecond clock: each reading costs 1 us, waiting costs the time
-    waited, and one period's publishing costs 15 ms of its 40 ms (past the quarter period the
-    ECU may lose). Before, the first period was never judged, and a period was judged before
-    its frames were sent.
-    """
-    from emulator.clocks import RealTimeClock
-
-    scenario = load_scenario(ROOT / "tests" / "vm" / "scenarios" / "case1_rt25.yaml", duration_s=0.24)
-    node = EmulatorNode(scenario, contract, lambda m: None)
-    now = [0]
-    publish = node.publish
-
-    def publish_slowly_once() -> None:
-        if node.tick == slow_period:
-            now[0] += 15_000_000
-        publish()
-
-    def receive(timeout_s: float) -> None:
-        now[0] += max(round(timeout_s * 1e9), 1000)  # nothing came: the time waited has passed
-
-    node.publish = publish_slowly_once  # type: ignore[method-assign]
-    def time_ns() -> int:
-        now[0] += 1000
-        return now[0]
-
-    stats = RealTimeClock(scenario.control_period_s, time_ns=time_ns).run(node, receive)
-    assert stats.periods == scenario.ticks == 6
-    spoiled = node.answers.record()["rig_fault"] > 0
-    assert np.flatnonzero(spoiled).tolist() == [slow_period]

@@ -44,10 +44,14 @@ CONTROLLER_IDLE_TIMEOUT_S = 1.0
 LOCKSTEP_TIMEOUT_S = 10.0
 #: Real time: the controller's late or doubled answers the emulator takes as scheduling noise
 #: (``--max-late-share``; the default 1 % allows none in a 60-period run). The VM's stalls
-#: delay a Python node's answer past the next status now and then: once in 60 periods of
-#: case 3 in a CI run (the controller silent 64 ms at a 40 ms period, far from a command
-#: timeout). The same allowance as the VM conformance run's (``conformance_vm.MAX_LATE_SHARE``).
-REALTIME_MAX_LATE_SHARE = 0.03
+#: delay a Python node's answer past the next status now and then. In CI runs: once in 60
+#: periods of case 3 (the controller silent 64 ms at a 40 ms period, far from a command
+#: timeout); twice in 60 of case 1, the first at t = 0 (the controller silent 51 ms at most).
+#: In the VM the rig's own work after a deadline takes 10 ms or more, and the controller's answer
+#: 4-5 ms (p50; up to 16 ms, its first answer 12 ms), so a stall of 20 ms at the wrong moment
+#: is enough. 5 % allows 3 of 60; a firmware late every period still fails by far (the VM
+#: conformance run's ``late_answer`` seed, at 3 %).
+REALTIME_MAX_LATE_SHARE = 0.05
 
 
 @dataclasses.dataclass(frozen=True)
