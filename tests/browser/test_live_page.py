@@ -137,6 +137,21 @@ def test_the_runs_own_page_follows_it_and_its_fault_button_injects_the_fault(tmp
     assert active.any() and not active[0], "faults_active: the fault is not in the trace, or was there from the start"
 
 
+def paused_lockstep(out: Path, duration_s: float, *flags: str) -> tuple[list[str], list[str], list[str]]:
+    """A private udp_multicast bus's flags, and on it a paused lock-step case 1 emulator with its
+    control API (writing ``out``) and the reference controller: their command lines."""
+    from etcs_common.cli import private_multicast_group
+
+    group, port = private_multicast_group()
+    bus = ["-i", "udp_multicast", "-c", group, "--bus-kwargs", f"port={port}"]
+    scenario = str(ROOT / "scenarios" / "case1.yaml")
+    emulator = [sys.executable, "-m", "hil.commands.emulator", scenario, *bus, "--clock", "lockstep",
+                "--duration", f"{duration_s:g}", "--control", "127.0.0.1:0", "--control-paused", "--out", str(out),
+                "--quiet", *flags]  # fmt: skip
+    controller = [console("etcs-controller"), scenario, *bus, "--idle-timeout", "120"]
+    return bus, emulator, controller
+
+
 #: Page script: hold every step request this long before it goes (a slow network or a busy rig).
 SLOW_STEP_JS = """
 const sent = window.fetch;
@@ -155,15 +170,7 @@ def test_the_panel_sends_its_requests_in_the_order_clicked(tmp_path: Path) -> No
     it was killed 90 s after its resume: the monitor's page test did not wait for its second
     step's answer before it resumed).
     """
-    from etcs_common.cli import private_multicast_group
-
-    group, port = private_multicast_group()
-    bus = ["-i", "udp_multicast", "-c", group, "--bus-kwargs", f"port={port}"]
-    scenario = str(ROOT / "scenarios" / "case1.yaml")
-    emulator = [sys.executable, "-m", "hil.commands.emulator", scenario, *bus, "--clock", "lockstep",
-                "--duration", "1", "--control", "127.0.0.1:0", "--control-paused", "--out", str(tmp_path / "emu"),
-                "--quiet", "--no-plot"]  # fmt: skip
-    controller = [console("etcs-controller"), scenario, *bus, "--idle-timeout", "120"]
+    _, emulator, controller = paused_lockstep(tmp_path / "emu", 1.0, "--no-plot")
     with started(controller), started(emulator) as emu, browser(tmp_path) as driver:
         driver.get(url_of(emu) + "/")
         wait_for("the control panel", lambda: driver.find_element("id", "control").is_displayed())
@@ -180,15 +187,7 @@ def test_the_panel_sends_its_requests_in_the_order_clicked(tmp_path: Path) -> No
 
 
 def test_the_monitors_page_steps_a_paused_emulator_through_its_control_url(tmp_path: Path) -> None:
-    from etcs_common.cli import private_multicast_group
-
-    group, port = private_multicast_group()
-    bus = ["-i", "udp_multicast", "-c", group, "--bus-kwargs", f"port={port}"]
-    scenario = str(ROOT / "scenarios" / "case1.yaml")
-    emulator = [sys.executable, "-m", "hil.commands.emulator", scenario, *bus, "--clock", "lockstep",
-                "--duration", "3", "--control", "127.0.0.1:0", "--control-paused", "--out", str(tmp_path / "emu"),
-                "--quiet"]  # fmt: skip
-    controller = [console("etcs-controller"), scenario, *bus, "--idle-timeout", "120"]
+    bus, emulator, controller = paused_lockstep(tmp_path / "emu", 3.0)
     with started(controller), started(emulator) as emu:
         control_url = url_of(emu)
         monitor = [console("etcs-hil"), "monitor", *bus, "--port", "0", "--control", control_url,
