@@ -22,6 +22,7 @@ import re
 import signal
 import subprocess
 import sys
+import threading
 import time
 from collections.abc import Callable, Iterator
 from pathlib import Path
@@ -57,25 +58,59 @@ def wait_for(what: str, check: Callable[[], Any], timeout_s: float = DEADLINE_S)
         time.sleep(0.1)
 
 
-def url_of(proc: subprocess.Popen[str]) -> str:
-    """The URL a node prints on stderr as it starts serving."""
-    assert proc.stderr is not None
-    for line in proc.stderr:
-        match = URL_LINE.search(line)
-        if match:
-            return match.group(1)
-    pytest.fail(f"no URL on stderr (exit {proc.wait()})")
+class Node:
+    """A process of ours, its stderr read on a thread as it comes (so a full pipe never holds it, and a
+    failure can say what it last said)."""
+
+    def __init__(self, argv: list[str]) -> None:
+        self.name = Path(argv[0]).name if argv[0] != sys.executable else argv[2]
+        self.proc = subprocess.Popen(argv, cwd=ROOT, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True)
+        self.lines: list[str] = []
+        self._reader = threading.Thread(target=self._read, daemon=True)
+        self._reader.start()
+
+    def _read(self) -> None:
+        assert self.proc.stderr is not None
+        for line in self.proc.stderr:
+            self.lines.append(line.rstrip("\n"))
+
+    def said(self) -> str:
+        return " | ".join(self.lines[-8:]) or "nothing"
+
+    def url(self) -> str:
+        """The URL it prints on stderr as it starts serving."""
+
+        def printed() -> str | None:
+            exited = self.proc.poll() is not None
+            if exited:
+                self._reader.join(timeout=10)  # what it wrote before it exited is all read
+            match = next((m for line in list(self.lines) if (m := URL_LINE.search(line))), None)
+            if match is None and exited:
+                pytest.fail(f"{self.name} exited {self.proc.returncode} without a URL; its stderr: {self.said()}")
+            return match.group(1) if match else None
+
+        return str(wait_for(f"{self.name}'s URL on stderr", printed))
+
+    def send_signal(self, signum: int) -> None:
+        self.proc.send_signal(signum)
+
+    def exit_code(self, timeout_s: float = DEADLINE_S) -> int:
+        """Its exit status, once it has exited; fail naming what it last said if it has not in ``timeout_s``."""
+        try:
+            return self.proc.wait(timeout=timeout_s)
+        except subprocess.TimeoutExpired:
+            pytest.fail(f"{self.name} still running after {timeout_s:g} s; its stderr ended: {self.said()}")
 
 
 @contextlib.contextmanager
-def started(argv: list[str]) -> Iterator[subprocess.Popen[str]]:
-    proc = subprocess.Popen(argv, cwd=ROOT, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True)
+def started(argv: list[str]) -> Iterator[Node]:
+    node = Node(argv)
     try:
-        yield proc
+        yield node
     finally:
-        if proc.poll() is None:
-            proc.kill()
-        proc.wait(timeout=30)
+        if node.proc.poll() is None:
+            node.proc.kill()
+        node.proc.wait(timeout=30)
 
 
 @contextlib.contextmanager
@@ -115,7 +150,7 @@ def test_the_runs_own_page_follows_it_and_its_fault_button_injects_the_fault(tmp
     argv = [console("etcs-hil"), "run", str(ROOT / "scenarios" / "case1.yaml"), "--clock", "realtime",
             "--duration", "120", "--control", "127.0.0.1:0", "--out", str(out), "--no-plot", "--quiet"]  # fmt: skip
     with started(argv) as run, browser(tmp_path) as driver:
-        driver.get(url_of(run) + "/")
+        driver.get(run.url() + "/")
         wait_for("the first plot", lambda: drawn(driver)[1] > 0.2)
         redraws, end = drawn(driver)
         # The run goes on, and so does the plot: later rows drawn, by more redraws.
@@ -124,7 +159,7 @@ def test_the_runs_own_page_follows_it_and_its_fault_button_injects_the_fault(tmp
         # The page shows it from ETC_FaultStatus, which the run's monitor decoded.
         wait_for(f"{FAULT} in the page's fault panel", lambda: FAULT in text(driver, "faults"))
         run.send_signal(signal.SIGINT)
-        assert run.wait(timeout=DEADLINE_S) == 130
+        assert run.exit_code() == 130
     report = json.loads((out / "report.json").read_text())
     requests = [entry for entry in report["steering"] if entry["action"] == "fault"]
     assert len(requests) == 1 and requests[0]["fault"]["kind"] == FAULT, report["steering"]
@@ -172,7 +207,7 @@ def test_the_panel_sends_its_requests_in_the_order_clicked(tmp_path: Path) -> No
     """
     _, emulator, controller = paused_lockstep(tmp_path / "emu", 1.0, "--no-plot")
     with started(controller), started(emulator) as emu, browser(tmp_path) as driver:
-        driver.get(url_of(emu) + "/")
+        driver.get(emu.url() + "/")
         wait_for("the control panel", lambda: driver.find_element("id", "control").is_displayed())
         driver.execute_script(SLOW_STEP_JS)
         field = driver.find_element("id", "step-periods")
@@ -180,7 +215,7 @@ def test_the_panel_sends_its_requests_in_the_order_clicked(tmp_path: Path) -> No
         field.send_keys("50")
         driver.find_element("id", "sim-step").click()
         driver.find_element("id", "sim-resume").click()
-        assert emu.wait(timeout=DEADLINE_S) == 0
+        assert emu.exit_code() == 0
     report = json.loads((tmp_path / "emu" / "report.json").read_text())
     actions = [entry["action"] for entry in report["steering"]]
     assert actions == ["pause", "step", "resume"], report["steering"]
@@ -189,11 +224,11 @@ def test_the_panel_sends_its_requests_in_the_order_clicked(tmp_path: Path) -> No
 def test_the_monitors_page_steps_a_paused_emulator_through_its_control_url(tmp_path: Path) -> None:
     bus, emulator, controller = paused_lockstep(tmp_path / "emu", 3.0)
     with started(controller), started(emulator) as emu:
-        control_url = url_of(emu)
+        control_url = emu.url()
         monitor = [console("etcs-hil"), "monitor", *bus, "--port", "0", "--control", control_url,
                    "--out", str(tmp_path / "monitor")]  # fmt: skip
         with started(monitor) as mon, browser(tmp_path) as driver:
-            driver.get(url_of(mon) + "/")
+            driver.get(mon.url() + "/")
             wait_for("the control panel", lambda: driver.find_element("id", "control").is_displayed())
             for periods in (300, 600):
                 before = drawn(driver)[1]
@@ -206,9 +241,9 @@ def test_the_monitors_page_steps_a_paused_emulator_through_its_control_url(tmp_p
             inject_by_button(driver, FAULT, "6")
             driver.find_element("id", "sim-resume").click()
             wait_for(f"{FAULT} in the monitor's fault panel", lambda: FAULT in text(driver, "faults"))
-            assert emu.wait(timeout=DEADLINE_S) == 0
+            assert emu.exit_code() == 0
             mon.send_signal(signal.SIGINT)
-            assert mon.wait(timeout=DEADLINE_S) == 130
+            assert mon.exit_code() == 130
     report = json.loads((tmp_path / "emu" / "report.json").read_text())
     actions = [entry["action"] for entry in report["steering"]]
     # The fault takes effect at the start of the next period, the resume at once: either may be recorded first.
