@@ -48,7 +48,7 @@ LOCKSTEP_TIMEOUT_S = 10.0
 #: periods of case 3 (the controller silent 64 ms at a 40 ms period, far from a command
 #: timeout); twice in 60 of case 1, the first at t = 0 (the controller silent 51 ms at most).
 #: In the VM the rig's own work after a deadline takes 10 ms or more, and the controller's answer
-#: 4-5 ms (p50; up to 16 ms, its first answer 12 ms), so a stall of 20 ms at the wrong moment
+#: 4-7 ms (p50; up to 16 ms, its first answer 8-12 ms), so a stall of 20 ms at the wrong moment
 #: is enough. 5 % allows 3 of 60; a firmware late every period still fails by far (the VM
 #: conformance run's ``late_answer`` seed, at 3 %).
 REALTIME_MAX_LATE_SHARE = 0.05
