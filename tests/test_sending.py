@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import dataclasses
 import math
+import re
 import threading
 import uuid
 from collections.abc import Callable
@@ -17,7 +18,7 @@ from controller.node import ControllerNode, serve
 from dbc.contract import Contract
 from emulator.runner import run_emulator
 from etcs_common.errors import EXIT_BAD_INPUT
-from etcs_common.sending import BusSendError, PatientSender
+from etcs_common.sending import DEFAULT_GONE_AFTER_S, BusSendError, PatientSender
 from tests.conftest import case
 
 ENOBUFS = "Failed to transmit: [Errno 105] No buffer space available"
@@ -139,6 +140,9 @@ def test_a_bus_that_refuses_everything_stops_the_run_with_what_it_recorded(tmp_p
     result, _ = _closed_loop(lambda n: math.inf if n >= 40 else 0, tmp_path, contract)
     assert not result.completed and result.abort is not None
     assert result.abort.exit_code == EXIT_BAD_INPUT
-    assert result.abort.reason.startswith("the bus refused every frame for 2.0 s"), result.abort.reason
+    # The time it names is the wall time of the refusals: at least the 2 s after which the bus counts as gone,
+    # and on a loaded machine (a late frame after the 2 s) a little more.
+    refused_for = re.match(r"the bus refused every frame for (\d+\.\d) s \(", result.abort.reason)
+    assert refused_for is not None and float(refused_for.group(1)) >= DEFAULT_GONE_AFTER_S, result.abort.reason
     assert ENOBUFS in result.abort.reason and "\n" not in result.abort.reason
     assert 10 <= len(result.trace) < 200
