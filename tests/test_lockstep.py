@@ -366,7 +366,9 @@ def test_two_rigs_on_one_channel_both_stop(tmp_path: Path) -> None:
         if code == EXIT_BAD_INPUT:
             assert "two rigs on one channel" in line, err
         else:
-            assert code == 0 and "warning: another node sent" in line, err
+            # 1: its checks failed (a loaded machine kept its clock from 1 ms, or the other rig's frames
+            # moved its plant before it stopped): its verdict is not this test's business, saying so is.
+            assert code in (0, 1) and "warning: another node sent" in line, err
 
 
 def test_two_runs_without_a_channel_get_private_groups(tmp_path: Path) -> None:
